@@ -1,0 +1,70 @@
+"""Checks of user input, each failing with one clear NpsrError line."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .errors import NpsrError
+
+MIN_POINTS = 10
+
+
+def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
+    """Validate an oriented cloud; returns float64 (N, 3) points and unit normals."""
+    p = np.asarray(points, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64) if normals is not None else None
+    if n is None:
+        raise NpsrError("the point cloud has no normals (use a file with nx, ny, nz per point)")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise NpsrError(f"points must have shape (N, 3), got {p.shape}")
+    if n.ndim != 2 or n.shape[1] != 3:
+        raise NpsrError(f"normals must have shape (N, 3), got {n.shape}")
+    if len(p) != len(n):
+        raise NpsrError(f"points and normals have different lengths ({len(p)} and {len(n)})")
+    if len(p) < MIN_POINTS:
+        raise NpsrError(f"too few points: {len(p)} (need at least {MIN_POINTS})")
+    if not np.isfinite(p).all():
+        raise NpsrError(f"points contain NaN or inf ({int((~np.isfinite(p)).any(axis=1).sum())} points)")
+    if not np.isfinite(n).all():
+        raise NpsrError(f"normals contain NaN or inf ({int((~np.isfinite(n)).any(axis=1).sum())} points)")
+    length = np.linalg.norm(n, axis=1)
+    if (length < 1e-12).any():
+        raise NpsrError(f"{int((length < 1e-12).sum())} normals have zero length")
+    if float((p.max(axis=0) - p.min(axis=0)).max()) <= 0:
+        raise NpsrError("all points are identical: nothing to reconstruct")
+    return p, n / length[:, None]
+
+
+def available_memory() -> int:
+    """Bytes of memory available now (MemAvailable), or the physical memory where that is unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def estimate_bytes(resolution: int, width: int, proj_hidden: int, in_channels: int) -> int:
+    """Peak bytes of one float32 inference at resolution^3 (measured: see tests/test_memory.py)."""
+    per_voxel = 4 * (in_channels + 6 * width + 2 * proj_hidden + 12)
+    return int(resolution ** 3 * per_voxel + 64 * 2 ** 20)
+
+
+def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_channels: int = 5,
+                     budget: int | None = None) -> int:
+    """A positive multiple of 8 whose grid fits in memory."""
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
+        raise NpsrError(f"resolution must be an integer, got {resolution!r}")
+    r = int(resolution)
+    if r <= 0 or r % 8:
+        raise NpsrError(f"resolution must be a positive multiple of 8, got {r}")
+    need = estimate_bytes(r, width, proj_hidden, in_channels)
+    have = available_memory() if budget is None else budget
+    if need > have:
+        raise NpsrError(f"resolution {r} needs about {need / 2**30:.1f} GiB but {have / 2**30:.1f} GiB is available; "
+                        f"use a lower resolution")
+    return r

@@ -1,0 +1,146 @@
+"""Command line: ``npsr reconstruct | demo | train | evaluate``.
+
+Bad input prints one line, ``npsr: error: ...``, on stderr and exits with code 2.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from .errors import NpsrError
+
+
+def _reconstruct(a: argparse.Namespace) -> int:
+    from .io import check_output, read_cloud, write_mesh
+    from .reconstruct import DPSR, Reconstructor
+    out = check_output(a.output, inputs=(a.input,))
+    points, normals = read_cloud(a.input)
+    method = Reconstructor.load(a.weights, a.device) if a.method == "npsr" else DPSR(device=a.device or "cpu")
+    t = time.perf_counter()
+    mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold)
+    dt = time.perf_counter() - t
+    write_mesh(mesh, out)
+    print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
+          f"watertight={mesh.is_watertight}, resolution {a.resolution}, {dt:.2f} s -> {out}")
+    return 0
+
+
+def _demo(a: argparse.Namespace) -> int:
+    import numpy as np
+    from .data import generated_mesh
+    from .io import write_atomic, write_mesh
+    from .metrics import compare_meshes
+    from .normalize import to_unit_cube
+    from .reconstruct import Reconstructor
+    from .render import side_by_side
+    from .sampling import poisson_disk_sample
+    out = Path(a.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    gt, _, desc = generated_mesh(a.seed)
+    rng = np.random.default_rng(a.seed)
+    points, normals = poisson_disk_sample(gt, a.points, rng)
+    rec = Reconstructor.load(a.weights, a.device)
+    t = time.perf_counter()
+    mesh = rec.reconstruct(points, normals, a.resolution)
+    dt = time.perf_counter() - t
+    write_mesh(mesh, out / "demo_mesh.ply")
+    write_atomic(out / "demo.png", side_by_side(points, mesh))
+    # evaluation frame: the ground truth's bounding box centred, longest edge 1
+    gv, c, s = to_unit_cube(gt.vertices)
+    gt_u = gt.copy()
+    gt_u.vertices = gv
+    pred_u = mesh.copy()
+    pred_u.vertices = (mesh.vertices - c) * s
+    sc = compare_meshes(pred_u, gt_u)
+    print(f"shape: generated #{a.seed} ({desc}); {a.points} Poisson-disk points; resolution {a.resolution}; {dt:.2f} s")
+    print(f"Chamfer-L1 {sc.chamfer_l1:.4f}  F-score@1% {sc.fscore[0.01]:.3f}  normal consistency {sc.normal_consistency:.3f}  "
+          f"watertight {mesh.is_watertight}")
+    print(f"wrote {out / 'demo_mesh.ply'} and {out / 'demo.png'}")
+    return 0
+
+
+def _train(a: argparse.Namespace) -> int:
+    from .train import TrainConfig, train
+    cfg = TrainConfig()
+    if a.config:
+        try:
+            cfg = TrainConfig.from_dict(json.loads(Path(a.config).read_text()))
+        except (OSError, json.JSONDecodeError, ValueError, TypeError) as e:
+            raise NpsrError(f"cannot read training config {a.config}: {e}") from None
+    try:
+        cfg = cfg.override(a.set or [])
+    except (ValueError, KeyError, TypeError) as e:
+        raise NpsrError(f"bad --set: {e}") from None
+    path = train(cfg, resume=not a.no_resume)
+    print(f"weights: {path}")
+    return 0
+
+
+def _evaluate(a: argparse.Namespace) -> int:
+    from .evaluate import run_evaluation
+    run_evaluation(a.folder, a.out, resolutions=a.resolution, weights=a.weights, limit=a.limit, methods=a.method)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="npsr", description="Neural Poisson Surface Reconstruction: oriented points -> watertight mesh.")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("reconstruct", help="reconstruct a mesh from an oriented point cloud",
+                       description="Formats in: PLY, XYZ/PTS/TXT (6 columns), NPY (N, 6), NPZ (points, normals), "
+                                   "OBJ/OFF/STL/GLB meshes (vertices and vertex normals). Out: PLY, OBJ, STL, OFF, GLB.")
+    r.add_argument("input")
+    r.add_argument("-o", "--output", required=True)
+    r.add_argument("--resolution", type=int, default=128, help="grid size, a positive multiple of 8 (default 128)")
+    r.add_argument("--weights", help="safetensors weights (default: the shipped model)")
+    r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
+    r.add_argument("--method", choices=["npsr", "dpsr"], default="npsr", help="dpsr: the classical spectral Poisson solver")
+    r.add_argument("--threshold", choices=["otsu", "iso", "mean"], default="otsu")
+    r.set_defaults(func=_reconstruct)
+
+    d = sub.add_parser("demo", help="reconstruct a generated shape from 3 000 points; write a mesh and a PNG")
+    d.add_argument("--out-dir", default="npsr_demo")
+    d.add_argument("--seed", type=int, default=7)
+    d.add_argument("--points", type=int, default=3000)
+    d.add_argument("--resolution", type=int, default=128)
+    d.add_argument("--weights")
+    d.add_argument("--device", choices=["cpu", "cuda"])
+    d.set_defaults(func=_demo)
+
+    t = sub.add_parser("train", help="train a model on generated shapes (resumes an interrupted run)")
+    t.add_argument("--config", help="JSON file with TrainConfig fields")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a field, e.g. steps=2000 or model.width=24")
+    t.add_argument("--no-resume", action="store_true")
+    t.set_defaults(func=_train)
+
+    e = sub.add_parser("evaluate", help="score npsr and DPSR on a folder of watertight meshes")
+    e.add_argument("folder")
+    e.add_argument("--out", default="eval_results", help="folder for the CSV and Markdown table")
+    e.add_argument("--resolution", type=int, nargs="+", default=[64, 128])
+    e.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=["npsr", "dpsr"])
+    e.add_argument("--weights")
+    e.add_argument("--limit", type=int, help="at most this many meshes")
+    e.set_defaults(func=_evaluate)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except NpsrError as e:
+        print(f"npsr: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("npsr: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        print("npsr: error: out of memory; use a lower --resolution", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Training data: prepared samples (surface points + normals + occupancy), cached on disk.
+
+A *record* is one shape in the model's box frame (longest edge ``extent`` = 0.8 of the
+unit box, centred): ``points`` (M, 3) float32 Poisson-disk surface samples, ``normals``
+(M, 3) float32, and ``occ{n}`` (n, n, n) uint8 soft occupancy (0..255) for each
+training resolution. Records are made in parallel worker processes and cached as
+``.npz`` files, so training reads ready samples and is not bound by preparation.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from tqdm import tqdm
+
+from .normalize import DEFAULT_EXTENT
+from .occupancy import centers, mesh_from_field, occupancy_from_mesh, occupancy_from_sdf
+from .sampling import poisson_disk_sample, uniform_sample
+from .shapes import random_shape
+
+SURFACE_POINTS = 50_000
+
+
+def _fit_box(mesh: trimesh.Trimesh, extent: float) -> tuple[np.ndarray, float]:
+    lo, hi = mesh.bounds
+    return (lo + hi) / 2, extent / float((hi - lo).max())
+
+
+def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int = 128):
+    """One procedural shape, deterministic in ``seed``, in the box frame.
+
+    Returns (mesh, sdf_box, description): the marching-cubes surface of the SDF
+    (longest edge ``extent``, centred), the SDF in the same frame, and what it is made of.
+    """
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        spec = random_shape(rng)
+        # surface by marching cubes on the SDF over [-1, 1]^3
+        field = -spec.sdf(centers(mc_resolution) * 2.0).reshape((mc_resolution,) * 3)
+        if (field > 0).mean() < 0.002:
+            continue
+        mesh = mesh_from_field(field, 0.0, lo=-1.0, hi=1.0)
+        if mesh.area > 0 and len(mesh.faces) >= 50:
+            break
+    center, scale = _fit_box(mesh, extent)
+    mesh.apply_translation(-center)
+    mesh.apply_scale(scale)
+
+    def sdf_box(y):
+        return spec.sdf(y / scale + center) * scale
+
+    return mesh, sdf_box, spec.description
+
+
+def generated_record(seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS, extent: float = DEFAULT_EXTENT,
+                     mc_resolution: int = 128) -> dict[str, np.ndarray]:
+    """One procedural shape as a training record, deterministic in ``seed``."""
+    mesh, sdf_box, _ = generated_mesh(seed, extent, mc_resolution)
+    rng = np.random.default_rng([seed, 1])
+    pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
+    rec = {"points": pts.astype(np.float32), "normals": nrm.astype(np.float32)}
+    for n in resolutions:
+        rec[f"occ{n}"] = np.round(occupancy_from_sdf(sdf_box, n) * 255).astype(np.uint8)
+    return rec
+
+
+def mesh_record(mesh: trimesh.Trimesh, seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS,
+                extent: float = DEFAULT_EXTENT) -> dict[str, np.ndarray]:
+    """A mesh file's shape (open meshes too, via winding numbers)."""
+    rng = np.random.default_rng(seed)
+    mesh = mesh.copy()
+    center, scale = _fit_box(mesh, extent)
+    mesh.apply_translation(-center)
+    mesh.apply_scale(scale)
+    pts, nrm = uniform_sample(mesh, points, rng) if not mesh.is_watertight else poisson_disk_sample(mesh, points, rng, False)
+    rec = {"points": pts.astype(np.float32), "normals": nrm.astype(np.float32)}
+    for n in resolutions:
+        rec[f"occ{n}"] = np.round(occupancy_from_mesh(mesh, n) * 255).astype(np.uint8)
+    return rec
+
+
+def _write_generated(args) -> str:
+    path, seed, resolutions = args
+    if not os.path.exists(path):
+        rec = generated_record(seed, resolutions)
+        tmp = path + ".tmp.npz"
+        np.savez(tmp, **rec)
+        os.replace(tmp, path)
+    return path
+
+
+def prepare_generated(cache: str | Path, seeds: range, resolutions=(32, 64), workers: int = 2) -> list[Path]:
+    """Make (or reuse) the cached records of generated shapes with the given seeds."""
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    tag = "-".join(str(r) for r in resolutions)
+    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions)) for s in seeds]
+    todo = [j for j in jobs if not os.path.exists(j[0])]
+    if todo:
+        with ProcessPoolExecutor(max_workers=workers) as ex:
+            list(tqdm(ex.map(_write_generated, todo, chunksize=4), total=len(todo), desc="preparing shapes", unit="shape"))
+    return [Path(j[0]) for j in jobs]
+
+
+def load_records(paths: list[Path]) -> list[dict[str, np.ndarray]]:
+    """Load cached records into memory."""
+    out = []
+    for p in paths:
+        with np.load(p) as z:
+            out.append({k: z[k] for k in z.files})
+    return out

@@ -1,0 +1,8 @@
+"""The one exception type that user-facing code raises for bad input."""
+
+
+class NpsrError(ValueError):
+    """Bad input or an impossible request, with a one-line message for the user.
+
+    The CLI prints ``npsr: error: <message>`` and exits with code 2.
+    """

@@ -1,0 +1,165 @@
+"""All file formats in one place: oriented clouds in, meshes out (atomically).
+
+Clouds: PLY (vertex x y z nx ny nz; a PLY mesh gives its vertices and vertex normals),
+XYZ / PTS / TXT (6 columns), NPY ((N, 6) array), NPZ (arrays ``points`` and
+``normals``), and meshes (OBJ, OFF, STL, GLB/GLTF: vertices with their vertex normals,
+area-weighted from the faces where the file has none).
+Meshes out: PLY, OBJ, STL, OFF, GLB, chosen by the output's extension.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from .errors import NpsrError
+
+CLOUD_FORMATS = (".ply", ".xyz", ".pts", ".txt", ".npy", ".npz", ".obj", ".off", ".stl", ".glb", ".gltf")
+MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".glb")
+
+
+def _ext(path: Path) -> str:
+    return path.suffix.lower()
+
+
+def _load_mesh_like(path: Path):
+    try:
+        return trimesh.load(str(path), process=False, force=None)
+    except Exception as e:  # trimesh raises many types for malformed files
+        raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed file'}") from None
+
+
+def _ply_normals(geom) -> np.ndarray | None:
+    raw = getattr(geom, "metadata", {}).get("_ply_raw", {})
+    data = raw.get("vertex", {}).get("data") if isinstance(raw, dict) else None
+    if isinstance(data, dict) and all(k in data for k in ("nx", "ny", "nz")):
+        return np.stack([np.asarray(data[k], dtype=np.float64).ravel() for k in ("nx", "ny", "nz")], axis=1)
+    return None
+
+
+def _from_geometry(geom, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    if isinstance(geom, trimesh.Scene):
+        meshes = [g for g in geom.dump() if isinstance(g, (trimesh.Trimesh, trimesh.PointCloud))]
+        if not meshes:
+            raise NpsrError(f"{path} holds no points")
+        geom = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+    if isinstance(geom, trimesh.PointCloud):
+        return np.asarray(geom.vertices, dtype=np.float64), _ply_normals(geom)
+    if isinstance(geom, trimesh.Trimesh):
+        pts = np.asarray(geom.vertices, dtype=np.float64)
+        nrm = _ply_normals(geom)
+        if nrm is None and len(geom.faces):
+            nrm = np.asarray(geom.vertex_normals, dtype=np.float64)
+        return pts, nrm
+    raise NpsrError(f"{path} holds no points")
+
+
+def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read an oriented cloud: ((N, 3) points, (N, 3) normals or None), float64.
+
+    Raises NpsrError for a missing file, an unknown format or a malformed file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise NpsrError(f"input file not found: {path}")
+    if not path.is_file():
+        raise NpsrError(f"input is not a file: {path}")
+    ext = _ext(path)
+    if ext not in CLOUD_FORMATS:
+        raise NpsrError(f"unknown input format {ext or '(none)'!r} for {path}; expected one of {', '.join(CLOUD_FORMATS)}")
+    if path.stat().st_size == 0:
+        raise NpsrError(f"input file is empty: {path}")
+    if ext in (".xyz", ".pts", ".txt"):
+        try:
+            a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"))
+        except (ValueError, UnicodeDecodeError) as e:
+            raise NpsrError(f"cannot read {path}: expected 6 numeric columns per line ({str(e).splitlines()[0]})") from None
+        if a.shape[1] < 6:
+            raise NpsrError(f"{path} has {a.shape[1]} columns: no normals (need x y z nx ny nz)")
+        return a[:, :3], a[:, 3:6]
+    if ext == ".npy":
+        try:
+            a = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as e:
+            raise NpsrError(f"cannot read {path}: {e}") from None
+        if a.ndim != 2 or a.shape[1] not in (3, 6) or not np.issubdtype(a.dtype, np.number):
+            raise NpsrError(f"{path} must hold a numeric (N, 6) array of x y z nx ny nz, got {a.dtype} {a.shape}")
+        if a.shape[1] == 3:
+            return a.astype(np.float64), None
+        return a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64)
+    if ext == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if "points" not in z.files:
+                    raise NpsrError(f"{path} has no array 'points' (found {', '.join(z.files) or 'none'})")
+                pts = np.asarray(z["points"], dtype=np.float64)
+                nrm = np.asarray(z["normals"], dtype=np.float64) if "normals" in z.files else None
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+            raise NpsrError(f"cannot read {path}: {e}") from None
+        return pts, nrm
+    return _from_geometry(_load_mesh_like(path), path)
+
+
+def read_mesh(path: str | Path) -> trimesh.Trimesh:
+    """Read a triangle mesh (any format trimesh reads), as one Trimesh."""
+    path = Path(path)
+    if not path.is_file():
+        raise NpsrError(f"mesh file not found: {path}")
+    geom = _load_mesh_like(path)
+    if isinstance(geom, trimesh.Scene):
+        parts = [g for g in geom.dump() if isinstance(g, trimesh.Trimesh)]
+        geom = trimesh.util.concatenate(parts) if parts else None
+    if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
+        raise NpsrError(f"{path} holds no triangle mesh")
+    return geom
+
+
+def check_output(path: str | Path, inputs: tuple[str | Path, ...] = ()) -> Path:
+    """Validate an output path before any work: known extension, writable folder, not an input."""
+    path = Path(path)
+    if _ext(path) not in MESH_FORMATS:
+        raise NpsrError(f"unknown output format {_ext(path) or '(none)'!r} for {path}; expected one of {', '.join(MESH_FORMATS)}")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise NpsrError(f"output folder does not exist: {parent}")
+    for i in inputs:
+        if Path(i).exists() and path.exists() and os.path.samefile(i, path):
+            raise NpsrError(f"output {path} is the input file; refusing to overwrite an input")
+    return path
+
+
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """Write bytes to a temporary file beside ``path`` and rename it into place."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_mesh(mesh: trimesh.Trimesh, path: str | Path) -> None:
+    """Export by extension (PLY binary, OBJ, STL binary, OFF, GLB), atomically."""
+    path = check_output(path)
+    ext = _ext(path)[1:]
+    data = mesh.export(file_type=ext)
+    write_atomic(path, data if isinstance(data, bytes) else data.encode())
+
+
+def write_cloud_ply(points: np.ndarray, normals: np.ndarray, path: str | Path) -> None:
+    """Binary PLY with x y z nx ny nz (float32), atomically."""
+    v = np.empty(len(points), dtype=[(k, "<f4") for k in ("x", "y", "z", "nx", "ny", "nz")])
+    for i, k in enumerate("xyz"):
+        v[k] = points[:, i]
+        v["n" + k] = normals[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\n" f"element vertex {len(v)}\n"
+              + "".join(f"property float {k}\n" for k in ("x", "y", "z", "nx", "ny", "nz")) + "end_header\n")
+    write_atomic(path, header.encode() + v.tobytes())

@@ -1,0 +1,91 @@
+"""The spectral convolution layer of the FNO, kept apart from the model built from it.
+
+Tensors are channels-last: (B, X, Y, Z, C). The layer keeps frequencies
+``-m..m-1`` on the x and y axes and ``0..m-1`` on the z axis of the real FFT
+(``2m x 2m x m`` coefficients, the four "corners" of the original FNO code), and
+multiplies them by a learned complex matrix per frequency.
+
+``SpectralConv3d`` computes only what the kept modes need: it transforms z, keeps its
+low modes, transforms y on those only, keeps its low modes, transforms x on those only;
+the inverse runs the same way, so no full-size zero-filled spectrum is ever built.
+``spectral_conv_reference`` is the plain version (full rfftn, zero-filled spectrum)
+used by the tests.
+
+Frequencies are integers in cycles per box, so a weight acts on the same physical
+frequency at every grid size: the layer is resolution agnostic.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def _kept(n_axis: int, m: int) -> int:
+    return min(m, n_axis // 2)
+
+
+def _gather_axis(x: torch.Tensor, dim: int, m: int) -> torch.Tensor:
+    """Keep the m lowest non-negative and m lowest negative frequencies along dim."""
+    n = x.shape[dim]
+    return torch.cat([x.narrow(dim, 0, m), x.narrow(dim, n - m, m)], dim=dim)
+
+
+def _scatter_axis(x: torch.Tensor, dim: int, n: int) -> torch.Tensor:
+    """Inverse of _gather_axis: zero-fill the middle of the axis back to length n."""
+    m = x.shape[dim] // 2
+    shape = list(x.shape)
+    shape[dim] = n - 2 * m
+    return torch.cat([x.narrow(dim, 0, m), x.new_zeros(shape), x.narrow(dim, m, m)], dim=dim)
+
+
+def _weights_for(weight: torch.Tensor, mx: int, my: int, mz: int) -> torch.Tensor:
+    """Slice a (Ci, Co, 2m, 2m, m) complex weight for a grid that keeps fewer modes."""
+    m = weight.shape[-1]
+    w = torch.cat([weight[:, :, :mx], weight[:, :, 2 * m - mx:]], dim=2) if mx < m else weight
+    w = torch.cat([w[:, :, :, :my], w[:, :, :, 2 * m - my:]], dim=3) if my < m else w
+    return w[..., :mz]
+
+
+class SpectralConv3d(nn.Module):
+    """Spectral convolution, channels-last: (B, X, Y, Z, Ci) -> (B, X, Y, Z, Co).
+
+    Args:
+        in_channels, out_channels: channel counts.
+        modes: m, frequencies kept per axis (+-m on x and y, 0..m-1 on z).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, modes: int):
+        super().__init__()
+        self.in_channels, self.out_channels, self.modes = in_channels, out_channels, modes
+        scale = 1.0 / (in_channels * out_channels)
+        # stored as real (..., 2) so safetensors and every optimiser handle it
+        self.weight = nn.Parameter(scale * torch.rand(in_channels, out_channels, 2 * modes, 2 * modes, modes, 2))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, nx, ny, nz, _ = x.shape
+        mx, my, mz = _kept(nx, self.modes), _kept(ny, self.modes), min(self.modes, nz // 2 + 1)
+        w = _weights_for(torch.view_as_complex(self.weight), mx, my, mz)
+        f = torch.fft.rfft(x, dim=3)[:, :, :, :mz]
+        f = _gather_axis(torch.fft.fft(f, dim=2), 2, my)
+        f = _gather_axis(torch.fft.fft(f, dim=1), 1, mx)
+        f = torch.einsum("bxyzi,ioxyz->bxyzo", f, w)
+        f = torch.fft.ifft(_scatter_axis(f, 1, nx), dim=1)
+        f = torch.fft.ifft(_scatter_axis(f, 2, ny), dim=2)
+        return torch.fft.irfft(f, n=nz, dim=3)
+
+    def extra_repr(self) -> str:
+        return f"{self.in_channels}, {self.out_channels}, modes={self.modes}"
+
+
+def spectral_conv_reference(x: torch.Tensor, weight: torch.Tensor, modes: int) -> torch.Tensor:
+    """Slow reference: full rfftn, four corners, full zero-filled spectrum. Same shapes as SpectralConv3d."""
+    b, nx, ny, nz, ci = x.shape
+    w = torch.view_as_complex(weight)
+    mx, my, mz = _kept(nx, modes), _kept(ny, modes), min(modes, nz // 2 + 1)
+    w = _weights_for(w, mx, my, mz)
+    f = torch.fft.rfftn(x, dim=(1, 2, 3))
+    out = torch.zeros(b, nx, ny, nz // 2 + 1, w.shape[1], dtype=f.dtype)
+    for sx, wx in ((slice(0, mx), slice(0, mx)), (slice(nx - mx, nx), slice(mx, 2 * mx))):
+        for sy, wy in ((slice(0, my), slice(0, my)), (slice(ny - my, ny), slice(my, 2 * my))):
+            out[:, sx, sy, :mz] = torch.einsum("bxyzi,ioxyz->bxyzo", f[:, sx, sy, :mz], w[:, :, wx, wy])
+    return torch.fft.irfftn(out, s=(nx, ny, nz), dim=(1, 2, 3))

@@ -1,0 +1,72 @@
+"""The Fourier Neural Operator of nPSR (paper 3.2), in one file.
+
+lifting (Linear) -> 4 Fourier blocks -> projection (Linear, GELU, Linear).
+A block is ``GELU(SpectralConv3d(v) + Linear(v))``, with dropout after all but the
+last. Tensors are channels-last (B, X, Y, Z, C); the output is the occupancy grid
+(B, X, Y, Z), about 1 inside and 0 outside.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+import torch
+from torch import nn
+
+from .layers import SpectralConv3d
+from .normalize import DEFAULT_EXTENT
+from .rasterize import DEFAULT_SIGMA
+
+
+@dataclass
+class FNOConfig:
+    """Everything that defines a model and the inputs it expects (saved beside its weights)."""
+
+    width: int = 16
+    modes: int = 10          # +-10 frequencies per axis ("k_max = 20")
+    blocks: int = 4
+    dropout: float = 0.05
+    proj_hidden: int = 64
+    input_kind: str = "divergence"  # "divergence" (paper) or "normals" (ablation, Table 8)
+    dpsr_channel: bool = True       # the classical solution as an extra input channel
+    coords: bool = True             # three grid-coordinate channels
+    sigma: float = DEFAULT_SIGMA    # rasteriser smoothing, box units
+    extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
+
+    @property
+    def in_channels(self) -> int:
+        return (3 if self.input_kind == "normals" else 1) + int(self.dpsr_channel) + 3 * int(self.coords)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "FNOConfig":
+        known = {f.name for f in fields(FNOConfig)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
+        return FNOConfig(**d)
+
+
+class FNO3d(nn.Module):
+    """(B, X, Y, Z, in_channels) -> (B, X, Y, Z) occupancy."""
+
+    def __init__(self, cfg: FNOConfig):
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        self.lift = nn.Linear(cfg.in_channels, w)
+        self.spectral = nn.ModuleList(SpectralConv3d(w, w, cfg.modes) for _ in range(cfg.blocks))
+        self.skip = nn.ModuleList(nn.Linear(w, w) for _ in range(cfg.blocks))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.proj1 = nn.Linear(w, cfg.proj_hidden)
+        self.proj2 = nn.Linear(cfg.proj_hidden, 1)
+        self.act = nn.GELU()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        v = self.lift(x)
+        for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
+            v = self.act(spec(v) + skip(v))
+            if i < len(self.spectral) - 1:
+                v = self.drop(v)
+        return self.proj2(self.act(self.proj1(v)))[..., 0]

@@ -1,0 +1,74 @@
+"""Ground-truth occupancy: from signed distance functions, meshes and voxel grids.
+
+All grids follow the rasteriser's convention (n^3 voxel centres over [-0.5, 0.5]^3,
+axes x, y, z) and hold soft occupancy in [0, 1]: 1 inside, 0 outside.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import trimesh
+from skimage import measure
+
+from .shapes import SDF
+
+
+def centers(n: int) -> np.ndarray:
+    """Voxel centres of the n^3 grid, box units: (n^3, 3), x slowest."""
+    c = (np.arange(n) + 0.5) / n - 0.5
+    return np.stack(np.meshgrid(c, c, c, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+def occupancy_from_sdf(sdf: SDF, n: int) -> np.ndarray:
+    """Soft occupancy clip(0.5 - sdf / h, 0, 1), h = 1/n: a one-voxel ramp whose 0.5 level is the surface. (n, n, n) float32."""
+    d = sdf(centers(n)).reshape(n, n, n)
+    return np.clip(0.5 - d * n, 0.0, 1.0).astype(np.float32)
+
+
+def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """Generalised winding numbers (Jacobson et al. 2013) of a triangle soup at query points.
+
+    About 1 inside, 0 outside, and a robust inside test for open meshes and polygon soup.
+    Args: vertices (V, 3), faces (F, 3) int, queries (Q, 3). Returns (Q,) float64.
+    """
+    tri = torch.as_tensor(vertices[faces], dtype=torch.float64)  # (F, 3, 3)
+    q = torch.as_tensor(queries, dtype=torch.float64)
+    out = torch.empty(len(q), dtype=torch.float64)
+    for s in range(0, len(q), chunk):
+        r = tri[None] - q[s:s + chunk, None, None]  # (C, F, 3, 3)
+        a, b, c = r[:, :, 0], r[:, :, 1], r[:, :, 2]
+        la, lb, lc = a.norm(dim=-1), b.norm(dim=-1), c.norm(dim=-1)
+        det = (a * torch.cross(b, c, dim=-1)).sum(-1)
+        den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
+        out[s:s + chunk] = torch.atan2(det, den).sum(-1) / (2 * torch.pi)
+    return out.numpy()
+
+
+def occupancy_from_mesh(mesh: trimesh.Trimesh, n: int) -> np.ndarray:
+    """Occupancy of a mesh (in box units) on the n^3 grid by generalised winding numbers: (n, n, n) float32 in {0, 1}."""
+    w = winding_numbers(mesh.vertices, mesh.faces, centers(n))
+    return (np.abs(w) > 0.5).astype(np.float32).reshape(n, n, n)
+
+
+def resample_voxels(vox: np.ndarray, n: int) -> np.ndarray:
+    """Resample a solid voxel grid covering the box to n^3 (trilinear, then thresholded at 0.5): (n, n, n) float32."""
+    v = torch.as_tensor(vox.astype(np.float32))[None, None]
+    r = torch.nn.functional.interpolate(v, size=(n, n, n), mode="trilinear", align_corners=False)[0, 0]
+    return (r > 0.5).float().numpy()
+
+
+def mesh_from_field(field: np.ndarray, level: float, lo: float = -0.5, hi: float = 0.5) -> trimesh.Trimesh:
+    """Marching cubes of ``field`` (n, n, n), sampled at voxel centres of [lo, hi]^3, inside where field > level.
+
+    The field is padded with one layer below the level, so the surface is always closed.
+    Returns a mesh in the same coordinates, faces oriented outward.
+    """
+    n = field.shape[0]
+    pad = np.pad(field.astype(np.float32), 1, mode="constant", constant_values=min(float(field.min()), level) - 1.0)
+    verts, faces, _, _ = measure.marching_cubes(pad, level=level, method="lewiner")
+    h = (hi - lo) / n
+    verts = lo + (verts - 1 + 0.5) * h
+    mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=True)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh

@@ -1,0 +1,124 @@
+"""The user-facing API: oriented points in, watertight mesh out.
+
+>>> rec = Reconstructor.load()                     # the shipped model, CPU or CUDA
+>>> mesh = rec.reconstruct(points, normals, 128)   # trimesh.Trimesh in the input's coordinates
+>>> occ = rec.occupancy(points_t, normals_t, 64)   # differentiable torch tensor (64, 64, 64)
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from .checks import check_cloud, check_resolution
+from .errors import NpsrError
+from .extract import extract_mesh
+from .features import make_inputs
+from .model import FNO3d
+from .normalize import UnitBox, normalize_torch
+from .poisson import dpsr
+from .weights import load_model
+
+
+def _device(device) -> torch.device:
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    d = torch.device(device)
+    if d.type == "cuda" and not torch.cuda.is_available():
+        raise NpsrError("device cuda was asked for, but no CUDA device is available")
+    return d
+
+
+class _Method:
+    """What npsr and its baselines share: validation, normalisation, meshing in input coordinates."""
+
+    name = "method"
+    device = torch.device("cpu")
+    extent = 0.8
+
+    def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _level(self, field: np.ndarray, threshold: str) -> float | None:
+        return None
+
+    def _check_resolution(self, resolution) -> int:
+        return check_resolution(resolution)
+
+    def occupancy(self, points, normals, resolution: int = 64) -> torch.Tensor:
+        """The (resolution,)*3 field over the cloud's padded bounding box.
+
+        Tensors keep their autograd graph: the result is differentiable with respect to
+        both ``points`` (N, 3) and ``normals`` (N, 3). Arrays are accepted too.
+        """
+        r = self._check_resolution(resolution)
+        if isinstance(points, torch.Tensor) and isinstance(normals, torch.Tensor):
+            if points.shape != normals.shape or points.dim() != 2 or points.shape[1] != 3:
+                raise NpsrError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
+            p = normalize_torch(points.to(self.device), self.extent)
+            n = torch.nn.functional.normalize(normals.to(self.device), dim=1)
+        else:
+            p64, n64 = check_cloud(points, normals)
+            p = torch.as_tensor(UnitBox.fit(p64, self.extent).forward(p64), dtype=torch.float32, device=self.device)
+            n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
+        return self._field(p, n, r)[0]
+
+    def reconstruct(self, points, normals, resolution: int = 128, threshold: str = "otsu") -> trimesh.Trimesh:
+        """Watertight mesh of an oriented cloud ((N, 3) float arrays), in the input's coordinates."""
+        r = self._check_resolution(resolution)
+        p64, n64 = check_cloud(points, normals)
+        box = UnitBox.fit(p64, self.extent)
+        p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
+        n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
+        with torch.inference_mode():
+            field = self._field(p, n, r)[0].float().cpu().numpy()
+        try:
+            mesh = extract_mesh(field, level=self._level(field, threshold), method=threshold)
+        except ValueError as e:
+            raise NpsrError(f"no surface found: {e}") from None
+        mesh.vertices = box.inverse(mesh.vertices)
+        return mesh
+
+
+class Reconstructor(_Method):
+    """Neural Poisson Surface Reconstruction with a trained FNO."""
+
+    name = "npsr"
+
+    def __init__(self, model: FNO3d, device: torch.device | str = "cpu"):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.cfg = model.cfg
+        self.extent = model.cfg.extent
+
+    @classmethod
+    def load(cls, weights: str | Path | None = None, device: str | torch.device | None = None) -> "Reconstructor":
+        """Load weights (default: the model shipped in the package) onto a device (default: CUDA if present)."""
+        d = _device(device)
+        return cls(load_model(weights, d), d)
+
+    def _check_resolution(self, resolution) -> int:
+        return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels)
+
+    def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
+        return self.model(make_inputs(p, n, resolution, self.cfg))
+
+
+class DPSR(_Method):
+    """The classical spectral Poisson solver on the same rasteriser (the physics-only baseline)."""
+
+    name = "dpsr"
+
+    def __init__(self, sigma: float | None = None, extent: float = 0.8, device: str | torch.device = "cpu"):
+        from .rasterize import DEFAULT_SIGMA
+        self.sigma = DEFAULT_SIGMA if sigma is None else sigma
+        self.extent = extent
+        self.device = torch.device(device)
+
+    def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
+        return dpsr(p, n, resolution, self.sigma)
+
+    def _level(self, field: np.ndarray, threshold: str) -> float | None:
+        return 0.0  # the indicator is shifted so that the input points sit on its 0 level

@@ -1,0 +1,67 @@
+"""Headless pictures: the input points beside the mesh, drawn with Pillow (no display, no GPU)."""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import trimesh
+from PIL import Image, ImageDraw
+
+_VIEW = np.array([[0.7071, 0.0, -0.7071], [-0.4082, 0.8165, -0.4082], [0.5774, 0.4082 * 1.414, 0.5774]])
+
+
+def _view() -> np.ndarray:
+    # rows: screen x, screen y, depth (towards the viewer); an orthonormal basis
+    q, _ = np.linalg.qr(_VIEW.T)
+    r = q.T
+    return r if np.linalg.det(r) > 0 else r * np.array([[1], [1], [-1]])
+
+
+def _project(v: np.ndarray, center: np.ndarray, scale: float, size: int) -> np.ndarray:
+    p = (v - center) @ _view().T
+    out = np.empty_like(p)
+    out[:, 0] = size / 2 + p[:, 0] * scale
+    out[:, 1] = size / 2 - p[:, 1] * scale
+    out[:, 2] = p[:, 2]
+    return out
+
+
+def render_points(points: np.ndarray, center, scale, size: int) -> Image.Image:
+    img = Image.new("RGB", (size, size), "white")
+    d = ImageDraw.Draw(img)
+    p = _project(points, center, scale, size)
+    order = np.argsort(p[:, 2])
+    z = (p[:, 2] - p[:, 2].min()) / max(np.ptp(p[:, 2]), 1e-9)
+    for i in order:
+        c = int(40 + 140 * (1 - z[i]))
+        d.ellipse([p[i, 0] - 1.2, p[i, 1] - 1.2, p[i, 0] + 1.2, p[i, 1] + 1.2], fill=(c, c, 255))
+    return img
+
+
+def render_mesh(mesh: trimesh.Trimesh, center, scale, size: int) -> Image.Image:
+    img = Image.new("RGB", (size, size), "white")
+    d = ImageDraw.Draw(img)
+    v = _project(mesh.vertices, center, scale, size)
+    tri = v[mesh.faces]
+    normals = mesh.face_normals @ _view().T
+    light = np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8])
+    shade = np.clip(np.abs(normals @ light), 0, 1)
+    for i in np.argsort(tri[:, :, 2].mean(axis=1)):
+        c = int(60 + 180 * shade[i])
+        d.polygon([tuple(tri[i, 0, :2]), tuple(tri[i, 1, :2]), tuple(tri[i, 2, :2])], fill=(c, int(c * 0.9), int(c * 0.75)))
+    return img
+
+
+def side_by_side(points: np.ndarray, mesh: trimesh.Trimesh, size: int = 512) -> bytes:
+    """PNG bytes: the points (left) and the mesh (right), same view and scale."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    center = (lo + hi) / 2
+    scale = 0.8 * size / max(float(np.linalg.norm(hi - lo)), 1e-9)
+    img = Image.new("RGB", (2 * size, size), "white")
+    img.paste(render_points(points, center, scale, size), (0, 0))
+    img.paste(render_mesh(mesh, center, scale, size), (size, 0))
+    ImageDraw.Draw(img).text((8, 8), f"input: {len(points)} points", fill="black")
+    ImageDraw.Draw(img).text((size + 8, 8), f"npsr mesh: {len(mesh.faces)} triangles", fill="black")
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return buf.getvalue()

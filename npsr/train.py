@@ -1,0 +1,233 @@
+"""Training, top to bottom: config, data, model, loop (MSE, Adam), validation, checkpoints.
+
+Every random choice of step ``s`` (shapes, point count, noise, symmetry) is drawn from
+a generator seeded with ``(seed, s)``, so a resumed run sees exactly the data it would
+have seen without the interruption.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .data import load_records, prepare_generated
+from .extract import extract_mesh
+from .features import make_inputs
+from .metrics import compare_points, sample_surface
+from .model import FNO3d, FNOConfig
+from .sampling import corrupt
+from .weights import atomic_save_file, save_model
+
+VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
+
+
+@dataclass
+class TrainConfig:
+    out: str = "runs/default"
+    cache: str = "cache"
+    shapes: int = 800            # generated training shapes (seeds 0 .. shapes-1)
+    val_shapes: int = 8          # held-back generated shapes (seeds VAL_SEED0 ..)
+    seed: int = 0
+    steps: int = 3000
+    batch: int = 8
+    resolution: int = 32
+    lr: float = 2.5e-3
+    weight_decay: float = 1e-4
+    lr_final: float = 0.1        # cosine decay to lr * lr_final
+    min_points: int = 1000
+    max_points: int = 50000
+    noise_max: float = 0.025     # position noise std, unit-box units (longest edge 1)
+    clean_prob: float = 0.3      # share of clean samples
+    normal_noise_max: float = 0.1
+    field_noise: float = 0.05    # paper 3.1, step 3
+    val_every: int = 250
+    ckpt_every: int = 100
+    threads: int = 2
+    workers: int = 2             # processes preparing shapes
+    model: FNOConfig = field(default_factory=FNOConfig)
+
+    @staticmethod
+    def from_dict(d: dict) -> "TrainConfig":
+        d = dict(d)
+        m = FNOConfig.from_dict(d.pop("model", {}))
+        known = {f.name for f in fields(TrainConfig)}
+        if set(d) - known:
+            raise ValueError(f"unknown training config keys: {sorted(set(d) - known)}")
+        return TrainConfig(model=m, **d)
+
+    def override(self, assignments: list[str]) -> "TrainConfig":
+        """Apply ``key=value`` (or ``model.key=value``) strings, with values parsed as JSON where possible."""
+        d = asdict(self)
+        for a in assignments:
+            if "=" not in a:
+                raise ValueError(f"expected key=value, got {a!r}")
+            k, v = a.split("=", 1)
+            try:
+                val = json.loads(v)
+            except json.JSONDecodeError:
+                val = v
+            target = d
+            *path, last = k.split(".")
+            for p in path:
+                target = target[p]
+            if last not in target:
+                raise ValueError(f"unknown config key {k!r}")
+            target[last] = val
+        return TrainConfig.from_dict(d)
+
+
+def _symmetry(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    return rng.permutation(3), rng.choice([-1.0, 1.0], size=3)
+
+
+def _apply_symmetry(points, normals, occ, perm, signs):
+    points, normals = points[:, perm] * signs, normals[:, perm] * signs
+    occ = np.transpose(occ, perm)
+    for ax in range(3):
+        if signs[ax] < 0:
+            occ = np.flip(occ, axis=ax)
+    return points, normals, np.ascontiguousarray(occ)
+
+
+def make_batch(records, cfg: TrainConfig, step: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The batch of step ``step``: ((B, N, 3) points, (B, N, 3) normals, (B, n, n, n) occupancy), box units."""
+    rng = np.random.default_rng([cfg.seed, step])
+    count = int(round(math.exp(rng.uniform(math.log(cfg.min_points), math.log(cfg.max_points)))))
+    extent = cfg.model.extent
+    ps, ns, os_ = [], [], []
+    for _ in range(cfg.batch):
+        rec = records[rng.integers(len(records))]
+        noisy = rng.random() > cfg.clean_prob
+        noise = rng.uniform(0, cfg.noise_max) * extent if noisy else 0.0
+        nnoise = rng.uniform(0, cfg.normal_noise_max) if noisy else 0.0
+        p, n = corrupt(rec["points"], rec["normals"], rng, count, noise, nnoise)
+        p, n, o = _apply_symmetry(p, n, rec[f"occ{cfg.resolution}"], *_symmetry(rng))
+        ps.append(p), ns.append(n), os_.append(o)
+    to = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32)
+    return to(ps), to(ns), to(os_) / 255.0
+
+
+class _Batches(torch.utils.data.IterableDataset):
+    """Batches for steps start.. in a background worker, each with its inputs already rasterised."""
+
+    def __init__(self, records, cfg: TrainConfig, start: int):
+        self.records, self.cfg, self.start = records, cfg, start
+
+    def __iter__(self):
+        torch.set_num_threads(1)
+        for step in range(self.start, self.cfg.steps):
+            p, n, occ = make_batch(self.records, self.cfg, step)
+            g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + step)
+            yield step, make_inputs(p, n, self.cfg.resolution, self.cfg.model, self.cfg.field_noise, g), occ
+
+
+def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[str, float]:
+    """Chamfer-L1 and F-score@1% on held-back shapes, 3 000 points with noise 0.005 (unit-box units)."""
+    model.eval()
+    cds, fs = [], []
+    with torch.inference_mode():
+        for i, rec in enumerate(records):
+            rng = np.random.default_rng([cfg.seed, 99, i])
+            p, n = corrupt(rec["points"], rec["normals"], rng, 3000, 0.005 * cfg.model.extent)
+            occ = model(make_inputs(torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32), resolution, cfg.model))[0].numpy()
+            try:
+                mesh = extract_mesh(occ)
+                mp, mn = sample_surface(mesh, 20000, seed=i)
+            except ValueError:
+                mp, mn = np.zeros((0, 3)), None
+            s = compare_points(mp / cfg.model.extent, mn, rec["points"] / cfg.model.extent, rec["normals"])
+            cds.append(s.chamfer_l1), fs.append(s.fscore[0.01])
+    model.train()
+    return {f"val_cd_{resolution}": float(np.mean(cds)), f"val_f_{resolution}": float(np.mean(fs))}
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    t = min(step / max(cfg.steps, 1), 1.0)
+    return cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def save_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam, step: int, cfg: TrainConfig) -> None:
+    """``ckpt.safetensors`` (model + Adam moments) then ``ckpt.json`` (config, step), each written atomically."""
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    names = dict(model.named_parameters())
+    inv = {id(p): k for k, p in names.items()}
+    adam_steps = {}
+    for p, st in opt.state.items():
+        k = inv[id(p)]
+        tensors[f"adam.exp_avg.{k}"] = st["exp_avg"].contiguous()
+        tensors[f"adam.exp_avg_sq.{k}"] = st["exp_avg_sq"].contiguous()
+        adam_steps[k] = float(st["step"])
+    atomic_save_file(tensors, out / "ckpt.safetensors", {"step": str(step)})
+    meta = {"step": step, "config": asdict(cfg), "adam_steps": adam_steps}
+    tmp = out / "ckpt.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, out / "ckpt.json")
+
+
+def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
+    """Restore model and optimiser; returns the step to continue from."""
+    from safetensors.torch import load_file
+    meta = json.loads((out / "ckpt.json").read_text())
+    t = load_file(str(out / "ckpt.safetensors"))
+    model.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
+    for k, p in model.named_parameters():
+        if f"adam.exp_avg.{k}" in t:
+            opt.state[p] = {"step": torch.tensor(meta["adam_steps"][k]), "exp_avg": t[f"adam.exp_avg.{k}"],
+                            "exp_avg_sq": t[f"adam.exp_avg_sq.{k}"]}
+    return int(meta["step"])
+
+
+def train(cfg: TrainConfig, resume: bool = True) -> Path:
+    """Run (or resume) a training run; returns the path of the final weights."""
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    res = sorted({cfg.resolution, 64})
+    train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers))
+    val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers))
+    model = FNO3d(cfg.model)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = 0
+    if resume and (out / "ckpt.json").exists():
+        start = load_checkpoint(out, model, opt)
+        tqdm.write(f"resuming from step {start}")
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    log = open(out / "log.jsonl", "a")
+    loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start), batch_size=None, num_workers=1, prefetch_factor=4)
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
+    t0, seen = time.time(), 0
+    for step, x, occ in loader:
+        for g in opt.param_groups:
+            g["lr"] = _lr(cfg, step)
+        loss = torch.nn.functional.mse_loss(model(x), occ)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        seen += x.shape[0]
+        rate = seen / (time.time() - t0)
+        bar.set_postfix(loss=f"{loss.item():.4f}", samples_s=f"{rate:.1f}")
+        bar.update(1)
+        row = {"step": step + 1, "loss": loss.item(), "lr": _lr(cfg, step), "samples_per_s": rate, "time": time.time()}
+        if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
+            row.update(validate(model, val_recs, cfg, cfg.resolution))
+            if cfg.resolution != 64:
+                row.update(validate(model, val_recs[:4], cfg, 64))
+            tqdm.write(json.dumps(row))
+        log.write(json.dumps(row) + "\n")
+        log.flush()
+        if (step + 1) % cfg.ckpt_every == 0 or step + 1 == cfg.steps:
+            save_checkpoint(out, model, opt, step + 1, cfg)
+            save_model(model, out / "model.safetensors")
+    bar.close()
+    log.close()
+    save_model(model, out / "model.safetensors")
+    return out / "model.safetensors"

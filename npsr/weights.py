@@ -1,0 +1,89 @@
+"""Model weights as safetensors (no pickle anywhere), with the config in the file's metadata.
+
+A weights file holds every tensor of ``FNO3d`` (stored as float16 or float32) and, in
+its metadata, ``npsr_config`` (the ``FNOConfig`` as JSON) and ``npsr_format`` = "1".
+Loading checks the config and the name and shape of every tensor.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from importlib import resources
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from .errors import NpsrError
+from .model import FNO3d, FNOConfig
+
+FORMAT = "1"
+
+
+def default_weights_path() -> Path:
+    """The model shipped inside the package."""
+    return Path(str(resources.files("npsr") / "weights" / "default.safetensors"))
+
+
+def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> None:
+    """save_file to a temporary file beside ``path``, then rename it into place."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=metadata)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_model(model: FNO3d, path: str | Path, half: bool = False, extra: dict[str, str] | None = None) -> None:
+    """Write the model's weights and config; ``half`` stores float16 (loaded back as float32)."""
+    sd = {k: (v.detach().half() if half and v.is_floating_point() else v.detach()).contiguous().cpu()
+          for k, v in model.state_dict().items()}
+    meta = {"npsr_format": FORMAT, "npsr_config": json.dumps(model.cfg.to_dict())}
+    meta.update(extra or {})
+    atomic_save_file(sd, path, meta)
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    from safetensors import safe_open
+    with safe_open(str(path), framework="pt") as f:
+        return dict(f.metadata() or {})
+
+
+def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> FNO3d:
+    """Load a model from a weights file (default: the shipped one), in eval mode, float32.
+
+    Raises NpsrError for a missing, corrupt or mismatched file.
+    """
+    path = Path(path) if path is not None else default_weights_path()
+    if not path.is_file():
+        raise NpsrError(f"weights file not found: {path}")
+    try:
+        meta = read_metadata(path)
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise NpsrError(f"cannot read weights file {path}: not a valid safetensors file ({e})") from None
+    if meta.get("npsr_format") != FORMAT or "npsr_config" not in meta:
+        raise NpsrError(f"weights file {path} has no npsr config (format {FORMAT}) in its metadata")
+    try:
+        cfg = FNOConfig.from_dict(json.loads(meta["npsr_config"]))
+        model = FNO3d(cfg)
+    except (ValueError, TypeError) as e:
+        raise NpsrError(f"weights file {path} has an invalid config: {e}") from None
+    expected = model.state_dict()
+    missing, unexpected = set(expected) - set(tensors), set(tensors) - set(expected)
+    if missing or unexpected:
+        raise NpsrError(f"weights file {path} does not match its config: missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]}")
+    for k, v in expected.items():
+        if tuple(tensors[k].shape) != tuple(v.shape):
+            raise NpsrError(f"weights file {path}: tensor {k} has shape {tuple(tensors[k].shape)}, expected {tuple(v.shape)}")
+        if not torch.isfinite(tensors[k].float()).all():
+            raise NpsrError(f"weights file {path}: tensor {k} has non-finite values")
+    model.load_state_dict({k: t.float() for k, t in tensors.items()})
+    return model.to(device).eval()

@@ -1,0 +1,76 @@
+import numpy as np
+import torch
+import trimesh
+
+from npsr.data import generated_mesh, generated_record
+from npsr.extract import extract_mesh, threshold
+from npsr.occupancy import centers, mesh_from_field, occupancy_from_mesh, winding_numbers
+from npsr.sampling import corrupt, poisson_disk_sample
+
+
+def test_generated_record_is_consistent():
+    rec = generated_record(3, resolutions=(32,), points=4000)
+    mesh, sdf, desc = generated_mesh(3)
+    p, n = rec["points"], rec["normals"]
+    assert p.shape == (4000, 3) and n.shape == (4000, 3) and desc
+    assert np.abs(p).max() <= 0.4 + 1e-4                       # the box frame: longest edge 0.8
+    assert np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-4)
+    d = np.abs(sdf(p.astype(np.float64)))
+    assert np.median(d) < 0.003                                 # samples lie on the surface
+    outward = sdf(p + 0.01 * n) > sdf(p - 0.01 * n)
+    assert outward.mean() > 0.97                                # normals point outwards
+    occ = rec["occ32"] / 255.0
+    inside = sdf(centers(32)).reshape(32, 32, 32) < -1 / 32
+    assert (occ[inside] == 1).all() and 0.01 < occ.mean() < 0.6
+
+
+def test_generated_shapes_are_deterministic_and_varied():
+    a, b, c = generated_record(5, (32,), 500), generated_record(5, (32,), 500), generated_record(6, (32,), 500)
+    assert np.array_equal(a["points"], b["points"]) and np.array_equal(a["occ32"], b["occ32"])
+    assert not np.array_equal(a["occ32"], c["occ32"])
+
+
+def test_poisson_disk_samples_are_well_spaced(sphere_mesh):
+    rng = np.random.default_rng(0)
+    p, n = poisson_disk_sample(sphere_mesh, 2000, rng)
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(p).query(p, k=2)
+    u = trimesh.sample.sample_surface(sphere_mesh, 2000, seed=0)[0]
+    du, _ = cKDTree(u).query(u, k=2)
+    assert len(p) == 2000
+    assert d[:, 1].min() > 3 * du[:, 1].min()                 # far fewer close pairs than uniform samples
+    assert np.allclose(np.abs((n * p / np.linalg.norm(p, axis=1, keepdims=True)).sum(1)), 1, atol=0.02)
+
+
+def test_corrupt_counts_noise_and_outliers():
+    rng = np.random.default_rng(0)
+    p = np.zeros((1000, 3)); n = np.tile([0.0, 0, 1], (1000, 1))
+    q, m = corrupt(p, n, rng, count=500, noise=0.01, outliers=0.5)
+    assert q.shape == (500, 3) and m.shape == (500, 3)
+    assert (np.abs(q) > 0.1).any(axis=1).mean() > 0.4
+    assert np.allclose(np.linalg.norm(m, axis=1), 1)
+
+
+def test_winding_numbers_closed_and_open(sphere_mesh):
+    q = np.array([[0, 0, 0], [0.1, 0.2, 0], [0.45, 0, 0], [0, 0, 0.6]])
+    w = winding_numbers(sphere_mesh.vertices, sphere_mesh.faces, q)
+    assert np.allclose(w, [1, 1, 0, 0], atol=1e-6)
+    # remove a cap: the inside test still holds far from the hole
+    keep = sphere_mesh.triangles_center[:, 2] < 0.35
+    open_mesh = trimesh.Trimesh(sphere_mesh.vertices, sphere_mesh.faces[keep])
+    assert not open_mesh.is_watertight
+    w = winding_numbers(open_mesh.vertices, open_mesh.faces, q[:2])
+    assert (w > 0.8).all()
+    occ = occupancy_from_mesh(sphere_mesh, 16)
+    assert abs(occ.mean() - (4 / 3 * np.pi * 0.4 ** 3)) < 0.03
+
+
+def test_extract_mesh_is_watertight_and_otsu_splits_modes():
+    c = centers(32).reshape(32, 32, 32, 3)
+    occ = (np.linalg.norm(c, axis=-1) < 0.3).astype(np.float32) * 0.9 + 0.05
+    assert 0.1 < threshold(occ) < 0.9
+    m = extract_mesh(occ)
+    assert m.is_watertight and abs(m.volume - 4 / 3 * np.pi * 0.3 ** 3) < 0.01
+    # touching the border still closes
+    full = np.ones((8, 8, 8), np.float32); full[0] = 0
+    assert mesh_from_field(full, 0.5).is_watertight

@@ -1,0 +1,53 @@
+import pytest
+import torch
+
+from npsr.layers import SpectralConv3d, spectral_conv_reference
+from npsr.model import FNO3d, FNOConfig
+
+
+@pytest.mark.parametrize("shape,modes", [((2, 12, 10, 8), 3), ((1, 6, 6, 6), 3), ((1, 16, 16, 16), 8), ((1, 8, 12, 9), 4)])
+def test_fast_spectral_conv_matches_reference(shape, modes):
+    torch.manual_seed(0)
+    layer = SpectralConv3d(4, 5, modes)
+    x = torch.randn(*shape, 4)
+    fast = layer(x)
+    ref = spectral_conv_reference(x, layer.weight, modes)
+    assert fast.shape == (*shape, 5)
+    assert torch.allclose(fast, ref, atol=1e-5 * ref.abs().max().item())
+
+
+def test_fast_spectral_conv_gradients_match_reference():
+    torch.manual_seed(1)
+    layer = SpectralConv3d(3, 3, 3).double()
+    x = torch.randn(1, 8, 8, 8, 3, dtype=torch.float64, requires_grad=True)
+    g1 = torch.autograd.grad(layer(x).pow(2).sum(), (x, layer.weight))
+    g2 = torch.autograd.grad(spectral_conv_reference(x, layer.weight, 3).pow(2).sum(), (x, layer.weight))
+    for a, b in zip(g1, g2):
+        assert torch.allclose(a, b, atol=1e-10)
+
+
+def test_spectral_conv_is_resolution_agnostic():
+    """A band-limited input sampled at two resolutions gives the same band-limited output."""
+    torch.manual_seed(2)
+    layer = SpectralConv3d(1, 1, 3).double()
+
+    def signal(n):
+        c = (torch.arange(n, dtype=torch.float64) + 0.5) / n
+        x, y, z = torch.meshgrid(c, c, c, indexing="ij")
+        return (torch.sin(2 * torch.pi * x) * torch.cos(4 * torch.pi * y) + torch.cos(2 * torch.pi * z))[None, ..., None]
+
+    a, b = layer(signal(16)), layer(signal(32))
+    # compare at shared physical points: voxel centres of the 16-grid are midway between 32-grid centres
+    b_at = 0.5 * (b[:, 0::2] + b[:, 1::2])
+    b_at = 0.5 * (b_at[:, :, 0::2] + b_at[:, :, 1::2])
+    b_at = 0.5 * (b_at[:, :, :, 0::2] + b_at[:, :, :, 1::2])
+    # averaging neighbours of a smooth field is close to sampling it at the midpoint
+    assert (a - b_at).abs().max() < 0.05 * a.abs().max()
+
+
+@pytest.mark.parametrize("n", [8, 16, 24, 40])
+def test_fno_runs_at_any_resolution(n):
+    cfg = FNOConfig(width=4, modes=3, proj_hidden=4)
+    out = FNO3d(cfg).eval()(torch.randn(2, n, n, n, cfg.in_channels))
+    assert out.shape == (2, n, n, n)
+    assert torch.isfinite(out).all()
