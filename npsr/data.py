@@ -83,23 +83,27 @@ def mesh_record(mesh: trimesh.Trimesh, seed: int, resolutions=(32, 64), points: 
 
 
 def _write_generated(args) -> str:
-    path, seed, resolutions = args
+    path, seed, resolutions, points = args
     if not os.path.exists(path):
-        rec = generated_record(seed, resolutions)
+        rec = generated_record(seed, resolutions, points)
         tmp = path + ".tmp.npz"
         np.savez(tmp, **rec)
         os.replace(tmp, path)
     return path
 
 
-def prepare_generated(cache: str | Path, seeds: range, resolutions=(32, 64), workers: int = 2) -> list[Path]:
+def prepare_generated(cache: str | Path, seeds: range, resolutions=(32, 64), workers: int = 2,
+                      points: int = SURFACE_POINTS) -> list[Path]:
     """Make (or reuse) the cached records of generated shapes with the given seeds."""
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
-    tag = "-".join(str(r) for r in resolutions)
-    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions)) for s in seeds]
+    tag = "-".join(str(r) for r in resolutions) + ("" if points == SURFACE_POINTS else f"_p{points}")
+    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points) for s in seeds]
     todo = [j for j in jobs if not os.path.exists(j[0])]
-    if todo:
+    if todo and workers <= 1:
+        for j in tqdm(todo, desc="preparing shapes", unit="shape"):
+            _write_generated(j)
+    elif todo:
         with ProcessPoolExecutor(max_workers=workers) as ex:
             list(tqdm(ex.map(_write_generated, todo, chunksize=4), total=len(todo), desc="preparing shapes", unit="shape"))
     return [Path(j[0]) for j in jobs]

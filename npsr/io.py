@@ -36,7 +36,8 @@ def _load_mesh_like(path: Path):
 def _ply_normals(geom) -> np.ndarray | None:
     raw = getattr(geom, "metadata", {}).get("_ply_raw", {})
     data = raw.get("vertex", {}).get("data") if isinstance(raw, dict) else None
-    if isinstance(data, dict) and all(k in data for k in ("nx", "ny", "nz")):
+    names = data.dtype.names if isinstance(data, np.ndarray) else (tuple(data) if isinstance(data, dict) else ())
+    if names and all(k in names for k in ("nx", "ny", "nz")):
         return np.stack([np.asarray(data[k], dtype=np.float64).ravel() for k in ("nx", "ny", "nz")], axis=1)
     return None
 

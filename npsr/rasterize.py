@@ -51,8 +51,8 @@ def splat(points: torch.Tensor, values: torch.Tensor, n: int) -> torch.Tensor:
     i0 = torch.floor(u.detach())
     f = u - i0  # (B, N, 3) fractional parts, carry gradients
     i0 = i0.long()
-    out = values.new_zeros(b * n * n * n, c)
     base = (torch.arange(b, device=points.device) * n ** 3).view(b, 1)
+    idx, src = [], []
     for dx in (0, 1):
         wx = f[..., 0] if dx else 1 - f[..., 0]
         ix = (i0[..., 0] + dx) % n
@@ -62,8 +62,9 @@ def splat(points: torch.Tensor, values: torch.Tensor, n: int) -> torch.Tensor:
             for dz in (0, 1):
                 wz = f[..., 2] if dz else 1 - f[..., 2]
                 iz = (i0[..., 2] + dz) % n
-                idx = base + (ix * n + iy) * n + iz
-                out = out.index_add(0, idx.reshape(-1), (values * (wx * wy * wz)[..., None]).reshape(-1, c))
+                idx.append((base + (ix * n + iy) * n + iz).reshape(-1))
+                src.append((values * (wx * wy * wz)[..., None]).reshape(-1, c))
+    out = values.new_zeros(b * n * n * n, c).index_add_(0, torch.cat(idx), torch.cat(src))
     out = out.view(b, n, n, n, c).permute(0, 4, 1, 2, 3)
     return out * float(n ** 3)
 

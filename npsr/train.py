@@ -51,6 +51,7 @@ class TrainConfig:
     ckpt_every: int = 100
     threads: int = 2
     workers: int = 2             # processes preparing shapes
+    surface_points: int = 50000  # Poisson-disk samples cached per shape
     model: FNOConfig = field(default_factory=FNOConfig)
 
     @staticmethod
@@ -184,15 +185,19 @@ def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
     return int(meta["step"])
 
 
-def train(cfg: TrainConfig, resume: bool = True) -> Path:
-    """Run (or resume) a training run; returns the path of the final weights."""
+def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> Path:
+    """Run (or resume) a training run; returns the path of the final weights.
+
+    ``stop_at`` ends this process after that step (checkpointed), as an interruption would.
+    """
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     res = sorted({cfg.resolution, 64})
-    train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers))
-    val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers))
+    train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers, cfg.surface_points))
+    val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers,
+                                           cfg.surface_points))
     model = FNO3d(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
@@ -208,6 +213,7 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
     for step, x, occ in loader:
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
+        torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
         loss = torch.nn.functional.mse_loss(model(x), occ)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -224,9 +230,11 @@ def train(cfg: TrainConfig, resume: bool = True) -> Path:
             tqdm.write(json.dumps(row))
         log.write(json.dumps(row) + "\n")
         log.flush()
-        if (step + 1) % cfg.ckpt_every == 0 or step + 1 == cfg.steps:
+        if (step + 1) % cfg.ckpt_every == 0 or step + 1 == cfg.steps or step + 1 == stop_at:
             save_checkpoint(out, model, opt, step + 1, cfg)
             save_model(model, out / "model.safetensors")
+        if stop_at is not None and step + 1 >= stop_at:
+            break
     bar.close()
     log.close()
     save_model(model, out / "model.safetensors")

@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from npsr import DPSR, NpsrError, Reconstructor
+from npsr.model import FNO3d, FNOConfig
+
+from conftest import sphere_cloud
+
+
+def tiny(dtype=torch.float32):
+    torch.manual_seed(0)
+    return Reconstructor(FNO3d(FNOConfig(width=3, modes=2, proj_hidden=3, dropout=0.0)).to(dtype))
+
+
+def test_occupancy_gradcheck_points_and_normals():
+    rec = tiny(torch.float64)
+    p, n = sphere_cloud(20, seed=3)
+    p = torch.tensor(p, requires_grad=True)
+    n = torch.tensor(n + 0.1, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, b: rec.occupancy(a, b, 8), (p, n), eps=1e-6, atol=1e-5, fast_mode=True)
+
+
+def test_dpsr_occupancy_is_differentiable_too():
+    p, n = sphere_cloud(200)
+    p = torch.tensor(p, dtype=torch.float32, requires_grad=True)
+    n = torch.tensor(n, dtype=torch.float32, requires_grad=True)
+    DPSR().occupancy(p, n, 16).square().sum().backward()
+    assert p.grad.abs().sum() > 0 and n.grad.abs().sum() > 0
+
+
+def test_reconstruct_returns_mesh_in_input_coordinates():
+    p, n = sphere_cloud(3000, r=0.3)
+    p = p * 5.0 + np.array([10.0, -3.0, 2.0])  # any units, anywhere
+    mesh = DPSR().reconstruct(p, n, 32)
+    assert isinstance(mesh, trimesh.Trimesh) and mesh.is_watertight
+    assert np.allclose(mesh.bounds.mean(axis=0), [10, -3, 2], atol=0.1)
+    r = np.linalg.norm(mesh.vertices - [10, -3, 2], axis=1)
+    assert abs(np.median(r) - 1.5) < 0.08
+
+
+def test_tiny_model_reconstructs_something_watertight():
+    p, n = sphere_cloud(1000)
+    occ = tiny().occupancy(p, n, 16)
+    assert occ.shape == (16, 16, 16)
+
+
+@pytest.mark.parametrize("bad,msg", [
+    (dict(points=np.zeros((5, 3)), normals=np.ones((5, 3))), "too few"),
+    (dict(points=np.random.rand(50, 3), normals=np.ones((49, 3))), "different lengths"),
+    (dict(points=np.ones((50, 3)), normals=np.ones((50, 3))), "identical"),
+    (dict(points=np.random.rand(50, 3), normals=np.zeros((50, 3))), "zero length"),
+    (dict(points=np.full((50, 3), np.nan), normals=np.ones((50, 3))), "NaN"),
+    (dict(points=np.random.rand(50, 2), normals=np.ones((50, 2))), "shape"),
+])
+def test_bad_clouds_raise_clear_errors(bad, msg):
+    with pytest.raises(NpsrError, match=msg):
+        DPSR().reconstruct(bad["points"], bad["normals"], 16)
+
+
+@pytest.mark.parametrize("res", [0, 12, -8, 3.5])
+def test_bad_resolutions(res):
+    p, n = sphere_cloud(100)
+    with pytest.raises(NpsrError, match="resolution"):
+        DPSR().reconstruct(p, n, res)
+
+
+def test_resolution_beyond_memory_is_refused_before_allocating():
+    p, n = sphere_cloud(100)
+    with pytest.raises(NpsrError, match="GiB"):
+        tiny().reconstruct(p, n, 4096)

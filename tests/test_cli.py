@@ -1,0 +1,118 @@
+"""The command line, driven as a user drives it: real files, real processes, exit codes."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from npsr.cli import main
+from npsr.io import write_cloud_ply
+
+from conftest import sphere_cloud
+
+
+def npsr(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "npsr", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def good_ply(tmp_path_factory):
+    p, n = sphere_cloud(2000)
+    path = tmp_path_factory.mktemp("in") / "sphere.ply"
+    write_cloud_ply(p, n, path)
+    return path
+
+
+def test_help_lists_every_command():
+    r = npsr("--help")
+    assert r.returncode == 0
+    for cmd in ("reconstruct", "demo", "train", "evaluate"):
+        assert cmd in r.stdout
+
+
+@pytest.mark.parametrize("ext", ["ply", "obj", "stl", "off", "glb"])
+def test_reconstruct_writes_every_format(tmp_path, good_ply, tiny_weights, ext):
+    out = tmp_path / f"out.{ext}"
+    r = npsr("reconstruct", good_ply, "-o", out, "--resolution", 16, "--weights", tiny_weights, "--method", "dpsr")
+    assert r.returncode == 0, r.stderr
+    assert out.stat().st_size > 0 and " s -> " in r.stdout
+
+
+def test_reconstruct_with_weights(tmp_path, good_ply, tiny_weights):
+    out = tmp_path / "o.ply"
+    r = npsr("reconstruct", good_ply, "-o", out, "--resolution", 16, "--weights", tiny_weights)
+    assert r.returncode in (0, 2), r.stderr  # a random tiny model may predict no surface
+    if r.returncode == 0:
+        assert out.exists()
+    else:
+        assert "no surface" in r.stderr and not out.exists()
+
+
+def _bad_inputs(d):
+    """(name, file, extra args) for bad inputs; every one must fail with one line and exit 2."""
+    p, n = sphere_cloud(100)
+    cases = []
+
+    def npz(name, **arrays):
+        np.savez(d / name, **arrays)
+        return d / name
+
+    def txt(name, text):
+        (d / name).write_text(text)
+        return d / name
+
+    cases.append(("missing file", d / "nope.ply", []))
+    cases.append(("unknown format", txt("cloud.abc", "1 2 3"), []))
+    cases.append(("no normals npz", npz("nn.npz", points=p), []))
+    cases.append(("no normals xyz", txt("nn.xyz", "\n".join(" ".join(map(str, r)) for r in p)), []))
+    cases.append(("nan points", npz("nan.npz", points=np.where(np.arange(100)[:, None] == 5, np.nan, p), normals=n), []))
+    cases.append(("inf normals", npz("inf.npz", points=p, normals=np.where(np.arange(100)[:, None] == 5, np.inf, n)), []))
+    cases.append(("zero normals", npz("zero.npz", points=p, normals=np.zeros_like(n)), []))
+    cases.append(("too few points", npz("few.npz", points=p[:5], normals=n[:5]), []))
+    cases.append(("identical points", npz("same.npz", points=np.ones((50, 3)), normals=n[:50]), []))
+    cases.append(("different lengths", npz("len.npz", points=p, normals=n[:50]), []))
+    cases.append(("resolution not multiple of 8", npz("ok1.npz", points=p, normals=n), ["--resolution", "20"]))
+    cases.append(("resolution zero", npz("ok2.npz", points=p, normals=n), ["--resolution", "0"]))
+    cases.append(("resolution too large for memory", npz("ok3.npz", points=p, normals=n), ["--resolution", "8192"]))
+    cases.append(("empty file", txt("empty.ply", ""), []))
+    cases.append(("garbage ply", txt("garbage.ply", "ply\nformat ascii 1.0\nelement vertex 99999999999\nend_header\n1 2"), []))
+    cases.append(("binary junk npy", txt("junk.npy", "\x00\x01garbage"), []))
+    cases.append(("text in xyz", txt("words.xyz", "a b c d e f\n"), []))
+    cases.append(("missing weights", npz("ok4.npz", points=p, normals=n), ["--weights", d / "none.safetensors"]))
+    cases.append(("corrupt weights", npz("ok5.npz", points=p, normals=n), ["--weights", txt("bad.safetensors", "not weights")]))
+    cases.append(("npz wrong key", npz("key.npz", pts=p, normals=n), []))
+    return cases
+
+
+def test_bad_inputs_fail_with_one_line_and_exit_2(tmp_path, capsys):
+    """In-process through the CLI entry point (fast); the real process is checked below."""
+    for name, path, extra in _bad_inputs(tmp_path):
+        out = tmp_path / f"out_{name.replace(' ', '_')}.ply"
+        code = main(["reconstruct", str(path), "-o", str(out), *map(str, extra)])
+        err = capsys.readouterr().err
+        assert code == 2, (name, code, err)
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("npsr: error: "), (name, err)
+        assert not out.exists() and not list(tmp_path.glob("*.tmp")), name
+
+
+@pytest.mark.parametrize("case", [0, 4, 14])
+def test_bad_inputs_in_a_real_process(tmp_path, case):
+    name, path, extra = _bad_inputs(tmp_path)[case]
+    r = npsr("reconstruct", path, "-o", tmp_path / "o.ply", *extra)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, (name, r.stderr)
+
+
+def test_bad_output_and_overwriting_the_input(tmp_path, good_ply):
+    r = npsr("reconstruct", good_ply, "-o", tmp_path / "x.xyz")
+    assert r.returncode == 2 and "unknown output format" in r.stderr
+    r = npsr("reconstruct", good_ply, "-o", good_ply)
+    assert r.returncode == 2 and "input" in r.stderr
+
+
+def test_demo_runs_without_files(tmp_path, tiny_weights):
+    r = npsr("demo", "--out-dir", tmp_path / "d", "--resolution", 32, "--points", 3000, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "Chamfer-L1" in r.stdout and "F-score" in r.stdout
+    assert (tmp_path / "d" / "demo.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "d" / "demo_mesh.ply").stat().st_size > 1000

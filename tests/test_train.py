@@ -1,0 +1,47 @@
+import json
+
+import pytest
+
+from npsr.train import TrainConfig, train
+from npsr.weights import load_model
+
+
+def tiny_cfg(tmp_path, out):
+    return TrainConfig(out=str(tmp_path / out), cache=str(tmp_path / "cache"), shapes=3, val_shapes=1, steps=4, batch=2,
+                       val_every=2, ckpt_every=1, max_points=3000, workers=1, threads=1, surface_points=4000).override(
+        ["model.width=4", "model.modes=3", "model.proj_hidden=4"])
+
+
+def losses(path):
+    return [json.loads(l)["loss"] for l in (path / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("train")
+    whole = tiny_cfg(tmp, "whole")
+    train(whole)
+    split = tiny_cfg(tmp, "split")
+    train(split, stop_at=2)       # interrupted after step 2
+    train(split)                  # resumed
+    return tmp
+
+
+def test_resume_continues_the_same_run(runs):
+    a, b = losses(runs / "whole"), losses(runs / "split")
+    assert len(a) == len(b) == 4
+    assert a == pytest.approx(b, rel=1e-5, abs=1e-7)
+
+
+def test_training_writes_weights_config_and_validation(runs):
+    model = load_model(runs / "whole" / "model.safetensors")
+    assert model.cfg.width == 4
+    rows = [json.loads(l) for l in (runs / "whole" / "log.jsonl").read_text().splitlines()]
+    assert "val_cd_32" in rows[1] and "val_f_32" in rows[1] and rows[-1]["samples_per_s"] > 0
+    assert json.loads((runs / "whole" / "ckpt.json").read_text())["step"] == 4
+
+
+def test_config_overrides_are_checked():
+    with pytest.raises(ValueError, match="unknown"):
+        TrainConfig().override(["nope=1"])
+    assert TrainConfig().override(["model.width=24", "steps=7"]).model.width == 24
