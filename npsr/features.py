@@ -19,7 +19,7 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
         noise: Gaussian noise, as a fraction of the mean absolute value of each field
             channel (paper: 0.05 while training, 0 at inference).
     Returns:
-        (B, n, n, n, cfg.in_channels).
+        (B, cfg.in_channels, n, n, n), channels-first.
     """
     points, normals = _batch(points, normals)
     chans: list[torch.Tensor] = []
@@ -37,8 +37,8 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
     if noise > 0:
         chans = [c + noise * c.abs().mean(dim=(1, 2, 3), keepdim=True)
                  * torch.randn(c.shape, generator=generator, dtype=c.dtype, device=c.device) for c in chans]
-    x = torch.stack(chans, dim=-1)
+    x = torch.stack(chans, dim=1)
     if cfg.coords:
-        g = grid_centers(n, x.device, x.dtype).expand(x.shape[0], n, n, n, 3)
-        x = torch.cat([x, g], dim=-1)
+        g = grid_centers(n, x.device, x.dtype).permute(3, 0, 1, 2).expand(x.shape[0], 3, n, n, n)
+        x = torch.cat([x, g], dim=1)
     return x

@@ -1,13 +1,16 @@
 """The spectral convolution layer of the FNO, kept apart from the model built from it.
 
-Tensors are channels-last: (B, X, Y, Z, C). The layer keeps frequencies
+Tensors are channels-first: (B, C, X, Y, Z), so that every FFT runs over contiguous
+spatial axes and the pointwise layers are plain matrix products (no layout copies). The layer keeps frequencies
 ``-m..m-1`` on the x and y axes and ``0..m-1`` on the z axis of the real FFT
 (``2m x 2m x m`` coefficients, the four "corners" of the original FNO code), and
 multiplies them by a learned complex matrix per frequency.
 
-``SpectralConv3d`` computes only what the kept modes need: it transforms z, keeps its
-low modes, transforms y on those only, keeps its low modes, transforms x on those only;
-the inverse runs the same way, so no full-size zero-filled spectrum is ever built.
+``SpectralConv3d`` computes only what the kept modes need: the z axis is transformed
+by a real matrix product with the ``m`` kept DFT rows (cheaper than a full FFT when
+``m`` is small, and no zero-filled half spectrum on the way back); y is then FFT'd on
+those modes only, x on the kept y modes only; the inverse runs the same way, so no
+full-size spectrum is ever built.
 ``spectral_conv_reference`` is the plain version (full rfftn, zero-filled spectrum)
 used by the tests.
 
@@ -46,8 +49,30 @@ def _weights_for(weight: torch.Tensor, mx: int, my: int, mz: int) -> torch.Tenso
     return w[..., :mz]
 
 
+_DFT_CACHE: dict = {}
+
+
+def _dft_matrices(n: int, m: int, dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Real matrices of the first m rfft modes of length n: forward (n, 2m), inverse (2m, n).
+
+    Columns/rows interleave (real, imaginary), the layout of ``torch.view_as_real``. The
+    inverse equals ``irfft(c, n)`` of the zero-padded spectrum: weights 1 for k = 0 and
+    k = n/2, 2 otherwise, divided by n; the imaginary parts of k = 0 and n/2 drop out.
+    """
+    key = (n, m, dtype, device)
+    if key not in _DFT_CACHE:
+        z = torch.arange(n, dtype=torch.float64)
+        k = torch.arange(m, dtype=torch.float64)
+        ang = 2 * torch.pi * z[:, None] * k[None, :] / n  # (n, m)
+        fwd = torch.stack([torch.cos(ang), -torch.sin(ang)], dim=-1).reshape(n, 2 * m)
+        a = torch.where((k == 0) | (2 * k == n), 1.0, 2.0) / n
+        inv = torch.stack([a * torch.cos(ang), -a * torch.sin(ang)], dim=-1).reshape(n, 2 * m).T.contiguous()
+        _DFT_CACHE[key] = (fwd.to(device=device, dtype=dtype), inv.to(device=device, dtype=dtype))
+    return _DFT_CACHE[key]
+
+
 class SpectralConv3d(nn.Module):
-    """Spectral convolution, channels-last: (B, X, Y, Z, Ci) -> (B, X, Y, Z, Co).
+    """Spectral convolution: (B, Ci, X, Y, Z) -> (B, Co, X, Y, Z).
 
     Args:
         in_channels, out_channels: channel counts.
@@ -62,16 +87,17 @@ class SpectralConv3d(nn.Module):
         self.weight = nn.Parameter(scale * torch.rand(in_channels, out_channels, 2 * modes, 2 * modes, modes, 2))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        b, nx, ny, nz, _ = x.shape
+        b, _, nx, ny, nz = x.shape
         mx, my, mz = _kept(nx, self.modes), _kept(ny, self.modes), min(self.modes, nz // 2 + 1)
         w = _weights_for(torch.view_as_complex(self.weight), mx, my, mz)
-        f = torch.fft.rfft(x, dim=3)[:, :, :, :mz]
-        f = _gather_axis(torch.fft.fft(f, dim=2), 2, my)
-        f = _gather_axis(torch.fft.fft(f, dim=1), 1, mx)
-        f = torch.einsum("bxyzi,ioxyz->bxyzo", f, w)
-        f = torch.fft.ifft(_scatter_axis(f, 1, nx), dim=1)
-        f = torch.fft.ifft(_scatter_axis(f, 2, ny), dim=2)
-        return torch.fft.irfft(f, n=nz, dim=3)
+        fwd, inv = _dft_matrices(nz, mz, x.dtype, x.device)
+        f = torch.view_as_complex((x @ fwd).unflatten(-1, (mz, 2)))   # (B, Ci, X, Y, mz)
+        f = _gather_axis(torch.fft.fft(f, dim=3), 3, my)             # (B, Ci, X, 2my, mz)
+        f = _gather_axis(torch.fft.fft(f, dim=2), 2, mx)             # (B, Ci, 2mx, 2my, mz)
+        f = torch.einsum("bixyz,ioxyz->boxyz", f, w)
+        f = torch.fft.ifft(_scatter_axis(f, 2, nx), dim=2)           # (B, Co, X, 2my, mz)
+        f = torch.fft.ifft(_scatter_axis(f, 3, ny), dim=3)           # (B, Co, X, Y, mz)
+        return torch.view_as_real(f).flatten(-2) @ inv               # (B, Co, X, Y, Z)
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, modes={self.modes}"
@@ -79,13 +105,13 @@ class SpectralConv3d(nn.Module):
 
 def spectral_conv_reference(x: torch.Tensor, weight: torch.Tensor, modes: int) -> torch.Tensor:
     """Slow reference: full rfftn, four corners, full zero-filled spectrum. Same shapes as SpectralConv3d."""
-    b, nx, ny, nz, ci = x.shape
+    b, ci, nx, ny, nz = x.shape
     w = torch.view_as_complex(weight)
     mx, my, mz = _kept(nx, modes), _kept(ny, modes), min(modes, nz // 2 + 1)
     w = _weights_for(w, mx, my, mz)
-    f = torch.fft.rfftn(x, dim=(1, 2, 3))
-    out = torch.zeros(b, nx, ny, nz // 2 + 1, w.shape[1], dtype=f.dtype)
+    f = torch.fft.rfftn(x, dim=(2, 3, 4))
+    out = torch.zeros(b, w.shape[1], nx, ny, nz // 2 + 1, dtype=f.dtype)
     for sx, wx in ((slice(0, mx), slice(0, mx)), (slice(nx - mx, nx), slice(mx, 2 * mx))):
         for sy, wy in ((slice(0, my), slice(0, my)), (slice(ny - my, ny), slice(my, 2 * my))):
-            out[:, sx, sy, :mz] = torch.einsum("bxyzi,ioxyz->bxyzo", f[:, sx, sy, :mz], w[:, :, wx, wy])
-    return torch.fft.irfftn(out, s=(nx, ny, nz), dim=(1, 2, 3))
+            out[:, :, sx, sy, :mz] = torch.einsum("bixyz,ioxyz->boxyz", f[:, :, sx, sy, :mz], w[:, :, wx, wy])
+    return torch.fft.irfftn(out, s=(nx, ny, nz), dim=(2, 3, 4))

@@ -1,8 +1,10 @@
 """The Fourier Neural Operator of nPSR (paper 3.2), in one file.
 
 lifting (Linear) -> 4 Fourier blocks -> projection (Linear, GELU, Linear).
-A block is ``GELU(SpectralConv3d(v) + Linear(v))``, with dropout after all but the
-last. Tensors are channels-last (B, X, Y, Z, C); the output is the occupancy grid
+A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the
+last. Tensors are channels-first (B, C, X, Y, Z); the pointwise layers are
+``nn.Linear`` parameters applied as one batched matrix product over the channels
+(``pointwise``), which needs no layout copies. The output is the occupancy grid
 (B, X, Y, Z), about 1 inside and 0 outside.
 """
 from __future__ import annotations
@@ -48,8 +50,20 @@ class FNOConfig:
         return FNOConfig(**d)
 
 
+def pointwise(layer: nn.Linear, x: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """``layer`` over the channels of (B, Ci, X, Y, Z) -> (B, Co, X, Y, Z), plus ``add`` if given."""
+    b, c = x.shape[:2]
+    flat = x.reshape(b, c, -1)
+    w = layer.weight.expand(b, -1, -1)
+    if add is None:
+        y = torch.bmm(w, flat)
+    else:  # accumulate into ``add`` in place: no copy of a full-size tensor
+        y = add.reshape(b, add.shape[1], -1).baddbmm_(w, flat)
+    return y.add_(layer.bias[None, :, None]).view(b, -1, *x.shape[2:])
+
+
 class FNO3d(nn.Module):
-    """(B, X, Y, Z, in_channels) -> (B, X, Y, Z) occupancy."""
+    """(B, in_channels, X, Y, Z) -> (B, X, Y, Z) occupancy."""
 
     def __init__(self, cfg: FNOConfig):
         super().__init__()
@@ -64,9 +78,9 @@ class FNO3d(nn.Module):
         self.act = nn.GELU()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        v = self.lift(x)
+        v = pointwise(self.lift, x)
         for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
-            v = self.act(spec(v) + skip(v))
+            v = self.act(pointwise(skip, v, add=spec(v)))
             if i < len(self.spectral) - 1:
                 v = self.drop(v)
-        return self.proj2(self.act(self.proj1(v)))[..., 0]
+        return pointwise(self.proj2, self.act(pointwise(self.proj1, v)))[:, 0]

@@ -9,17 +9,17 @@ from npsr.model import FNO3d, FNOConfig
 def test_fast_spectral_conv_matches_reference(shape, modes):
     torch.manual_seed(0)
     layer = SpectralConv3d(4, 5, modes)
-    x = torch.randn(*shape, 4)
+    x = torch.randn(shape[0], 4, *shape[1:])
     fast = layer(x)
     ref = spectral_conv_reference(x, layer.weight, modes)
-    assert fast.shape == (*shape, 5)
+    assert fast.shape == (shape[0], 5, *shape[1:])
     assert torch.allclose(fast, ref, atol=1e-5 * ref.abs().max().item())
 
 
 def test_fast_spectral_conv_gradients_match_reference():
     torch.manual_seed(1)
     layer = SpectralConv3d(3, 3, 3).double()
-    x = torch.randn(1, 8, 8, 8, 3, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(1, 3, 8, 8, 8, dtype=torch.float64, requires_grad=True)
     g1 = torch.autograd.grad(layer(x).pow(2).sum(), (x, layer.weight))
     g2 = torch.autograd.grad(spectral_conv_reference(x, layer.weight, 3).pow(2).sum(), (x, layer.weight))
     for a, b in zip(g1, g2):
@@ -34,13 +34,13 @@ def test_spectral_conv_is_resolution_agnostic():
     def signal(n):
         c = (torch.arange(n, dtype=torch.float64) + 0.5) / n
         x, y, z = torch.meshgrid(c, c, c, indexing="ij")
-        return (torch.sin(2 * torch.pi * x) * torch.cos(4 * torch.pi * y) + torch.cos(2 * torch.pi * z))[None, ..., None]
+        return (torch.sin(2 * torch.pi * x) * torch.cos(4 * torch.pi * y) + torch.cos(2 * torch.pi * z))[None, None]
 
     a, b = layer(signal(16)), layer(signal(32))
     # compare at shared physical points: voxel centres of the 16-grid are midway between 32-grid centres
-    b_at = 0.5 * (b[:, 0::2] + b[:, 1::2])
-    b_at = 0.5 * (b_at[:, :, 0::2] + b_at[:, :, 1::2])
+    b_at = 0.5 * (b[:, :, 0::2] + b[:, :, 1::2])
     b_at = 0.5 * (b_at[:, :, :, 0::2] + b_at[:, :, :, 1::2])
+    b_at = 0.5 * (b_at[..., 0::2] + b_at[..., 1::2])
     # averaging neighbours of a smooth field is close to sampling it at the midpoint
     assert (a - b_at).abs().max() < 0.05 * a.abs().max()
 
@@ -48,6 +48,20 @@ def test_spectral_conv_is_resolution_agnostic():
 @pytest.mark.parametrize("n", [8, 16, 24, 40])
 def test_fno_runs_at_any_resolution(n):
     cfg = FNOConfig(width=4, modes=3, proj_hidden=4)
-    out = FNO3d(cfg).eval()(torch.randn(2, n, n, n, cfg.in_channels))
+    out = FNO3d(cfg).eval()(torch.randn(2, cfg.in_channels, n, n, n))
     assert out.shape == (2, n, n, n)
     assert torch.isfinite(out).all()
+
+
+def test_channels_first_model_matches_a_channels_last_reference():
+    """The pointwise layers as batched matmuls equal nn.Linear on channels-last data."""
+    torch.manual_seed(3)
+    cfg = FNOConfig(width=6, modes=3, proj_hidden=5, dropout=0.0)
+    net = FNO3d(cfg).eval()
+    x = torch.randn(2, cfg.in_channels, 10, 12, 8)
+    v = net.lift(x.permute(0, 2, 3, 4, 1))
+    for spec, skip in zip(net.spectral, net.skip):
+        s = spec(v.permute(0, 4, 1, 2, 3)).permute(0, 2, 3, 4, 1)
+        v = torch.nn.functional.gelu(s + skip(v))
+    ref = net.proj2(torch.nn.functional.gelu(net.proj1(v)))[..., 0]
+    assert torch.allclose(net(x), ref, atol=1e-5)
