@@ -120,7 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("folder")
     e.add_argument("--out", default="eval_results", help="folder for the CSV and Markdown table")
     e.add_argument("--resolution", type=int, nargs="+", default=[64, 128])
-    e.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=["npsr", "dpsr"])
+    e.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=["npsr", "dpsr", "spsr", "spsr_trim0.05", "bpa"],
+                   help="spsr (Open3D screened Poisson, depth log2 N), spsr_trim0.05 (density-trimmed), bpa (ball pivoting) "
+                        "need npsr[open3d]")
     e.add_argument("--weights")
     e.add_argument("--limit", type=int, help="at most this many meshes")
     e.set_defaults(func=_evaluate)

@@ -102,7 +102,8 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "results.csv"
     done = _done(csv_path)
-    impl = {"dpsr": DPSR()}
+    from .baselines import BallPivoting, ScreenedPoisson
+    impl = {"dpsr": DPSR(), "spsr": ScreenedPoisson(), "spsr_trim0.05": ScreenedPoisson(trim=0.05), "bpa": BallPivoting()}
     if "npsr" in methods:
         impl["npsr"] = Reconstructor.load(weights)
     paths = find_meshes(folder)

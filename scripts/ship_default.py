@@ -1,0 +1,60 @@
+"""Turn a finished training run into the shipped default model (float16 safetensors + model card).
+
+    python scripts/ship_default.py runs/default --eval-summary runs/eval_dev/summary.md
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+import torch
+
+from npsr.weights import default_weights_path, load_model, save_model
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run")
+    ap.add_argument("--machine", default=f"{platform.machine()} CPU, {torch.get_num_threads()} threads, no GPU")
+    a = ap.parse_args()
+    run = Path(a.run)
+    cfg = json.loads((run / "config.json").read_text())
+    rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    val = [r for r in rows if "val_cd_32" in r][-1]
+    t0 = rows[0]["time"]
+    wall = sum(max(0.0, b["time"] - a_["time"]) for a_, b in zip(rows, rows[1:]) if b["time"] - a_["time"] < 600)
+    card = {
+        "name": "npsr-default",
+        "licence": "MIT (weights and the code that generated all of their training data)",
+        "training": {
+            "data": f"procedurally generated shapes only (npsr.shapes, seeds 0..{cfg['shapes'] - 1}): unions and differences of "
+                    "spheres, ellipsoids, rounded boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs; "
+                    "random rotations, scales and the 48 symmetries of the cube; no third-party meshes",
+            "points_per_sample": f"{cfg['min_points']}..{cfg['max_points']} (log-uniform)",
+            "position_noise": f"0..{cfg['noise_max']} of the box edge, {1 - cfg['clean_prob']:.0%} of samples",
+            "resolution": cfg["resolution"],
+            "steps": rows[-1]["step"],
+            "batch": cfg["batch"],
+            "optimiser": f"Adam lr {cfg['lr']} (cosine to {cfg['lr_final']}x), weight decay {cfg['weight_decay']}, MSE loss",
+            "wall_time_minutes": round(wall / 60, 1),
+            "machine": a.machine,
+            "started_unix": t0,
+        },
+        "validation": {k: round(v, 5) for k, v in val.items() if k.startswith("val_")},
+        "validation_protocol": "8 held-out generated shapes (seeds 10000000..), 3000 points, noise 0.005, "
+                               "Chamfer-L1 and F-score@1% in the unit box",
+        "model": cfg["model"],
+    }
+    model = load_model(run / "model.safetensors")
+    out = default_weights_path()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_model(model, out, half=True, extra={"npsr_card": json.dumps(card)})
+    (out.parent / "MODEL_CARD.json").write_text(json.dumps(card, indent=1) + "\n")
+    print(json.dumps(card, indent=1))
+    print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB)")
+
+
+if __name__ == "__main__":
+    main()

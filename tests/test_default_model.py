@@ -1,0 +1,52 @@
+"""The shipped model: it loads, runs at several resolutions, and beats the classical solver on a held-out shape."""
+import json
+
+import numpy as np
+import pytest
+
+from npsr import DPSR, Reconstructor
+from npsr.data import generated_mesh
+from npsr.metrics import compare_meshes
+from npsr.sampling import corrupt, poisson_disk_sample
+from npsr.train import VAL_SEED0
+from npsr.weights import default_weights_path, read_metadata
+
+
+@pytest.fixture(scope="module")
+def rec():
+    return Reconstructor.load(device="cpu")
+
+
+def test_default_weights_are_small_and_described():
+    path = default_weights_path()
+    assert path.stat().st_size < 20 * 2 ** 20
+    meta = read_metadata(path)
+    card = json.loads(meta["npsr_card"])
+    assert card["training"]["data"].startswith("procedurally generated")
+    assert card["licence"]
+
+
+def test_beats_dpsr_on_held_out_noisy_sparse_shape(rec):
+    # seeds from VAL_SEED0 + 1000 on are never used by training or its validation
+    scores = {"npsr": [], "dpsr": []}
+    for seed in (VAL_SEED0 + 1000, VAL_SEED0 + 1001):
+        gt, _, _ = generated_mesh(seed)
+        rng = np.random.default_rng(seed)
+        p, n = poisson_disk_sample(gt, 3000, rng)
+        p, n = corrupt(p, n, rng, noise=0.005 * 0.8)
+        for name, method in (("npsr", rec), ("dpsr", DPSR())):
+            mesh = method.reconstruct(p, n, 64)
+            assert mesh.is_watertight
+            scores[name].append(compare_meshes(mesh, gt, samples=30_000))
+    cd = {k: np.mean([s.chamfer_l1 for s in v]) for k, v in scores.items()}
+    f = {k: np.mean([s.fscore[0.01] for s in v]) for k, v in scores.items()}
+    assert cd["npsr"] < cd["dpsr"] and f["npsr"] > f["dpsr"], (cd, f)
+
+
+def test_runs_at_32_48_and_96_without_retraining(rec):
+    gt, _, _ = generated_mesh(VAL_SEED0 + 1002)
+    p, n = poisson_disk_sample(gt, 5000, np.random.default_rng(0))
+    for res in (32, 48, 96):
+        mesh = rec.reconstruct(p, n, res)
+        assert mesh.is_watertight
+        assert compare_meshes(mesh, gt, samples=20_000).chamfer_l1 < 0.01
