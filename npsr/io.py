@@ -85,8 +85,11 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     if ext == ".npy":
         try:
             a = np.load(path, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as e:
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
             raise NpsrError(f"cannot read {path}: {e}") from None
+        if not isinstance(a, np.ndarray):
+            a.close()
+            raise NpsrError(f"{path} is an npz archive, not an .npy array; rename it to .npz")
         if a.ndim != 2 or a.shape[1] not in (3, 6) or not np.issubdtype(a.dtype, np.number):
             raise NpsrError(f"{path} must hold a numeric (N, 6) array of x y z nx ny nz, got {a.dtype} {a.shape}")
         if a.shape[1] == 3:
@@ -94,11 +97,16 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         return a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64)
     if ext == ".npz":
         try:
-            with np.load(path, allow_pickle=False) as z:
+            z = np.load(path, allow_pickle=False)
+            if isinstance(z, np.ndarray):
+                raise NpsrError(f"{path} is an .npy array, not an npz archive with 'points' and 'normals'")
+            with z:
                 if "points" not in z.files:
                     raise NpsrError(f"{path} has no array 'points' (found {', '.join(z.files) or 'none'})")
                 pts = np.asarray(z["points"], dtype=np.float64)
                 nrm = np.asarray(z["normals"], dtype=np.float64) if "normals" in z.files else None
+        except NpsrError:
+            raise
         except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
             raise NpsrError(f"cannot read {path}: {e}") from None
         return pts, nrm

@@ -1,0 +1,96 @@
+"""Per-stage timing of npsr beside Open3D screened Poisson, on one cloud, in one run.
+
+    python bench/speed.py --points 25000 --resolution 32 64 128 256 --repeats 5 --out docs/speed
+
+Stages: rasterise (splat + spectral divergence + DPSR channel), FNO, threshold (Otsu),
+marching cubes (with mesh building); the whole ``reconstruct`` call; Open3D screened
+Poisson at depth log2(resolution). Medians of ``--repeats`` runs after a warm-up.
+Writes ``speed.md`` (a table) and ``speed.png`` (time against resolution).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _median(f, repeats):
+    f()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def main() -> None:
+    from npsr import Reconstructor
+    from npsr.data import generated_mesh
+    from npsr.extract import extract_mesh, threshold
+    from npsr.features import make_inputs
+    from npsr.normalize import UnitBox
+    from npsr.sampling import poisson_disk_sample
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--points", type=int, default=25000)
+    ap.add_argument("--resolution", type=int, nargs="+", default=[32, 64, 128, 256])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", default="docs/speed")
+    a = ap.parse_args()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    mesh, _, _ = generated_mesh(7)
+    p, n = poisson_disk_sample(mesh, a.points, np.random.default_rng(0))
+    rec = Reconstructor.load(device="cpu")
+    box = UnitBox.fit(p, rec.extent)
+    pt = torch.as_tensor(box.forward(p), dtype=torch.float32)
+    nt = torch.as_tensor(n, dtype=torch.float32)
+    try:
+        from npsr.baselines import ScreenedPoisson
+        spsr = ScreenedPoisson()
+    except Exception:  # Open3D missing
+        spsr = None
+    rows = []
+    for r in a.resolution:
+        with torch.inference_mode():
+            x = make_inputs(pt, nt, r, rec.cfg)
+            occ = rec.model(x)[0].numpy()
+            row = {"resolution": r,
+                   "rasterise": _median(lambda: make_inputs(pt, nt, r, rec.cfg), a.repeats),
+                   "fno": _median(lambda: rec.model(x), a.repeats)}
+        row["threshold"] = _median(lambda: threshold(occ), a.repeats)
+        lvl = threshold(occ)
+        row["marching_cubes"] = _median(lambda: extract_mesh(occ, level=lvl), a.repeats)
+        row["reconstruct"] = _median(lambda: rec.reconstruct(p, n, r), a.repeats)
+        row["open3d_spsr"] = _median(lambda: spsr.reconstruct(p, n, r), a.repeats) if spsr else float("nan")
+        row["depth"] = int(round(math.log2(r)))
+        rows.append(row)
+        print(row, flush=True)
+    lines = [f"{a.points} points, torch {torch.__version__}, {torch.get_num_threads()} threads; medians of {a.repeats} runs (s)\n",
+             "| resolution | rasterise | FNO | Otsu | marching cubes | whole reconstruct | Open3D SPSR (depth) | ratio |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['resolution']} | {r['rasterise']:.3f} | {r['fno']:.3f} | {r['threshold']:.3f} | "
+                     f"{r['marching_cubes']:.3f} | {r['reconstruct']:.3f} | {r['open3d_spsr']:.3f} ({r['depth']}) | "
+                     f"{r['reconstruct'] / r['open3d_spsr']:.2f} |")
+    (out / "speed.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4))
+    res = [r["resolution"] for r in rows]
+    for k in ("rasterise", "fno", "marching_cubes", "reconstruct", "open3d_spsr"):
+        ax.plot(res, [r[k] for r in rows], marker="o", label=k)
+    ax.set_xscale("log", base=2), ax.set_yscale("log"), ax.set_xlabel("resolution"), ax.set_ylabel("seconds")
+    ax.legend(), ax.grid(True, alpha=0.3), fig.tight_layout(), fig.savefig(out / "speed.png", dpi=120)
+
+
+if __name__ == "__main__":
+    main()
