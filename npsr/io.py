@@ -141,13 +141,25 @@ def check_output(path: str | Path, inputs: tuple[str | Path, ...] = ()) -> Path:
     return path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: str | Path, data: bytes) -> None:
-    """Write bytes to a temporary file beside ``path`` and rename it into place."""
+    """Write bytes to a temporary file beside ``path``, flush it to disk, and rename it into place.
+
+    A reader never sees a half-written file, and an existing file is replaced only whole.
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # the permissions of a plainly created file
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

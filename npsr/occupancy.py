@@ -68,7 +68,9 @@ def mesh_from_field(field: np.ndarray, level: float, lo: float = -0.5, hi: float
     verts, faces, _, _ = measure.marching_cubes(pad, level=level, method="lewiner")
     h = (hi - lo) / n
     verts = lo + (verts - 1 + 0.5) * h
-    mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=True)
+    # no vertex merging: marching cubes already shares vertices, and merging two that lie
+    # within round-off of each other (a crossing next to a grid point) breaks the manifold
+    mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=False)
     if mesh.volume < 0:
         mesh.invert()
     return mesh

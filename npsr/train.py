@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -20,6 +19,7 @@ from tqdm import tqdm
 from .data import load_records, prepare_generated
 from .extract import extract_mesh
 from .features import make_inputs
+from .io import write_atomic
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .sampling import corrupt
@@ -167,9 +167,7 @@ def save_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam, step: int, c
         adam_steps[k] = float(st["step"])
     atomic_save_file(tensors, out / "ckpt.safetensors", {"step": str(step)})
     meta = {"step": step, "config": asdict(cfg), "adam_steps": adam_steps}
-    tmp = out / "ckpt.json.tmp"
-    tmp.write_text(json.dumps(meta, indent=1))
-    os.replace(tmp, out / "ckpt.json")
+    write_atomic(out / "ckpt.json", json.dumps(meta, indent=1).encode())
 
 
 def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:

@@ -7,16 +7,15 @@ Loading checks the config and the name and shape of every tensor.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from importlib import resources
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from .errors import NpsrError
+from .io import write_atomic
 from .model import FNO3d, FNOConfig
 
 FORMAT = "1"
@@ -28,17 +27,8 @@ def default_weights_path() -> Path:
 
 
 def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> None:
-    """save_file to a temporary file beside ``path``, then rename it into place."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Serialise to safetensors and write atomically (see ``npsr.io.write_atomic``)."""
+    write_atomic(path, save(tensors, metadata=metadata))
 
 
 def save_model(model: FNO3d, path: str | Path, half: bool = False, extra: dict[str, str] | None = None) -> None:
