@@ -82,6 +82,26 @@ def mesh_record(mesh: trimesh.Trimesh, seed: int, resolutions=(32, 64), points: 
     return rec
 
 
+def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS,
+                 extent: float = DEFAULT_EXTENT) -> dict[str, np.ndarray]:
+    """A solid voxel grid (r, r, r) as a record (paper 3.4): marching cubes on the voxels,
+    Poisson-disk samples with barycentric normals, and occupancy resampled at each resolution."""
+    from scipy.ndimage import map_coordinates
+    rng = np.random.default_rng(seed)
+    r = vox.shape[0]
+    mesh = mesh_from_field(vox.astype(np.float32), 0.5, lo=0.0, hi=float(r))  # voxel-index units
+    center, scale = _fit_box(mesh, extent)
+    mesh.apply_translation(-center)
+    mesh.apply_scale(scale)
+    pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
+    rec = {"points": pts.astype(np.float32), "normals": nrm.astype(np.float32)}
+    for n in resolutions:
+        idx = (centers(n) / scale + center - 0.5).T  # box frame -> voxel-index coordinates (centres at i)
+        occ = map_coordinates(vox.astype(np.float32), idx, order=1, mode="constant", cval=0.0).reshape(n, n, n)
+        rec[f"occ{n}"] = np.round(np.clip(occ, 0, 1) * 255).astype(np.uint8)
+    return rec
+
+
 def _write_generated(args) -> str:
     path, seed, resolutions, points = args
     if not os.path.exists(path):

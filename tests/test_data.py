@@ -74,3 +74,28 @@ def test_extract_mesh_is_watertight_and_otsu_splits_modes():
     # touching the border still closes
     full = np.ones((8, 8, 8), np.float32); full[0] = 0
     assert mesh_from_field(full, 0.5).is_watertight
+
+
+def test_voxel_files_to_records(tmp_path):
+    """A solid sphere in each voxel format: read, marching cubes, samples on the surface, occupancy."""
+    import scipy.io
+    from trimesh.exchange.binvox import export_binvox
+    from trimesh.voxel import VoxelGrid
+
+    from npsr.data import voxel_record
+    from npsr.io import read_voxels
+    r = 24
+    c = np.arange(r) - (r - 1) / 2
+    vox = (np.sqrt(c[:, None, None] ** 2 + c[None, :, None] ** 2 + c[None, None, :] ** 2) < 9).astype(np.uint8)
+    np.savez(tmp_path / "v.npz", X_train=np.stack([vox, vox]))
+    scipy.io.savemat(tmp_path / "v.mat", {"instance": vox})
+    (tmp_path / "v.binvox").write_bytes(export_binvox(VoxelGrid(vox.astype(bool))))
+    for name, k in (("v.npz", 2), ("v.mat", 1), ("v.binvox", 1)):
+        grids = read_voxels(tmp_path / name)
+        assert len(grids) == k and np.array_equal(grids[0], vox.astype(bool)), name
+    rec = voxel_record(vox.astype(bool), seed=0, resolutions=(32,), points=3000)
+    rad = np.linalg.norm(rec["points"], axis=1)
+    assert np.abs(rad - 0.4).max() < 0.03                      # the sphere fills the box frame (extent 0.8)
+    occ = rec["occ32"] / 255.0
+    g = np.linalg.norm(centers(32), axis=1).reshape(32, 32, 32)
+    assert (occ[g < 0.33] > 0.5).all() and (occ[g > 0.45] < 0.5).all()
