@@ -24,9 +24,21 @@ from .shapes import random_shape
 SURFACE_POINTS = 50_000
 
 
-def _fit_box(mesh: trimesh.Trimesh, extent: float) -> tuple[np.ndarray, float]:
+def _into_box(mesh: trimesh.Trimesh, extent: float) -> tuple[np.ndarray, float]:
+    """Move and scale ``mesh`` in place into the box frame; returns (center, scale), box = (x - center) * scale."""
     lo, hi = mesh.bounds
-    return (lo + hi) / 2, extent / float((hi - lo).max())
+    center, scale = (lo + hi) / 2, extent / float((hi - lo).max())
+    mesh.apply_translation(-center)
+    mesh.apply_scale(scale)
+    return center, scale
+
+
+def _record(points: np.ndarray, normals: np.ndarray, occupancy, resolutions) -> dict[str, np.ndarray]:
+    """Pack samples and the occupancy (a function n -> (n, n, n) in [0, 1]) at each resolution."""
+    rec = {"points": points.astype(np.float32), "normals": normals.astype(np.float32)}
+    for n in resolutions:
+        rec[f"occ{n}"] = np.round(np.clip(occupancy(n), 0, 1) * 255).astype(np.uint8)
+    return rec
 
 
 def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int = 128):
@@ -45,9 +57,7 @@ def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int
         mesh = mesh_from_field(field, 0.0, lo=-1.0, hi=1.0)
         if mesh.area > 0 and len(mesh.faces) >= 50:
             break
-    center, scale = _fit_box(mesh, extent)
-    mesh.apply_translation(-center)
-    mesh.apply_scale(scale)
+    center, scale = _into_box(mesh, extent)
 
     def sdf_box(y):
         return spec.sdf(y / scale + center) * scale
@@ -61,10 +71,7 @@ def generated_record(seed: int, resolutions=(32, 64), points: int = SURFACE_POIN
     mesh, sdf_box, _ = generated_mesh(seed, extent, mc_resolution)
     rng = np.random.default_rng([seed, 1])
     pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
-    rec = {"points": pts.astype(np.float32), "normals": nrm.astype(np.float32)}
-    for n in resolutions:
-        rec[f"occ{n}"] = np.round(occupancy_from_sdf(sdf_box, n) * 255).astype(np.uint8)
-    return rec
+    return _record(pts, nrm, lambda n: occupancy_from_sdf(sdf_box, n), resolutions)
 
 
 def mesh_record(mesh: trimesh.Trimesh, seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS,
@@ -72,14 +79,9 @@ def mesh_record(mesh: trimesh.Trimesh, seed: int, resolutions=(32, 64), points: 
     """A mesh file's shape (open meshes too, via winding numbers)."""
     rng = np.random.default_rng(seed)
     mesh = mesh.copy()
-    center, scale = _fit_box(mesh, extent)
-    mesh.apply_translation(-center)
-    mesh.apply_scale(scale)
+    _into_box(mesh, extent)
     pts, nrm = uniform_sample(mesh, points, rng) if not mesh.is_watertight else poisson_disk_sample(mesh, points, rng, False)
-    rec = {"points": pts.astype(np.float32), "normals": nrm.astype(np.float32)}
-    for n in resolutions:
-        rec[f"occ{n}"] = np.round(occupancy_from_mesh(mesh, n) * 255).astype(np.uint8)
-    return rec
+    return _record(pts, nrm, lambda n: occupancy_from_mesh(mesh, n), resolutions)
 
 
 def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS,
@@ -90,16 +92,14 @@ def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int =
     rng = np.random.default_rng(seed)
     r = vox.shape[0]
     mesh = mesh_from_field(vox.astype(np.float32), 0.5, lo=0.0, hi=float(r))  # voxel-index units
-    center, scale = _fit_box(mesh, extent)
-    mesh.apply_translation(-center)
-    mesh.apply_scale(scale)
+    center, scale = _into_box(mesh, extent)
     pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
-    rec = {"points": pts.astype(np.float32), "normals": nrm.astype(np.float32)}
-    for n in resolutions:
+
+    def occupancy(n):
         idx = (centers(n) / scale + center - 0.5).T  # box frame -> voxel-index coordinates (centres at i)
-        occ = map_coordinates(vox.astype(np.float32), idx, order=1, mode="constant", cval=0.0).reshape(n, n, n)
-        rec[f"occ{n}"] = np.round(np.clip(occ, 0, 1) * 255).astype(np.uint8)
-    return rec
+        return map_coordinates(vox.astype(np.float32), idx, order=1, mode="constant", cval=0.0).reshape(n, n, n)
+
+    return _record(pts, nrm, occupancy, resolutions)
 
 
 def _write_generated(args) -> str:

@@ -99,3 +99,11 @@ def test_voxel_files_to_records(tmp_path):
     occ = rec["occ32"] / 255.0
     g = np.linalg.norm(centers(32), axis=1).reshape(32, 32, 32)
     assert (occ[g < 0.33] > 0.5).all() and (occ[g > 0.45] < 0.5).all()
+
+
+def test_mesh_file_record(sphere_mesh):
+    from npsr.data import mesh_record
+    rec = mesh_record(sphere_mesh, seed=0, resolutions=(16,), points=2000)
+    assert rec["points"].shape == (2000, 3) and np.abs(np.linalg.norm(rec["points"], axis=1) - 0.4).max() < 0.01
+    occ = rec["occ16"] / 255.0
+    assert abs(occ.mean() - 4 / 3 * np.pi * 0.4 ** 3) < 0.04
