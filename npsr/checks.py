@@ -49,7 +49,8 @@ def available_memory() -> int:
 
 
 def estimate_bytes(resolution: int, width: int, proj_hidden: int, in_channels: int) -> int:
-    """Peak bytes of one float32 inference at resolution^3 (measured: see tests/test_memory.py)."""
+    """Peak bytes of one float32 inference at resolution^3: a conservative bound
+    (1.5 GiB at 128^3 against 1.2 GiB of whole-process peak RSS measured by bench/timing.py)."""
     per_voxel = 4 * (in_channels + 6 * width + 2 * proj_hidden + 12)
     return int(resolution ** 3 * per_voxel + 64 * 2 ** 20)
 

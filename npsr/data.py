@@ -8,6 +8,7 @@ training resolution. Records are made in parallel worker processes and cached as
 """
 from __future__ import annotations
 
+import io
 import os
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -16,6 +17,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from .io import write_atomic
 from .normalize import DEFAULT_EXTENT
 from .occupancy import centers, mesh_from_field, occupancy_from_mesh, occupancy_from_sdf
 from .sampling import poisson_disk_sample, uniform_sample
@@ -94,10 +96,11 @@ def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int =
     mesh = mesh_from_field(vox.astype(np.float32), 0.5, lo=0.0, hi=float(r))  # voxel-index units
     center, scale = _into_box(mesh, extent)
     pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
+    grid = vox.astype(np.float32)
 
     def occupancy(n):
         idx = (centers(n) / scale + center - 0.5).T  # box frame -> voxel-index coordinates (centres at i)
-        return map_coordinates(vox.astype(np.float32), idx, order=1, mode="constant", cval=0.0).reshape(n, n, n)
+        return map_coordinates(grid, idx, order=1, mode="constant", cval=0.0).reshape(n, n, n)
 
     return _record(pts, nrm, occupancy, resolutions)
 
@@ -105,10 +108,9 @@ def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int =
 def _write_generated(args) -> str:
     path, seed, resolutions, points = args
     if not os.path.exists(path):
-        rec = generated_record(seed, resolutions, points)
-        tmp = path + ".tmp.npz"
-        np.savez(tmp, **rec)
-        os.replace(tmp, path)
+        buf = io.BytesIO()
+        np.savez(buf, **generated_record(seed, resolutions, points))
+        write_atomic(path, buf.getvalue())
     return path
 
 

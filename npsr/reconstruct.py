@@ -47,6 +47,13 @@ class _Method:
     def _check_resolution(self, resolution) -> int:
         return check_resolution(resolution)
 
+    def _prepare(self, points, normals) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
+        """Checked arrays -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals) on the device."""
+        p64, n64 = check_cloud(points, normals)
+        box = UnitBox.fit(p64, self.extent)
+        p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
+        return box, p, torch.as_tensor(n64, dtype=torch.float32, device=self.device)
+
     def occupancy(self, points, normals, resolution: int = 64) -> torch.Tensor:
         """The (resolution,)*3 field over the cloud's padded bounding box.
 
@@ -60,18 +67,13 @@ class _Method:
             p = normalize_torch(points.to(self.device), self.extent)
             n = torch.nn.functional.normalize(normals.to(self.device), dim=1)
         else:
-            p64, n64 = check_cloud(points, normals)
-            p = torch.as_tensor(UnitBox.fit(p64, self.extent).forward(p64), dtype=torch.float32, device=self.device)
-            n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
+            _, p, n = self._prepare(points, normals)
         return self._field(p, n, r)[0]
 
     def reconstruct(self, points, normals, resolution: int = 128, threshold: str = "otsu") -> trimesh.Trimesh:
         """Watertight mesh of an oriented cloud ((N, 3) float arrays), in the input's coordinates."""
         r = self._check_resolution(resolution)
-        p64, n64 = check_cloud(points, normals)
-        box = UnitBox.fit(p64, self.extent)
-        p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
-        n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
+        box, p, n = self._prepare(points, normals)
         with torch.inference_mode():
             field = self._field(p, n, r)[0].float().cpu().numpy()
         try:
