@@ -49,6 +49,45 @@ def _weights_for(weight: torch.Tensor, mx: int, my: int, mz: int) -> torch.Tenso
     return w[..., :mz]
 
 
+class _Bmm(torch.autograd.Function):
+    """``torch.bmm`` whose backward makes the incoming gradient contiguous first.
+
+    With a permuted gradient and thousands of tiny matrices, CPU bmm copies matrix by
+    matrix; one contiguous copy of the whole gradient is far cheaper.
+    """
+
+    @staticmethod
+    def forward(ctx, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(a, b)
+        return torch.bmm(a, b)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        a, b = ctx.saved_tensors
+        g = g.contiguous()
+        ga = torch.bmm(g, b.transpose(1, 2)) if ctx.needs_input_grad[0] else None
+        gb = torch.bmm(a.transpose(1, 2), g) if ctx.needs_input_grad[1] else None
+        return ga, gb
+
+
+def _mix_modes(f: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Per-frequency channel mixing, (B, Ci, *F) x (Ci, Co, *F) -> (B, Co, *F), complex.
+
+    Computed as one real batched matmul over the K kept frequencies,
+    ``[Re f, Im f] (K, B, 2Ci) @ [[Re w, Im w], [-Im w, Re w]] (K, 2Ci, 2Co)``: a complex
+    einsum becomes K small complex products whose backward pass on CPU copies per frequency.
+    """
+    b, ci, *fs = f.shape
+    co = w.shape[1]
+    fr = torch.view_as_real(f).flatten(2, -2)                        # (B, Ci, K, 2)
+    a = torch.cat([fr[..., 0], fr[..., 1]], dim=1).permute(2, 0, 1)  # (K, B, 2Ci)
+    wr = torch.view_as_real(w).flatten(2, -2)                        # (Ci, Co, K, 2)
+    re, im = wr[..., 0], wr[..., 1]
+    m = torch.cat([torch.cat([re, im], dim=1), torch.cat([-im, re], dim=1)], dim=0)  # (2Ci, 2Co, K)
+    out = _Bmm.apply(a.contiguous(), m.permute(2, 0, 1).contiguous()).permute(1, 2, 0)  # (B, 2Co, K)
+    return torch.complex(out[:, :co], out[:, co:]).unflatten(-1, fs)
+
+
 _DFT_CACHE: dict = {}
 
 
@@ -87,17 +126,31 @@ class SpectralConv3d(nn.Module):
         self.weight = nn.Parameter(scale * torch.rand(in_channels, out_channels, 2 * modes, 2 * modes, modes, 2))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        b, _, nx, ny, nz = x.shape
-        mx, my, mz = _kept(nx, self.modes), _kept(ny, self.modes), min(self.modes, nz // 2 + 1)
+        nz = x.shape[-1]
+        fwd, inv = self.z_matrices(nz, x.dtype, x.device)
+        return self.mix(x @ fwd, nz) @ inv                           # (B, Co, X, Y, Z)
+
+    def z_matrices(self, nz: int, dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """The real DFT matrices of the kept z modes: forward (Z, 2mz) and inverse (2mz, Z)."""
+        return _dft_matrices(nz, min(self.modes, nz // 2 + 1), dtype, device)
+
+    def mix(self, fz: torch.Tensor, nz: int) -> torch.Tensor:
+        """(B, Ci, X, Y, 2mz) z-transformed input -> (B, Co, X, Y, 2mz), ready for the inverse z matrix.
+
+        The x and y transforms, the learned mixing and their inverses all run on the kept
+        z modes only. ``forward`` is ``mix(x @ fwd) @ inv``; the model's inference path calls
+        the three parts itself so that it can run the full-size ones slab by slab.
+        """
+        b, _, nx, ny, m2 = fz.shape
+        mx, my, mz = _kept(nx, self.modes), _kept(ny, self.modes), m2 // 2
         w = _weights_for(torch.view_as_complex(self.weight), mx, my, mz)
-        fwd, inv = _dft_matrices(nz, mz, x.dtype, x.device)
-        f = torch.view_as_complex((x @ fwd).unflatten(-1, (mz, 2)))   # (B, Ci, X, Y, mz)
+        f = torch.view_as_complex(fz.unflatten(-1, (mz, 2)))         # (B, Ci, X, Y, mz)
         f = _gather_axis(torch.fft.fft(f, dim=3), 3, my)             # (B, Ci, X, 2my, mz)
         f = _gather_axis(torch.fft.fft(f, dim=2), 2, mx)             # (B, Ci, 2mx, 2my, mz)
-        f = torch.einsum("bixyz,ioxyz->boxyz", f, w)
+        f = _mix_modes(f, w)                                         # (B, Co, 2mx, 2my, mz)
         f = torch.fft.ifft(_scatter_axis(f, 2, nx), dim=2)           # (B, Co, X, 2my, mz)
         f = torch.fft.ifft(_scatter_axis(f, 3, ny), dim=3)           # (B, Co, X, Y, mz)
-        return torch.view_as_real(f).flatten(-2) @ inv               # (B, Co, X, Y, Z)
+        return torch.view_as_real(f).flatten(-2)
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, modes={self.modes}"

@@ -62,6 +62,9 @@ def pointwise(layer: nn.Linear, x: torch.Tensor, add: torch.Tensor | None = None
     return y.add_(layer.bias[None, :, None]).view(b, -1, *x.shape[2:])
 
 
+SLAB_VOXELS = 1 << 15  # voxels per slab of the inference path
+
+
 class FNO3d(nn.Module):
     """(B, in_channels, X, Y, Z) -> (B, X, Y, Z) occupancy."""
 
@@ -78,9 +81,52 @@ class FNO3d(nn.Module):
         self.act = nn.GELU()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training or torch.is_grad_enabled():
+            return self._forward_full(x)
+        return self._forward_slabs(x)
+
+    def _forward_full(self, x: torch.Tensor) -> torch.Tensor:
+        """The plain forward pass, with autograd (training, gradients of the occupancy)."""
         v = pointwise(self.lift, x)
         for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
             v = self.act(pointwise(skip, v, add=spec(v)))
             if i < len(self.spectral) - 1:
                 v = self.drop(v)
         return pointwise(self.proj2, self.act(pointwise(self.proj1, v)))[:, 0]
+
+    def _forward_slabs(self, x: torch.Tensor) -> torch.Tensor:
+        """The same function without autograd, computed in x-slabs of about ``SLAB_VOXELS`` voxels.
+
+        Features live in two buffers of shape (S, B, width, X/S, Y, Z), so that every slab is
+        contiguous. Every pointwise layer, activation and inverse z transform runs on one
+        slab at a time, in place, so intermediates stay in cache; only the spectral mixing
+        sees the whole grid, on its few kept z modes. Numerically it is the plain pass up
+        to float round-off (tests/test_layers.py).
+        """
+        b, _, nx, ny, nz = x.shape
+        step = max(d for d in range(1, nx + 1) if nx % d == 0 and (d == 1 or d * ny * nz <= SLAB_VOXELS))
+        s_count, w = nx // step, self.cfg.width
+        v = x.new_empty(s_count, b, w, step, ny, nz)
+        for s in range(s_count):
+            flat = x[:, :, s * step:(s + 1) * step].reshape(b, x.shape[1], -1)
+            torch.bmm(self.lift.weight.expand(b, -1, -1), flat, out=v[s].view(b, w, -1))
+            v[s].view(b, w, -1).add_(self.lift.bias[None, :, None])
+        spare = torch.empty_like(v)
+        for spec, skip in zip(self.spectral, self.skip):
+            fwd, inv = spec.z_matrices(nz, x.dtype, x.device)
+            fz = (v @ fwd).permute(1, 2, 0, 3, 4, 5).reshape(b, w, nx, ny, fwd.shape[1])
+            f = spec.mix(fz, nz).reshape(b, w, s_count, step, ny, -1).permute(2, 0, 1, 3, 4, 5).contiguous()
+            # the skip's bias is constant along z: add it to the z mode 0 (inverse weight 1/nz)
+            f[..., 0] += nz * skip.bias.view(1, 1, w, 1, 1)
+            wk = skip.weight.expand(b, -1, -1)
+            for s in range(s_count):
+                torch.mm(f[s].view(-1, inv.shape[0]), inv, out=spare[s].view(-1, nz))
+                y = spare[s].view(b, w, -1).baddbmm_(wk, v[s].view(b, w, -1))
+                torch.ops.aten.gelu_(y)
+            v, spare = spare, v
+        del spare
+        out = x.new_empty(s_count, b, step, ny, nz)
+        for s in range(s_count):
+            h = torch.ops.aten.gelu_(pointwise(self.proj1, v[s]))
+            out[s] = pointwise(self.proj2, h)[:, 0]
+        return out.permute(1, 0, 2, 3, 4).reshape(b, nx, ny, nz)

@@ -65,3 +65,21 @@ def test_channels_first_model_matches_a_channels_last_reference():
         v = torch.nn.functional.gelu(s + skip(v))
     ref = net.proj2(torch.nn.functional.gelu(net.proj1(v)))[..., 0]
     assert torch.allclose(net(x), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("shape,slab", [((2, 10, 12, 8), 96), ((1, 16, 16, 16), 1 << 15), ((1, 12, 8, 6), 1)])
+def test_slab_inference_path_matches_the_autograd_path(shape, slab, monkeypatch):
+    """The in-place, slab-by-slab inference pass is the same function as the plain pass."""
+    import npsr.model
+    torch.manual_seed(4)
+    cfg = FNOConfig(width=6, modes=3, proj_hidden=5, dropout=0.0)
+    net = FNO3d(cfg).eval()
+    x = torch.randn(shape[0], cfg.in_channels, *shape[1:])
+    with torch.no_grad():
+        full = net._forward_full(x)
+    monkeypatch.setattr(npsr.model, "SLAB_VOXELS", slab)
+    with torch.inference_mode():
+        fast = net(x)
+    assert fast.shape == full.shape
+    assert torch.allclose(fast, full, atol=1e-5 * full.abs().max().item())
+    assert net(x).requires_grad  # with grad enabled, the autograd path runs
