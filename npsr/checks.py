@@ -48,24 +48,54 @@ def available_memory() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
-def estimate_bytes(resolution: int, width: int, proj_hidden: int, in_channels: int) -> int:
-    """Peak bytes of one float32 inference at resolution^3: a conservative bound
-    (1.5 GiB at 128^3 against 1.2 GiB of whole-process peak RSS measured by bench/timing.py)."""
-    per_voxel = 4 * (in_channels + 6 * width + 2 * proj_hidden + 12)
-    return int(resolution ** 3 * per_voxel + 64 * 2 ** 20)
+BUDGET_ENV = "NPSR_MEMORY_BUDGET"  # GiB; the default budget is the memory available now
+
+
+def memory_budget(budget: float | None = None) -> tuple[int, str]:
+    """(bytes, where the number came from): ``budget`` GiB, else $NPSR_MEMORY_BUDGET GiB, else MemAvailable."""
+    if budget is None and os.environ.get(BUDGET_ENV):
+        try:
+            budget = float(os.environ[BUDGET_ENV])
+        except ValueError:
+            raise NpsrError(f"{BUDGET_ENV} must be a number of GiB, got {os.environ[BUDGET_ENV]!r}") from None
+        src = BUDGET_ENV
+    else:
+        src = "--max-memory"
+    if budget is None:
+        return available_memory(), "available memory"
+    if not budget > 0:
+        raise NpsrError(f"the memory budget must be a positive number of GiB, got {budget}")
+    return int(budget * 2 ** 30), src
+
+
+def estimate_bytes(resolution: int, width: int, proj_hidden: int, in_channels: int, autograd: bool = False,
+                   blocks: int = 4) -> int:
+    """Peak bytes of one float32 reconstruction at resolution^3, beyond the loaded process.
+
+    Inference keeps the input grid, two (width,) feature buffers and a few one-channel
+    grids (rasteriser spectra, the output, marching cubes): 4 (in + 2 width + 12) bytes a
+    voxel, a bound on what bench/timing.py measures (2.7 GiB above the loaded process at
+    256^3 against 3.1 GiB estimated). With autograd every block's activations are kept.
+    """
+    per_voxel = in_channels + 2 * width + 12
+    if autograd:
+        per_voxel += blocks * 4 * width + 2 * proj_hidden
+    return int(resolution ** 3 * 4 * per_voxel + 64 * 2 ** 20)
 
 
 def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_channels: int = 5,
-                     budget: int | None = None) -> int:
-    """A positive multiple of 8 whose grid fits in memory."""
+                     budget: float | None = None, autograd: bool = False) -> int:
+    """A positive multiple of 8 whose grid fits in the memory budget (GiB; see ``memory_budget``)."""
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
         raise NpsrError(f"resolution must be an integer, got {resolution!r}")
     r = int(resolution)
     if r <= 0 or r % 8:
         raise NpsrError(f"resolution must be a positive multiple of 8, got {r}")
-    need = estimate_bytes(r, width, proj_hidden, in_channels)
-    have = available_memory() if budget is None else budget
+    have, src = memory_budget(budget)
+    need = estimate_bytes(r, width, proj_hidden, in_channels, autograd)
     if need > have:
-        raise NpsrError(f"resolution {r} needs about {need / 2**30:.1f} GiB but {have / 2**30:.1f} GiB is available; "
-                        f"use a lower resolution")
+        fits = [q for q in range(8, r, 8) if estimate_bytes(q, width, proj_hidden, in_channels, autograd) <= have]
+        way_out = f"use --resolution {fits[-1]} or lower" if fits else "free some memory"
+        raise NpsrError(f"resolution {r} needs about {need / 2**30:.1f} GiB but the budget is {have / 2**30:.1f} GiB "
+                        f"({src}); {way_out}, or --voxel-size to reconstruct in windows")
     return r

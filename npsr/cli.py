@@ -13,12 +13,22 @@ from pathlib import Path
 from .errors import NpsrError
 
 
+def _threads(n: int | None) -> None:
+    if n is not None:
+        if n < 1:
+            raise NpsrError(f"--threads must be at least 1, got {n}")
+        import torch
+        torch.set_num_threads(n)
+
+
 def _reconstruct(a: argparse.Namespace) -> int:
     from .io import check_output, read_cloud, write_mesh
     from .reconstruct import DPSR, Reconstructor
     out = check_output(a.output, inputs=(a.input,))
     points, normals = read_cloud(a.input)
+    _threads(a.threads)
     method = Reconstructor.load(a.weights, a.device) if a.method == "npsr" else DPSR(device=a.device or "cpu")
+    method.max_memory = a.max_memory
     t = time.perf_counter()
     mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold)
     dt = time.perf_counter() - t
@@ -99,6 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
     r.add_argument("--method", choices=["npsr", "dpsr"], default="npsr", help="dpsr: the classical spectral Poisson solver")
     r.add_argument("--threshold", choices=["otsu", "iso", "mean"], default="otsu")
+    r.add_argument("--threads", type=int, help="CPU threads (default: torch's choice); results are identical for any count")
+    r.add_argument("--max-memory", type=float, metavar="GIB",
+                   help="memory budget in GiB (default: $NPSR_MEMORY_BUDGET, else the memory available now)")
     r.set_defaults(func=_reconstruct)
 
     d = sub.add_parser("demo", help="reconstruct a generated shape from 3 000 points; write a mesh and a PNG")
@@ -141,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except MemoryError:
         print("npsr: error: out of memory; use a lower --resolution", file=sys.stderr)
+        return 2
+    except OSError as e:  # e.g. a full disk while appending to a log
+        where = f": {e.filename}" if e.filename else ""
+        print(f"npsr: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
 
 

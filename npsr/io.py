@@ -10,6 +10,7 @@ Voxel grids (training and evaluation ground truth): binvox, ModelNet .mat (key
 """
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 import zipfile
@@ -155,7 +156,11 @@ def write_atomic(path: str | Path, data: bytes) -> None:
     A reader never sees a half-written file, and an existing file is replaced only whole.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as e:
+        raise NpsrError(f"cannot write {path}: {e.strerror}") from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -163,10 +168,22 @@ def write_atomic(path: str | Path, data: bytes) -> None:
             os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_umask())  # the permissions of a plainly created file
         os.replace(tmp, path)
+    except OSError as e:
+        _unlink(tmp)
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise NpsrError(f"no space left on the disk of {folder} writing {path.name} ({len(data) / 2**20:.1f} MiB); "
+                            f"nothing was replaced: free some space and run again") from None
+        raise NpsrError(f"cannot write {path}: {e.strerror}") from None
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        _unlink(tmp)
         raise
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
 
 
 def write_mesh(mesh: trimesh.Trimesh, path: str | Path) -> None:

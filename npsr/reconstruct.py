@@ -37,6 +37,7 @@ class _Method:
     name = "method"
     device = torch.device("cpu")
     extent = 0.8
+    max_memory: float | None = None  # GiB; None: $NPSR_MEMORY_BUDGET, else the memory available now
 
     def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
         raise NotImplementedError
@@ -44,8 +45,8 @@ class _Method:
     def _level(self, field: np.ndarray, threshold: str) -> float | None:
         return None
 
-    def _check_resolution(self, resolution) -> int:
-        return check_resolution(resolution)
+    def _check_resolution(self, resolution, autograd: bool = False) -> int:
+        return check_resolution(resolution, width=0, proj_hidden=0, in_channels=1, budget=self.max_memory)
 
     def _prepare(self, points, normals) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
         """Checked arrays -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals) on the device."""
@@ -60,7 +61,7 @@ class _Method:
         Tensors keep their autograd graph: the result is differentiable with respect to
         both ``points`` (N, 3) and ``normals`` (N, 3). Arrays are accepted too.
         """
-        r = self._check_resolution(resolution)
+        r = self._check_resolution(resolution, autograd=torch.is_grad_enabled())
         if isinstance(points, torch.Tensor) and isinstance(normals, torch.Tensor):
             if points.shape != normals.shape or points.dim() != 2 or points.shape[1] != 3:
                 raise NpsrError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
@@ -101,8 +102,9 @@ class Reconstructor(_Method):
         d = _device(device)
         return cls(load_model(weights, d), d)
 
-    def _check_resolution(self, resolution) -> int:
-        return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels)
+    def _check_resolution(self, resolution, autograd: bool = False) -> int:
+        return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels,
+                                budget=self.max_memory, autograd=autograd)
 
     def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
         return self.model(make_inputs(p, n, resolution, self.cfg))

@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from .data import load_records, prepare_generated
+from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs
 from .io import write_atomic
@@ -165,22 +166,42 @@ def save_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam, step: int, c
         tensors[f"adam.exp_avg.{k}"] = st["exp_avg"].contiguous()
         tensors[f"adam.exp_avg_sq.{k}"] = st["exp_avg_sq"].contiguous()
         adam_steps[k] = float(st["step"])
-    atomic_save_file(tensors, out / "ckpt.safetensors", {"step": str(step)})
     meta = {"step": step, "config": asdict(cfg), "adam_steps": adam_steps}
-    write_atomic(out / "ckpt.json", json.dumps(meta, indent=1).encode())
+    # one file holds everything, so a kill at any moment leaves the old checkpoint or the new one
+    atomic_save_file(tensors, out / "ckpt.safetensors", {"step": str(step), "npsr_ckpt": json.dumps(meta)})
+    write_atomic(out / "ckpt.json", json.dumps(meta, indent=1).encode())  # a readable copy
 
 
 def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
-    """Restore model and optimiser; returns the step to continue from."""
+    """Restore model and optimiser from ``ckpt.safetensors``; returns the step to continue from."""
     from safetensors.torch import load_file
-    meta = json.loads((out / "ckpt.json").read_text())
-    t = load_file(str(out / "ckpt.safetensors"))
+    from .weights import read_metadata
+    try:
+        meta = json.loads(read_metadata(out / "ckpt.safetensors")["npsr_ckpt"])
+        t = load_file(str(out / "ckpt.safetensors"))
+    except Exception as e:
+        raise NpsrError(f"cannot resume from {out / 'ckpt.safetensors'} ({e}); use --no-resume to start over") from None
     model.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
     for k, p in model.named_parameters():
         if f"adam.exp_avg.{k}" in t:
             opt.state[p] = {"step": torch.tensor(meta["adam_steps"][k]), "exp_avg": t[f"adam.exp_avg.{k}"],
                             "exp_avg_sq": t[f"adam.exp_avg_sq.{k}"]}
     return int(meta["step"])
+
+
+def _trim_log(path: Path, step: int) -> None:
+    """Keep the log rows of steps 1..step (those the checkpoint has seen); drop a torn last line."""
+    if not path.exists():
+        return
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and row.get("step", step + 1) <= step:
+            rows.append(line + "\n")
+    write_atomic(path, "".join(rows).encode())
 
 
 def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> Path:
@@ -190,19 +211,22 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     """
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".*.tmp"):  # a temporary file of a write that a kill interrupted
+        stale.unlink()
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    model = FNO3d(cfg.model)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = 0
+    if resume and (out / "ckpt.safetensors").exists():  # before the data, so that a bad checkpoint fails fast
+        start = load_checkpoint(out, model, opt)
+        tqdm.write(f"resuming from step {start}")
     res = sorted({cfg.resolution, 64})
     train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers, cfg.surface_points))
     val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers,
                                            cfg.surface_points))
-    model = FNO3d(cfg.model)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    start = 0
-    if resume and (out / "ckpt.json").exists():
-        start = load_checkpoint(out, model, opt)
-        tqdm.write(f"resuming from step {start}")
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
+    _trim_log(out / "log.jsonl", start)
     log = open(out / "log.jsonl", "a")
     loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start), batch_size=None, num_workers=1, prefetch_factor=4)
     model.train()

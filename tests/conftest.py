@@ -27,3 +27,14 @@ def tiny_weights(tmp_path_factory):
 @pytest.fixture(scope="session")
 def sphere_mesh():
     return trimesh.creation.icosphere(subdivisions=3, radius=0.4)
+
+
+@pytest.fixture(scope="session")
+def train_cache(tmp_path_factory):
+    """A cache of 3 training and 1 validation generated shapes, made once (training tests)."""
+    from npsr.data import prepare_generated
+    from npsr.train import VAL_SEED0
+    cache = tmp_path_factory.mktemp("cache")
+    prepare_generated(cache, range(3), [32, 64], 1, 4000)
+    prepare_generated(cache, range(VAL_SEED0, VAL_SEED0 + 1), [32, 64], 1, 4000)
+    return cache

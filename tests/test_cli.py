@@ -81,7 +81,71 @@ def _bad_inputs(d):
     cases.append(("missing weights", npz("ok4.npz", points=p, normals=n), ["--weights", d / "none.safetensors"]))
     cases.append(("corrupt weights", npz("ok5.npz", points=p, normals=n), ["--weights", txt("bad.safetensors", "not weights")]))
     cases.append(("npz wrong key", npz("key.npz", pts=p, normals=n), []))
+    ok = npz("ok6.npz", points=p, normals=n)
+    head = "ply\nformat binary_little_endian 1.0\nelement vertex {}\n" + "".join(
+        f"property float {k}\n" for k in ("x", "y", "z", "nx", "ny", "nz")) + "end_header\n"
+    (d / "trunc.ply").write_bytes(head.format(100).encode() + np.zeros((10, 6), "<f4").tobytes())
+    cases.append(("truncated binary ply", d / "trunc.ply", []))
+    (d / "huge.ply").write_bytes(head.format(10 ** 9).encode() + np.zeros((10, 6), "<f4").tobytes())
+    cases.append(("binary ply with a huge count", d / "huge.ply", []))
+    cases.append(("zero threads", ok, ["--threads", "0"]))
+    cases.append(("negative memory budget", ok, ["--max-memory", "-1"]))
+    cases.append(("memory budget too small", ok, ["--max-memory", "0.05", "--resolution", "128"]))
+    cases.append(("pickled weights", ok, ["--weights", _pickle_weights(d)]))
+    cases.append(("weights with mismatched shapes", ok, ["--weights", _mismatched_weights(d)]))
+    cases.append(("vertices only obj", txt("verts.obj", "\n".join(f"v {a} {b} {c}" for a, b, c in p)), []))
     return cases
+
+
+def _pickle_weights(d):
+    import torch
+    torch.save({"lift.weight": torch.zeros(4, 7)}, d / "w.pt")
+    return d / "w.pt"
+
+
+def _mismatched_weights(d):
+    import json
+    from safetensors.torch import save_file
+    from npsr.model import FNO3d, FNOConfig
+    sd = FNO3d(FNOConfig(width=4, modes=2, proj_hidden=4)).state_dict()
+    meta = {"npsr_format": "npsr-fno-1", "npsr_config": json.dumps(FNOConfig(width=8, modes=2, proj_hidden=4).to_dict())}
+    save_file({k: v.contiguous() for k, v in sd.items()}, str(d / "mismatch.safetensors"), metadata=meta)
+    return d / "mismatch.safetensors"
+
+
+def _bad_commands(d):
+    """(name, argv, words in the message) beyond reconstruct's inputs: outputs, the other commands, the environment."""
+    p, n = sphere_cloud(100)
+    np.savez(d / "c.npz", points=p, normals=n)
+    c = str(d / "c.npz")
+    write_cloud_ply(p, n, d / "c.ply")
+    (d / "bad.json").write_text("{not json")
+    (d / "run" ).mkdir()
+    (d / "run" / "ckpt.safetensors").write_bytes(b"torn")
+    return [
+        ("unknown output format", ["reconstruct", c, "-o", str(d / "x.xyz")], "unknown output format"),
+        ("output overwrites the input", ["reconstruct", str(d / "c.ply"), "-o", str(d / "c.ply")], "input"),
+        ("output folder missing", ["reconstruct", c, "-o", str(d / "no" / "dir" / "m.ply")], "folder"),
+        ("training config not JSON", ["train", "--config", str(d / "bad.json")], "config"),
+        ("unknown --set key", ["train", "--set", "nope=1"], "nope"),
+        ("--set without =", ["train", "--set", "steps"], "key=value"),
+        ("torn checkpoint to resume", ["train", "--set", f"out={d / 'run'}", "--set", f"cache={d / 'cache'}"], "--no-resume"),
+        ("evaluate a missing folder", ["evaluate", str(d / "nofolder")], "folder"),
+    ]
+
+
+def test_other_bad_commands_fail_with_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    cases = _bad_commands(tmp_path)
+    monkeypatch.setenv("NPSR_MEMORY_BUDGET", "lots")
+    cases.append(("memory budget variable not a number", ["reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "m.ply")],
+                  "NPSR_MEMORY_BUDGET"))
+    for name, argv, words in cases:
+        code = main(argv)
+        err = capsys.readouterr().err
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and lines[0].startswith("npsr: error: "), (name, code, err)
+        assert words in lines[0], (name, lines[0])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json", "c.npz", "c.ply", "run"]  # nothing was written
 
 
 def test_bad_inputs_fail_with_one_line_and_exit_2(tmp_path, capsys):
@@ -101,13 +165,6 @@ def test_bad_inputs_in_a_real_process(tmp_path, case):
     name, path, extra = _bad_inputs(tmp_path)[case]
     r = npsr("reconstruct", path, "-o", tmp_path / "o.ply", *extra)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, (name, r.stderr)
-
-
-def test_bad_output_and_overwriting_the_input(tmp_path, good_ply):
-    r = npsr("reconstruct", good_ply, "-o", tmp_path / "x.xyz")
-    assert r.returncode == 2 and "unknown output format" in r.stderr
-    r = npsr("reconstruct", good_ply, "-o", good_ply)
-    assert r.returncode == 2 and "input" in r.stderr
 
 
 def test_demo_runs_without_files(tmp_path, tiny_weights):

@@ -6,8 +6,8 @@ from npsr.train import TrainConfig, train
 from npsr.weights import load_model
 
 
-def tiny_cfg(tmp_path, out):
-    return TrainConfig(out=str(tmp_path / out), cache=str(tmp_path / "cache"), shapes=3, val_shapes=1, steps=4, batch=2,
+def tiny_cfg(tmp_path, out, cache):
+    return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, val_shapes=1, steps=4, batch=2,
                        val_every=2, ckpt_every=1, max_points=3000, workers=1, threads=1, surface_points=4000).override(
         ["model.width=4", "model.modes=3", "model.proj_hidden=4"])
 
@@ -17,11 +17,11 @@ def losses(path):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
+def runs(tmp_path_factory, train_cache):
     tmp = tmp_path_factory.mktemp("train")
-    whole = tiny_cfg(tmp, "whole")
+    whole = tiny_cfg(tmp, "whole", train_cache)
     train(whole)
-    split = tiny_cfg(tmp, "split")
+    split = tiny_cfg(tmp, "split", train_cache)
     train(split, stop_at=2)       # interrupted after step 2
     train(split)                  # resumed
     return tmp
