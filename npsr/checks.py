@@ -15,7 +15,7 @@ def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64) if normals is not None else None
     if n is None:
-        raise NpsrError("the point cloud has no normals (use a file with nx, ny, nz per point)")
+        raise NpsrError("the point cloud has no normals: use --estimate-normals (estimate_normals in Python) or a file with nx ny nz")
     if p.ndim != 2 or p.shape[1] != 3:
         raise NpsrError(f"points must have shape (N, 3), got {p.shape}")
     if n.ndim != 2 or n.shape[1] != 3:
@@ -69,7 +69,7 @@ def memory_budget(budget: float | None = None) -> tuple[int, str]:
 
 
 def estimate_bytes(resolution: int, width: int, proj_hidden: int, in_channels: int, autograd: bool = False,
-                   blocks: int = 4) -> int:
+                   blocks: int = 4, batch: int = 1) -> int:
     """Peak bytes of one float32 reconstruction at resolution^3, beyond the loaded process.
 
     Inference keeps the input grid, two (width,) feature buffers and a few one-channel
@@ -80,11 +80,11 @@ def estimate_bytes(resolution: int, width: int, proj_hidden: int, in_channels: i
     per_voxel = in_channels + 2 * width + 12
     if autograd:
         per_voxel += blocks * 4 * width + 2 * proj_hidden
-    return int(resolution ** 3 * 4 * per_voxel + 64 * 2 ** 20)
+    return int(batch * resolution ** 3 * 4 * per_voxel + 64 * 2 ** 20)
 
 
 def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_channels: int = 5,
-                     budget: float | None = None, autograd: bool = False) -> int:
+                     budget: float | None = None, autograd: bool = False, batch: int = 1) -> int:
     """A positive multiple of 8 whose grid fits in the memory budget (GiB; see ``memory_budget``)."""
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
         raise NpsrError(f"resolution must be an integer, got {resolution!r}")
@@ -92,9 +92,9 @@ def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_chan
     if r <= 0 or r % 8:
         raise NpsrError(f"resolution must be a positive multiple of 8, got {r}")
     have, src = memory_budget(budget)
-    need = estimate_bytes(r, width, proj_hidden, in_channels, autograd)
+    need = estimate_bytes(r, width, proj_hidden, in_channels, autograd, batch=batch)
     if need > have:
-        fits = [q for q in range(8, r, 8) if estimate_bytes(q, width, proj_hidden, in_channels, autograd) <= have]
+        fits = [q for q in range(8, r, 8) if estimate_bytes(q, width, proj_hidden, in_channels, autograd, batch=batch) <= have]
         way_out = f"use --resolution {fits[-1]} or lower" if fits else "free some memory"
         raise NpsrError(f"resolution {r} needs about {need / 2**30:.1f} GiB but the budget is {have / 2**30:.1f} GiB "
                         f"({src}); {way_out}, or --voxel-size to reconstruct in windows")

@@ -21,20 +21,54 @@ def _threads(n: int | None) -> None:
         torch.set_num_threads(n)
 
 
+def _estimate(cloud, viewpoint: str | None, k: int):
+    """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by propagation."""
+    import numpy as np
+    from .checks import check_cloud
+    from .normals import estimate_normals, orient_normals, plausible_viewpoint
+    p = cloud.points
+    check_cloud(p, np.ones_like(p))  # shape, count, finiteness of the points
+    view = None
+    if viewpoint:
+        try:
+            view = np.array([float(v) for v in viewpoint.split(",")])
+        except ValueError:
+            view = np.zeros(0)
+        if view.shape != (3,) or not np.isfinite(view).all():
+            raise NpsrError(f"--viewpoint must be X,Y,Z (three numbers), got {viewpoint!r}")
+    elif cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
+        view = cloud.viewpoint
+    n = estimate_normals(p, k)
+    return p, orient_normals(p, n, view, k)
+
+
 def _reconstruct(a: argparse.Namespace) -> int:
-    from .io import check_output, read_cloud, write_mesh
+    from .io import check_output, read_cloud_file, write_mesh
     from .reconstruct import DPSR, Reconstructor
     out = check_output(a.output, inputs=(a.input,))
-    points, normals = read_cloud(a.input)
+    cloud = read_cloud_file(a.input)
+    points, normals = cloud.points, cloud.normals
+    if a.estimate_normals:
+        points, normals = _estimate(cloud, a.viewpoint, a.k)
+    elif a.viewpoint:
+        raise NpsrError("--viewpoint orients estimated normals: add --estimate-normals")
     _threads(a.threads)
     method = Reconstructor.load(a.weights, a.device) if a.method == "npsr" else DPSR(device=a.device or "cpu")
     method.max_memory = a.max_memory
     t = time.perf_counter()
-    mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold)
+    if a.voxel_size is not None:
+        from .scene import reconstruct_scene
+        if a.method != "npsr":
+            raise NpsrError("--voxel-size (windows) needs --method npsr")
+        mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap)
+        grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
+    else:
+        mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold)
+        grid = f"resolution {a.resolution}"
     dt = time.perf_counter() - t
     write_mesh(mesh, out)
     print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
-          f"watertight={mesh.is_watertight}, resolution {a.resolution}, {dt:.2f} s -> {out}")
+          f"watertight={mesh.is_watertight}, {grid}, {dt:.2f} s -> {out}")
     return 0
 
 
@@ -109,6 +143,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
     r.add_argument("--method", choices=["npsr", "dpsr"], default="npsr", help="dpsr: the classical spectral Poisson solver")
     r.add_argument("--threshold", choices=["otsu", "iso", "mean"], default="otsu")
+    r.add_argument("--estimate-normals", action="store_true",
+                   help="estimate normals by kNN PCA and orient them (towards --viewpoint, the file's sensor, or by propagation)")
+    r.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position to orient estimated normals towards")
+    r.add_argument("--k", type=int, default=16, help="neighbours for normal estimation (default 16)")
+    r.add_argument("--voxel-size", type=float, metavar="S",
+                   help="reconstruct a scene in overlapping windows of voxels of edge S (input units)")
+    r.add_argument("--window", type=int, default=96, help="voxels per window edge with --voxel-size (default 96)")
+    r.add_argument("--overlap", type=int, default=32, help="voxels shared by neighbouring windows (default 32)")
     r.add_argument("--threads", type=int, help="CPU threads (default: torch's choice); results are identical for any count")
     r.add_argument("--max-memory", type=float, metavar="GIB",
                    help="memory budget in GiB (default: $NPSR_MEMORY_BUDGET, else the memory available now)")

@@ -1,9 +1,12 @@
 """All file formats in one place: oriented clouds in, meshes out (atomically).
 
 Clouds: PLY (vertex x y z nx ny nz; a PLY mesh gives its vertices and vertex normals),
-XYZ / PTS / TXT (6 columns), NPY ((N, 6) array), NPZ (arrays ``points`` and
-``normals``), and meshes (OBJ, OFF, STL, GLB/GLTF: vertices with their vertex normals,
-area-weighted from the faces where the file has none).
+XYZ / PTS / TXT (6 columns, or 3 without normals), NPY ((N, 6) or (N, 3) array), NPZ
+(arrays ``points``, ``normals`` and optionally ``viewpoints``), meshes (OBJ, OFF, STL,
+GLB/GLTF: vertices with their vertex normals, area-weighted from the faces where the
+file has none), and scans: PCD (ascii, binary, binary_compressed; its VIEWPOINT is the
+sensor position), KITTI Velodyne .bin (float32 x y z intensity; the sensor at the
+origin) and LAS / LAZ (through laspy, the ``npsr[las]`` extra).
 Meshes out: PLY, OBJ, STL, OFF, GLB, chosen by the output's extension.
 Voxel grids (training and evaluation ground truth): binvox, ModelNet .mat (key
 ``instance``), .npz / .npy grids ((r, r, r) or a stack (K, r, r, r)).
@@ -14,6 +17,7 @@ import errno
 import os
 import tempfile
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +25,8 @@ import trimesh
 
 from .errors import NpsrError
 
-CLOUD_FORMATS = (".ply", ".xyz", ".pts", ".txt", ".npy", ".npz", ".obj", ".off", ".stl", ".glb", ".gltf")
+CLOUD_FORMATS = (".ply", ".xyz", ".pts", ".txt", ".npy", ".npz", ".obj", ".off", ".stl", ".glb", ".gltf",
+                 ".pcd", ".bin", ".las", ".laz")
 MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".glb")
 
 
@@ -62,12 +67,47 @@ def _from_geometry(geom, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     raise NpsrError(f"{path} holds no points")
 
 
+@dataclass
+class CloudFile:
+    """What a cloud file holds: (N, 3) float64 points, (N, 3) normals or None, and the
+    sensor position ((3,) for the file or (N, 3) per point) where the format records one."""
+
+    points: np.ndarray
+    normals: np.ndarray | None = None
+    viewpoint: np.ndarray | None = None
+
+
 def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read an oriented cloud: ((N, 3) points, (N, 3) normals or None), float64.
+    """Read a cloud: ((N, 3) points, (N, 3) normals or None), float64.
 
     Raises NpsrError for a missing file, an unknown format or a malformed file.
     """
+    c = read_cloud_file(path)
+    return c.points, c.normals
+
+
+def read_cloud_file(path: str | Path) -> CloudFile:
+    """Read a cloud with its sensor position, if the format has one (see ``CloudFile``)."""
     path = Path(path)
+    _check_input(path)
+    ext = _ext(path)
+    if ext == ".pcd":
+        c = _read_pcd(path)
+    elif ext == ".bin":
+        c = _read_kitti(path)
+    elif ext in (".las", ".laz"):
+        c = _read_las(path)
+    elif ext == ".npz":
+        c = _read_npz(path)
+    else:
+        c = CloudFile(*_read_plain(path, ext))
+    p, n = c.points, c.normals
+    if p.ndim != 2 or p.shape[1] != 3 or (n is not None and n.shape != p.shape):
+        raise NpsrError(f"cannot read {path}: malformed file (points {p.shape}, normals {None if n is None else n.shape})")
+    return c
+
+
+def _check_input(path: Path) -> None:
     if not path.exists():
         raise NpsrError(f"input file not found: {path}")
     if not path.is_file():
@@ -77,14 +117,17 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise NpsrError(f"unknown input format {ext or '(none)'!r} for {path}; expected one of {', '.join(CLOUD_FORMATS)}")
     if path.stat().st_size == 0:
         raise NpsrError(f"input file is empty: {path}")
+
+
+def _read_plain(path: Path, ext: str) -> tuple[np.ndarray, np.ndarray | None]:
     if ext in (".xyz", ".pts", ".txt"):
         try:
             a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"))
         except (ValueError, UnicodeDecodeError) as e:
             raise NpsrError(f"cannot read {path}: expected 6 numeric columns per line ({str(e).splitlines()[0]})") from None
-        if a.shape[1] < 6:
-            raise NpsrError(f"{path} has {a.shape[1]} columns: no normals (need x y z nx ny nz)")
-        return a[:, :3], a[:, 3:6]
+        if a.shape[1] < 3:
+            raise NpsrError(f"{path} has {a.shape[1]} columns: need x y z (and nx ny nz for normals)")
+        return a[:, :3], (a[:, 3:6] if a.shape[1] >= 6 else None)
     if ext == ".npy":
         try:
             a = np.load(path, allow_pickle=False)
@@ -98,22 +141,171 @@ def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         if a.shape[1] == 3:
             return a.astype(np.float64), None
         return a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64)
-    if ext == ".npz":
-        try:
-            z = np.load(path, allow_pickle=False)
-            if isinstance(z, np.ndarray):
-                raise NpsrError(f"{path} is an .npy array, not an npz archive with 'points' and 'normals'")
-            with z:
-                if "points" not in z.files:
-                    raise NpsrError(f"{path} has no array 'points' (found {', '.join(z.files) or 'none'})")
-                pts = np.asarray(z["points"], dtype=np.float64)
-                nrm = np.asarray(z["normals"], dtype=np.float64) if "normals" in z.files else None
-        except NpsrError:
-            raise
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
-            raise NpsrError(f"cannot read {path}: {e}") from None
-        return pts, nrm
     return _from_geometry(_load_mesh_like(path), path)
+
+
+def _read_npz(path: Path) -> CloudFile:
+    try:
+        z = np.load(path, allow_pickle=False)
+        if isinstance(z, np.ndarray):
+            raise NpsrError(f"{path} is an .npy array, not an npz archive with 'points' and 'normals'")
+        with z:
+            if "points" not in z.files:
+                raise NpsrError(f"{path} has no array 'points' (found {', '.join(z.files) or 'none'})")
+            get = lambda k: np.asarray(z[k], dtype=np.float64) if k in z.files else None
+            return CloudFile(get("points"), get("normals"), get("viewpoints"))
+    except NpsrError:
+        raise
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+        raise NpsrError(f"cannot read {path}: {e}") from None
+
+
+def _lzf_decompress(src: bytes, size: int) -> bytes:
+    """LZF (liblzf's format, used by PCD binary_compressed) -> exactly ``size`` bytes."""
+    out = bytearray(size)
+    i = o = 0
+    n = len(src)
+    while i < n:
+        ctrl = src[i]
+        i += 1
+        if ctrl < 32:                      # a literal run of ctrl + 1 bytes
+            length = ctrl + 1
+            if i + length > n or o + length > size:
+                raise ValueError("literal run past the end")
+            out[o:o + length] = src[i:i + length]
+            i += length
+        else:                              # a back reference
+            length = ctrl >> 5
+            if length == 7:
+                if i >= n:
+                    raise ValueError("truncated back reference")
+                length += src[i]
+                i += 1
+            length += 2
+            if i >= n:
+                raise ValueError("truncated back reference")
+            ref = o - ((ctrl & 0x1F) << 8) - src[i] - 1
+            i += 1
+            if ref < 0 or o + length > size:
+                raise ValueError("back reference out of range")
+            if ref + length <= o:
+                out[o:o + length] = out[ref:ref + length]
+            else:                          # overlapping: repeat the period
+                period = bytes(out[ref:o])
+                out[o:o + length] = (period * (length // len(period) + 1))[:length]
+        o += length
+    if o != size:
+        raise ValueError(f"decompressed {o} bytes, header says {size}")
+    return bytes(out)
+
+
+_PCD_KINDS = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "i1", ("I", 2): "<i2", ("I", 4): "<i4", ("I", 8): "<i8",
+              ("U", 1): "u1", ("U", 2): "<u2", ("U", 4): "<u4", ("U", 8): "<u8"}
+
+
+def _pcd_header(data: bytes, path: Path) -> tuple[dict[str, list[str]], int]:
+    header: dict[str, list[str]] = {}
+    pos = 0
+    while "DATA" not in header:
+        end = data.find(b"\n", pos)
+        if end < 0 or len(header) > 16:
+            raise NpsrError(f"cannot read {path}: a PCD header ending in a DATA line was not found")
+        line = data[pos:end].decode("ascii", errors="replace").strip()
+        pos = end + 1
+        if line and not line.startswith("#"):
+            key, *vals = line.split()
+            header[key.upper()] = vals
+    return header, pos
+
+
+def _read_pcd(path: Path) -> CloudFile:
+    import struct
+    data = path.read_bytes()
+    h, pos = _pcd_header(data, path)
+    try:
+        names = h["FIELDS"]
+        sizes = [int(v) for v in h["SIZE"]]
+        types = [v.upper() for v in h["TYPE"]]
+        counts = [int(v) for v in h.get("COUNT", ["1"] * len(names))]
+        count = int(h["POINTS"][0]) if "POINTS" in h else int(h["WIDTH"][0]) * int(h.get("HEIGHT", ["1"])[0])
+        mode = h["DATA"][0].lower()
+        view = np.array([float(v) for v in h.get("VIEWPOINT", ["0"] * 7)][:3])
+    except (KeyError, ValueError, IndexError) as e:
+        raise NpsrError(f"cannot read {path}: bad PCD header ({type(e).__name__}: {e})") from None
+    if not (len(names) == len(sizes) == len(types) == len(counts)) or count < 0 or min(counts, default=0) < 1:
+        raise NpsrError(f"cannot read {path}: PCD FIELDS, SIZE, TYPE and COUNT disagree")
+    if any((t, z) not in _PCD_KINDS for t, z in zip(types, sizes)):
+        raise NpsrError(f"cannot read {path}: unsupported PCD TYPE/SIZE {list(zip(types, sizes))}")
+    if not all(k in names for k in "xyz"):
+        raise NpsrError(f"{path} has no x y z fields (found {' '.join(names)})")
+    dts = [np.dtype(_PCD_KINDS[t, z]) for t, z in zip(types, sizes)]
+    row = sum(z * c for z, c in zip(sizes, counts))
+    body = data[pos:]
+    cols: dict[str, np.ndarray] = {}
+    if mode == "ascii":
+        try:
+            a = np.loadtxt(body.decode("ascii").splitlines(), dtype=np.float64, ndmin=2)
+        except (ValueError, UnicodeDecodeError) as e:
+            raise NpsrError(f"cannot read {path}: bad ascii PCD data ({str(e).splitlines()[0]})") from None
+        if a.shape != (count, sum(counts)) and not (count == 0 and a.size == 0):
+            raise NpsrError(f"{path}: the header says {count} points of {sum(counts)} numbers, the data has {a.shape}")
+        off = np.cumsum([0] + counts)
+        cols = {k: a[:, off[i]] for i, k in enumerate(names)}
+    elif mode in ("binary", "binary_compressed"):
+        if mode == "binary":
+            raw = body
+        else:
+            if len(body) < 8:
+                raise NpsrError(f"cannot read {path}: truncated PCD data")
+            csize, usize = struct.unpack("<II", body[:8])
+            if csize > len(body) - 8:
+                raise NpsrError(f"cannot read {path}: truncated (compressed size {csize}, {len(body) - 8} bytes left)")
+            if usize != count * row:
+                raise NpsrError(f"cannot read {path}: {usize} uncompressed bytes, but {count} points x {row} bytes")
+            try:
+                raw = _lzf_decompress(body[8:8 + csize], usize)
+            except ValueError as e:
+                raise NpsrError(f"cannot read {path}: corrupt compressed PCD data ({e})") from None
+        if len(raw) < count * row:
+            raise NpsrError(f"cannot read {path}: truncated ({len(raw)} bytes for {count} points x {row} bytes)")
+        if mode == "binary":   # point by point
+            rec = np.dtype([(f"f{i}", dt, (c,)) for i, (dt, c) in enumerate(zip(dts, counts))])
+            a = np.frombuffer(raw, dtype=rec, count=count)
+            cols = {k: a[f"f{i}"][:, 0].astype(np.float64) for i, k in enumerate(names)}
+        else:                  # field by field
+            off = 0
+            for k, dt, c in zip(names, dts, counts):
+                cols[k] = np.frombuffer(raw, dtype=dt, count=count * c, offset=off).reshape(count, c)[:, 0].astype(np.float64)
+                off += count * c * dt.itemsize
+    else:
+        raise NpsrError(f"cannot read {path}: unknown PCD DATA mode {mode!r}")
+    p = np.stack([cols[k] for k in "xyz"], axis=1)
+    n = np.stack([cols[f"normal_{k}"] for k in "xyz"], axis=1) if all(f"normal_{k}" in cols for k in "xyz") else None
+    ok = np.isfinite(p).all(axis=1)     # organised clouds mark missing pixels with NaN
+    return CloudFile(p[ok], None if n is None else n[ok], view)
+
+
+def _read_kitti(path: Path) -> CloudFile:
+    size = path.stat().st_size
+    if size % 16:
+        raise NpsrError(f"cannot read {path}: a KITTI .bin holds float32 x y z intensity (16 bytes a point), "
+                        f"but the file has {size} bytes")
+    a = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    p = a[:, :3].astype(np.float64)
+    return CloudFile(p[np.isfinite(p).all(axis=1)], None, np.zeros(3))
+
+
+def _read_las(path: Path) -> CloudFile:
+    try:
+        import laspy
+    except ImportError:
+        raise NpsrError(f"reading {path.suffix} needs laspy: pip install 'npsr[las]'") from None
+    try:
+        las = laspy.read(str(path))
+        p = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1).astype(np.float64)
+    except Exception as e:  # laspy raises its own and lazrs errors
+        raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed'}") from None
+    return CloudFile(p)
 
 
 def read_mesh(path: str | Path) -> trimesh.Trimesh:

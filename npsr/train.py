@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .checks import check_resolution
 from .data import load_records, prepare_generated
 from .errors import NpsrError
 from .extract import extract_mesh
@@ -215,6 +216,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         stale.unlink()
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
+    m = cfg.model
+    check_resolution(cfg.resolution, m.width, m.proj_hidden, m.in_channels, autograd=True, batch=cfg.batch)
     model = FNO3d(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0

@@ -136,10 +136,11 @@ def _bad_commands(d):
 
 def test_other_bad_commands_fail_with_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
     cases = _bad_commands(tmp_path)
-    monkeypatch.setenv("NPSR_MEMORY_BUDGET", "lots")
     cases.append(("memory budget variable not a number", ["reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "m.ply")],
                   "NPSR_MEMORY_BUDGET"))
     for name, argv, words in cases:
+        if name.startswith("memory budget variable"):
+            monkeypatch.setenv("NPSR_MEMORY_BUDGET", "lots")
         code = main(argv)
         err = capsys.readouterr().err
         lines = err.strip().splitlines()

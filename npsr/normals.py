@@ -1,0 +1,96 @@
+"""Normals for unoriented clouds: kNN PCA estimation, then orientation.
+
+``estimate_normals(points, k)`` fits a plane to each point's k nearest neighbours (scipy
+KD-tree) and returns the eigenvector of the smallest eigenvalue of their covariance:
+(N, 3) unit vectors with an arbitrary sign. ``orient_normals`` then fixes the signs:
+
+- towards a viewpoint, one (3,) sensor position for the file or an (N, 3) position per
+  point (LiDAR): a normal is flipped where it points away from its sensor;
+- else by consistent propagation (Hoppe et al. 1992): a minimum spanning tree of the kNN
+  graph with edge cost ``1 - |n_i . n_j|`` is walked breadth first from a seed, each
+  child taking the sign that agrees with its parent. Each connected part is seeded at
+  its highest point (largest z), whose normal is made to point up (+z).
+
+Units are those of the points; nothing is normalised here.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+from scipy.spatial import cKDTree
+
+from .errors import NpsrError
+
+DEFAULT_K = 16
+
+
+def _neighbours(points: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) indices of each point's k nearest neighbours (itself included)."""
+    k = min(k, len(points))
+    _, idx = cKDTree(points).query(points, k=k, workers=-1)
+    return idx.reshape(len(points), k)
+
+
+def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) points -> (N, 3) unit normals of the local PCA planes (unoriented)."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
+        raise NpsrError(f"normal estimation needs an (N, 3) cloud with N >= 3, got {p.shape}")
+    if k < 3:
+        raise NpsrError(f"normal estimation needs k >= 3 neighbours, got {k}")
+    idx = _neighbours(p, k) if neighbours is None else neighbours
+    q = p[idx]                                                     # (N, k, 3)
+    q = q - q.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", q, q)                          # (N, 3, 3)
+    _, vec = np.linalg.eigh(cov)                                   # ascending eigenvalues
+    n = vec[:, :, 0]
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(length > 0, length, 1.0)
+
+
+def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray | None = None,
+                   k: int = DEFAULT_K, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """Signs fixed towards ``viewpoint`` ((3,) or (N, 3)) if given, else by propagation. Returns a new array."""
+    p = np.asarray(points, dtype=np.float64)
+    n = np.array(normals, dtype=np.float64)
+    if viewpoint is not None:
+        v = np.asarray(viewpoint, dtype=np.float64)
+        if v.shape not in ((3,), p.shape) or not np.isfinite(v).all():
+            raise NpsrError(f"a viewpoint must be 3 finite numbers or one per point, got shape {v.shape}")
+        away = np.einsum("ni,ni->n", n, v - p) < 0
+        n[away] *= -1
+        return n
+    idx = _neighbours(p, k) if neighbours is None else neighbours
+    rows = np.repeat(np.arange(len(p)), idx.shape[1])
+    cols = idx.ravel()
+    keep = rows != cols
+    rows, cols = rows[keep], cols[keep]
+    cost = 1.0 - np.abs(np.einsum("ni,ni->n", n[rows], n[cols])) + 1e-6  # > 0: an explicit edge
+    graph = coo_matrix((cost, (rows, cols)), shape=(len(p), len(p))).tocsr()
+    graph = graph.maximum(graph.T)                                  # undirected
+    tree = minimum_spanning_tree(graph)
+    tree = tree + tree.T
+    parts, label = connected_components(tree, directed=False)
+    for c in range(parts):
+        members = np.flatnonzero(label == c)
+        seed = members[np.argmax(p[members, 2])]
+        if n[seed, 2] < 0:
+            n[seed] *= -1
+        order, pred = breadth_first_order(tree, seed, directed=False, return_predecessors=True)
+        for i in order[1:]:  # parents come before their children in breadth-first order
+            if n[i] @ n[pred[i]] < 0:
+                n[i] *= -1
+    return n
+
+
+def plausible_viewpoint(points: np.ndarray, viewpoint: np.ndarray) -> bool:
+    """Whether a file's sensor position can orient its cloud: per-point positions always;
+    one position only within 10 bounding-box diagonals of the cloud (a PCD's default
+    VIEWPOINT is the origin, which for georeferenced tiles is thousands of km away)."""
+    v = np.asarray(viewpoint, dtype=np.float64)
+    if v.shape == points.shape:
+        return True
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    gap = np.linalg.norm(np.maximum(0.0, np.maximum(lo - v, v - hi)))
+    return bool(gap <= 10 * np.linalg.norm(hi - lo))

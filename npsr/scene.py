@@ -1,0 +1,177 @@
+"""Scenes too large for one grid: sliding windows (paper 4.5).
+
+The scene is cut into cubic blocks of ``stride = window - overlap`` voxels of a chosen
+size (input units). Every block that has points within ``overlap / 2`` voxels of it gets
+a window: the block plus ``overlap / 2`` voxels on each side, ``window`` voxels a side,
+reconstructed by the model on its own grid. Occupancies are blended across overlaps
+with weights that ramp linearly from 0 to 1 over the shared voxels (the ramps of two
+neighbours sum to 1), and each block is meshed by marching cubes on the blended field,
+one voxel past its far faces, so that neighbouring blocks meet on identical vertices
+which are then merged: one seamless mesh. Windows are written to a temporary folder as
+they are made, so memory is bounded by a window and a block, not by the scene.
+
+Shapes: points and normals (N, 3) in input units; window fields (W, W, W) float32.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from skimage import measure
+from tqdm import tqdm
+
+from .checks import check_cloud, check_resolution
+from .errors import NpsrError
+from .extract import threshold
+from .features import make_inputs
+
+
+REACH = 2  # voxels
+
+
+def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
+    """Blend weight along one axis at window-local voxel index u (0 outside the window)."""
+    w = np.minimum(u + 0.5, window - u - 0.5) / (2 * half)
+    return np.clip(w, 0.0, 1.0) * ((u >= 0) & (u < window))
+
+
+def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
+                      sigma_voxels: float | None = None, level: float | None = None,
+                      progress: bool = True) -> trimesh.Trimesh:
+    """Mesh of a large oriented cloud from overlapping windows of one model.
+
+    Args:
+        rec: a ``Reconstructor``.
+        points, normals: (N, 3) arrays, input units.
+        voxel_size: edge of a voxel, input units.
+        window: voxels per window edge (a multiple of 8).
+        overlap: voxels shared by neighbouring windows (even, 2 .. window / 2).
+        sigma_voxels: rasteriser smoothing in voxels (default: the model's sigma at this window size).
+        level: occupancy level of the surface (default: Otsu over all windows).
+    Returns:
+        A trimesh.Trimesh in input coordinates (open where the scene is).
+    """
+    p, n = check_cloud(points, normals)
+    if not (voxel_size > 0 and math.isfinite(voxel_size)):
+        raise NpsrError(f"--voxel-size must be a positive number, got {voxel_size}")
+    check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory)
+    if overlap % 2 or not 2 <= overlap <= window // 2:
+        raise NpsrError(f"overlap must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
+    half, stride = overlap // 2, window - overlap
+    origin = p.min(axis=0) - 2 * voxel_size            # global voxel g has its centre at origin + (g + 0.5) S
+    g = (p - origin) / voxel_size                      # points in global voxel units
+    # a block is meshed when a point lies within REACH voxels of it: the surface stays that close
+    active: set[tuple[int, int, int]] = set()
+    for d in itertools.product((-1, 0, 1), repeat=3):
+        near = np.floor((g + np.array(d) * min(REACH, half)) / stride).astype(np.int64)
+        active.update(map(tuple, np.unique(near, axis=0)))
+    # windows only for blocks that hold points: a window with points only in its margin would guess
+    # at the scene beyond them; the other meshed blocks take their field from neighbours' margins
+    windows = set(map(tuple, np.unique(np.floor(g / stride).astype(np.int64), axis=0)))
+    window_list = sorted(windows)
+    active_list = sorted(active)
+    cfg = rec.cfg if sigma_voxels is None else replace(rec.cfg, sigma=sigma_voxels / window)
+    with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
+        pooled = []
+        bar = tqdm(window_list, desc="windows", unit="window", disable=not progress)
+        for b in bar:
+            lo = np.array(b) * stride - half           # the window's first global voxel
+            box = (g - lo) / window - 0.5              # window box units
+            inside = (np.abs(box) < 0.5).all(axis=1)
+            if inside.sum() < 10:
+                field = np.zeros((window,) * 3, np.float32)
+            else:
+                pt = torch.as_tensor(box[inside], dtype=torch.float32, device=rec.device)
+                nt = torch.as_tensor(n[inside], dtype=torch.float32, device=rec.device)
+                with torch.inference_mode():
+                    field = rec.model(make_inputs(pt, nt, window, cfg))[0].float().cpu().numpy()
+            np.save(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field)
+            core = field[half:-half:4, half:-half:4, half:-half:4]
+            pooled.append(core.ravel())
+        bar.close()
+        if level is None:
+            level = threshold(np.concatenate(pooled))
+        # One global field: blended in meshed blocks, "outside" in every other block. Meshing the
+        # meshed blocks and their neighbours with it tiles space, so the mesh is closed everywhere.
+        low = level - 1.0
+        todo = sorted({tuple(np.add(b, d)) for b in active for d in itertools.product((-1, 0, 1), repeat=3)})
+        verts, faces, count = [], [], 0
+        for b in tqdm(todo, desc="meshing", unit="block", disable=not progress):
+            start = np.array(b) * stride
+            acc = np.zeros((stride + 1,) * 3, np.float64)
+            wsum = np.zeros_like(acc)
+            for nb in sorted(itertools.product(*[(c - 1, c, c + 1) for c in b])):
+                if nb not in windows:
+                    continue
+                u0 = start - (np.array(nb) * stride - half)   # block start in the neighbour's window
+                axes = [_ramp(u0[a] + np.arange(stride + 1), window, half) for a in range(3)]
+                if not all(ax.any() for ax in axes):
+                    continue
+                f = np.load(Path(tmp) / f"{nb[0]}_{nb[1]}_{nb[2]}.npy", mmap_mode="r")
+                sl = [slice(max(0, u0[a]), min(window, u0[a] + stride + 1)) for a in range(3)]
+                dst = [slice(s.start - u0[a], s.stop - u0[a]) for a, s in enumerate(sl)]
+                w = axes[0][dst[0], None, None] * axes[1][None, dst[1], None] * axes[2][None, None, dst[2]]
+                acc[tuple(dst)] += w * f[tuple(sl)]
+                wsum[tuple(dst)] += w
+            # where no window reaches (beyond the neighbours' margins) the scene is empty: outside
+            field = np.where(wsum > 0, acc / np.maximum(wsum, 1e-12), low)
+            # the last sample along an axis belongs to the next block: outside where that block is not meshed
+            for corner in itertools.product((0, 1), repeat=3):
+                if tuple(np.add(b, corner)) not in active:
+                    sl = tuple(slice(stride, None) if c else slice(0, stride) for c in corner)
+                    field[sl] = low
+            field = field.astype(np.float32)
+            if not field.min() < level < field.max():
+                continue
+            v, fc, _, _ = measure.marching_cubes(field, level=level, method="lewiner")
+            verts.append(v.astype(np.float64) + start)
+            faces.append(fc[:, ::-1] + count)
+            count += len(v)
+    if not verts:
+        raise NpsrError("no surface found in any window")
+    v, f = np.concatenate(verts), np.concatenate(faces)
+    v, f = _merge_block_faces(v, f, stride)
+    v, f = _drop_unsupported(v, f, g - 0.5)
+    if not len(f):
+        raise NpsrError("no surface found near the points")
+    return trimesh.Trimesh(vertices=origin + (v + 0.5) * voxel_size, faces=f, process=False)
+
+
+def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop closed pieces that no input point comes within REACH voxels of.
+
+    A window whose points sit in one corner can answer with a blob where it has no data; such a
+    blob is a piece of its own, away from every point. (Voxel units: vertex i sits at v[i].)
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    _, label = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v))),
+                                    directed=False)
+    near = cKDTree(pts).query(v, distance_upper_bound=REACH + 1.0)[0] < np.inf
+    keep_label = np.zeros(label.max() + 1, bool)
+    keep_label[label[near]] = True
+    keep_face = keep_label[label[f[:, 0]]]
+    f = f[keep_face]
+    used, f = np.unique(f, return_inverse=True)
+    return v[used], f.reshape(-1, 3)
+
+
+def _merge_block_faces(v: np.ndarray, f: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the vertices that neighbouring blocks both made on their shared faces (exactly equal)."""
+    on_face = (np.mod(v, stride) == 0).any(axis=1)
+    idx = np.flatnonzero(on_face)
+    _, first, inverse = np.unique(v[idx], axis=0, return_index=True, return_inverse=True)
+    remap = np.arange(len(v))
+    remap[idx] = idx[first][inverse.ravel()]
+    f = remap[f]
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    used, f = np.unique(f, return_inverse=True)
+    return v[used], f.reshape(-1, 3)

@@ -1,0 +1,135 @@
+"""Scans: PCD / KITTI / LAS readers, normal estimation and orientation, sliding-window scenes."""
+import struct
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from npsr import NpsrError
+from npsr.cli import main
+from npsr.io import _lzf_decompress, read_cloud_file
+from npsr.normals import estimate_normals, orient_normals
+
+from conftest import sphere_cloud
+
+HEAD = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z normal_x normal_y normal_z\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\n"
+        "COUNT 1 1 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 1 2 3 1 0 0 0\nPOINTS {n}\nDATA {mode}\n")
+
+
+def _literal_lzf(raw: bytes) -> bytes:
+    """A valid LZF stream made of literal runs only (32 bytes at most each)."""
+    out = bytearray()
+    for i in range(0, len(raw), 32):
+        chunk = raw[i:i + 32]
+        out += bytes([len(chunk) - 1]) + chunk
+    return bytes(out)
+
+
+@pytest.mark.parametrize("mode", ["ascii", "binary", "binary_compressed"])
+def test_pcd_modes_read_the_same_cloud(tmp_path, mode):
+    p, n = sphere_cloud(50)
+    a = np.hstack([p, n]).astype("<f4")
+    head = HEAD.format(n=len(a), mode=mode).encode()
+    if mode == "ascii":
+        body = "\n".join(" ".join(f"{v:.7g}" for v in row) for row in a).encode()
+    elif mode == "binary":
+        body = a.tobytes()
+    else:
+        raw = np.ascontiguousarray(a.T).tobytes()  # field by field
+        comp = _literal_lzf(raw)
+        body = struct.pack("<II", len(comp), len(raw)) + comp
+    (tmp_path / "c.pcd").write_bytes(head + body)
+    c = read_cloud_file(tmp_path / "c.pcd")
+    assert np.allclose(c.points, a[:, :3], atol=1e-6) and np.allclose(c.normals, a[:, 3:], atol=1e-6)
+    assert np.array_equal(c.viewpoint, [1, 2, 3])
+
+
+def test_lzf_back_references_including_overlapping_runs():
+    # literal "abc", then a reference of length 7 at distance 3 (overlapping: repeats "abc")
+    stream = bytes([2]) + b"abc" + bytes([(5 << 5) | 0, 2])
+    assert _lzf_decompress(stream, 10) == b"abcabcabca"
+    with pytest.raises(ValueError):
+        _lzf_decompress(bytes([(1 << 5), 9]), 3)  # refers before the start
+
+
+def test_kitti_bin_and_las(tmp_path):
+    p, _ = sphere_cloud(64)
+    np.hstack([p, np.ones((64, 1))]).astype("<f4").tofile(tmp_path / "scan.bin")
+    c = read_cloud_file(tmp_path / "scan.bin")
+    assert np.allclose(c.points, p, atol=1e-6) and np.array_equal(c.viewpoint, [0, 0, 0])
+    (tmp_path / "bad.bin").write_bytes(b"\0" * 17)
+    with pytest.raises(NpsrError, match="16 bytes"):
+        read_cloud_file(tmp_path / "bad.bin")
+    laspy = pytest.importorskip("laspy")
+    for ext in ("las", "laz"):
+        las = laspy.create(point_format=0, file_version="1.2")
+        las.header.scales = [1e-4] * 3
+        las.header.offsets = [0, 0, 0]
+        las.x, las.y, las.z = p[:, 0], p[:, 1], p[:, 2]
+        las.write(str(tmp_path / f"c.{ext}"))
+        assert np.allclose(read_cloud_file(tmp_path / f"c.{ext}").points, p, atol=1e-4)
+
+
+def test_estimated_normals_of_a_sphere_are_radial_and_oriented():
+    p, n_true = sphere_cloud(3000)
+    n = estimate_normals(p, k=16)
+    assert np.abs((n * n_true).sum(1)).min() > 0.95              # the right lines
+    inward = orient_normals(p, n, viewpoint=np.zeros(3))          # a sensor at the centre
+    assert ((inward * n_true).sum(1) < 0).all()
+    out = orient_normals(p, n)                                    # propagation, seeded upwards at the top
+    assert ((out * n_true).sum(1) > 0).mean() > 0.99
+
+
+def test_propagation_orients_a_plane_with_a_bump_upwards():
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-1, 1, (4000, 2))
+    z = 0.3 * np.exp(-8 * (xy ** 2).sum(1))
+    p = np.column_stack([xy, z])
+    n = orient_normals(p, estimate_normals(p))
+    assert (n[:, 2] > 0).mean() > 0.99
+
+
+def _three_shapes(count):
+    from npsr.data import generated_mesh
+    from npsr.sampling import poisson_disk_sample
+    parts = []
+    for i, off in enumerate([(0, 0, 0), (1.1, 0, 0), (0.4, 1.0, 0.2)]):
+        m, _, _ = generated_mesh(i + 1)
+        m.vertices = m.vertices / np.ptp(m.vertices, axis=0).max() + off
+        parts.append(m)
+    return poisson_disk_sample(trimesh.util.concatenate(parts), count, np.random.default_rng(0))
+
+
+def test_windows_match_one_grid_and_leave_no_seams():
+    """Objects spread over 3 x 3 x 2 windows: the windowed mesh is closed (no cracks at window
+    borders) and lies within a voxel of the single-grid mesh of the same scene (same voxel size and
+    smoothing)."""
+    from npsr import Reconstructor
+    from npsr.scene import reconstruct_scene
+    p, n = _three_shapes(12000)
+    rec = Reconstructor.load()
+    s = 0.04                                                       # the scene is about 50 voxels across
+    win = reconstruct_scene(rec, p, n, s, window=32, overlap=8, level=0.5, progress=False)
+    one = reconstruct_scene(rec, p, n, s, window=72, overlap=8, sigma_voxels=rec.cfg.sigma * 32, level=0.5,
+                            progress=False)
+    assert win.is_watertight and one.is_watertight
+    a, _ = trimesh.sample.sample_surface(win, 20000, seed=0)
+    b, _ = trimesh.sample.sample_surface(one, 20000, seed=1)
+    d = np.concatenate([cKDTree(b).query(a)[0], cKDTree(a).query(b)[0]]) / s
+    assert d.mean() < 0.6 and np.percentile(d, 95) < 1.2 and d.max() < 2.0, (d.mean(), np.percentile(d, 95), d.max())
+    assert len(win.split(only_watertight=False)) == len(one.split(only_watertight=False))
+
+
+def test_cli_scan_with_estimated_normals_and_windows(tmp_path):
+    p, _ = _three_shapes(6000)
+    np.hstack([p, np.zeros((len(p), 1))]).astype("<f4").tofile(tmp_path / "scan.bin")
+    out = tmp_path / "mesh.ply"
+    code = main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(out), "--estimate-normals",
+                 "--voxel-size", "0.05", "--window", "32", "--overlap", "8"])
+    assert code == 0 and trimesh.load(out).faces.shape[0] > 1000
+    assert main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(tmp_path / "m2.ply")]) == 2  # no normals
+    assert main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(tmp_path / "m3.ply"), "--estimate-normals",
+                 "--viewpoint", "1,2"]) == 2
+    assert main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(tmp_path / "m4.ply"), "--estimate-normals",
+                 "--voxel-size", "-1"]) == 2
