@@ -99,13 +99,17 @@ def _apply_symmetry(points, normals, occ, perm, signs):
     return points, normals, np.ascontiguousarray(occ)
 
 
-def make_batch(records, cfg: TrainConfig, step: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The batch of step ``step``: ((B, N, 3) points, (B, N, 3) normals, (B, n, n, n) occupancy), box units."""
+def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1)
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """This process's share of the batch of step ``step``: ((b, N, 3) points, (b, N, 3) normals,
+    (b, n, n, n) occupancy), box units. ``shard = (rank, world)`` takes items rank, rank + world, ...;
+    every item has its own generator, so the union over ranks is the one-process batch."""
     rng = np.random.default_rng([cfg.seed, step])
     count = int(round(math.exp(rng.uniform(math.log(cfg.min_points), math.log(cfg.max_points)))))
     extent = cfg.model.extent
     ps, ns, os_ = [], [], []
-    for _ in range(cfg.batch):
+    for i in range(shard[0], cfg.batch, shard[1]):
+        rng = np.random.default_rng([cfg.seed, step, i])
         rec = records[rng.integers(len(records))]
         noisy = rng.random() > cfg.clean_prob
         noise = rng.uniform(0, cfg.noise_max) * extent if noisy else 0.0
@@ -120,15 +124,31 @@ def make_batch(records, cfg: TrainConfig, step: int) -> tuple[torch.Tensor, torc
 class _Batches(torch.utils.data.IterableDataset):
     """Batches for steps start.. in a background worker, each with its inputs already rasterised."""
 
-    def __init__(self, records, cfg: TrainConfig, start: int):
-        self.records, self.cfg, self.start = records, cfg, start
+    def __init__(self, records, cfg: TrainConfig, start: int, shard: tuple[int, int] = (0, 1)):
+        self.records, self.cfg, self.start, self.shard = records, cfg, start, shard
 
     def __iter__(self):
         torch.set_num_threads(1)
-        for step in range(self.start, self.cfg.steps):
-            p, n, occ = make_batch(self.records, self.cfg, step)
-            g = torch.Generator().manual_seed(self.cfg.seed * 1_000_003 + step)
-            yield step, make_inputs(p, n, self.cfg.resolution, self.cfg.model, self.cfg.field_noise, g), occ
+        cfg = self.cfg
+        items = range(self.shard[0], cfg.batch, self.shard[1])
+        for step in range(self.start, cfg.steps):
+            p, n, occ = make_batch(self.records, cfg, step, self.shard)
+            gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
+            x = torch.cat([make_inputs(p[j:j + 1], n[j:j + 1], cfg.resolution, cfg.model, cfg.field_noise, g)
+                           for j, g in enumerate(gens)])
+            yield step, x, occ
+
+
+def _distributed() -> tuple[int, int]:
+    """(rank, world) under torchrun (gloo on CPU, NCCL on CUDA), else (0, 1)."""
+    import os
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return 0, 1
+    import torch.distributed as dist
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), world
 
 
 def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[str, float]:
@@ -211,10 +231,10 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     ``stop_at`` ends this process after that step (checkpointed), as an interruption would.
     """
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".*.tmp"):  # a temporary file of a write that a kill interrupted
-        stale.unlink()
-    torch.set_num_threads(cfg.threads)
+    rank, world = _distributed()
+    if cfg.batch % world:
+        raise NpsrError(f"batch {cfg.batch} must be a multiple of the {world} processes")
+    torch.set_num_threads(max(1, cfg.threads // world))
     torch.manual_seed(cfg.seed)
     m = cfg.model
     check_resolution(cfg.resolution, m.width, m.proj_hidden, m.in_channels, autograd=True, batch=cfg.batch)
@@ -224,30 +244,50 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     if resume and (out / "ckpt.safetensors").exists():  # before the data, so that a bad checkpoint fails fast
         start = load_checkpoint(out, model, opt)
         tqdm.write(f"resuming from step {start}")
+    writer = rank == 0  # one process writes checkpoints, weights and the log
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
+        for stale in out.glob(".*.tmp"):  # a temporary file of a write that a kill interrupted
+            stale.unlink()
     res = sorted({cfg.resolution, 64})
     train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers, cfg.surface_points))
     val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers,
                                            cfg.surface_points))
-    write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
-    _trim_log(out / "log.jsonl", start)
-    log = open(out / "log.jsonl", "a")
-    loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start), batch_size=None, num_workers=1, prefetch_factor=4)
+    if writer:
+        write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
+        _trim_log(out / "log.jsonl", start)
+    log = open(out / "log.jsonl", "a") if writer else None
+    loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start, (rank, world)), batch_size=None,
+                                         num_workers=1, prefetch_factor=4)
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model)  # averages gradients over the processes
     model.train()
-    bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
+    bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", dynamic_ncols=True, disable=not writer)
     t0, seen = time.time(), 0
     for step, x, occ in loader:
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
         torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
-        loss = torch.nn.functional.mse_loss(model(x), occ)
+        loss = torch.nn.functional.mse_loss(net(x), occ)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        seen += x.shape[0]
+        if world > 1:  # the global batch's loss, for the log
+            import torch.distributed as dist
+            loss = loss.detach().clone()
+            dist.all_reduce(loss)
+            loss /= world
+        seen += x.shape[0] * world
+        if not writer:
+            if stop_at is not None and step + 1 >= stop_at:
+                break
+            continue
         rate = seen / (time.time() - t0)
         bar.set_postfix(loss=f"{loss.item():.4f}", samples_s=f"{rate:.1f}")
         bar.update(1)
-        row = {"step": step + 1, "loss": loss.item(), "lr": _lr(cfg, step), "samples_per_s": rate, "time": time.time()}
+        row = {"step": step + 1, "loss": loss.item(), "lr": _lr(cfg, step), "samples_per_s": rate, "time": time.time(),
+               "processes": world}
         if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
             row.update(validate(model, val_recs, cfg, cfg.resolution))
             if cfg.resolution != 64:
@@ -261,6 +301,11 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         if stop_at is not None and step + 1 >= stop_at:
             break
     bar.close()
-    log.close()
-    save_model(model, out / "model.safetensors")
+    if writer:
+        log.close()
+        save_model(model, out / "model.safetensors")
+    if world > 1:
+        import torch.distributed as dist
+        dist.barrier()
+        dist.destroy_process_group()
     return out / "model.safetensors"
