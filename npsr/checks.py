@@ -72,12 +72,12 @@ def estimate_bytes(resolution: int, width: int, proj_hidden: int, in_channels: i
                    blocks: int = 4, batch: int = 1) -> int:
     """Peak bytes of one float32 reconstruction at resolution^3, beyond the loaded process.
 
-    Inference keeps the input grid, two (width,) feature buffers and a few one-channel
-    grids (rasteriser spectra, the output, marching cubes): 4 (in + 2 width + 12) bytes a
-    voxel, a bound on what bench/timing.py measures (2.7 GiB above the loaded process at
-    256^3 against 3.1 GiB estimated). With autograd every block's activations are kept.
+    Inference keeps the input grid, one (width,) feature buffer and a few one-channel
+    grids (rasteriser spectra, the output, marching cubes): 4 (in + width + 12) bytes a
+    voxel, a bound on the peak measured by bench/highres.py. With autograd every block's
+    activations are kept.
     """
-    per_voxel = in_channels + 2 * width + 12
+    per_voxel = in_channels + width + 12
     if autograd:
         per_voxel += blocks * 4 * width + 2 * proj_hidden
     return int(batch * resolution ** 3 * 4 * per_voxel + 64 * 2 ** 20)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import errno
 import os
 import tempfile
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -244,7 +245,9 @@ def _read_pcd(path: Path) -> CloudFile:
     cols: dict[str, np.ndarray] = {}
     if mode == "ascii":
         try:
-            a = np.loadtxt(body.decode("ascii").splitlines(), dtype=np.float64, ndmin=2)
+            with warnings.catch_warnings():  # an empty body is reported below, as a count mismatch
+                warnings.simplefilter("ignore", UserWarning)
+                a = np.loadtxt(body.decode("ascii").splitlines(), dtype=np.float64, ndmin=2)
         except (ValueError, UnicodeDecodeError) as e:
             raise NpsrError(f"cannot read {path}: bad ascii PCD data ({str(e).splitlines()[0]})") from None
         if a.shape != (count, sum(counts)) and not (count == 0 and a.size == 0):

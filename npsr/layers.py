@@ -70,21 +70,26 @@ class _Bmm(torch.autograd.Function):
         return ga, gb
 
 
-def _mix_modes(f: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """Per-frequency channel mixing, (B, Ci, *F) x (Ci, Co, *F) -> (B, Co, *F), complex.
-
-    Computed as one real batched matmul over the K kept frequencies,
-    ``[Re f, Im f] (K, B, 2Ci) @ [[Re w, Im w], [-Im w, Re w]] (K, 2Ci, 2Co)``: a complex
-    einsum becomes K small complex products whose backward pass on CPU copies per frequency.
-    """
-    b, ci, *fs = f.shape
-    co = w.shape[1]
-    fr = torch.view_as_real(f).flatten(2, -2)                        # (B, Ci, K, 2)
-    a = torch.cat([fr[..., 0], fr[..., 1]], dim=1).permute(2, 0, 1)  # (K, B, 2Ci)
+def _mode_matrices(w: torch.Tensor) -> torch.Tensor:
+    """(Ci, Co, *F) complex weights -> (K, 2Ci, 2Co) real blocks [[Re w, Im w], [-Im w, Re w]]."""
     wr = torch.view_as_real(w).flatten(2, -2)                        # (Ci, Co, K, 2)
     re, im = wr[..., 0], wr[..., 1]
     m = torch.cat([torch.cat([re, im], dim=1), torch.cat([-im, re], dim=1)], dim=0)  # (2Ci, 2Co, K)
-    out = _Bmm.apply(a.contiguous(), m.permute(2, 0, 1).contiguous()).permute(1, 2, 0)  # (B, 2Co, K)
+    return m.permute(2, 0, 1).contiguous()
+
+
+def _mix_modes(f: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+    """Per-frequency channel mixing, (B, Ci, *F) complex x (K, 2Ci, 2Co) blocks -> (B, Co, *F) complex.
+
+    Computed as one real batched matmul over the K kept frequencies,
+    ``[Re f, Im f] (K, B, 2Ci) @ m``: a complex einsum becomes K small complex products whose
+    backward pass on CPU copies per frequency.
+    """
+    b, ci, *fs = f.shape
+    co = m.shape[2] // 2
+    fr = torch.view_as_real(f).flatten(2, -2)                        # (B, Ci, K, 2)
+    a = torch.cat([fr[..., 0], fr[..., 1]], dim=1).permute(2, 0, 1)  # (K, B, 2Ci)
+    out = _Bmm.apply(a.contiguous(), m).permute(1, 2, 0)             # (B, 2Co, K)
     return torch.complex(out[:, :co], out[:, co:]).unflatten(-1, fs)
 
 
@@ -100,14 +105,19 @@ def _dft_matrices(n: int, m: int, dtype: torch.dtype, device) -> tuple[torch.Ten
     """
     key = (n, m, dtype, device)
     if key not in _DFT_CACHE:
-        z = torch.arange(n, dtype=torch.float64)
-        k = torch.arange(m, dtype=torch.float64)
-        ang = 2 * torch.pi * z[:, None] * k[None, :] / n  # (n, m)
-        fwd = torch.stack([torch.cos(ang), -torch.sin(ang)], dim=-1).reshape(n, 2 * m)
-        a = torch.where((k == 0) | (2 * k == n), 1.0, 2.0) / n
-        inv = torch.stack([a * torch.cos(ang), -a * torch.sin(ang)], dim=-1).reshape(n, 2 * m).T.contiguous()
-        _DFT_CACHE[key] = (fwd.to(device=device, dtype=dtype), inv.to(device=device, dtype=dtype))
+        with torch.inference_mode(False):  # normal tensors, usable later with autograd
+            _DFT_CACHE[key] = _make_dft(n, m, dtype, device)
     return _DFT_CACHE[key]
+
+
+def _make_dft(n: int, m: int, dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    z = torch.arange(n, dtype=torch.float64)
+    k = torch.arange(m, dtype=torch.float64)
+    ang = 2 * torch.pi * z[:, None] * k[None, :] / n  # (n, m)
+    fwd = torch.stack([torch.cos(ang), -torch.sin(ang)], dim=-1).reshape(n, 2 * m)
+    a = torch.where((k == 0) | (2 * k == n), 1.0, 2.0) / n
+    inv = torch.stack([a * torch.cos(ang), -a * torch.sin(ang)], dim=-1).reshape(n, 2 * m).T.contiguous()
+    return fwd.to(device=device, dtype=dtype), inv.to(device=device, dtype=dtype)
 
 
 class SpectralConv3d(nn.Module):
@@ -143,14 +153,27 @@ class SpectralConv3d(nn.Module):
         """
         b, _, nx, ny, m2 = fz.shape
         mx, my, mz = _kept(nx, self.modes), _kept(ny, self.modes), m2 // 2
-        w = _weights_for(torch.view_as_complex(self.weight), mx, my, mz)
+        m = self._mode_matrices(mx, my, mz)
         f = torch.view_as_complex(fz.unflatten(-1, (mz, 2)))         # (B, Ci, X, Y, mz)
         f = _gather_axis(torch.fft.fft(f, dim=3), 3, my)             # (B, Ci, X, 2my, mz)
         f = _gather_axis(torch.fft.fft(f, dim=2), 2, mx)             # (B, Ci, 2mx, 2my, mz)
-        f = _mix_modes(f, w)                                         # (B, Co, 2mx, 2my, mz)
+        f = _mix_modes(f, m)                                         # (B, Co, 2mx, 2my, mz)
         f = torch.fft.ifft(_scatter_axis(f, 2, nx), dim=2)           # (B, Co, X, 2my, mz)
         f = torch.fft.ifft(_scatter_axis(f, 3, ny), dim=3)           # (B, Co, X, Y, mz)
         return torch.view_as_real(f).flatten(-2)
+
+    def _mode_matrices(self, mx: int, my: int, mz: int) -> torch.Tensor:
+        """The real mixing blocks of the kept modes; cached while no gradient is wanted
+        (until the weight changes), since building them costs more than a small grid's pass."""
+        if torch.is_grad_enabled():
+            return _mode_matrices(_weights_for(torch.view_as_complex(self.weight), mx, my, mz))
+        key = (self.weight._version, self.weight.data_ptr(), mx, my, mz, self.weight.dtype, self.weight.device)
+        cache = self.__dict__.get("_mode_cache")
+        if cache is None or cache[0] != key:
+            with torch.inference_mode(False), torch.no_grad():
+                m = _mode_matrices(_weights_for(torch.view_as_complex(self.weight), mx, my, mz))
+            self.__dict__["_mode_cache"] = cache = (key, m)
+        return cache[1]
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, modes={self.modes}"

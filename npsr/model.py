@@ -97,10 +97,11 @@ class FNO3d(nn.Module):
     def _forward_slabs(self, x: torch.Tensor) -> torch.Tensor:
         """The same function without autograd, computed in x-slabs of about ``SLAB_VOXELS`` voxels.
 
-        Features live in two buffers of shape (S, B, width, X/S, Y, Z), so that every slab is
-        contiguous. Every pointwise layer, activation and inverse z transform runs on one
-        slab at a time, in place, so intermediates stay in cache; only the spectral mixing
-        sees the whole grid, on its few kept z modes. Numerically it is the plain pass up
+        Features live in one buffer of shape (S, B, width, X/S, Y, Z), so that every slab is
+        contiguous. A block first mixes the whole grid's few kept modes; then every pointwise
+        layer, activation and inverse z transform runs on one slab at a time, and the slab's
+        output overwrites its input (nothing else reads it), so intermediates stay in cache
+        and the grid costs ``width`` floats a voxel. Numerically it is the plain pass up
         to float round-off (tests/test_layers.py).
         """
         b, _, nx, ny, nz = x.shape
@@ -111,7 +112,7 @@ class FNO3d(nn.Module):
             flat = x[:, :, s * step:(s + 1) * step].reshape(b, x.shape[1], -1)
             torch.bmm(self.lift.weight.expand(b, -1, -1), flat, out=v[s].view(b, w, -1))
             v[s].view(b, w, -1).add_(self.lift.bias[None, :, None])
-        spare = torch.empty_like(v)
+        tmp = x.new_empty(b, w, step, ny, nz)
         for spec, skip in zip(self.spectral, self.skip):
             fwd, inv = spec.z_matrices(nz, x.dtype, x.device)
             fz = (v @ fwd).permute(1, 2, 0, 3, 4, 5).reshape(b, w, nx, ny, fwd.shape[1])
@@ -119,12 +120,11 @@ class FNO3d(nn.Module):
             # the skip's bias is constant along z: add it to the z mode 0 (inverse weight 1/nz)
             f[..., 0] += nz * skip.bias.view(1, 1, w, 1, 1)
             wk = skip.weight.expand(b, -1, -1)
-            for s in range(s_count):
-                torch.mm(f[s].view(-1, inv.shape[0]), inv, out=spare[s].view(-1, nz))
-                y = spare[s].view(b, w, -1).baddbmm_(wk, v[s].view(b, w, -1))
-                torch.ops.aten.gelu_(y)
-            v, spare = spare, v
-        del spare
+            for s in range(s_count):  # slab s of the output needs only slab s of the input: overwrite it
+                torch.mm(f[s].view(-1, inv.shape[0]), inv, out=tmp.view(-1, nz))
+                torch.ops.aten.gelu_(tmp.view(b, w, -1).baddbmm_(wk, v[s].view(b, w, -1)))
+                v[s].copy_(tmp)
+        del tmp
         out = x.new_empty(s_count, b, step, ny, nz)
         for s in range(s_count):
             h = torch.ops.aten.gelu_(pointwise(self.proj1, v[s]))

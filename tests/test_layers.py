@@ -83,3 +83,19 @@ def test_slab_inference_path_matches_the_autograd_path(shape, slab, monkeypatch)
     assert fast.shape == full.shape
     assert torch.allclose(fast, full, atol=1e-5 * full.abs().max().item())
     assert net(x).requires_grad  # with grad enabled, the autograd path runs
+
+
+def test_inference_caches_are_safe_with_autograd_and_follow_weight_updates():
+    """Matrices cached during inference_mode work later with autograd, and a changed weight
+    invalidates the cached mixing blocks."""
+    torch.manual_seed(5)
+    layer = SpectralConv3d(3, 3, 3)
+    x = torch.randn(1, 3, 10, 10, 10)
+    with torch.inference_mode():
+        a = layer(x)
+    b = layer(x)
+    b.sum().backward()  # would fail on an inference tensor saved for backward
+    assert torch.allclose(a, b, atol=1e-6) and layer.weight.grad is not None
+    with torch.no_grad():
+        layer.weight.mul_(2)
+        assert torch.allclose(layer(x), 2 * b, atol=1e-5)
