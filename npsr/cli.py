@@ -60,7 +60,7 @@ def _reconstruct(a: argparse.Namespace) -> int:
         from .scene import reconstruct_scene
         if a.method != "npsr":
             raise NpsrError("--voxel-size (windows) needs --method npsr")
-        mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap)
+        mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
     else:
         mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold)
@@ -129,6 +129,17 @@ def _evaluate(a: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(a: argparse.Namespace) -> int:
+    from .bench import run_bench
+    if any(p < 10 for p in a.points) or any(not 0 <= x < 1 for x in a.noise + a.outliers):
+        raise NpsrError("--points must be >= 10; --noise and --outliers must be in [0, 1)")
+    for r in a.resolution:
+        from .checks import check_resolution
+        check_resolution(r)
+    run_bench(a.folder, a.out, a.points, a.noise, a.outliers, a.resolution, a.method, a.weights, a.limit)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="npsr", description="Neural Poisson Surface Reconstruction: oriented points -> watertight mesh.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -151,6 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reconstruct a scene in overlapping windows of voxels of edge S (input units)")
     r.add_argument("--window", type=int, default=96, help="voxels per window edge with --voxel-size (default 96)")
     r.add_argument("--overlap", type=int, default=32, help="voxels shared by neighbouring windows (default 32)")
+    r.add_argument("--trim", type=float, metavar="VOXELS",
+                   help="with --voxel-size: drop faces farther than this from every point (an open mesh of the scanned surfaces)")
     r.add_argument("--threads", type=int, help="CPU threads (default: torch's choice); results are identical for any count")
     r.add_argument("--max-memory", type=float, metavar="GIB",
                    help="memory budget in GiB (default: $NPSR_MEMORY_BUDGET, else the memory available now)")
@@ -181,6 +194,22 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--weights")
     e.add_argument("--limit", type=int, help="at most this many meshes")
     e.set_defaults(func=_evaluate)
+
+    methods = ["npsr", "dpsr", "spsr", "spsr_trim0.05", "bpa"]
+    b = sub.add_parser("bench", help="Tables 1 and 2 on a folder of meshes or voxel files: CSV, Markdown, PNG plots",
+                       description="Every watertight mesh (OBJ/OFF/STL/PLY/GLB) and voxel file (binvox/.mat/.npz/.npy) "
+                                   "under FOLDER, sampled at each --points with each --noise and --outliers. "
+                                   "Resumable: rows already in OUT/results.csv are skipped.")
+    b.add_argument("folder")
+    b.add_argument("--out", default="bench_results")
+    b.add_argument("--points", type=int, nargs="+", default=[1000, 3000, 10000])
+    b.add_argument("--noise", type=float, nargs="+", default=[0.0], help="Gaussian noise std, unit-box units")
+    b.add_argument("--outliers", type=float, nargs="+", default=[0.0], help="share of points replaced by outliers")
+    b.add_argument("--resolution", type=int, nargs="+", default=[64, 128])
+    b.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=methods)
+    b.add_argument("--weights")
+    b.add_argument("--limit", type=int, help="at most this many shapes")
+    b.set_defaults(func=_bench)
     return ap
 
 

@@ -20,7 +20,9 @@ import trimesh
 from tqdm import tqdm
 
 from .errors import NpsrError
+from .io import VOXEL_FORMATS, read_voxels
 from .metrics import compare_meshes
+from .occupancy import mesh_from_field
 from .normalize import to_unit_cube
 from .sampling import corrupt, poisson_disk_sample
 
@@ -40,11 +42,29 @@ class Condition:
 DEFAULT_CONDITIONS = (Condition("3k_noise0.005", 3000, 0.005), Condition("1k_clean", 1000, 0.0))
 
 
-def find_meshes(folder: str | Path) -> list[Path]:
+def find_meshes(folder: str | Path, voxels: bool = False) -> list[Path]:
+    """Mesh files under ``folder`` (and voxel files: binvox, .mat, .npz, .npy, if ``voxels``)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise NpsrError(f"not a folder: {folder}")
-    return sorted(p for p in folder.rglob("*") if p.suffix.lower() in MESH_EXTS and p.is_file())
+    exts = MESH_EXTS + (VOXEL_FORMATS if voxels else ())
+    return sorted(p for p in folder.rglob("*") if p.suffix.lower() in exts and p.is_file())
+
+
+def load_shape(path: Path) -> trimesh.Trimesh | None:
+    """A mesh file (watertight only) or the first grid of a voxel file, in the unit box; None if unusable."""
+    if path.suffix.lower() not in VOXEL_FORMATS:
+        return load_watertight(path)
+    try:
+        grids = read_voxels(path)
+    except NpsrError:
+        return None
+    if not grids or grids[0].sum() == 0:
+        return None
+    r = grids[0].shape[0]
+    m = mesh_from_field(grids[0].astype(np.float32), 0.5, lo=0.0, hi=float(r))
+    m.vertices = to_unit_cube(m.vertices)[0]
+    return m
 
 
 def load_watertight(path: Path) -> trimesh.Trimesh | None:
@@ -95,7 +115,8 @@ def summarise(csv_path: Path) -> str:
 
 
 def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int | None = None,
-                   methods=("npsr", "dpsr"), conditions=DEFAULT_CONDITIONS) -> Path:
+                   methods=("npsr", "dpsr"), conditions=DEFAULT_CONDITIONS, voxels: bool = False) -> Path:
+    """Score ``methods`` on every usable shape of ``folder``; rows go to ``out/results.csv`` (resumable)."""
     from .reconstruct import DPSR, Reconstructor
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     out = Path(out)
@@ -106,7 +127,7 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
     impl = {"dpsr": DPSR(), "spsr": ScreenedPoisson(), "spsr_trim0.05": ScreenedPoisson(trim=0.05), "bpa": BallPivoting()}
     if "npsr" in methods:
         impl["npsr"] = Reconstructor.load(weights)
-    paths = find_meshes(folder)
+    paths = find_meshes(folder, voxels)
     new = not csv_path.exists()
     f = open(csv_path, "a", newline="")
     w = csv.DictWriter(f, fieldnames=FIELDS)
@@ -117,7 +138,7 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
         if limit is not None and used >= limit:
             break
         name = str(path.relative_to(folder))
-        gt = load_watertight(path)
+        gt = load_shape(path)
         if gt is None:
             skipped.append(name)
             continue

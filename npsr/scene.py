@@ -43,7 +43,7 @@ def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
 
 def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
                       sigma_voxels: float | None = None, level: float | None = None,
-                      progress: bool = True) -> trimesh.Trimesh:
+                      trim: float | None = None, progress: bool = True) -> trimesh.Trimesh:
     """Mesh of a large oriented cloud from overlapping windows of one model.
 
     Args:
@@ -54,8 +54,10 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
         overlap: voxels shared by neighbouring windows (even, 2 .. window / 2).
         sigma_voxels: rasteriser smoothing in voxels (default: the model's sigma at this window size).
         level: occupancy level of the surface (default: Otsu over all windows).
+        trim: if given, drop the faces farther than this many voxels from every input point (the
+            caps that close the mesh where the data ends, e.g. behind the walls of a room).
     Returns:
-        A trimesh.Trimesh in input coordinates (open where the scene is).
+        A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given.
     """
     p, n = check_cloud(points, normals)
     if not (voxel_size > 0 and math.isfinite(voxel_size)):
@@ -138,6 +140,14 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     v, f = np.concatenate(verts), np.concatenate(faces)
     v, f = _merge_block_faces(v, f, stride)
     v, f = _drop_unsupported(v, f, g - 0.5)
+    if trim is not None:
+        from scipy.spatial import cKDTree
+        if not trim > 0:
+            raise NpsrError(f"--trim must be a positive number of voxels, got {trim}")
+        far = cKDTree(g - 0.5).query(v[f].mean(axis=1), distance_upper_bound=trim)[0] == np.inf
+        f = f[~far]
+        used, f = np.unique(f, return_inverse=True)
+        v, f = v[used], f.reshape(-1, 3)
     if not len(f):
         raise NpsrError("no surface found near the points")
     return trimesh.Trimesh(vertices=origin + (v + 0.5) * voxel_size, faces=f, process=False)

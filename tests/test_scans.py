@@ -127,7 +127,14 @@ def test_cli_scan_with_estimated_normals_and_windows(tmp_path):
     out = tmp_path / "mesh.ply"
     code = main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(out), "--estimate-normals",
                  "--voxel-size", "0.05", "--window", "32", "--overlap", "8"])
-    assert code == 0 and trimesh.load(out).faces.shape[0] > 1000
+    closed = trimesh.load(out)
+    assert code == 0 and closed.faces.shape[0] > 1000 and closed.is_watertight
+    code = main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(tmp_path / "trim.ply"), "--estimate-normals",
+                 "--voxel-size", "0.05", "--window", "32", "--overlap", "8", "--trim", "2"])
+    trimmed = trimesh.load(tmp_path / "trim.ply")
+    assert code == 0 and 0 < len(trimmed.faces) <= len(closed.faces)
+    near = cKDTree(p).query(trimmed.triangles_center)[0]
+    assert near.max() <= 2 * 0.05 + 1e-9  # every kept face is within 2 voxels of a point
     assert main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(tmp_path / "m2.ply")]) == 2  # no normals
     assert main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(tmp_path / "m3.ply"), "--estimate-normals",
                  "--viewpoint", "1,2"]) == 2
