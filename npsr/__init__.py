@@ -6,7 +6,8 @@ solved in one forward pass by a 3D Fourier Neural Operator.
 Pipeline, one module per stage:
     normalize -> rasterize (divergence field) -> poisson (DPSR) / model (FNO, layers)
     -> extract (Otsu + marching cubes); data, shapes, sampling, occupancy for training;
-    metrics for evaluation; io for formats; reconstruct for the API; cli for the commands.
+    metrics, evaluate and bench for evaluation; io for formats; normals for unoriented
+    scans; scene for sliding windows; reconstruct for the API; cli for the commands.
 """
 from .errors import NpsrError
 from .model import FNO3d, FNOConfig

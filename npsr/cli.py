@@ -1,4 +1,4 @@
-"""Command line: ``npsr reconstruct | demo | train | evaluate``.
+"""Command line: ``npsr reconstruct | demo | train | evaluate | bench``.
 
 Bad input prints one line, ``npsr: error: ...``, on stderr and exits with code 2.
 """

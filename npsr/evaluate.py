@@ -119,6 +119,7 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
     """Score ``methods`` on every usable shape of ``folder``; rows go to ``out/results.csv`` (resumable)."""
     from .reconstruct import DPSR, Reconstructor
     logging.getLogger("trimesh").setLevel(logging.ERROR)
+    paths = find_meshes(folder, voxels)  # first: a bad folder writes nothing
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "results.csv"
@@ -127,7 +128,6 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
     impl = {"dpsr": DPSR(), "spsr": ScreenedPoisson(), "spsr_trim0.05": ScreenedPoisson(trim=0.05), "bpa": BallPivoting()}
     if "npsr" in methods:
         impl["npsr"] = Reconstructor.load(weights)
-    paths = find_meshes(folder, voxels)
     new = not csv_path.exists()
     f = open(csv_path, "a", newline="")
     w = csv.DictWriter(f, fieldnames=FIELDS)

@@ -123,7 +123,9 @@ def _check_input(path: Path) -> None:
 def _read_plain(path: Path, ext: str) -> tuple[np.ndarray, np.ndarray | None]:
     if ext in (".xyz", ".pts", ".txt"):
         try:
-            a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"))
+            with warnings.catch_warnings():  # an empty file is reported below
+                warnings.simplefilter("ignore", UserWarning)
+                a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"))
         except (ValueError, UnicodeDecodeError) as e:
             raise NpsrError(f"cannot read {path}: expected 6 numeric columns per line ({str(e).splitlines()[0]})") from None
         if a.shape[1] < 3:

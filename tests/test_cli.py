@@ -26,7 +26,7 @@ def good_ply(tmp_path_factory):
 def test_help_lists_every_command():
     r = npsr("--help")
     assert r.returncode == 0
-    for cmd in ("reconstruct", "demo", "train", "evaluate"):
+    for cmd in ("reconstruct", "demo", "train", "evaluate", "bench"):
         assert cmd in r.stdout
 
 
@@ -135,6 +135,7 @@ def _bad_commands(d):
 
 
 def test_other_bad_commands_fail_with_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # default output folders would land here, and be caught below
     cases = _bad_commands(tmp_path)
     cases.append(("memory budget variable not a number", ["reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "m.ply")],
                   "NPSR_MEMORY_BUDGET"))
