@@ -1,4 +1,4 @@
-"""Command line: ``npsr reconstruct | demo | train | evaluate | bench``.
+"""Command line: ``npsr reconstruct | demo | train | evaluate | bench | ablate``.
 
 Bad input prints one line, ``npsr: error: ...``, on stderr and exits with code 2.
 """
@@ -140,6 +140,17 @@ def _bench(a: argparse.Namespace) -> int:
     return 0
 
 
+def _ablate(a: argparse.Namespace) -> int:
+    from .ablate import run_ablations
+    if a.steps < 1:
+        raise NpsrError(f"--steps must be at least 1, got {a.steps}")
+    try:
+        run_ablations(a.out, a.steps, a.cache, a.only, a.set)
+    except (ValueError, KeyError, TypeError) as e:
+        raise NpsrError(f"bad --set: {e}") from None
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="npsr", description="Neural Poisson Surface Reconstruction: oriented points -> watertight mesh.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -210,6 +221,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--weights")
     b.add_argument("--limit", type=int, help="at most this many shapes")
     b.set_defaults(func=_bench)
+
+    ab = sub.add_parser("ablate", help="the paper's ablations (Tables 5-8) on small models trained for the purpose")
+    ab.add_argument("--out", default="ablations")
+    ab.add_argument("--steps", type=int, default=300, help="training steps per variant (default 300)")
+    ab.add_argument("--cache", default="cache", help="folder of generated training shapes")
+    ab.add_argument("--only", nargs="+", choices=["normals_input", "sigma_1_64", "sigma_4_64", "conv3d"],
+                    help="these variants only (the base model is always trained)")
+    ab.add_argument("--set", action="append", metavar="KEY=VALUE", help="change the base recipe, e.g. shapes=32")
+    ab.set_defaults(func=_ablate)
     return ap
 
 

@@ -32,6 +32,7 @@ class FNOConfig:
     dpsr_channel: bool = True       # the classical solution as an extra input channel
     coords: bool = True             # three grid-coordinate channels
     sigma: float = DEFAULT_SIGMA    # rasteriser smoothing, box units
+    block: str = "fourier"          # "fourier" (paper) or "conv3d" (3x3x3 periodic convolutions, Table 6)
     extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
 
     @property
@@ -73,7 +74,13 @@ class FNO3d(nn.Module):
         self.cfg = cfg
         w = cfg.width
         self.lift = nn.Linear(cfg.in_channels, w)
-        self.spectral = nn.ModuleList(SpectralConv3d(w, w, cfg.modes) for _ in range(cfg.blocks))
+        if cfg.block == "fourier":
+            self.spectral = nn.ModuleList(SpectralConv3d(w, w, cfg.modes) for _ in range(cfg.blocks))
+        elif cfg.block == "conv3d":  # the ablation: local instead of global operators
+            self.spectral = nn.ModuleList(nn.Conv3d(w, w, 3, padding=1, padding_mode="circular", bias=False)
+                                          for _ in range(cfg.blocks))
+        else:
+            raise ValueError(f"unknown block {cfg.block!r}")
         self.skip = nn.ModuleList(nn.Linear(w, w) for _ in range(cfg.blocks))
         self.drop = nn.Dropout(cfg.dropout)
         self.proj1 = nn.Linear(w, cfg.proj_hidden)
@@ -81,7 +88,7 @@ class FNO3d(nn.Module):
         self.act = nn.GELU()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.training or torch.is_grad_enabled():
+        if self.training or torch.is_grad_enabled() or self.cfg.block != "fourier":
             return self._forward_full(x)
         return self._forward_slabs(x)
 

@@ -1,0 +1,125 @@
+"""``npsr ablate``: the paper's ablations at small scale, on models trained for the purpose.
+
+One small base recipe (``base_config``) is trained once per variant, each variant changing
+one thing, and every model is scored on the same held-out generated shapes (seeds from
+``VAL_SEED0``, never trained on) with ``npsr.train.validate`` (3 000 points, noise 0.005,
+Chamfer-L1 and F@1% in the unit box) at the training resolution and at 64^3:
+
+- Table 8, input: the divergence field (paper) against the smoothed normal field;
+- Table 5, smoothing: sigma = 1/64, 2/64 (the default) and 4/64 of the box;
+- Table 6, operator: Fourier blocks against 3x3x3 periodic convolutions whose width
+  matches the Fourier model's parameter count;
+- Table 7, threshold: Otsu (paper) against the 0.5 iso-value and the mean, on the base model.
+
+Models and logs go to ``OUT/<variant>/``; a rerun skips variants already trained.
+Writes ``OUT/ablations.md``.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .data import load_records, prepare_generated
+from .extract import extract_mesh, threshold
+from .features import make_inputs
+from .metrics import compare_points, sample_surface
+from .model import FNO3d, FNOConfig
+from .sampling import corrupt
+from .train import VAL_SEED0, TrainConfig, train, validate
+from .weights import load_model
+
+
+def base_config(out: Path, steps: int, cache: str) -> TrainConfig:
+    """The small recipe every variant starts from."""
+    return TrainConfig(out=str(out), cache=cache, shapes=64, val_shapes=8, steps=steps, batch=4, resolution=32,
+                       val_every=10 ** 9, ckpt_every=max(1, steps // 4), max_points=20000,
+                       model=FNOConfig(width=8, modes=4, proj_hidden=16, dropout=0.0))
+
+
+def _params(cfg: FNOConfig) -> int:
+    return sum(p.numel() for p in FNO3d(cfg).parameters())
+
+
+def matched_conv(cfg: FNOConfig) -> FNOConfig:
+    """The conv3d model whose parameter count is closest to the Fourier model's."""
+    target = _params(cfg)
+    best = min(range(4, 257, 2), key=lambda w: abs(_params(replace(cfg, block="conv3d", width=w)) - target))
+    return replace(cfg, block="conv3d", width=best)
+
+
+def variants(base: TrainConfig) -> dict[str, tuple[str, TrainConfig]]:
+    """name -> (table, config)."""
+    m = base.model
+    return {
+        "base": ("base", base),
+        "normals_input": ("Table 8", replace(base, model=replace(m, input_kind="normals"))),
+        "sigma_1_64": ("Table 5", replace(base, model=replace(m, sigma=1 / 64))),
+        "sigma_4_64": ("Table 5", replace(base, model=replace(m, sigma=4 / 64))),
+        "conv3d": ("Table 6", replace(base, model=matched_conv(m))),
+    }
+
+
+def _threshold_scores(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[str, tuple[float, float]]:
+    """Table 7: CD-L1 and F@1% of the same fields cut at each threshold."""
+    out: dict[str, list[tuple[float, float]]] = {"otsu": [], "iso": [], "mean": []}
+    model.eval()
+    with torch.inference_mode():
+        for i, rec in enumerate(records):
+            rng = np.random.default_rng([cfg.seed, 99, i])
+            p, n = corrupt(rec["points"], rec["normals"], rng, 3000, 0.005 * cfg.model.extent)
+            occ = model(make_inputs(torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32),
+                                    resolution, cfg.model))[0].numpy()
+            for method in out:
+                try:
+                    mesh = extract_mesh(occ, level=threshold(occ, method))
+                    mp, mn = sample_surface(mesh, 20000, seed=i)
+                except ValueError:
+                    mp, mn = np.zeros((0, 3)), None
+                s = compare_points(mp / cfg.model.extent, mn, rec["points"] / cfg.model.extent, rec["normals"])
+                out[method].append((s.chamfer_l1, s.fscore[0.01]))
+    return {k: (float(np.mean([a for a, _ in v])), float(np.mean([b for _, b in v]))) for k, v in out.items()}
+
+
+def run_ablations(out: str | Path, steps: int = 300, cache: str = "cache", only: list[str] | None = None,
+                  overrides: list[str] | None = None) -> Path:
+    """Train (or reuse) every variant, score them, write ``OUT/ablations.md``; ``overrides`` are
+    ``key=value`` changes to the base recipe (``TrainConfig.override``)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    base = base_config(out / "base", steps, cache).override(overrides or [])
+    table = variants(base)
+    rows = []
+    val = None
+    for name, (tab, cfg) in table.items():
+        if only and name not in only and name != "base":
+            continue
+        cfg = replace(cfg, out=str(out / name))
+        weights = Path(cfg.out) / "model.safetensors"
+        done = Path(cfg.out) / "ckpt.json"
+        if not (done.exists() and json.loads(done.read_text())["step"] >= cfg.steps):
+            train(cfg)
+        model = load_model(weights)
+        if val is None:
+            res = sorted({cfg.resolution, 64})
+            val = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
+                                                 cfg.workers, cfg.surface_points))
+        scores = validate(model, val, cfg, cfg.resolution) | validate(model, val, cfg, 64)
+        rows.append((tab, name, _params(model.cfg), scores))
+        if name == "base":
+            thr = _threshold_scores(model, val, cfg, 64)
+    lines = [f"Small-scale ablations: every model trained {steps} steps x batch {base.batch} at {base.resolution}³ on "
+             f"{base.shapes} generated shapes; scored on {base.val_shapes} held-out generated shapes "
+             "(3 000 points, noise 0.005; Chamfer-L1 and F@1% in the unit box).\n",
+             "| table | variant | parameters | CD-L1 32³ | F@1% 32³ | CD-L1 64³ | F@1% 64³ |", "|---|---|---|---|---|---|---|"]
+    for tab, name, n, s in rows:
+        lines.append(f"| {tab} | {name} | {n} | {s['val_cd_32']:.4f} | {s['val_f_32']:.3f} | {s['val_cd_64']:.4f} | "
+                     f"{s['val_f_64']:.3f} |")
+    lines += ["", "Table 7 (threshold, base model, 64³):", "", "| threshold | CD-L1 | F@1% |", "|---|---|---|"]
+    lines += [f"| {k} | {cd:.4f} | {f:.3f} |" for k, (cd, f) in thr.items()]
+    (out / "ablations.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return out / "ablations.md"
