@@ -9,6 +9,7 @@ given with ``--commands``.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 from pathlib import Path
 
@@ -24,7 +25,7 @@ def main() -> None:
     a = ap.parse_args()
     cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
     parts = ["# Results\n",
-             f"Machine: {cpu}, {torch.get_num_threads()} torch threads, no GPU; torch {torch.__version__}.\n",
+             f"Machine: {cpu}, {os.cpu_count()} cores (torch's default threads), no GPU; torch {torch.__version__}.\n",
              "Data: the first 40 meshes of the project's development folder (../shared/data/meshes: CAD and ABC parts, "
              "libigl/gpytoolbox test shapes) that load as watertight, in file order, none used in training; held-out "
              "generated shapes for the ablations. Metrics: npsr.metrics (unit box, 100 000 samples per surface, raw "
