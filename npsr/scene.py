@@ -77,7 +77,6 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     # at the scene beyond them; the other meshed blocks take their field from neighbours' margins
     windows = set(map(tuple, np.unique(np.floor(g / stride).astype(np.int64), axis=0)))
     window_list = sorted(windows)
-    active_list = sorted(active)
     cfg = rec.cfg if sigma_voxels is None else replace(rec.cfg, sigma=sigma_voxels / window)
     with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
         pooled = []

@@ -1,5 +1,4 @@
 import numpy as np
-import torch
 import trimesh
 
 from npsr.data import generated_mesh, generated_record
