@@ -21,15 +21,10 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from .data import load_records, prepare_generated
-from .extract import extract_mesh, threshold
-from .features import make_inputs
-from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
-from .sampling import corrupt
-from .train import VAL_SEED0, TrainConfig, train, validate
+from .train import VAL_SEED0, TrainConfig, score_field, train, val_fields, validate
 from .weights import load_model
 
 
@@ -67,20 +62,9 @@ def _threshold_scores(model: FNO3d, records, cfg: TrainConfig, resolution: int) 
     """Table 7: CD-L1 and F@1% of the same fields cut at each threshold."""
     out: dict[str, list[tuple[float, float]]] = {"otsu": [], "iso": [], "mean": []}
     model.eval()
-    with torch.inference_mode():
-        for i, rec in enumerate(records):
-            rng = np.random.default_rng([cfg.seed, 99, i])
-            p, n = corrupt(rec["points"], rec["normals"], rng, 3000, 0.005 * cfg.model.extent)
-            occ = model(make_inputs(torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32),
-                                    resolution, cfg.model))[0].numpy()
-            for method in out:
-                try:
-                    mesh = extract_mesh(occ, level=threshold(occ, method))
-                    mp, mn = sample_surface(mesh, 20000, seed=i)
-                except ValueError:
-                    mp, mn = np.zeros((0, 3)), None
-                s = compare_points(mp / cfg.model.extent, mn, rec["points"] / cfg.model.extent, rec["normals"])
-                out[method].append((s.chamfer_l1, s.fscore[0.01]))
+    for i, rec, occ in val_fields(model, records, cfg, resolution):
+        for method in out:
+            out[method].append(score_field(occ, rec, cfg, i, method))
     return {k: (float(np.mean([a for a, _ in v])), float(np.mean([b for _, b in v]))) for k, v in out.items()}
 
 

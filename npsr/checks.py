@@ -53,15 +53,15 @@ BUDGET_ENV = "NPSR_MEMORY_BUDGET"  # GiB; the default budget is the memory avail
 
 def memory_budget(budget: float | None = None) -> tuple[int, str]:
     """(bytes, where the number came from): ``budget`` GiB, else $NPSR_MEMORY_BUDGET GiB, else MemAvailable."""
-    if budget is None and os.environ.get(BUDGET_ENV):
+    if budget is not None:
+        src = "--max-memory"
+    elif os.environ.get(BUDGET_ENV):
         try:
             budget = float(os.environ[BUDGET_ENV])
         except ValueError:
             raise NpsrError(f"{BUDGET_ENV} must be a number of GiB, got {os.environ[BUDGET_ENV]!r}") from None
         src = BUDGET_ENV
     else:
-        src = "--max-memory"
-    if budget is None:
         return available_memory(), "available memory"
     if not budget > 0:
         raise NpsrError(f"the memory budget must be a positive number of GiB, got {budget}")

@@ -131,10 +131,10 @@ def _evaluate(a: argparse.Namespace) -> int:
 
 def _bench(a: argparse.Namespace) -> int:
     from .bench import run_bench
+    from .checks import check_resolution
     if any(p < 10 for p in a.points) or any(not 0 <= x < 1 for x in a.noise + a.outliers):
         raise NpsrError("--points must be >= 10; --noise and --outliers must be in [0, 1)")
     for r in a.resolution:
-        from .checks import check_resolution
         check_resolution(r)
     run_bench(a.folder, a.out, a.points, a.noise, a.outliers, a.resolution, a.method, a.weights, a.limit)
     return 0

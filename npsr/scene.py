@@ -144,9 +144,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
         if not trim > 0:
             raise NpsrError(f"--trim must be a positive number of voxels, got {trim}")
         far = cKDTree(g - 0.5).query(v[f].mean(axis=1), distance_upper_bound=trim)[0] == np.inf
-        f = f[~far]
-        used, f = np.unique(f, return_inverse=True)
-        v, f = v[used], f.reshape(-1, 3)
+        v, f = _compact(v, f[~far])
     if not len(f):
         raise NpsrError("no surface found near the points")
     return trimesh.Trimesh(vertices=origin + (v + 0.5) * voxel_size, faces=f, process=False)
@@ -167,8 +165,11 @@ def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np
     near = cKDTree(pts).query(v, distance_upper_bound=REACH + 1.0)[0] < np.inf
     keep_label = np.zeros(label.max() + 1, bool)
     keep_label[label[near]] = True
-    keep_face = keep_label[label[f[:, 0]]]
-    f = f[keep_face]
+    return _compact(v, f[keep_label[label[f[:, 0]]]])
+
+
+def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the vertices no face uses, renumbering the faces."""
     used, f = np.unique(f, return_inverse=True)
     return v[used], f.reshape(-1, 3)
 
@@ -181,6 +182,4 @@ def _merge_block_faces(v: np.ndarray, f: np.ndarray, stride: int) -> tuple[np.nd
     remap = np.arange(len(v))
     remap[idx] = idx[first][inverse.ravel()]
     f = remap[f]
-    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
-    used, f = np.unique(f, return_inverse=True)
-    return v[used], f.reshape(-1, 3)
+    return _compact(v, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])])

@@ -14,6 +14,16 @@ HEADERS = [b"", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend
            b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 3\nDATA ascii\n", b"OFF\n3 1 0\n", b"solid x\nfacet normal 0 0 1\n", b"v 0 0 0\nf 1 2 3\n"]
 
 
+def _arrays_or_clean_error(path):
+    """A reader either returns well-shaped arrays or raises NpsrError (never anything else)."""
+    try:
+        p, n = read_cloud(path)
+    except NpsrError:
+        return
+    assert p.ndim == 2 and p.shape[1] == 3
+    assert n is None or n.shape == p.shape
+
+
 @pytest.mark.parametrize("ext", [".ply", ".xyz", ".npy", ".npz", ".off", ".stl", ".obj", ".pcd", ".bin", ".las"])
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(head=st.sampled_from(HEADERS), body=st.binary(max_size=300), crlf=st.booleans())
@@ -23,12 +33,7 @@ def test_reader_never_crashes(tmp_path, ext, head, body, crlf):
         data = data.replace(b"\n", b"\r\n")
     path = tmp_path / f"f{ext}"
     path.write_bytes(data)
-    try:
-        p, n = read_cloud(path)
-    except NpsrError:
-        return
-    assert p.ndim == 2 and p.shape[1] == 3
-    assert n is None or n.shape == p.shape
+    _arrays_or_clean_error(path)
 
 
 def _valid_files(d):
@@ -59,9 +64,4 @@ def test_truncated_valid_files_fail_cleanly(tmp_path_factory, which, cut, crlf):
         data = data.replace(b"\n", b"\r\n")
     bad = d / f"cut{src.suffix}"
     bad.write_bytes(data)
-    try:
-        p, n = read_cloud(bad)
-    except NpsrError:
-        return
-    assert p.ndim == 2 and p.shape[1] == 3
-    assert n is None or n.shape == p.shape
+    _arrays_or_clean_error(bad)
