@@ -6,7 +6,8 @@ one thing, and every model is scored on the same held-out generated shapes (seed
 Chamfer-L1 and F@1% in the unit box) at the training resolution and at 64^3:
 
 - Table 8, input: the divergence field (paper) against the smoothed normal field;
-- Table 5, smoothing: sigma = 1/64, 2/64 (the default) and 4/64 of the box;
+- Table 5, smoothing: sigma = 1/64, 2/64 (the default) and 4/64 of the box, and the rule that
+  adapts to the grid and the cloud (max(0.5 voxel, 0.75 x estimated noise), ``features.smoothing``);
 - Table 6, operator: Fourier blocks against 3x3x3 periodic convolutions whose width
   matches the Fourier model's parameter count;
 - Table 7, threshold: Otsu (paper) against the 0.5 iso-value and the mean, on the base model.
@@ -24,7 +25,7 @@ import numpy as np
 
 from .data import load_records, prepare_generated
 from .model import FNO3d, FNOConfig
-from .train import VAL_SEED0, TrainConfig, score_field, train, val_fields, validate
+from .train import VAL_SEED0, TrainConfig, cache_resolutions, score_field, train, val_fields, validate
 from .weights import load_model
 
 
@@ -54,6 +55,7 @@ def variants(base: TrainConfig) -> dict[str, tuple[str, TrainConfig]]:
         "normals_input": ("Table 8", replace(base, model=replace(m, input_kind="normals"))),
         "sigma_1_64": ("Table 5", replace(base, model=replace(m, sigma=1 / 64))),
         "sigma_4_64": ("Table 5", replace(base, model=replace(m, sigma=4 / 64))),
+        "sigma_rule": ("Table 5", replace(base, model=replace(m, sigma=0.0, sigma_voxels=0.5, sigma_noise=0.75))),
         "conv3d": ("Table 6", replace(base, model=matched_conv(m))),
     }
 
@@ -88,7 +90,7 @@ def run_ablations(out: str | Path, steps: int = 300, cache: str = "cache", only:
             train(cfg)
         model = load_model(weights)
         if val is None:
-            res = sorted({cfg.resolution, 64})
+            res = cache_resolutions(cfg)
             val = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
                                                  cfg.workers, cfg.surface_points))
         scores = validate(model, val, cfg, cfg.resolution) | validate(model, val, cfg, 64)

@@ -226,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--out", default="ablations")
     ab.add_argument("--steps", type=int, default=300, help="training steps per variant (default 300)")
     ab.add_argument("--cache", default="cache", help="folder of generated training shapes")
-    ab.add_argument("--only", nargs="+", choices=["normals_input", "sigma_1_64", "sigma_4_64", "conv3d"],
+    ab.add_argument("--only", nargs="+", choices=["normals_input", "sigma_1_64", "sigma_4_64", "sigma_rule", "conv3d"],
                     help="these variants only (the base model is always trained)")
     ab.add_argument("--set", action="append", metavar="KEY=VALUE", help="change the base recipe, e.g. shapes=32")
     ab.set_defaults(func=_ablate)

@@ -1,11 +1,40 @@
-"""The network's input grid, built from a cloud with the one rasteriser."""
+"""The network's input grid, built from a cloud with the one rasteriser.
+
+The smoothing of the rasteriser is chosen per cloud (``smoothing``):
+
+    sigma = max(cfg.sigma, cfg.sigma_voxels / n, cfg.sigma_noise * noise(points))   [box units]
+
+so a model can ask for a fixed width in box units (``sigma`` alone, the paper), a width
+that follows the grid (``sigma_voxels``: finer grids keep finer detail), and more
+smoothing where the cloud is noisy (``sigma_noise`` times ``normals.estimate_noise``).
+The choice is made on detached points: it is a setting, not part of the graph.
+"""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from .model import FNOConfig
+from .normals import estimate_noise
 from .poisson import divergence_and_dpsr
 from .rasterize import _batch, grid_centers, normal_field, rasterize
+
+
+def smoothing(points: torch.Tensor, n: int, sigma: float, sigma_voxels: float = 0.0,
+              sigma_noise: float = 0.0) -> float:
+    """Rasteriser smoothing in box units for one (N, 3) box-unit cloud at grid size ``n``."""
+    s = max(sigma, sigma_voxels / n)
+    if sigma_noise > 0:
+        p = points.detach().to("cpu", torch.float64).numpy()
+        s = max(s, sigma_noise * estimate_noise(p[np.isfinite(p).all(axis=1)]))
+    if not s > 0:
+        raise ValueError("the rasteriser needs a positive smoothing (sigma, sigma_voxels or sigma_noise)")
+    return s
+
+
+def cloud_sigma(points: torch.Tensor, n: int, cfg: FNOConfig) -> float:
+    """``smoothing`` with the model's settings."""
+    return smoothing(points, n, cfg.sigma, cfg.sigma_voxels, cfg.sigma_noise)
 
 
 def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOConfig, noise: float = 0.0,
@@ -15,23 +44,31 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
     Args:
         points, normals: (B, N, 3) or (N, 3), box units (already normalised).
         n: grid size.
-        cfg: the model's config (input kind, DPSR channel, coordinates, sigma).
+        cfg: the model's config (input kind, DPSR channel, coordinates, smoothing).
         noise: Gaussian noise, as a fraction of the mean absolute value of each field
             channel (paper: 0.05 while training, 0 at inference).
     Returns:
         (B, cfg.in_channels, n, n, n), channels-first.
     """
     points, normals = _batch(points, normals)
+    sig = [cloud_sigma(p, n, cfg) for p in points]
+    if len(set(sig)) > 1:  # one grid per cloud when their smoothings differ
+        return torch.cat([_inputs(points[i:i + 1], normals[i:i + 1], n, cfg, s, noise, generator)
+                          for i, s in enumerate(sig)])
+    return _inputs(points, normals, n, cfg, sig[0], noise, generator)
+
+
+def _inputs(points, normals, n: int, cfg: FNOConfig, sigma: float, noise: float, generator) -> torch.Tensor:
     chans: list[torch.Tensor] = []
     if cfg.input_kind == "normals":
-        chans += list(normal_field(points, normals, n, cfg.sigma).unbind(1))
+        chans += list(normal_field(points, normals, n, sigma).unbind(1))
         if cfg.dpsr_channel:
-            chans.append(divergence_and_dpsr(points, normals, n, cfg.sigma)[1])
+            chans.append(divergence_and_dpsr(points, normals, n, sigma)[1])
     elif cfg.input_kind == "divergence":
         if cfg.dpsr_channel:
-            chans += list(divergence_and_dpsr(points, normals, n, cfg.sigma))
+            chans += list(divergence_and_dpsr(points, normals, n, sigma))
         else:
-            chans.append(rasterize(points, normals, n, cfg.sigma))
+            chans.append(rasterize(points, normals, n, sigma))
     else:
         raise ValueError(f"unknown input_kind {cfg.input_kind!r}")
     if noise > 0:

@@ -31,7 +31,9 @@ class FNOConfig:
     input_kind: str = "divergence"  # "divergence" (paper) or "normals" (ablation, Table 8)
     dpsr_channel: bool = True       # the classical solution as an extra input channel
     coords: bool = True             # three grid-coordinate channels
-    sigma: float = DEFAULT_SIGMA    # rasteriser smoothing, box units
+    sigma: float = DEFAULT_SIGMA    # rasteriser smoothing, box units (a floor when the two below are set)
+    sigma_voxels: float = 0.0       # ... at least this many voxels of the grid being built
+    sigma_noise: float = 0.0        # ... at least this multiple of the cloud's estimated noise (box units)
     block: str = "fourier"          # "fourier" (paper) or "conv3d" (3x3x3 periodic convolutions, Table 6)
     extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
 

@@ -94,3 +94,26 @@ def plausible_viewpoint(points: np.ndarray, viewpoint: np.ndarray) -> bool:
     lo, hi = points.min(axis=0), points.max(axis=0)
     gap = np.linalg.norm(np.maximum(0.0, np.maximum(lo - v, v - hi)))
     return bool(gap <= 10 * np.linalg.norm(hi - lo))
+
+
+def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, seed: int = 0) -> float:
+    """The cloud's thickness: the median over points of the RMS distance of each point's k
+    nearest neighbours from their PCA plane (sqrt of the smallest eigenvalue of their
+    covariance), measured on a random subset of ``sample`` points. Units of the points.
+
+    The subset fixes the neighbourhood's scale, so the estimate does not shrink as the
+    cloud gets denser: Gaussian position noise of std s gives a little under s (the plane
+    follows the noisy neighbours), a clean surface gives only its curvature over the
+    neighbourhood, which grows as clouds get sparser. Deterministic in ``seed``.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or len(p) < 4:
+        raise NpsrError(f"noise estimation needs an (N, 3) cloud with N >= 4, got {p.shape}")
+    if len(p) > sample:
+        p = p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
+    k = min(k, len(p))
+    _, idx = cKDTree(p).query(p, k=k, workers=-1)
+    nb = p[idx]                                                    # (M, k, 3)
+    nb = nb - nb.mean(axis=1, keepdims=True)
+    smallest = np.linalg.eigvalsh(np.einsum("mki,mkj->mij", nb, nb) / k)[:, 0]
+    return float(np.median(np.sqrt(np.maximum(smallest, 0.0))))

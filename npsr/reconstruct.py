@@ -15,7 +15,7 @@ import trimesh
 from .checks import check_cloud, check_resolution
 from .errors import NpsrError
 from .extract import extract_mesh
-from .features import make_inputs
+from .features import make_inputs, smoothing
 from .model import FNO3d
 from .normalize import UnitBox, normalize_torch
 from .poisson import dpsr
@@ -115,14 +115,23 @@ class DPSR(_Method):
 
     name = "dpsr"
 
-    def __init__(self, sigma: float | None = None, extent: float = 0.8, device: str | torch.device = "cpu"):
+    def __init__(self, sigma: float | None = None, extent: float = 0.8, device: str | torch.device = "cpu",
+                 sigma_voxels: float = 0.0, sigma_noise: float = 0.0):
+        """Smoothing as for a model (``features.smoothing``): max(sigma, sigma_voxels / n, sigma_noise * noise)."""
         from .rasterize import DEFAULT_SIGMA
         self.sigma = DEFAULT_SIGMA if sigma is None else sigma
+        self.sigma_voxels, self.sigma_noise = sigma_voxels, sigma_noise
         self.extent = extent
         self.device = torch.device(device)
 
+    @classmethod
+    def like(cls, cfg, device: str | torch.device = "cpu") -> "DPSR":
+        """The solver on exactly the field a model with config ``cfg`` reads (same smoothing rule)."""
+        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise)
+
     def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
-        return dpsr(p, n, resolution, self.sigma)
+        s = smoothing(p, resolution, self.sigma, self.sigma_voxels, self.sigma_noise)
+        return dpsr(p, n, resolution, s)
 
     def _level(self, field: np.ndarray, threshold: str) -> float | None:
         return 0.0  # the indicator is shifted so that the input points sit on its 0 level

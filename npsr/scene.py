@@ -29,7 +29,7 @@ from tqdm import tqdm
 from .checks import check_cloud, check_resolution
 from .errors import NpsrError
 from .extract import threshold
-from .features import make_inputs
+from .features import cloud_sigma, make_inputs
 
 
 REACH = 2  # voxels
@@ -52,7 +52,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
         voxel_size: edge of a voxel, input units.
         window: voxels per window edge (a multiple of 8).
         overlap: voxels shared by neighbouring windows (even, 2 .. window / 2).
-        sigma_voxels: rasteriser smoothing in voxels (default: the model's sigma at this window size).
+        sigma_voxels: rasteriser smoothing in voxels (default: the model's rule, on the whole cloud).
         level: occupancy level of the surface (default: Otsu over all windows).
         trim: if given, drop the faces farther than this many voxels from every input point (the
             caps that close the mesh where the data ends, e.g. behind the walls of a room).
@@ -77,7 +77,10 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     # at the scene beyond them; the other meshed blocks take their field from neighbours' margins
     windows = set(map(tuple, np.unique(np.floor(g / stride).astype(np.int64), axis=0)))
     window_list = sorted(windows)
-    cfg = rec.cfg if sigma_voxels is None else replace(rec.cfg, sigma=sigma_voxels / window)
+    # one smoothing for every window (seams need the same field on both sides): the model's rule
+    # applied to the whole cloud, in window box units
+    sig = cloud_sigma(torch.as_tensor(g / window), window, rec.cfg) if sigma_voxels is None else sigma_voxels / window
+    cfg = replace(rec.cfg, sigma=sig, sigma_voxels=0.0, sigma_noise=0.0)
     with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
         pooled = []
         bar = tqdm(window_list, desc="windows", unit="window", disable=not progress)

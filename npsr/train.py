@@ -25,7 +25,7 @@ from .io import write_atomic
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .sampling import corrupt
-from .weights import atomic_save_file, save_model
+from .weights import atomic_save_file, load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
 
@@ -55,6 +55,7 @@ class TrainConfig:
     workers: int = 2             # processes preparing shapes
     surface_points: int = 50000  # Poisson-disk samples cached per shape
     model: FNOConfig = field(default_factory=FNOConfig)
+    init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":
@@ -236,6 +237,24 @@ def _trim_log(path: Path, step: int) -> None:
     write_atomic(path, "".join(rows).encode())
 
 
+def cache_resolutions(cfg: TrainConfig) -> list[int]:
+    """Occupancy grids cached per shape: the usual training grids (one cache for both) and this run's."""
+    return sorted({32, 64, cfg.resolution})
+
+
+ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block")
+
+
+def _init_from(model: FNO3d, path: str) -> None:
+    """Start from trained weights: the architecture must match; smoothing, dropout and extent may differ."""
+    src = load_model(path if path != "default" else None)
+    diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k)]
+    if diff:
+        raise NpsrError(f"init weights {path} differ from the model config in " + ", ".join(
+            f"{k} ({getattr(src.cfg, k)} vs {getattr(model.cfg, k)})" for k in diff))
+    model.load_state_dict(src.state_dict())
+
+
 def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> Path:
     """Run (or resume) a training run; returns the path of the final weights.
 
@@ -255,12 +274,14 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     if resume and (out / "ckpt.safetensors").exists():  # before the data, so that a bad checkpoint fails fast
         start = load_checkpoint(out, model, opt)
         tqdm.write(f"resuming from step {start}")
+    elif cfg.init:
+        _init_from(model, cfg.init)
     writer = rank == 0  # one process writes checkpoints, weights and the log
     if writer:
         out.mkdir(parents=True, exist_ok=True)
         for stale in out.glob(".*.tmp"):  # a temporary file of a write that a kill interrupted
             stale.unlink()
-    res = sorted({cfg.resolution, 64})
+    res = cache_resolutions(cfg)
     train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers, cfg.surface_points))
     val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers,
                                            cfg.surface_points))

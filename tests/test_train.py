@@ -45,3 +45,18 @@ def test_config_overrides_are_checked():
     with pytest.raises(ValueError, match="unknown"):
         TrainConfig().override(["nope=1"])
     assert TrainConfig().override(["model.width=24", "steps=7"]).model.width == 24
+
+
+def test_fine_tuning_starts_from_the_init_weights(runs, train_cache):
+    import torch
+    from npsr.errors import NpsrError
+    src = runs / "whole" / "model.safetensors"
+    # learning rate 0: the run's weights are the init weights, with the new smoothing rule in its config
+    cfg = tiny_cfg(runs, "tuned", train_cache).override(
+        [f"init={src}", "lr=0", "steps=1", "val_every=1000", "model.sigma=0", "model.sigma_voxels=0.5", "model.sigma_noise=0.75"])
+    train(cfg)
+    a, b = load_model(src), load_model(runs / "tuned" / "model.safetensors")
+    assert b.cfg.sigma_voxels == 0.5 and b.cfg.sigma_noise == 0.75
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    with pytest.raises(NpsrError, match="width"):
+        train(tiny_cfg(runs, "bad", train_cache).override([f"init={src}", "model.width=6"]))

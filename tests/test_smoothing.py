@@ -1,0 +1,72 @@
+"""The per-cloud smoothing rule: noise estimate, max of the three terms, batches, the DPSR baseline."""
+
+import numpy as np
+import pytest
+import torch
+
+from npsr.features import cloud_sigma, make_inputs, smoothing
+from npsr.model import FNOConfig
+from npsr.normals import estimate_noise
+from npsr.reconstruct import DPSR
+
+from conftest import sphere_cloud
+
+
+def _plane(count, noise, seed=0):
+    rng = np.random.default_rng(seed)
+    p = np.c_[rng.uniform(-0.4, 0.4, (count, 2)), noise * rng.standard_normal(count)]
+    return p
+
+
+def test_noise_estimate_grows_with_the_noise_and_not_with_the_density():
+    levels = [0.002, 0.005, 0.01, 0.02]
+    for count in (3000, 30000):
+        est = [estimate_noise(_plane(count, s)) for s in levels]
+        assert all(a < b for a, b in zip(est, est[1:]))
+        # a little under the true std: the fitted planes follow their noisy neighbours
+        assert all(0.5 * s < e < s for s, e in zip(levels, est))
+    assert estimate_noise(_plane(3000, 0.01, seed=1)) == pytest.approx(estimate_noise(_plane(30000, 0.01, seed=2)), rel=0.05)
+
+
+def test_noise_estimate_of_clean_surfaces_is_small_and_deterministic():
+    assert estimate_noise(_plane(5000, 0.0)) < 1e-9
+    p, _ = sphere_cloud(20000, r=0.3)
+    a = estimate_noise(p)
+    assert a < 0.001  # curvature only: far below any noise level of the benchmark
+    assert a == estimate_noise(p)
+
+
+def test_rule_is_the_largest_of_its_three_terms():
+    p = torch.as_tensor(_plane(4000, 0.01))
+    assert smoothing(p, 64, 0.01) == 0.01
+    assert smoothing(p, 64, 0.0, sigma_voxels=1.0) == pytest.approx(1 / 64)
+    assert smoothing(p, 128, 0.0, sigma_voxels=1.0) == pytest.approx(1 / 128)
+    s = smoothing(p, 128, 0.0, sigma_voxels=1.0, sigma_noise=2.0)
+    assert s == pytest.approx(2 * estimate_noise(p.numpy()))
+    assert s > 1 / 128
+    with pytest.raises(ValueError):
+        smoothing(p, 64, 0.0)
+
+
+def test_a_batch_with_different_smoothings_equals_its_items_one_by_one():
+    cfg = FNOConfig(sigma=0.0, sigma_voxels=0.5, sigma_noise=1.0)
+    clean, nc = sphere_cloud(3000, r=0.3)
+    rng = np.random.default_rng(1)
+    noisy = clean + 0.02 * rng.standard_normal(clean.shape)
+    p = torch.as_tensor(np.stack([clean, noisy]), dtype=torch.float32)
+    n = torch.as_tensor(np.stack([nc, nc]), dtype=torch.float32)
+    s0, s1 = cloud_sigma(p[0], 32, cfg), cloud_sigma(p[1], 32, cfg)
+    assert s0 == pytest.approx(0.5 / 32) and s1 > 0.015
+    both = make_inputs(p, n, 32, cfg)
+    for i in range(2):
+        assert torch.allclose(both[i], make_inputs(p[i], n[i], 32, cfg)[0], atol=1e-5)
+    assert not torch.allclose(both[0, 0], make_inputs(p[1], n[0], 32, cfg)[0, 0])
+
+
+def test_dpsr_baseline_reads_the_models_field():
+    cfg = FNOConfig(sigma=0.0, sigma_voxels=1.0, sigma_noise=1.5)
+    d = DPSR.like(cfg)
+    p, n = sphere_cloud(2000, r=0.3)
+    pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
+    from npsr.poisson import dpsr
+    assert torch.allclose(d._field(pt, nt, 32), dpsr(pt, nt, 32, cloud_sigma(pt, 32, cfg)))
