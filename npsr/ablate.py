@@ -10,7 +10,8 @@ Chamfer-L1 and F@1% in the unit box) at the training resolution and at 64^3:
   adapts to the grid and the cloud (max(0.5 voxel, 0.75 x estimated noise), ``features.smoothing``);
 - Table 6, operator: Fourier blocks against 3x3x3 periodic convolutions whose width
   matches the Fourier model's parameter count;
-- Table 7, threshold: Otsu (paper) against the 0.5 iso-value and the mean, on the base model.
+- Table 7, threshold: Otsu (paper) against the 0.5 iso-value, the mean and the field's median at
+  the input points (``extract.threshold``), on the base model.
 
 Models and logs go to ``OUT/<variant>/``; a rerun skips variants already trained.
 Writes ``OUT/ablations.md``.
@@ -62,11 +63,11 @@ def variants(base: TrainConfig) -> dict[str, tuple[str, TrainConfig]]:
 
 def _threshold_scores(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[str, tuple[float, float]]:
     """Table 7: CD-L1 and F@1% of the same fields cut at each threshold."""
-    out: dict[str, list[tuple[float, float]]] = {"otsu": [], "iso": [], "mean": []}
+    out: dict[str, list[tuple[float, float]]] = {"otsu": [], "iso": [], "mean": [], "points": []}
     model.eval()
-    for i, rec, occ in val_fields(model, records, cfg, resolution):
+    for i, rec, occ, p in val_fields(model, records, cfg, resolution):
         for method in out:
-            out[method].append(score_field(occ, rec, cfg, i, method))
+            out[method].append(score_field(occ, rec, cfg, i, method, p))
     return {k: (float(np.mean([a for a, _ in v])), float(np.mean([b for _, b in v]))) for k, v in out.items()}
 
 

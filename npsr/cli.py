@@ -164,7 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--weights", help="safetensors weights (default: the shipped model)")
     r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
     r.add_argument("--method", choices=["npsr", "dpsr"], default="npsr", help="dpsr: the classical spectral Poisson solver")
-    r.add_argument("--threshold", choices=["otsu", "iso", "mean"], default="otsu")
+    r.add_argument("--threshold", choices=["points", "otsu", "iso", "mean"], default="points",
+                   help="where to cut the field: through the input points (default), Otsu (the paper), 0.5, the mean")
     r.add_argument("--estimate-normals", action="store_true",
                    help="estimate normals by kNN PCA and orient them (towards --viewpoint, the file's sensor, or by propagation)")
     r.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position to orient estimated normals towards")

@@ -1,32 +1,62 @@
-"""Occupancy grid -> watertight mesh: Otsu threshold, marching cubes on the soft field (paper 3.3)."""
+"""Occupancy grid -> watertight mesh: a threshold, then marching cubes on the soft field (paper 3.3).
+
+Thresholds: "otsu" (the paper), "iso" (0.5), "mean", and "points": the median of the field at
+the input points that lie between Otsu's two class means, so that the surface passes through
+the points as DPSR's does (points in the flat parts of the field, such as outliers far from
+the surface, are left out; with fewer than 16 points in between it falls back to Otsu).
+"""
 from __future__ import annotations
 
 import numpy as np
 import trimesh
+from scipy.ndimage import map_coordinates
 from skimage.filters import threshold_otsu
 
 from .occupancy import mesh_from_field
 
 
-def threshold(occ: np.ndarray, method: str = "otsu") -> float:
-    """The level at which to cut an occupancy grid: "otsu" (paper), "iso" (0.5) or "mean"."""
-    if method == "otsu":
-        x = occ.astype(np.float32).ravel()
-        t = float(threshold_otsu(x))
-        lo, hi = x[x <= t], x[x > t]
-        # Otsu's optimum satisfies t = (mean below + mean above) / 2; taking that midpoint
-        # keeps the level centred when the histogram is (nearly) two spikes, where the
-        # between-class variance is flat and skimage returns the lowest bin
-        return 0.5 * (float(lo.mean()) + float(hi.mean())) if len(lo) and len(hi) else t
+def _otsu(x: np.ndarray) -> tuple[float, float, float]:
+    """(level, mean below, mean above) of Otsu's split of the values ``x``."""
+    t = float(threshold_otsu(x))
+    lo, hi = x[x <= t], x[x > t]
+    if not (len(lo) and len(hi)):
+        return t, t, t
+    # Otsu's optimum satisfies t = (mean below + mean above) / 2; taking that midpoint keeps the
+    # level centred when the histogram is (nearly) two spikes, where the between-class variance
+    # is flat and skimage returns the lowest bin
+    a, b = float(lo.mean()), float(hi.mean())
+    return 0.5 * (a + b), a, b
+
+
+def field_at(occ: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Trilinear samples (N,) of an (n, n, n) grid at (N, 3) box-unit points (grid convention of rasterize)."""
+    n = occ.shape[0]
+    u = (np.asarray(points, dtype=np.float64) + 0.5) * n - 0.5
+    return map_coordinates(occ, u.T, order=1, mode="nearest")
+
+
+def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None = None) -> float:
+    """The level at which to cut an occupancy grid: "otsu", "iso", "mean" or "points" (needs ``points``)."""
     if method == "iso":
         return 0.5
     if method == "mean":
         return float(occ.mean())
-    raise ValueError(f"unknown threshold method {method!r}")
+    if method not in ("otsu", "points"):
+        raise ValueError(f"unknown threshold method {method!r}")
+    level, lo, hi = _otsu(occ.astype(np.float32).ravel())
+    if method == "otsu":
+        return level
+    if points is None:
+        raise ValueError('the "points" threshold needs the input points')
+    v = field_at(occ, points)
+    v = v[(v > lo) & (v < hi)]
+    return float(np.median(v)) if len(v) >= 16 else level
 
 
-def extract_mesh(occ: np.ndarray, level: float | None = None, method: str = "otsu") -> trimesh.Trimesh:
-    """Watertight mesh of ``occ`` (n, n, n) in box units ([-0.5, 0.5]^3), inside where occ > level.
+def extract_mesh(occ: np.ndarray, level: float | None = None, method: str = "otsu",
+                 points: np.ndarray | None = None) -> trimesh.Trimesh:
+    """Watertight mesh of ``occ`` (n, n, n) in box units ([-0.5, 0.5]^3), inside where occ > level
+    (default: ``threshold(occ, method, points)``; ``points`` (N, 3) box units).
 
     Raises ValueError when the field is constant (no surface at any level).
     """
@@ -36,5 +66,5 @@ def extract_mesh(occ: np.ndarray, level: float | None = None, method: str = "ots
     if occ.max() - occ.min() < 1e-8:
         raise ValueError("occupancy grid is constant: no surface")
     if level is None:
-        level = threshold(occ, method)
+        level = threshold(occ, method, points)
     return mesh_from_field(occ, level)

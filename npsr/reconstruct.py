@@ -6,6 +6,7 @@
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -71,14 +72,18 @@ class _Method:
             _, p, n = self._prepare(points, normals)
         return self._field(p, n, r)[0]
 
-    def reconstruct(self, points, normals, resolution: int = 128, threshold: str = "otsu") -> trimesh.Trimesh:
-        """Watertight mesh of an oriented cloud ((N, 3) float arrays), in the input's coordinates."""
+    def reconstruct(self, points, normals, resolution: int = 128, threshold: str = "points") -> trimesh.Trimesh:
+        """Watertight mesh of an oriented cloud ((N, 3) float arrays), in the input's coordinates.
+
+        ``threshold``: where to cut the field (``extract.threshold``): "points" (default: through the
+        input points), "otsu" (the paper), "iso" or "mean".
+        """
         r = self._check_resolution(resolution)
         box, p, n = self._prepare(points, normals)
         with torch.inference_mode():
             field = self._field(p, n, r)[0].float().cpu().numpy()
         try:
-            mesh = extract_mesh(field, level=self._level(field, threshold), method=threshold)
+            mesh = extract_mesh(field, level=self._level(field, threshold), method=threshold, points=p.cpu().numpy())
         except ValueError as e:
             raise NpsrError(f"no surface found: {e}") from None
         mesh.vertices = box.inverse(mesh.vertices)
@@ -111,16 +116,20 @@ class Reconstructor(_Method):
 
 
 class DPSR(_Method):
-    """The classical spectral Poisson solver on the same rasteriser (the physics-only baseline)."""
+    """The classical spectral Poisson solver on the same rasteriser (the physics-only baseline).
+
+    Smoothing as for a model (``features.smoothing``): max(sigma, sigma_voxels / n, sigma_noise * noise).
+    The default is Shape As Points' own setting: its spectral Gaussian ``exp(-0.5 (2 sig |k| / n)^2)``
+    with sig = 2 is one spatial Gaussian of 2 / pi = 0.64 voxel at every grid size; the rasteriser
+    smooths twice (before and after the divergence), so each pass gets sqrt(2) / pi = 0.45 voxel.
+    """
 
     name = "dpsr"
+    SAP_SIGMA_VOXELS = math.sqrt(2.0) / math.pi
 
-    def __init__(self, sigma: float | None = None, extent: float = 0.8, device: str | torch.device = "cpu",
-                 sigma_voxels: float = 0.0, sigma_noise: float = 0.0):
-        """Smoothing as for a model (``features.smoothing``): max(sigma, sigma_voxels / n, sigma_noise * noise)."""
-        from .rasterize import DEFAULT_SIGMA
-        self.sigma = DEFAULT_SIGMA if sigma is None else sigma
-        self.sigma_voxels, self.sigma_noise = sigma_voxels, sigma_noise
+    def __init__(self, sigma: float = 0.0, extent: float = 0.8, device: str | torch.device = "cpu",
+                 sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0):
+        self.sigma, self.sigma_voxels, self.sigma_noise = sigma, sigma_voxels, sigma_noise
         self.extent = extent
         self.device = torch.device(device)
 

@@ -153,20 +153,22 @@ def _distributed() -> tuple[int, int]:
 
 
 def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int):
-    """(index, record, (n, n, n) occupancy) of each held-back shape, from 3 000 points with noise 0.005."""
+    """(index, record, (n, n, n) occupancy, (N, 3) input points) of each held-back shape, from 3 000 points
+    with noise 0.005 (box units)."""
     with torch.inference_mode():
         for i, rec in enumerate(records):
             rng = np.random.default_rng([cfg.seed, 99, i])
             p, n = corrupt(rec["points"], rec["normals"], rng, 3000, 0.005 * cfg.model.extent)
             x = make_inputs(torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32),
                             resolution, cfg.model)
-            yield i, rec, model(x)[0].numpy()
+            yield i, rec, model(x)[0].numpy(), p
 
 
-def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "otsu") -> tuple[float, float]:
-    """(Chamfer-L1, F-score@1%) in the unit box of the mesh of ``occ`` cut by ``method``."""
+def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "points",
+                points: np.ndarray | None = None) -> tuple[float, float]:
+    """(Chamfer-L1, F-score@1%) in the unit box of the mesh of ``occ`` cut by ``method`` (as at inference)."""
     try:
-        mesh = extract_mesh(occ, method=method)
+        mesh = extract_mesh(occ, method=method, points=points)
         mp, mn = sample_surface(mesh, 20000, seed=i)
     except ValueError:
         mp, mn = np.zeros((0, 3)), None
@@ -177,7 +179,7 @@ def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "otsu") -> tup
 def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[str, float]:
     """Chamfer-L1 and F-score@1% on held-back shapes, 3 000 points with noise 0.005 (unit-box units)."""
     model.eval()
-    scores = [score_field(occ, rec, cfg, i) for i, rec, occ in val_fields(model, records, cfg, resolution)]
+    scores = [score_field(occ, rec, cfg, i, points=p) for i, rec, occ, p in val_fields(model, records, cfg, resolution)]
     model.train()
     return {f"val_cd_{resolution}": float(np.mean([c for c, _ in scores])),
             f"val_f_{resolution}": float(np.mean([f for _, f in scores]))}

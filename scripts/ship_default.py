@@ -17,12 +17,13 @@ from npsr.weights import default_weights_path, load_model, save_model
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("run")
+    ap.add_argument("--init-note", default="", help="how the init weights of a fine-tuning run were trained")
     ap.add_argument("--machine", default=f"{platform.machine()} CPU, {torch.get_num_threads()} threads, no GPU")
     a = ap.parse_args()
     run = Path(a.run)
     cfg = json.loads((run / "config.json").read_text())
     rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
-    val = [r for r in rows if "val_cd_32" in r][-1]
+    val = [r for r in rows if any(k.startswith("val_cd_") for k in r)][-1]
     t0 = rows[0]["time"]
     wall = sum(max(0.0, b["time"] - a_["time"]) for a_, b in zip(rows, rows[1:]) if b["time"] - a_["time"] < 600)
     card = {
@@ -40,12 +41,15 @@ def main() -> None:
             "optimiser": f"Adam lr {cfg['lr']} (cosine to {cfg['lr_final']}x), weight decay {cfg['weight_decay']}, MSE loss",
             "wall_time_minutes": round(wall / 60, 1),
             "machine": a.machine,
+            **({"started_from": a.init_note or cfg["init"]} if cfg.get("init") else {}),
             "started_unix": t0,
         },
         "validation": {k: round(v, 5) for k, v in val.items() if k.startswith("val_")},
         "validation_protocol": "8 held-out generated shapes (seeds 10000000..), 3000 points, noise 0.005, "
                                "Chamfer-L1 and F-score@1% in the unit box",
         "model": cfg["model"],
+        "smoothing": "sigma = max({sigma}, {sigma_voxels} voxel, {sigma_noise} x estimated noise) in box units "
+                     "(npsr.features.smoothing)".format(**{k: cfg["model"].get(k, 0) for k in ("sigma", "sigma_voxels", "sigma_noise")}),
     }
     model = load_model(run / "model.safetensors")
     out = default_weights_path()

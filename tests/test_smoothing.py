@@ -70,3 +70,20 @@ def test_dpsr_baseline_reads_the_models_field():
     pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
     from npsr.poisson import dpsr
     assert torch.allclose(d._field(pt, nt, 32), dpsr(pt, nt, 32, cloud_sigma(pt, 32, cfg)))
+
+
+def test_points_threshold_puts_the_surface_through_the_points_and_ignores_outliers():
+    from npsr.extract import extract_mesh, threshold
+    from npsr.rasterize import grid_centers
+    g = grid_centers(48).numpy()
+    occ = np.clip(0.5 + (0.3 - np.linalg.norm(g, axis=-1)) / 0.1, 0, 1).astype(np.float32)  # 0.5 at r = 0.3
+    on, _ = sphere_cloud(2000, r=0.32)                      # the points say r = 0.32: occ 0.3 there
+    rng = np.random.default_rng(0)
+    far = rng.uniform(0.4, 0.5, (2000, 3)) * rng.choice([-1, 1], (2000, 3))  # outliers in the empty corners
+    assert threshold(occ, "points", on) == pytest.approx(0.3, abs=0.01)
+    assert threshold(occ, "points", np.r_[on, far]) == pytest.approx(0.3, abs=0.01)
+    r = np.linalg.norm(extract_mesh(occ, method="points", points=on).vertices, axis=1)
+    assert abs(r.mean() - 0.32) < 0.003
+    assert abs(np.linalg.norm(extract_mesh(occ, method="otsu").vertices, axis=1).mean() - 0.3) < 0.01
+    with pytest.raises(ValueError):
+        threshold(occ, "points")
