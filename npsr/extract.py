@@ -44,13 +44,14 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
     if method not in ("otsu", "points"):
         raise ValueError(f"unknown threshold method {method!r}")
     level, lo, hi = _otsu(occ.astype(np.float32).ravel())
-    if method == "otsu":
-        return level
-    if points is None:
-        raise ValueError('the "points" threshold needs the input points')
-    v = field_at(occ, points)
-    v = v[(v > lo) & (v < hi)]
-    return float(np.median(v)) if len(v) >= 16 else level
+    if method == "points":
+        if points is None:
+            raise ValueError('the "points" threshold needs the input points')
+        v = field_at(occ, points)
+        v = v[(v > lo) & (v < hi)]
+        level = float(np.median(v)) if len(v) >= 16 else level
+    # rounded, so that the round-off of the field (thread counts, devices) does not move the mesh
+    return round(level, 5)
 
 
 def extract_mesh(occ: np.ndarray, level: float | None = None, method: str = "otsu",

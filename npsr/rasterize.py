@@ -78,8 +78,14 @@ def frequencies(n: int, device=None, dtype=torch.float32) -> tuple[torch.Tensor,
 
 def gaussian_symbol(n: int, sigma: float, device=None, dtype=torch.float32) -> torch.Tensor:
     """Fourier transform of a Gaussian of standard deviation ``sigma`` box units: (n, n, n//2+1)."""
-    kx, ky, kz = frequencies(n, device, dtype)
-    return torch.exp(-2.0 * math.pi ** 2 * sigma ** 2 * (kx ** 2 + ky ** 2 + kz ** 2))
+    # separable: a product of three 1-D factors, each exp taken in Python, so that the result does not
+    # depend on how a vectorised exp splits the grid between threads (meshes stay byte-identical)
+    k = torch.fft.fftfreq(n, d=1.0 / n).tolist()
+    g = [math.exp(-2.0 * math.pi ** 2 * sigma ** 2 * f * f) for f in k]
+    gx = torch.tensor(g, device=device, dtype=dtype)
+    gz = torch.tensor(g[: n // 2 + 1], device=device, dtype=dtype)
+    gz[-1] = math.exp(-2.0 * math.pi ** 2 * sigma ** 2 * (n // 2) ** 2)  # rfft's last frequency is +n/2
+    return gx.view(n, 1, 1) * gx.view(1, n, 1) * gz.view(1, 1, -1)
 
 
 def divergence_spectrum(points: torch.Tensor, normals: torch.Tensor, n: int, sigma: float = DEFAULT_SIGMA) -> torch.Tensor:

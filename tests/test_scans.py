@@ -110,9 +110,10 @@ def test_windows_match_one_grid_and_leave_no_seams():
     p, n = _three_shapes(12000)
     rec = Reconstructor.load()
     s = 0.04                                                       # the scene is about 50 voxels across
-    win = reconstruct_scene(rec, p, n, s, window=32, overlap=8, level=0.5, progress=False)
-    one = reconstruct_scene(rec, p, n, s, window=72, overlap=8, sigma_voxels=rec.cfg.sigma * 32, level=0.5,
-                            progress=False)
+    win = reconstruct_scene(rec, p, n, s, window=32, overlap=8, sigma_voxels=0.5, level=0.5, progress=False)
+    one = reconstruct_scene(rec, p, n, s, window=72, overlap=8, sigma_voxels=0.5, level=0.5, progress=False)
+    # and the default (the model's rule on the whole cloud) gives one smoothing to every window: closed too
+    assert reconstruct_scene(rec, p, n, s, window=32, overlap=8, progress=False).is_watertight
     assert win.is_watertight and one.is_watertight
     a, _ = trimesh.sample.sample_surface(win, 20000, seed=0)
     b, _ = trimesh.sample.sample_surface(one, 20000, seed=1)
