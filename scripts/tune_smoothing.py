@@ -30,7 +30,8 @@ CONDITIONS = [Condition("1000_clean", 1000), Condition("25000_clean", 25000),
               Condition("3000_noise0.005", 3000, 0.005), Condition("3000_noise0.025", 3000, 0.025)]
 
 
-def sweep(root: Path, names: list[str], weights: str | None, sigmas: list[float], out: Path, resolution: int) -> None:
+def sweep(root: Path, names: list[str], weights: str | None, sigmas: list[float], out: Path, resolution: int,
+          threshold: str = "otsu") -> None:
     done = set()
     if out.exists():
         done = {(r[0], r[1], float(r[2])) for r in csv.reader(open(out))}
@@ -49,7 +50,7 @@ def sweep(root: Path, names: list[str], weights: str | None, sigmas: list[float]
                     if (name, c.name, s) in done:
                         continue
                     rec.cfg = dataclasses.replace(base, sigma=s / 64, sigma_voxels=0.0, sigma_noise=0.0)
-                    sc = compare_meshes(rec.reconstruct(p, n, resolution), gt)
+                    sc = compare_meshes(rec.reconstruct(p, n, resolution, threshold), gt)
                     w.writerow([name, c.name, s, f"{noise:.5f}", f"{sc.chamfer_l1:.6f}", f"{sc.fscore[0.01]:.5f}"])
                     f.flush()
                 print(name, c.name, flush=True)
@@ -90,11 +91,12 @@ def main() -> None:
     ap.add_argument("--weights")
     ap.add_argument("--sigmas", default="0.25,0.35,0.5,0.75,1.0")
     ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--threshold", default="otsu", help="otsu: as when the default rule was chosen")
     ap.add_argument("--out", default="tune_smoothing.csv")
     a = ap.parse_args()
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     sweep(Path(a.root), Path(a.names).read_text().split(), a.weights, [float(s) for s in a.sigmas.split(",")],
-          Path(a.out), a.resolution)
+          Path(a.out), a.resolution, a.threshold)
     fit(Path(a.out), a.resolution)
 
 
