@@ -80,6 +80,8 @@ def load_watertight(path: Path) -> trimesh.Trimesh | None:
     m.merge_vertices(merge_tex=True, merge_norm=True)
     if not m.is_watertight or m.area <= 0:
         return None
+    # outward winding for every body: an inverted body would give inward normals to every method's input
+    trimesh.repair.fix_normals(m, multibody=True)
     m.vertices = to_unit_cube(m.vertices)[0]
     return m
 

@@ -31,3 +31,14 @@ def test_bench_writes_tables_plots_and_resumes(tmp_path, capsys):
     assert len(list(csv.DictReader(open(out / "results.csv")))) == len(rows)
     capsys.readouterr()
     assert main(["bench", str(data), "--points", "5"]) == 2
+
+
+def test_inverted_bodies_are_loaded_with_outward_normals(tmp_path):
+    from npsr.evaluate import load_watertight
+    a = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
+    b = trimesh.creation.icosphere(subdivisions=2, radius=0.2)
+    b.apply_translation([1.0, 0, 0])
+    b.invert()                                            # one body wound inside out, as in some real files
+    trimesh.util.concatenate([a, b]).export(tmp_path / "two.stl")
+    m = load_watertight(tmp_path / "two.stl")
+    assert all(body.volume > 0 for body in m.split(only_watertight=False))
