@@ -86,6 +86,11 @@ def load_watertight(path: Path) -> trimesh.Trimesh | None:
     return m
 
 
+def case_seed(name: str, cond: Condition) -> int:
+    """The input seed of a shape (its path under the folder) in a condition: the same in every run."""
+    return zlib.crc32(f"{name}/{cond.name}".encode())
+
+
 def make_input(gt: trimesh.Trimesh, cond: Condition, seed: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     p, n = poisson_disk_sample(gt, cond.points, rng, smooth_normals=False)
@@ -146,7 +151,7 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
             continue
         used += 1
         for cond in conditions:
-            seed = zlib.crc32(f"{name}/{cond.name}".encode())
+            seed = case_seed(name, cond)
             pts = nrm = None
             for method in methods:
                 for res in resolutions:

@@ -8,11 +8,12 @@ the surface, are left out; with fewer than 16 points in between it falls back to
 from __future__ import annotations
 
 import numpy as np
+import torch
 import trimesh
-from scipy.ndimage import map_coordinates
 from skimage.filters import threshold_otsu
 
 from .occupancy import mesh_from_field
+from .rasterize import sample_grid
 
 
 def _otsu(x: np.ndarray) -> tuple[float, float, float]:
@@ -28,13 +29,6 @@ def _otsu(x: np.ndarray) -> tuple[float, float, float]:
     return 0.5 * (a + b), a, b
 
 
-def field_at(occ: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Trilinear samples (N,) of an (n, n, n) grid at (N, 3) box-unit points (grid convention of rasterize)."""
-    n = occ.shape[0]
-    u = (np.asarray(points, dtype=np.float64) + 0.5) * n - 0.5
-    return map_coordinates(occ, u.T, order=1, mode="nearest")
-
-
 def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None = None) -> float:
     """The level at which to cut an occupancy grid: "otsu", "iso", "mean" or "points" (needs ``points``)."""
     if method == "iso":
@@ -47,7 +41,8 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
     if method == "points":
         if points is None:
             raise ValueError('the "points" threshold needs the input points')
-        v = field_at(occ, points)
+        v = sample_grid(torch.as_tensor(occ, dtype=torch.float32)[None],
+                        torch.as_tensor(points, dtype=torch.float32)[None])[0].numpy()
         v = v[(v > lo) & (v < hi)]
         level = float(np.median(v)) if len(v) >= 16 else level
     # rounded, so that the round-off of the field (thread counts, devices) does not move the mesh

@@ -20,19 +20,19 @@ from .poisson import divergence_and_dpsr
 from .rasterize import _batch, grid_centers, normal_field, rasterize
 
 
-def smoothing(points: torch.Tensor, n: int, sigma: float, sigma_voxels: float = 0.0,
+def smoothing(points: torch.Tensor | np.ndarray, n: int, sigma: float, sigma_voxels: float = 0.0,
               sigma_noise: float = 0.0) -> float:
-    """Rasteriser smoothing in box units for one (N, 3) box-unit cloud at grid size ``n``."""
+    """Rasteriser smoothing in box units for one (N, 3) box-unit cloud (tensor or array) at grid size ``n``."""
     s = max(sigma, sigma_voxels / n)
     if sigma_noise > 0:
-        p = points.detach().to("cpu", torch.float64).numpy()
+        p = points.detach().to("cpu", torch.float64).numpy() if isinstance(points, torch.Tensor) else np.asarray(points, np.float64)
         s = max(s, sigma_noise * estimate_noise(p[np.isfinite(p).all(axis=1)]))
     if not s > 0:
         raise ValueError("the rasteriser needs a positive smoothing (sigma, sigma_voxels or sigma_noise)")
     return s
 
 
-def cloud_sigma(points: torch.Tensor, n: int, cfg: FNOConfig) -> float:
+def cloud_sigma(points: torch.Tensor | np.ndarray, n: int, cfg: FNOConfig) -> float:
     """``smoothing`` with the model's settings."""
     return smoothing(points, n, cfg.sigma, cfg.sigma_voxels, cfg.sigma_noise)
 

@@ -32,6 +32,13 @@ def _neighbours(points: np.ndarray, k: int) -> np.ndarray:
     return idx.reshape(len(points), k)
 
 
+def _covariances(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) covariances of the neighbourhoods ``points[idx]`` ((M, k) indices)."""
+    q = points[idx]                                                # (M, k, 3)
+    q = q - q.mean(axis=1, keepdims=True)
+    return np.einsum("mki,mkj->mij", q, q) / idx.shape[1]
+
+
 def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) points -> (N, 3) unit normals of the local PCA planes (unoriented)."""
     p = np.asarray(points, dtype=np.float64)
@@ -40,10 +47,7 @@ def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndar
     if k < 3:
         raise NpsrError(f"normal estimation needs k >= 3 neighbours, got {k}")
     idx = _neighbours(p, k) if neighbours is None else neighbours
-    q = p[idx]                                                     # (N, k, 3)
-    q = q - q.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", q, q)                          # (N, 3, 3)
-    _, vec = np.linalg.eigh(cov)                                   # ascending eigenvalues
+    _, vec = np.linalg.eigh(_covariances(p, idx))                  # ascending eigenvalues
     n = vec[:, :, 0]
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return n / np.where(length > 0, length, 1.0)
@@ -111,9 +115,5 @@ def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, s
         raise NpsrError(f"noise estimation needs an (N, 3) cloud with N >= 4, got {p.shape}")
     if len(p) > sample:
         p = p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
-    k = min(k, len(p))
-    _, idx = cKDTree(p).query(p, k=k, workers=-1)
-    nb = p[idx]                                                    # (M, k, 3)
-    nb = nb - nb.mean(axis=1, keepdims=True)
-    smallest = np.linalg.eigvalsh(np.einsum("mki,mkj->mij", nb, nb) / k)[:, 0]
+    smallest = np.linalg.eigvalsh(_covariances(p, _neighbours(p, k)))[:, 0]
     return float(np.median(np.sqrt(np.maximum(smallest, 0.0))))

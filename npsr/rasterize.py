@@ -83,8 +83,7 @@ def gaussian_symbol(n: int, sigma: float, device=None, dtype=torch.float32) -> t
     k = torch.fft.fftfreq(n, d=1.0 / n).tolist()
     g = [math.exp(-2.0 * math.pi ** 2 * sigma ** 2 * f * f) for f in k]
     gx = torch.tensor(g, device=device, dtype=dtype)
-    gz = torch.tensor(g[: n // 2 + 1], device=device, dtype=dtype)
-    gz[-1] = math.exp(-2.0 * math.pi ** 2 * sigma ** 2 * (n // 2) ** 2)  # rfft's last frequency is +n/2
+    gz = torch.tensor(g[: n // 2 + 1], device=device, dtype=dtype)  # rfft's frequencies; f^2 is even in f
     return gx.view(n, 1, 1) * gx.view(1, n, 1) * gz.view(1, 1, -1)
 
 

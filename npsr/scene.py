@@ -79,7 +79,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     window_list = sorted(windows)
     # one smoothing for every window (seams need the same field on both sides): the model's rule
     # applied to the whole cloud, in window box units
-    sig = cloud_sigma(torch.as_tensor(g / window), window, rec.cfg) if sigma_voxels is None else sigma_voxels / window
+    sig = cloud_sigma(g / window, window, rec.cfg) if sigma_voxels is None else sigma_voxels / window
     cfg = replace(rec.cfg, sigma=sig, sigma_voxels=0.0, sigma_noise=0.0)
     with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
         pooled = []

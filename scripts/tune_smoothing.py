@@ -15,12 +15,11 @@ import collections
 import csv
 import dataclasses
 import logging
-import zlib
 from pathlib import Path
 
 import numpy as np
 
-from npsr.evaluate import Condition, load_shape, make_input
+from npsr.evaluate import Condition, case_seed, load_shape, make_input
 from npsr.metrics import compare_meshes
 from npsr.normalize import UnitBox
 from npsr.normals import estimate_noise
@@ -44,7 +43,7 @@ def sweep(root: Path, names: list[str], weights: str | None, sigmas: list[float]
             if gt is None:
                 continue
             for c in CONDITIONS:
-                p, n = make_input(gt, c, zlib.crc32(f"{name}/{c.name}".encode()))
+                p, n = make_input(gt, c, case_seed(name, c))
                 noise = estimate_noise(UnitBox.fit(p, base.extent).forward(p))
                 for s in sigmas:
                     if (name, c.name, s) in done:
