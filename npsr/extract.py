@@ -1,19 +1,29 @@
 """Occupancy grid -> watertight mesh: a threshold, then marching cubes on the soft field (paper 3.3).
 
 Thresholds: "otsu" (the paper), "iso" (0.5), "mean", and "points": the median of the field at
-the input points that lie between Otsu's two class means, so that the surface passes through
-the points as DPSR's does (points in the flat parts of the field, such as outliers far from
-the surface, are left out; with fewer than 16 points in between it falls back to Otsu).
+the input points near the surface, so that the surface passes through the points as DPSR's
+does. "Near" is within ``BAND_VOXELS`` voxels of the transition band (the voxels between
+Otsu's two class means): a window that is symmetric about the surface, so noisy points on
+both sides count equally, while outliers far from the surface are left out. (Keeping only
+the points whose value lies inside the band is not symmetric: where the field saturates
+faster on one side, noisy points there drop out and the level moves.) Isolated points (mean
+distance to their 8 nearest neighbours over 3 times the median) are left out too: many
+outliers make a wide band of their own. At most ``LEVEL_POINTS`` points, evenly strided, are
+used. With fewer than 16 points left it falls back to Otsu.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 import trimesh
+from scipy.spatial import cKDTree
 from skimage.filters import threshold_otsu
 
 from .occupancy import mesh_from_field
 from .rasterize import sample_grid
+
+BAND_VOXELS = 4.0     # how far from the transition band an input point may lie to set the "points" level
+LEVEL_POINTS = 20000  # at most this many input points set it
 
 
 def _otsu(x: np.ndarray) -> tuple[float, float, float]:
@@ -41,12 +51,35 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
     if method == "points":
         if points is None:
             raise ValueError('the "points" threshold needs the input points')
+        p = np.asarray(points, dtype=np.float64)
+        p = p[::-(-len(p) // LEVEL_POINTS)]
+        p = p[near_band(occ, lo, hi, p) & dense(p)]
         v = sample_grid(torch.as_tensor(occ, dtype=torch.float32)[None],
-                        torch.as_tensor(points, dtype=torch.float32)[None])[0].numpy()
-        v = v[(v > lo) & (v < hi)]
+                        torch.as_tensor(p, dtype=torch.float32)[None])[0].numpy()
         level = float(np.median(v)) if len(v) >= 16 else level
     # rounded, so that the round-off of the field (thread counts, devices) does not move the mesh
     return round(level, 5)
+
+
+def near_band(occ: np.ndarray, lo: float, hi: float, points: np.ndarray, voxels: float = BAND_VOXELS) -> np.ndarray:
+    """(N,) mask of the (N, 3) box-unit ``points`` within ``voxels`` voxels of a voxel of ``occ``
+    (n, n, n) whose value lies strictly between ``lo`` and ``hi``."""
+    n = occ.shape[0]
+    band = np.argwhere((occ > lo) & (occ < hi))
+    if len(band) == 0:
+        return np.zeros(len(points), dtype=bool)
+    d, _ = cKDTree((band + 0.5) / n - 0.5).query(points, distance_upper_bound=voxels / n, workers=-1)
+    return np.isfinite(d)
+
+
+def dense(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
+    """(N,) mask of the points whose mean distance to their ``k`` nearest neighbours is at most
+    ``factor`` times the median of that distance (statistical outlier removal)."""
+    if len(points) <= k:
+        return np.ones(len(points), dtype=bool)
+    d, _ = cKDTree(points).query(points, k=k + 1, workers=-1)
+    m = d[:, 1:].mean(axis=1)
+    return m <= factor * np.median(m)
 
 
 def extract_mesh(occ: np.ndarray, level: float | None = None, method: str = "otsu",

@@ -87,3 +87,16 @@ def test_points_threshold_puts_the_surface_through_the_points_and_ignores_outlie
     assert abs(np.linalg.norm(extract_mesh(occ, method="otsu").vertices, axis=1).mean() - 0.3) < 0.01
     with pytest.raises(ValueError):
         threshold(occ, "points")
+
+
+def test_points_threshold_is_not_pulled_by_noise_where_the_field_saturates_on_one_side():
+    from npsr.extract import extract_mesh
+    from npsr.rasterize import grid_centers
+    g = grid_centers(64).numpy()
+    d = 0.3 - np.linalg.norm(g, axis=-1)                    # > 0 inside the sphere r = 0.3
+    occ = np.where(d > 0, np.clip(0.5 + d / 0.01, 0, 1), np.clip(0.5 + d / 0.08, 0, 1)).astype(np.float32)
+    on, _ = sphere_cloud(4000, r=0.3)
+    rng = np.random.default_rng(1)  # not the sphere's seed 0: its draws would be the directions
+    noisy = on + 0.02 * rng.standard_normal(on.shape)       # symmetric about the surface
+    r = np.linalg.norm(extract_mesh(occ, method="points", points=noisy).vertices, axis=1)
+    assert abs(r.mean() - 0.3) < 0.002  # the old in-band median gave 0.3056
