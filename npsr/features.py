@@ -16,7 +16,7 @@ import torch
 
 from .model import FNOConfig
 from .normals import estimate_noise
-from .poisson import divergence_and_dpsr
+from .poisson import divergence_and_dpsr, dpsr
 from .rasterize import _batch, grid_centers, normal_field, rasterize
 
 
@@ -69,6 +69,8 @@ def _inputs(points, normals, n: int, cfg: FNOConfig, sigma: float, noise: float,
             chans += list(divergence_and_dpsr(points, normals, n, sigma))
         else:
             chans.append(rasterize(points, normals, n, sigma))
+    elif cfg.input_kind == "indicator":  # the classical solution alone: smooth even where the points are noisy
+        chans.append(dpsr(points, normals, n, sigma))
     else:
         raise ValueError(f"unknown input_kind {cfg.input_kind!r}")
     if noise > 0:

@@ -28,8 +28,8 @@ class FNOConfig:
     blocks: int = 4
     dropout: float = 0.05
     proj_hidden: int = 64
-    input_kind: str = "divergence"  # "divergence" (paper) or "normals" (ablation, Table 8)
-    dpsr_channel: bool = True       # the classical solution as an extra input channel
+    input_kind: str = "divergence"  # "divergence" (paper), "normals" (ablation, Table 8) or "indicator"
+    dpsr_channel: bool = True       # the classical solution as an extra input channel (implied by "indicator")
     coords: bool = True             # three grid-coordinate channels
     sigma: float = DEFAULT_SIGMA    # rasteriser smoothing, box units (a floor when the two below are set)
     sigma_voxels: float = 0.0       # ... at least this many voxels of the grid being built
@@ -39,7 +39,8 @@ class FNOConfig:
 
     @property
     def in_channels(self) -> int:
-        return (3 if self.input_kind == "normals" else 1) + int(self.dpsr_channel) + 3 * int(self.coords)
+        field = {"normals": 3, "indicator": 0}.get(self.input_kind, 1)
+        return field + int(self.dpsr_channel or self.input_kind == "indicator") + 3 * int(self.coords)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -100,20 +100,35 @@ def plausible_viewpoint(points: np.ndarray, viewpoint: np.ndarray) -> bool:
     return bool(gap <= 10 * np.linalg.norm(hi - lo))
 
 
-def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, seed: int = 0) -> float:
-    """The cloud's thickness: the median over points of the RMS distance of each point's k
-    nearest neighbours from their PCA plane (sqrt of the smallest eigenvalue of their
-    covariance), measured on a random subset of ``sample`` points. Units of the points.
+def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, seed: int = 0,
+                   quantile: float = 25.0) -> float:
+    """The cloud's thickness: a low quantile (``quantile`` percent) over points of the RMS residual
+    of a quadric height field fitted to each point's k nearest neighbours in their PCA frame,
+    measured on a random subset of ``sample`` points. Units of the points.
 
-    The subset fixes the neighbourhood's scale, so the estimate does not shrink as the
-    cloud gets denser: Gaussian position noise of std s gives a little under s (the plane
-    follows the noisy neighbours), a clean surface gives only its curvature over the
-    neighbourhood, which grows as clouds get sparser. Deterministic in ``seed``.
+    The quadric takes out the surface's curvature, which a plane fit would count as noise
+    wherever the neighbourhoods are wide (sparse clouds); the low quantile skips the
+    neighbourhoods that straddle an edge or a corner, where no smooth height field fits.
+    The subset fixes the neighbourhood's scale, so the estimate does not shrink as the cloud
+    gets denser. Gaussian position noise of std s gives a little under s (the frames follow
+    the noisy neighbours). Deterministic in ``seed``.
     """
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or len(p) < 4:
         raise NpsrError(f"noise estimation needs an (N, 3) cloud with N >= 4, got {p.shape}")
     if len(p) > sample:
         p = p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
-    smallest = np.linalg.eigvalsh(_covariances(p, _neighbours(p, k)))[:, 0]
-    return float(np.median(np.sqrt(np.maximum(smallest, 0.0))))
+    idx = _neighbours(p, k)
+    k = idx.shape[1]
+    if k <= 6:  # too few neighbours for a quadric: the plane's residual
+        smallest = np.linalg.eigvalsh(_covariances(p, idx))[:, 0]
+        return float(np.percentile(np.sqrt(np.maximum(smallest, 0.0)), quantile))
+    _, frames = np.linalg.eigh(_covariances(p, idx))                 # columns: normal, then tangents
+    q = p[idx] - p[idx].mean(axis=1, keepdims=True)
+    w, v, u = np.einsum("mki,mij->mkj", q, frames).transpose(2, 0, 1)  # (M, k) each: height, tangents
+    a = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=-1)  # (M, k, 6)
+    ata = np.einsum("mki,mkj->mij", a, a) + 1e-12 * np.eye(6)
+    coef = np.linalg.solve(ata, np.einsum("mki,mk->mi", a, w)[..., None])[..., 0]
+    res = w - np.einsum("mki,mi->mk", a, coef)
+    rms = np.sqrt((res ** 2).sum(axis=1) / (k - 6))
+    return float(np.percentile(rms, quantile))

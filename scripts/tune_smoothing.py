@@ -70,7 +70,7 @@ def fit(out: Path, resolution: int) -> None:
 
     conds = sorted({k[1] for k in keys})
     rules = []
-    for a in (0.5, 0.6, 0.7, 0.8, 1.0, 1.2):
+    for a in (0.4, 0.5, 0.6, 0.7, 0.8, 1.0, 1.2):
         for b in (0.0, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0):
             per = {c: [at(max(a / resolution, b * noise[k]) * 64, cases[k]) for k in keys if k[1] == c] for c in conds}
             rules.append((a, b, {c: np.mean([x[0] for x in v]) for c, v in per.items()},

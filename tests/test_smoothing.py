@@ -36,6 +36,18 @@ def test_noise_estimate_of_clean_surfaces_is_small_and_deterministic():
     assert a == estimate_noise(p)
 
 
+def test_noise_estimate_of_sparse_clean_curved_or_edged_surfaces_is_small():
+    import trimesh
+    # 1 000 points: 16-neighbour patches are wide, so a plane fit would see curvature and edges
+    p, _ = sphere_cloud(1000, r=0.3)
+    cube, _ = trimesh.sample.sample_surface_even(trimesh.creation.box((0.8, 0.8, 0.8)), 1000, seed=0)
+    torus, _ = trimesh.sample.sample_surface_even(trimesh.creation.torus(0.3, 0.08), 1000, seed=0)
+    for clean in (p, cube, torus):
+        assert estimate_noise(clean) < 0.001
+    noisy = cube + 0.005 * np.random.default_rng(1).standard_normal(cube.shape)
+    assert 0.0025 < estimate_noise(noisy) < 0.005
+
+
 def test_rule_is_the_largest_of_its_three_terms():
     p = torch.as_tensor(_plane(4000, 0.01))
     assert smoothing(p, 64, 0.01) == 0.01
@@ -100,3 +112,14 @@ def test_points_threshold_is_not_pulled_by_noise_where_the_field_saturates_on_on
     noisy = on + 0.02 * rng.standard_normal(on.shape)       # symmetric about the surface
     r = np.linalg.norm(extract_mesh(occ, method="points", points=noisy).vertices, axis=1)
     assert abs(r.mean() - 0.3) < 0.002  # the old in-band median gave 0.3056
+
+
+def test_indicator_input_is_the_classical_solution_alone():
+    from npsr.poisson import dpsr
+    p, n = sphere_cloud(3000, r=0.3)
+    pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
+    cfg = FNOConfig(input_kind="indicator", dpsr_channel=False, sigma=0.0, sigma_voxels=0.5)
+    x = make_inputs(pt, nt, 32, cfg)
+    assert x.shape == (1, cfg.in_channels, 32, 32, 32) and cfg.in_channels == 4
+    assert torch.allclose(x[0, 0], dpsr(pt, nt, 32, 0.5 / 32)[0])
+    assert torch.allclose(x[0, 1:], make_inputs(pt, nt, 32, FNOConfig(sigma=0.0, sigma_voxels=0.5))[0, 2:])  # coordinates
