@@ -13,6 +13,8 @@ used. With fewer than 16 points left it falls back to Otsu.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 import trimesh
@@ -52,8 +54,8 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
         if points is None:
             raise ValueError('the "points" threshold needs the input points')
         p = np.asarray(points, dtype=np.float64)
-        p = p[::-(-len(p) // LEVEL_POINTS)]
-        p = p[near_band(occ, lo, hi, p) & dense(p)]
+        p = p[::max(1, math.ceil(len(p) / LEVEL_POINTS))]
+        p = p[_near_band(occ, lo, hi, p) & _dense(p)]
         v = sample_grid(torch.as_tensor(occ, dtype=torch.float32)[None],
                         torch.as_tensor(p, dtype=torch.float32)[None])[0].numpy()
         level = float(np.median(v)) if len(v) >= 16 else level
@@ -61,7 +63,7 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
     return round(level, 5)
 
 
-def near_band(occ: np.ndarray, lo: float, hi: float, points: np.ndarray, voxels: float = BAND_VOXELS) -> np.ndarray:
+def _near_band(occ: np.ndarray, lo: float, hi: float, points: np.ndarray, voxels: float = BAND_VOXELS) -> np.ndarray:
     """(N,) mask of the (N, 3) box-unit ``points`` within ``voxels`` voxels of a voxel of ``occ``
     (n, n, n) whose value lies strictly between ``lo`` and ``hi``."""
     n = occ.shape[0]
@@ -72,7 +74,7 @@ def near_band(occ: np.ndarray, lo: float, hi: float, points: np.ndarray, voxels:
     return np.isfinite(d)
 
 
-def dense(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
+def _dense(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
     """(N,) mask of the points whose mean distance to their ``k`` nearest neighbours is at most
     ``factor`` times the median of that distance (statistical outlier removal)."""
     if len(points) <= k:

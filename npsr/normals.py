@@ -32,11 +32,15 @@ def _neighbours(points: np.ndarray, k: int) -> np.ndarray:
     return idx.reshape(len(points), k)
 
 
-def _covariances(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """(M, 3, 3) covariances of the neighbourhoods ``points[idx]`` ((M, k) indices)."""
-    q = points[idx]                                                # (M, k, 3)
-    q = q - q.mean(axis=1, keepdims=True)
-    return np.einsum("mki,mkj->mij", q, q) / idx.shape[1]
+def _centred(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """(M, k, 3) neighbourhoods ``points[idx]`` ((M, k) indices), each minus its mean."""
+    q = points[idx]
+    return q - q.mean(axis=1, keepdims=True)
+
+
+def _covariances(q: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) covariances of (M, k, 3) centred neighbourhoods."""
+    return np.einsum("mki,mkj->mij", q, q) / q.shape[1]
 
 
 def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndarray | None = None) -> np.ndarray:
@@ -47,7 +51,7 @@ def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndar
     if k < 3:
         raise NpsrError(f"normal estimation needs k >= 3 neighbours, got {k}")
     idx = _neighbours(p, k) if neighbours is None else neighbours
-    _, vec = np.linalg.eigh(_covariances(p, idx))                  # ascending eigenvalues
+    _, vec = np.linalg.eigh(_covariances(_centred(p, idx)))        # ascending eigenvalues
     n = vec[:, :, 0]
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return n / np.where(length > 0, length, 1.0)
@@ -118,13 +122,11 @@ def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, s
         raise NpsrError(f"noise estimation needs an (N, 3) cloud with N >= 4, got {p.shape}")
     if len(p) > sample:
         p = p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
-    idx = _neighbours(p, k)
-    k = idx.shape[1]
+    q = _centred(p, _neighbours(p, k))                                # (M, k, 3)
+    k = q.shape[1]
+    evals, frames = np.linalg.eigh(_covariances(q))                   # columns: normal, then tangents
     if k <= 6:  # too few neighbours for a quadric: the plane's residual
-        smallest = np.linalg.eigvalsh(_covariances(p, idx))[:, 0]
-        return float(np.percentile(np.sqrt(np.maximum(smallest, 0.0)), quantile))
-    _, frames = np.linalg.eigh(_covariances(p, idx))                 # columns: normal, then tangents
-    q = p[idx] - p[idx].mean(axis=1, keepdims=True)
+        return float(np.percentile(np.sqrt(np.maximum(evals[:, 0], 0.0)), quantile))
     w, v, u = np.einsum("mki,mij->mkj", q, frames).transpose(2, 0, 1)  # (M, k) each: height, tangents
     a = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=-1)  # (M, k, 6)
     ata = np.einsum("mki,mkj->mij", a, a) + 1e-12 * np.eye(6)
