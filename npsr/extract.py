@@ -1,8 +1,14 @@
 """Occupancy grid -> watertight mesh: a threshold, then marching cubes on the soft field (paper 3.3).
 
 Thresholds: "otsu" (the paper), "iso" (0.5), "mean", and "points": the median of the field at
-the input points near the surface, so that the surface passes through the points as DPSR's
-does. "Near" is within ``BAND_VOXELS`` voxels of the transition band (the voxels between
+the midpoints between the input points near the surface and their 8 nearest neighbours, so that
+the surface passes through the points as DPSR's does. Midpoints, not the points themselves: at
+sparse points on a fine grid the network answers each point's own splat with a local dip or
+bump (a 1 000-point cube at 128^3 reads 0.33 at its points and 0.5 between them, which inflated
+the mesh by half a voxel); midpoints sit between splats, and under noise they average two
+draws. On a curved surface a midpoint lies inside it by about (spacing)^2 / (8 radius): for
+1 000 points on a sphere of radius 0.4 the median offset is 0.0008 of the box (0.1 voxel at
+128^3), for 3 000 points 0.0003. "Near" is within ``BAND_VOXELS`` voxels of the transition band (the voxels between
 Otsu's two class means): a window that is symmetric about the surface, so noisy points on
 both sides count equally, while outliers far from the surface are left out. (Keeping only
 the points whose value lies inside the band is not symmetric: where the field saturates
@@ -26,6 +32,7 @@ from .rasterize import sample_grid
 
 BAND_VOXELS = 4.0     # how far from the transition band an input point may lie to set the "points" level
 LEVEL_POINTS = 20000  # at most this many input points set it
+MIDPOINT_NEIGHBOURS = 8  # the field is read halfway from each of them to this many nearest neighbours
 
 
 def _otsu(x: np.ndarray) -> tuple[float, float, float]:
@@ -56,9 +63,10 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
         p = np.asarray(points, dtype=np.float64)
         p = p[::max(1, math.ceil(len(p) / LEVEL_POINTS))]
         p = p[_near_band(occ, lo, hi, p) & _dense(p)]
-        v = sample_grid(torch.as_tensor(occ, dtype=torch.float32)[None],
-                        torch.as_tensor(p, dtype=torch.float32)[None])[0].numpy()
-        level = float(np.median(v)) if len(v) >= 16 else level
+        if len(p) >= 16:
+            v = sample_grid(torch.as_tensor(occ, dtype=torch.float32)[None],
+                            torch.as_tensor(_midpoints(p), dtype=torch.float32)[None])[0].numpy()
+            level = float(np.median(v))
     # rounded, so that the round-off of the field (thread counts, devices) does not move the mesh
     return round(level, 5)
 
@@ -82,6 +90,13 @@ def _dense(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
     d, _ = cKDTree(points).query(points, k=k + 1, workers=-1)
     m = d[:, 1:].mean(axis=1)
     return m <= factor * np.median(m)
+
+
+def _midpoints(points: np.ndarray, k: int = MIDPOINT_NEIGHBOURS) -> np.ndarray:
+    """(N * k, 3) midpoints between each of the (N, 3) ``points`` and its ``k`` nearest neighbours."""
+    k = min(k, len(points) - 1)
+    _, idx = cKDTree(points).query(points, k=k + 1, workers=-1)
+    return (0.5 * (points[:, None] + points[idx[:, 1:]])).reshape(-1, 3)
 
 
 def extract_mesh(occ: np.ndarray, level: float | None = None, method: str = "otsu",

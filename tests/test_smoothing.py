@@ -1,6 +1,7 @@
 """The per-cloud smoothing rule: noise estimate, max of the three terms, batches, the DPSR baseline."""
 
 import numpy as np
+from scipy.spatial import cKDTree
 import pytest
 import torch
 
@@ -112,6 +113,22 @@ def test_points_threshold_is_not_pulled_by_noise_where_the_field_saturates_on_on
     noisy = on + 0.02 * rng.standard_normal(on.shape)       # symmetric about the surface
     r = np.linalg.norm(extract_mesh(occ, method="points", points=noisy).vertices, axis=1)
     assert abs(r.mean() - 0.3) < 0.002  # the old in-band median gave 0.3056
+
+
+def test_points_threshold_is_not_set_by_the_fields_response_at_each_point():
+    """Sparse points on a fine grid: the field dips at each point's own splat (as the network's
+    does at 1 000 points and 128^3) and is 0.5 between them; the level must follow the surface."""
+    from npsr.extract import extract_mesh, threshold
+    from npsr.rasterize import grid_centers
+    n = 96
+    g = grid_centers(n).numpy()
+    on, _ = sphere_cloud(600, r=0.3)                         # about 7 voxels apart
+    occ = np.clip(0.5 + (0.3 - np.linalg.norm(g, axis=-1)) / 0.05, 0, 1)
+    d2, _ = cKDTree(on).query(g.reshape(-1, 3))
+    occ = (occ - 0.2 * np.exp(-0.5 * (d2.reshape(occ.shape) * n / 0.7) ** 2)).astype(np.float32)  # dips of 0.2, 0.7 voxel wide
+    assert threshold(occ, "points", on) == pytest.approx(0.5, abs=0.02)  # the points themselves read about 0.3
+    r = np.linalg.norm(extract_mesh(occ, method="points", points=on).vertices, axis=1)
+    assert abs(np.median(r) - 0.3) < 0.002
 
 
 def test_indicator_input_is_the_classical_solution_alone():
