@@ -65,9 +65,9 @@ def _threshold_scores(model: FNO3d, records, cfg: TrainConfig, resolution: int) 
     """Table 7: CD-L1 and F@1% of the same fields cut at each threshold."""
     out: dict[str, list[tuple[float, float]]] = {"otsu": [], "iso": [], "mean": [], "points": []}
     model.eval()
-    for i, rec, occ, p in val_fields(model, records, cfg, resolution):
+    for i, rec, occ, p, n in val_fields(model, records, cfg, resolution):
         for method in out:
-            out[method].append(score_field(occ, rec, cfg, i, method, p))
+            out[method].append(score_field(occ, rec, cfg, i, method, p, n))
     return {k: (float(np.mean([a for a, _ in v])), float(np.mean([b for _, b in v]))) for k, v in out.items()}
 
 

@@ -6,9 +6,11 @@ the surface passes through the points as DPSR's does. Midpoints, not the points 
 sparse points on a fine grid the network answers each point's own splat with a local dip or
 bump (a 1 000-point cube at 128^3 reads 0.33 at its points and 0.5 between them, which inflated
 the mesh by half a voxel); midpoints sit between splats, and under noise they average two
-draws. On a curved surface a midpoint lies inside it by about (spacing)^2 / (8 radius): for
-1 000 points on a sphere of radius 0.4 the median offset is 0.0008 of the box (0.1 voxel at
-128^3), for 3 000 points 0.0003. "Near" is within ``BAND_VOXELS`` voxels of the transition band (the voxels between
+draws. On a curved surface a chord's midpoint lies off the surface by its sagitta, about
+(spacing)^2 / (8 radius): for 1 000 points on a sphere of radius 0.4 the median is 0.0008 of
+the box (0.1 voxel at 128^3). With the normals given, each midpoint is moved to the cubic
+Hermite midpoint of its two points, by ``(p_j - p_i) . (n_j - n_i) / 8`` along their mean
+normal, which is the sagitta on a sphere and 0 on a plane. "Near" is within ``BAND_VOXELS`` voxels of the transition band (the voxels between
 Otsu's two class means): a window that is symmetric about the surface, so noisy points on
 both sides count equally, while outliers far from the surface are left out. (Keeping only
 the points whose value lies inside the band is not symmetric: where the field saturates
@@ -48,8 +50,10 @@ def _otsu(x: np.ndarray) -> tuple[float, float, float]:
     return 0.5 * (a + b), a, b
 
 
-def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None = None) -> float:
-    """The level at which to cut an occupancy grid: "otsu", "iso", "mean" or "points" (needs ``points``)."""
+def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None = None,
+              normals: np.ndarray | None = None) -> float:
+    """The level at which to cut an occupancy grid: "otsu", "iso", "mean" or "points" (needs ``points``
+    (N, 3) box units; ``normals`` (N, 3) outward unit normals, optional, correct for curvature)."""
     if method == "iso":
         return 0.5
     if method == "mean":
@@ -61,11 +65,16 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
         if points is None:
             raise ValueError('the "points" threshold needs the input points')
         p = np.asarray(points, dtype=np.float64)
-        p = p[::max(1, math.ceil(len(p) / LEVEL_POINTS))]
-        p = p[_near_band(occ, lo, hi, p) & _dense(p)]
+        nrm = None if normals is None else np.asarray(normals, dtype=np.float64)
+        if nrm is not None and nrm.shape != p.shape:
+            raise ValueError(f"normals {nrm.shape} do not match points {p.shape}")
+        stride = max(1, math.ceil(len(p) / LEVEL_POINTS))
+        p, nrm = p[::stride], None if nrm is None else nrm[::stride]
+        keep = _near_band(occ, lo, hi, p) & _dense(p)
+        p, nrm = p[keep], None if nrm is None else nrm[keep]
         if len(p) >= 16:
             v = sample_grid(torch.as_tensor(occ, dtype=torch.float32)[None],
-                            torch.as_tensor(_midpoints(p), dtype=torch.float32)[None])[0].numpy()
+                            torch.as_tensor(_midpoints(p, nrm), dtype=torch.float32)[None])[0].numpy()
             level = float(np.median(v))
     # rounded, so that the round-off of the field (thread counts, devices) does not move the mesh
     return round(level, 5)
@@ -92,17 +101,27 @@ def _dense(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
     return m <= factor * np.median(m)
 
 
-def _midpoints(points: np.ndarray, k: int = MIDPOINT_NEIGHBOURS) -> np.ndarray:
-    """(N * k, 3) midpoints between each of the (N, 3) ``points`` and its ``k`` nearest neighbours."""
+def _midpoints(points: np.ndarray, normals: np.ndarray | None = None, k: int = MIDPOINT_NEIGHBOURS) -> np.ndarray:
+    """(N * k, 3) midpoints between each of the (N, 3) ``points`` and its ``k`` nearest neighbours;
+    with (N, 3) unit ``normals``, the Hermite midpoints (corrected for the chord's sagitta)."""
     k = min(k, len(points) - 1)
     _, idx = cKDTree(points).query(points, k=k + 1, workers=-1)
-    return (0.5 * (points[:, None] + points[idx[:, 1:]])).reshape(-1, 3)
+    pj = points[idx[:, 1:]]                                   # (N, k, 3)
+    mid = 0.5 * (points[:, None] + pj)
+    if normals is not None:
+        nj = normals[idx[:, 1:]]
+        nbar = normals[:, None] + nj
+        nbar /= np.maximum(np.linalg.norm(nbar, axis=-1, keepdims=True), 1e-12)
+        sag = ((pj - points[:, None]) * (nj - normals[:, None])).sum(-1, keepdims=True) / 8
+        mid += sag * nbar
+    return mid.reshape(-1, 3)
 
 
 def extract_mesh(occ: np.ndarray, level: float | None = None, method: str = "otsu",
-                 points: np.ndarray | None = None) -> trimesh.Trimesh:
+                 points: np.ndarray | None = None, normals: np.ndarray | None = None) -> trimesh.Trimesh:
     """Watertight mesh of ``occ`` (n, n, n) in box units ([-0.5, 0.5]^3), inside where occ > level
-    (default: ``threshold(occ, method, points)``; ``points`` (N, 3) box units).
+    (default: ``threshold(occ, method, points, normals)``; ``points`` (N, 3) box units, ``normals``
+    (N, 3) their outward unit normals).
 
     Raises ValueError when the field is constant (no surface at any level).
     """
@@ -112,5 +131,5 @@ def extract_mesh(occ: np.ndarray, level: float | None = None, method: str = "ots
     if occ.max() - occ.min() < 1e-8:
         raise ValueError("occupancy grid is constant: no surface")
     if level is None:
-        level = threshold(occ, method, points)
+        level = threshold(occ, method, points, normals)
     return mesh_from_field(occ, level)

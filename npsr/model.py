@@ -1,7 +1,11 @@
 """The Fourier Neural Operator of nPSR (paper 3.2), in one file.
 
 lifting (Linear) -> 4 Fourier blocks -> projection (Linear, GELU, Linear).
-A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the
+With ``residual`` the projection is a correction to the classical solution: the output is
+``0.5 + a * chi + projection``, where chi is the DPSR input channel (unit RMS, 0 at the
+points) and ``a`` a learned scalar. The correction the network learns on a coarse grid is
+then added to the classical field of the grid it runs on, so a finer grid keeps the finer
+detail of the classical solution (resolution agnosticism). A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the
 last. Tensors are channels-first (B, C, X, Y, Z); the pointwise layers are
 ``nn.Linear`` parameters applied as one batched matrix product over the channels
 (``pointwise``), which needs no layout copies. The output is the occupancy grid
@@ -36,11 +40,23 @@ class FNOConfig:
     sigma_noise: float = 0.0        # ... at least this multiple of the cloud's estimated noise (box units)
     block: str = "fourier"          # "fourier" (paper) or "conv3d" (3x3x3 periodic convolutions, Table 6)
     extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
+    residual: bool = False          # output 0.5 + a * (DPSR channel) + network: the network learns a correction
 
     @property
     def in_channels(self) -> int:
         field = {"normals": 3, "indicator": 0}.get(self.input_kind, 1)
-        return field + int(self.dpsr_channel or self.input_kind == "indicator") + 3 * int(self.coords)
+        return field + int(self.has_dpsr) + 3 * int(self.coords)
+
+    @property
+    def has_dpsr(self) -> bool:
+        return self.dpsr_channel or self.input_kind == "indicator"
+
+    @property
+    def dpsr_index(self) -> int:
+        """Input channel holding the DPSR indicator (the last field channel, before the coordinates)."""
+        if not self.has_dpsr:
+            raise ValueError("this model has no DPSR channel")
+        return self.in_channels - 3 * int(self.coords) - 1
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,6 +105,14 @@ class FNO3d(nn.Module):
         self.proj1 = nn.Linear(w, cfg.proj_hidden)
         self.proj2 = nn.Linear(cfg.proj_hidden, 1)
         self.act = nn.GELU()
+        if cfg.residual:
+            if not cfg.has_dpsr:
+                raise ValueError("residual needs the DPSR channel (dpsr_channel or input_kind 'indicator')")
+            self.res_scale = nn.Parameter(torch.tensor(0.5))
+
+    def _add_residual(self, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """(B, X, Y, Z) projection + 0.5 + a * (B, X, Y, Z) DPSR channel of ``x`` (the same slab)."""
+        return out + (0.5 + self.res_scale * x[:, self.cfg.dpsr_index])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.training or torch.is_grad_enabled() or self.cfg.block != "fourier":
@@ -102,7 +126,8 @@ class FNO3d(nn.Module):
             v = self.act(pointwise(skip, v, add=spec(v)))
             if i < len(self.spectral) - 1:
                 v = self.drop(v)
-        return pointwise(self.proj2, self.act(pointwise(self.proj1, v)))[:, 0]
+        out = pointwise(self.proj2, self.act(pointwise(self.proj1, v)))[:, 0]
+        return self._add_residual(out, x) if self.cfg.residual else out
 
     def _forward_slabs(self, x: torch.Tensor) -> torch.Tensor:
         """The same function without autograd, computed in x-slabs of about ``SLAB_VOXELS`` voxels.
@@ -139,4 +164,6 @@ class FNO3d(nn.Module):
         for s in range(s_count):
             h = torch.ops.aten.gelu_(pointwise(self.proj1, v[s]))
             out[s] = pointwise(self.proj2, h)[:, 0]
+            if self.cfg.residual:
+                out[s] = self._add_residual(out[s], x[:, :, s * step:(s + 1) * step])
         return out.permute(1, 0, 2, 3, 4).reshape(b, nx, ny, nz)

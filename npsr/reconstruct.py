@@ -83,7 +83,8 @@ class _Method:
         with torch.inference_mode():
             field = self._field(p, n, r)[0].float().cpu().numpy()
         try:
-            mesh = extract_mesh(field, level=self._level(field, threshold), method=threshold, points=p.cpu().numpy())
+            mesh = extract_mesh(field, level=self._level(field, threshold), method=threshold,
+                                points=p.cpu().numpy(), normals=n.cpu().numpy())
         except ValueError as e:
             raise NpsrError(f"no surface found: {e}") from None
         mesh.vertices = box.inverse(mesh.vertices)

@@ -153,22 +153,22 @@ def _distributed() -> tuple[int, int]:
 
 
 def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int):
-    """(index, record, (n, n, n) occupancy, (N, 3) input points) of each held-back shape, from 3 000 points
-    with noise 0.005 (box units)."""
+    """(index, record, (n, n, n) occupancy, (N, 3) input points, (N, 3) their normals) of each held-back
+    shape, from 3 000 points with noise 0.005 (box units)."""
     with torch.inference_mode():
         for i, rec in enumerate(records):
             rng = np.random.default_rng([cfg.seed, 99, i])
             p, n = corrupt(rec["points"], rec["normals"], rng, 3000, 0.005 * cfg.model.extent)
             x = make_inputs(torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32),
                             resolution, cfg.model)
-            yield i, rec, model(x)[0].numpy(), p
+            yield i, rec, model(x)[0].numpy(), p, n
 
 
 def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "points",
-                points: np.ndarray | None = None) -> tuple[float, float]:
+                points: np.ndarray | None = None, normals: np.ndarray | None = None) -> tuple[float, float]:
     """(Chamfer-L1, F-score@1%) in the unit box of the mesh of ``occ`` cut by ``method`` (as at inference)."""
     try:
-        mesh = extract_mesh(occ, method=method, points=points)
+        mesh = extract_mesh(occ, method=method, points=points, normals=normals)
         mp, mn = sample_surface(mesh, 20000, seed=i)
     except ValueError:
         mp, mn = np.zeros((0, 3)), None
@@ -179,7 +179,8 @@ def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "points",
 def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[str, float]:
     """Chamfer-L1 and F-score@1% on held-back shapes, 3 000 points with noise 0.005 (unit-box units)."""
     model.eval()
-    scores = [score_field(occ, rec, cfg, i, points=p) for i, rec, occ, p in val_fields(model, records, cfg, resolution)]
+    scores = [score_field(occ, rec, cfg, i, points=p, normals=n)
+              for i, rec, occ, p, n in val_fields(model, records, cfg, resolution)]
     model.train()
     return {f"val_cd_{resolution}": float(np.mean([c for c, _ in scores])),
             f"val_f_{resolution}": float(np.mean([f for _, f in scores]))}
@@ -244,7 +245,7 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
     return sorted({32, 64, cfg.resolution})
 
 
-ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block")
+ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual")
 
 
 def _init_from(model: FNO3d, path: str) -> None:

@@ -53,6 +53,22 @@ def test_fno_runs_at_any_resolution(n):
     assert torch.isfinite(out).all()
 
 
+def test_residual_model_adds_the_classical_channel_to_its_correction():
+    """With ``residual`` the output is 0.5 + a * (DPSR channel) + the plain network's output."""
+    torch.manual_seed(6)
+    cfg = FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, residual=True)
+    net = FNO3d(cfg).eval()
+    plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0)).eval()
+    plain.load_state_dict({k: v for k, v in net.state_dict().items() if k != "res_scale"})
+    x = torch.randn(1, cfg.in_channels, 8, 8, 8)
+    assert cfg.dpsr_index == 1  # divergence, DPSR, then three coordinates
+    with torch.no_grad():
+        net.res_scale.fill_(0.7)
+        assert torch.allclose(net._forward_full(x), plain._forward_full(x) + 0.5 + 0.7 * x[:, 1], atol=1e-6)
+    with pytest.raises(ValueError, match="DPSR channel"):
+        FNO3d(FNOConfig(dpsr_channel=False, residual=True))
+
+
 def test_channels_first_model_matches_a_channels_last_reference():
     """The pointwise layers as batched matmuls equal nn.Linear on channels-last data."""
     torch.manual_seed(3)
@@ -67,12 +83,13 @@ def test_channels_first_model_matches_a_channels_last_reference():
     assert torch.allclose(net(x), ref, atol=1e-5)
 
 
-@pytest.mark.parametrize("shape,slab", [((2, 10, 12, 8), 96), ((1, 16, 16, 16), 1 << 15), ((1, 12, 8, 6), 1)])
-def test_slab_inference_path_matches_the_autograd_path(shape, slab, monkeypatch):
+@pytest.mark.parametrize("shape,slab,residual", [((2, 10, 12, 8), 96, False), ((1, 16, 16, 16), 1 << 15, False),
+                                                 ((1, 12, 8, 6), 1, False), ((2, 10, 12, 8), 96, True)])
+def test_slab_inference_path_matches_the_autograd_path(shape, slab, residual, monkeypatch):
     """The in-place, slab-by-slab inference pass is the same function as the plain pass."""
     import npsr.model
     torch.manual_seed(4)
-    cfg = FNOConfig(width=6, modes=3, proj_hidden=5, dropout=0.0)
+    cfg = FNOConfig(width=6, modes=3, proj_hidden=5, dropout=0.0, residual=residual)
     net = FNO3d(cfg).eval()
     x = torch.randn(shape[0], cfg.in_channels, *shape[1:])
     with torch.no_grad():

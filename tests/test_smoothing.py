@@ -131,6 +131,19 @@ def test_points_threshold_is_not_set_by_the_fields_response_at_each_point():
     assert abs(np.median(r) - 0.3) < 0.002
 
 
+def test_points_threshold_with_normals_corrects_the_sagitta_of_sparse_points_on_a_curved_surface():
+    """Midpoints of chords lie inside a sphere; the Hermite midpoints (with the normals) lie on it."""
+    from npsr.extract import extract_mesh
+    from npsr.rasterize import grid_centers
+    g = grid_centers(64).numpy()
+    occ = np.clip(0.5 + (0.3 - np.linalg.norm(g, axis=-1)) / 0.05, 0, 1).astype(np.float32)
+    on, nrm = sphere_cloud(300, r=0.3)                        # about 0.06 apart: a sagitta of about 0.002
+    plain = np.median(np.linalg.norm(extract_mesh(occ, method="points", points=on).vertices, axis=1))
+    hermite = np.median(np.linalg.norm(extract_mesh(occ, method="points", points=on, normals=nrm).vertices, axis=1))
+    assert 0.3 - plain > 0.0015
+    assert abs(hermite - 0.3) < 0.0005
+
+
 def test_indicator_input_is_the_classical_solution_alone():
     from npsr.poisson import dpsr
     p, n = sphere_cloud(3000, r=0.3)
