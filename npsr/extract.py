@@ -2,22 +2,25 @@
 
 Thresholds: "otsu" (the paper), "iso" (0.5), "mean", and "points": the median of the field at
 the midpoints between the input points near the surface and their 8 nearest neighbours, so that
-the surface passes through the points as DPSR's does. Midpoints, not the points themselves: at
-sparse points on a fine grid the network answers each point's own splat with a local dip or
-bump (a 1 000-point cube at 128^3 reads 0.33 at its points and 0.5 between them, which inflated
-the mesh by half a voxel); midpoints sit between splats, and under noise they average two
-draws. On a curved surface a chord's midpoint lies off the surface by its sagitta, about
-(spacing)^2 / (8 radius): for 1 000 points on a sphere of radius 0.4 the median is 0.0008 of
-the box (0.1 voxel at 128^3). With the normals given, each midpoint is moved to the cubic
-Hermite midpoint of its two points, by ``(p_j - p_i) . (n_j - n_i) / 8`` along their mean
-normal, which is the sagitta on a sphere and 0 on a plane. "Near" is within ``BAND_VOXELS`` voxels of the transition band (the voxels between
-Otsu's two class means): a window that is symmetric about the surface, so noisy points on
-both sides count equally, while outliers far from the surface are left out. (Keeping only
-the points whose value lies inside the band is not symmetric: where the field saturates
-faster on one side, noisy points there drop out and the level moves.) Isolated points (mean
-distance to their 8 nearest neighbours over 3 times the median) are left out too: many
-outliers make a wide band of their own. At most ``LEVEL_POINTS`` points, evenly strided, are
-used. With fewer than 16 points left it falls back to Otsu.
+the surface passes through the points as DPSR's does.
+
+Midpoints, not the points themselves: at sparse points on a fine grid the network answers each
+point's own splat with a local dip or bump (a 1 000-point cube at 128^3 reads 0.33 at its points
+and 0.5 between them, which inflated the mesh by half a voxel); midpoints sit between splats,
+and under noise they average two draws. On a curved surface a chord's midpoint lies off the
+surface by its sagitta, about (spacing)^2 / (8 radius): for 1 000 points on a sphere of radius
+0.4 the median is 0.0008 of the box (0.1 voxel at 128^3). With the normals given, each midpoint
+is moved to the cubic Hermite midpoint of its two points, by ``(p_j - p_i) . (n_j - n_i) / 8``
+along their mean normal, which is the sagitta on a sphere and 0 on a plane.
+
+"Near" is within ``BAND_VOXELS`` voxels of the transition band (the voxels between Otsu's two
+class means): a window that is symmetric about the surface, so noisy points on both sides count
+equally, while outliers far from the surface are left out. (Keeping only the points whose value
+lies inside the band is not symmetric: where the field saturates faster on one side, noisy
+points there drop out and the level moves.) Isolated points (mean distance to their 8 nearest
+neighbours over 3 times the median) are left out too: many outliers make a wide band of their
+own. At most ``LEVEL_POINTS`` points, evenly strided, are used. With fewer than 16 points left
+it falls back to Otsu.
 """
 from __future__ import annotations
 
@@ -65,16 +68,14 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
         if points is None:
             raise ValueError('the "points" threshold needs the input points')
         p = np.asarray(points, dtype=np.float64)
-        nrm = None if normals is None else np.asarray(normals, dtype=np.float64)
-        if nrm is not None and nrm.shape != p.shape:
-            raise ValueError(f"normals {nrm.shape} do not match points {p.shape}")
-        stride = max(1, math.ceil(len(p) / LEVEL_POINTS))
-        p, nrm = p[::stride], None if nrm is None else nrm[::stride]
-        keep = _near_band(occ, lo, hi, p) & _dense(p)
-        p, nrm = p[keep], None if nrm is None else nrm[keep]
-        if len(p) >= 16:
+        if normals is not None and np.shape(normals) != p.shape:
+            raise ValueError(f"normals {np.shape(normals)} do not match points {p.shape}")
+        idx = np.arange(0, len(p), max(1, math.ceil(len(p) / LEVEL_POINTS)))  # evenly strided
+        idx = idx[_near_band(occ, lo, hi, p[idx]) & _dense(p[idx])]
+        if len(idx) >= 16:
+            nrm = None if normals is None else np.asarray(normals, dtype=np.float64)[idx]
             v = sample_grid(torch.as_tensor(occ, dtype=torch.float32)[None],
-                            torch.as_tensor(_midpoints(p, nrm), dtype=torch.float32)[None])[0].numpy()
+                            torch.as_tensor(_midpoints(p[idx], nrm), dtype=torch.float32)[None])[0].numpy()
             level = float(np.median(v))
     # rounded, so that the round-off of the field (thread counts, devices) does not move the mesh
     return round(level, 5)

@@ -1,12 +1,11 @@
 """The Fourier Neural Operator of nPSR (paper 3.2), in one file.
 
 lifting (Linear) -> 4 Fourier blocks -> projection (Linear, GELU, Linear).
+A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the last.
 With ``residual`` the projection is a correction to the classical solution: the output is
 ``0.5 + a * chi + projection``, where chi is the DPSR input channel (unit RMS, 0 at the
-points) and ``a`` a learned scalar. The correction the network learns on a coarse grid is
-then added to the classical field of the grid it runs on, so a finer grid keeps the finer
-detail of the classical solution (resolution agnosticism). A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the
-last. Tensors are channels-first (B, C, X, Y, Z); the pointwise layers are
+points) and ``a`` a learned scalar, so a finer grid keeps the finer detail of the classical
+field it runs on. Tensors are channels-first (B, C, X, Y, Z); the pointwise layers are
 ``nn.Linear`` parameters applied as one batched matrix product over the channels
 (``pointwise``), which needs no layout copies. The output is the occupancy grid
 (B, X, Y, Z), about 1 inside and 0 outside.
