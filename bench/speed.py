@@ -2,7 +2,8 @@
 
     python bench/speed.py --points 25000 --resolution 32 64 128 256 --repeats 5 --out docs/speed
 
-Stages: rasterise (splat + spectral divergence + DPSR channel), FNO, threshold (Otsu),
+Stages: denoising along the normals (the model's passes), rasterise (splat + spectral divergence
++ DPSR channel), FNO, the threshold through the points (the default; with the normals),
 marching cubes (with mesh building); the whole ``reconstruct`` call; Open3D screened
 Poisson at depth log2(resolution). Medians of ``--repeats`` runs after a warm-up.
 Writes ``speed.md`` (a table) and ``speed.png`` (time against resolution).
@@ -31,6 +32,7 @@ def _median(f, repeats):
 
 def main() -> None:
     from npsr import Reconstructor
+    from npsr.denoise import denoise
     from npsr.data import generated_mesh
     from npsr.extract import extract_mesh, threshold
     from npsr.features import make_inputs
@@ -64,8 +66,10 @@ def main() -> None:
             row = {"resolution": r,
                    "rasterise": _median(lambda: make_inputs(pt, nt, r, rec.cfg), a.repeats),
                    "fno": _median(lambda: rec.model(x), a.repeats)}
-        row["threshold"] = _median(lambda: threshold(occ), a.repeats)
-        lvl = threshold(occ)
+        row["denoise"] = _median(lambda: denoise(pt, nt, rec.denoise), a.repeats)
+        pn, nn = pt.numpy(), nt.numpy()
+        row["threshold"] = _median(lambda: threshold(occ, "points", pn, nn), a.repeats)
+        lvl = threshold(occ, "points", pn, nn)
         row["marching_cubes"] = _median(lambda: extract_mesh(occ, level=lvl), a.repeats)
         row["reconstruct"] = _median(lambda: rec.reconstruct(p, n, r), a.repeats)
         row["open3d_spsr"] = _median(lambda: spsr.reconstruct(p, n, r), a.repeats) if spsr else float("nan")
@@ -73,10 +77,10 @@ def main() -> None:
         rows.append(row)
         print(row, flush=True)
     lines = [f"{a.points} points, torch {torch.__version__}, {torch.get_num_threads()} threads; medians of {a.repeats} runs (s)\n",
-             "| resolution | rasterise | FNO | Otsu | marching cubes | whole reconstruct | Open3D SPSR (depth) | ratio |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| resolution | denoise | rasterise | FNO | points threshold | marching cubes | whole reconstruct | Open3D SPSR (depth) | ratio |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['resolution']} | {r['rasterise']:.3f} | {r['fno']:.3f} | {r['threshold']:.3f} | "
+        lines.append(f"| {r['resolution']} | {r['denoise']:.3f} | {r['rasterise']:.3f} | {r['fno']:.3f} | {r['threshold']:.3f} | "
                      f"{r['marching_cubes']:.3f} | {r['reconstruct']:.3f} | {r['open3d_spsr']:.3f} ({r['depth']}) | "
                      f"{r['reconstruct'] / r['open3d_spsr']:.2f} |")
     (out / "speed.md").write_text("\n".join(lines) + "\n")

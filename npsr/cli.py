@@ -53,7 +53,12 @@ def _reconstruct(a: argparse.Namespace) -> int:
     elif a.viewpoint:
         raise NpsrError("--viewpoint orients estimated normals: add --estimate-normals")
     _threads(a.threads)
-    method = Reconstructor.load(a.weights, a.device) if a.method == "npsr" else DPSR(device=a.device or "cpu")
+    if a.denoise is not None and a.denoise < 0:
+        raise NpsrError(f"--denoise must be 0 or more passes, got {a.denoise}")
+    if a.method == "npsr":
+        method = Reconstructor.load(a.weights, a.device, **({} if a.denoise is None else {"denoise": a.denoise}))
+    else:
+        method = DPSR(device=a.device or "cpu", denoise=a.denoise or 0)
     method.max_memory = a.max_memory
     t = time.perf_counter()
     if a.voxel_size is not None:
@@ -166,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--method", choices=["npsr", "dpsr"], default="npsr", help="dpsr: the classical spectral Poisson solver")
     r.add_argument("--threshold", choices=["points", "otsu", "iso", "mean"], default="points",
                    help="where to cut the field: through the input points (default), Otsu (the paper), 0.5, the mean")
+    r.add_argument("--denoise", type=int, metavar="N",
+                   help="passes moving each point along its normal towards its neighbours' surface before "
+                        "reconstructing (default: 3 for npsr, 0 for dpsr; 0 turns it off)")
     r.add_argument("--estimate-normals", action="store_true",
                    help="estimate normals by kNN PCA and orient them (towards --viewpoint, the file's sensor, or by propagation)")
     r.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position to orient estimated normals towards")
@@ -200,14 +208,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("folder")
     e.add_argument("--out", default="eval_results", help="folder for the CSV and Markdown table")
     e.add_argument("--resolution", type=int, nargs="+", default=[64, 128])
-    e.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=["npsr", "dpsr", "spsr", "spsr_trim0.05", "bpa"],
+    e.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=["npsr", "dpsr", "dpsr_denoise", "spsr", "spsr_trim0.05", "bpa"],
                    help="spsr (Open3D screened Poisson, depth log2 N), spsr_trim0.05 (density-trimmed), bpa (ball pivoting) "
                         "need npsr[open3d]")
     e.add_argument("--weights")
     e.add_argument("--limit", type=int, help="at most this many meshes")
     e.set_defaults(func=_evaluate)
 
-    methods = ["npsr", "dpsr", "spsr", "spsr_trim0.05", "bpa"]
+    methods = ["npsr", "dpsr", "dpsr_denoise", "spsr", "spsr_trim0.05", "bpa"]
     b = sub.add_parser("bench", help="Tables 1 and 2 on a folder of meshes or voxel files: CSV, Markdown, PNG plots",
                        description="Every watertight mesh (OBJ/OFF/STL/PLY/GLB) and voxel file (binvox/.mat/.npz/.npy) "
                                    "under FOLDER, sampled at each --points with each --noise and --outliers. "

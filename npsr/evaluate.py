@@ -124,6 +124,7 @@ def summarise(csv_path: Path) -> str:
 def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int | None = None,
                    methods=("npsr", "dpsr"), conditions=DEFAULT_CONDITIONS, voxels: bool = False) -> Path:
     """Score ``methods`` on every usable shape of ``folder``; rows go to ``out/results.csv`` (resumable)."""
+    from .denoise import DENOISE_ITERATIONS
     from .reconstruct import DPSR, Reconstructor
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     paths = find_meshes(folder, voxels)  # first: a bad folder writes nothing
@@ -132,7 +133,8 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
     csv_path = out / "results.csv"
     done = _done(csv_path)
     from .baselines import BallPivoting, ScreenedPoisson
-    impl = {"dpsr": DPSR(), "spsr": ScreenedPoisson(), "spsr_trim0.05": ScreenedPoisson(trim=0.05), "bpa": BallPivoting()}
+    impl = {"dpsr": DPSR(), "dpsr_denoise": DPSR(denoise=DENOISE_ITERATIONS), "spsr": ScreenedPoisson(),
+            "spsr_trim0.05": ScreenedPoisson(trim=0.05), "bpa": BallPivoting()}
     if "npsr" in methods:
         impl["npsr"] = Reconstructor.load(weights)
     new = not csv_path.exists()

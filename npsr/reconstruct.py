@@ -14,6 +14,7 @@ import torch
 import trimesh
 
 from .checks import check_cloud, check_resolution
+from .denoise import DENOISE_ITERATIONS, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs, smoothing
@@ -39,6 +40,7 @@ class _Method:
     device = torch.device("cpu")
     extent = 0.8
     max_memory: float | None = None  # GiB; None: $NPSR_MEMORY_BUDGET, else the memory available now
+    denoise: int = 0  # passes of ``denoise.denoise`` on the normalised cloud before the field
 
     def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
         raise NotImplementedError
@@ -54,7 +56,8 @@ class _Method:
         p64, n64 = check_cloud(points, normals)
         box = UnitBox.fit(p64, self.extent)
         p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
-        return box, p, torch.as_tensor(n64, dtype=torch.float32, device=self.device)
+        n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
+        return box, denoise(p, n, self.denoise), n
 
     def occupancy(self, points, normals, resolution: int = 64) -> torch.Tensor:
         """The (resolution,)*3 field over the cloud's padded bounding box.
@@ -66,8 +69,8 @@ class _Method:
         if isinstance(points, torch.Tensor) and isinstance(normals, torch.Tensor):
             if points.shape != normals.shape or points.dim() != 2 or points.shape[1] != 3:
                 raise NpsrError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
-            p = normalize_torch(points.to(self.device), self.extent)
             n = torch.nn.functional.normalize(normals.to(self.device), dim=1)
+            p = denoise(normalize_torch(points.to(self.device), self.extent), n, self.denoise)
         else:
             _, p, n = self._prepare(points, normals)
         return self._field(p, n, r)[0]
@@ -96,17 +99,21 @@ class Reconstructor(_Method):
 
     name = "npsr"
 
-    def __init__(self, model: FNO3d, device: torch.device | str = "cpu"):
+    def __init__(self, model: FNO3d, device: torch.device | str = "cpu", denoise: int = DENOISE_ITERATIONS):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg
         self.extent = model.cfg.extent
+        self.denoise = denoise
 
     @classmethod
-    def load(cls, weights: str | Path | None = None, device: str | torch.device | None = None) -> "Reconstructor":
-        """Load weights (default: the model shipped in the package) onto a device (default: CUDA if present)."""
+    def load(cls, weights: str | Path | None = None, device: str | torch.device | None = None,
+             denoise: int = DENOISE_ITERATIONS) -> "Reconstructor":
+        """Load weights (default: the model shipped in the package) onto a device (default: CUDA if
+        present). ``denoise``: passes of ``denoise.denoise`` (points moved along their normals) before
+        the field; 0 feeds the cloud as it is."""
         d = _device(device)
-        return cls(load_model(weights, d), d)
+        return cls(load_model(weights, d), d, denoise)
 
     def _check_resolution(self, resolution, autograd: bool = False) -> int:
         return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels,
@@ -129,8 +136,9 @@ class DPSR(_Method):
     SAP_SIGMA_VOXELS = math.sqrt(2.0) / math.pi
 
     def __init__(self, sigma: float = 0.0, extent: float = 0.8, device: str | torch.device = "cpu",
-                 sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0):
+                 sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0, denoise: int = 0):
         self.sigma, self.sigma_voxels, self.sigma_noise = sigma, sigma_voxels, sigma_noise
+        self.denoise = denoise
         self.extent = extent
         self.device = torch.device(device)
 

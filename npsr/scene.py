@@ -27,6 +27,7 @@ from skimage import measure
 from tqdm import tqdm
 
 from .checks import check_cloud, check_resolution
+from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
 from .features import cloud_sigma, make_inputs
@@ -59,7 +60,9 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     Returns:
         A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given.
     """
-    p, n = check_cloud(points, normals)
+    raw, n = check_cloud(points, normals)
+    # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
+    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), rec.denoise).numpy() if getattr(rec, "denoise", 0) else raw
     if not (voxel_size > 0 and math.isfinite(voxel_size)):
         raise NpsrError(f"--voxel-size must be a positive number, got {voxel_size}")
     check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory)
@@ -146,7 +149,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
         from scipy.spatial import cKDTree
         if not trim > 0:
             raise NpsrError(f"--trim must be a positive number of voxels, got {trim}")
-        far = cKDTree(g - 0.5).query(v[f].mean(axis=1), distance_upper_bound=trim)[0] == np.inf
+        far = cKDTree((raw - origin) / voxel_size - 0.5).query(v[f].mean(axis=1), distance_upper_bound=trim)[0] == np.inf
         v, f = _compact(v, f[~far])
     if not len(f):
         raise NpsrError("no surface found near the points")

@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from .checks import check_resolution
 from .data import load_records, prepare_generated
+from .denoise import denoise
 from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs
@@ -49,6 +50,7 @@ class TrainConfig:
     clean_prob: float = 0.3      # share of clean samples
     normal_noise_max: float = 0.1
     field_noise: float = 0.05    # paper 3.1, step 3
+    denoise: int = 0             # passes of denoise.denoise on each training cloud (as reconstruct does)
     val_every: int = 250
     ckpt_every: int = 100
     threads: int = 2
@@ -134,6 +136,8 @@ class _Batches(torch.utils.data.IterableDataset):
         items = range(self.shard[0], cfg.batch, self.shard[1])
         for step in range(self.start, cfg.steps):
             p, n, occ = make_batch(self.records, cfg, step, self.shard)
+            if cfg.denoise:
+                p = torch.stack([denoise(p[j], n[j], cfg.denoise) for j in range(len(p))])
             gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
             x = torch.cat([make_inputs(p[j:j + 1], n[j:j + 1], cfg.resolution, cfg.model, cfg.field_noise, g)
                            for j, g in enumerate(gens)])
@@ -159,9 +163,9 @@ def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int):
         for i, rec in enumerate(records):
             rng = np.random.default_rng([cfg.seed, 99, i])
             p, n = corrupt(rec["points"], rec["normals"], rng, 3000, 0.005 * cfg.model.extent)
-            x = make_inputs(torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32),
-                            resolution, cfg.model)
-            yield i, rec, model(x)[0].numpy(), p, n
+            pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
+            pt = denoise(pt, nt, cfg.denoise)
+            yield i, rec, model(make_inputs(pt, nt, resolution, cfg.model))[0].numpy(), pt.numpy(), n
 
 
 def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "points",

@@ -90,6 +90,7 @@ def _bad_inputs(d):
     cases.append(("binary ply with a huge count", d / "huge.ply", []))
     cases.append(("zero threads", ok, ["--threads", "0"]))
     cases.append(("negative memory budget", ok, ["--max-memory", "-1"]))
+    cases.append(("negative denoising passes", ok, ["--denoise", "-1"]))
     cases.append(("memory budget too small", ok, ["--max-memory", "0.05", "--resolution", "128"]))
     cases.append(("pickled weights", ok, ["--weights", _pickle_weights(d)]))
     cases.append(("weights with mismatched shapes", ok, ["--weights", _mismatched_weights(d)]))

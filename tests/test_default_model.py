@@ -43,6 +43,17 @@ def test_beats_dpsr_on_held_out_noisy_sparse_shape(rec):
     assert cd["npsr"] < cd["dpsr"] and f["npsr"] > f["dpsr"], (cd, f)
 
 
+def test_denoising_along_the_normals_helps_on_a_noisy_held_out_shape(rec):
+    gt, _, _ = generated_mesh(VAL_SEED0 + 1003)
+    rng = np.random.default_rng(1)
+    p, n = poisson_disk_sample(gt, 3000, rng)
+    p, n = corrupt(p, n, rng, noise=0.025 * 0.8)
+    raw = Reconstructor(rec.model, "cpu", denoise=0)
+    cd = {name: compare_meshes(m.reconstruct(p, n, 64), gt, samples=30_000).chamfer_l1
+          for name, m in (("denoised", rec), ("raw", raw))}
+    assert rec.denoise > 0 and cd["denoised"] < 0.95 * cd["raw"], cd
+
+
 def test_runs_at_32_48_and_96_without_retraining(rec):
     gt, _, _ = generated_mesh(VAL_SEED0 + 1002)
     p, n = poisson_disk_sample(gt, 5000, np.random.default_rng(0))

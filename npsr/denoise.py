@@ -1,0 +1,64 @@
+"""Denoising an oriented cloud along its normals, before it is rasterised.
+
+Each point moves along its own normal by a weighted mean of its neighbours' offsets,
+a bilateral filter on the cloud (in the spirit of Fleishman et al. 2003, on points):
+
+    p_i <- p_i + n_i * sum_j w_ij o_ij / sum_j w_ij,   j over the k nearest neighbours (i included)
+    o_ij = (p_j - p_i) . (n_i + n_j) / 2               the offset of p_j across p_i's surface
+    w_ij = exp(-|p_j - p_i|^2 / (2 h_i^2)) * max(0, n_i . n_j)^sharpness
+
+``h_i`` is the mean distance to the k - 1 others. Averaging over both normals makes the offset
+exact on planes and spheres (zero for noise-free points), so a clean smooth surface does not
+shrink; the normal term keeps neighbours across a sharp edge or a thin wall out of the mean.
+Units are those of the points (the filter is scale-free). Only the positions move.
+
+Why the model needs it: the network answers each noisy point at 128^3 with a bump of its own
+(a 3 000-point sphere with noise 0.005 comes out with normal consistency 0.963 against DPSR's
+0.989); on the tuning split of docs/results.md two passes take Chamfer-L1 at noise 0.005 from
+0.00382 to 0.0034 and at noise 0.025 from 0.0102 to 0.0077.
+"""
+from __future__ import annotations
+
+import torch
+from scipy.spatial import cKDTree
+
+DENOISE_K = 16          # neighbours per point, the point itself included
+DENOISE_ITERATIONS = 3  # passes in the shipped default
+DENOISE_SHARPNESS = 32.0  # exponent of the normal term: cos 15 deg -> 0.33, cos 30 deg -> 0.01
+
+
+def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOISE_ITERATIONS,
+            k: int = DENOISE_K, sharpness: float = DENOISE_SHARPNESS) -> torch.Tensor:
+    """(N, 3) points moved along their (N, 3) unit normals; returns a new (N, 3) tensor.
+
+    The offset is a weighted median, not a mean: where two parallel faces lie within reach of each
+    other (a step, a pocket's floor under its rim) the points keep to their own face.
+    The neighbours are found once, on the detached input, with a KD-tree; the result is
+    differentiable with respect to both inputs. ``iterations=0`` returns ``points`` unchanged.
+    """
+    if points.dim() != 2 or points.shape[1] != 3 or normals.shape != points.shape:
+        raise ValueError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
+    k = min(k, len(points))
+    if iterations <= 0 or k < 2:
+        return points
+    pd = points.detach().cpu().double().numpy()
+    _, idx = cKDTree(pd).query(pd, k=k, workers=-1)   # found once: the points move by about the noise
+    idx = torch.as_tensor(idx, device=points.device)     # (N, k), column 0 is the point itself
+    nj = normals[idx]                                     # (N, k, 3)
+    wn = (normals[:, None] * nj).sum(-1).clamp_min(0) ** sharpness
+    p = points
+    for _ in range(iterations):
+        diff = p[idx] - p[:, None]                                       # (N, k, 3)
+        d2 = (diff * diff).sum(-1)                                       # (N, k)
+        h = d2.detach()[:, 1:].sqrt().mean(1, keepdim=True).clamp_min(1e-12)
+        offset = (diff * (normals[:, None] + nj)).sum(-1) / 2
+        p = p + normals * _weighted_median(offset, torch.exp(-0.5 * d2 / h ** 2) * wn)[:, None]
+    return p
+
+
+def _weighted_median(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(N,) weighted medians of the rows of (N, k) values ``x`` with (N, k) weights ``w`` >= 0."""
+    xs, order = x.sort(dim=1)
+    cw = w.gather(1, order).cumsum(1)
+    first = (cw >= 0.5 * cw[:, -1:]).float().argmax(dim=1, keepdim=True)  # first index past half the weight
+    return xs.gather(1, first)[:, 0]
