@@ -44,6 +44,7 @@ def _estimate(cloud, viewpoint: str | None, k: int):
 
 def _reconstruct(a: argparse.Namespace) -> int:
     from .io import check_output, read_cloud_file, write_mesh
+    from .denoise import DENOISE_ITERATIONS
     from .reconstruct import DPSR, Reconstructor
     out = check_output(a.output, inputs=(a.input,))
     cloud = read_cloud_file(a.input)
@@ -56,7 +57,7 @@ def _reconstruct(a: argparse.Namespace) -> int:
     if a.denoise is not None and a.denoise < 0:
         raise NpsrError(f"--denoise must be 0 or more passes, got {a.denoise}")
     if a.method == "npsr":
-        method = Reconstructor.load(a.weights, a.device, **({} if a.denoise is None else {"denoise": a.denoise}))
+        method = Reconstructor.load(a.weights, a.device, DENOISE_ITERATIONS if a.denoise is None else a.denoise)
     else:
         method = DPSR(device=a.device or "cpu", denoise=a.denoise or 0)
     method.max_memory = a.max_memory

@@ -1,26 +1,29 @@
 """Denoising an oriented cloud along its normals, before it is rasterised.
 
-Each point moves along its own normal by a weighted mean of its neighbours' offsets,
-a bilateral filter on the cloud (in the spirit of Fleishman et al. 2003, on points):
+Each point moves along its own normal to a weighted median of its neighbours' offsets, a
+bilateral filter on the cloud (in the spirit of Fleishman et al. 2003, on points):
 
-    p_i <- p_i + n_i * sum_j w_ij o_ij / sum_j w_ij,   j over the k nearest neighbours (i included)
+    p_i <- p_i + n_i * median_w(o_ij),   j over the k nearest neighbours (i included)
     o_ij = (p_j - p_i) . (n_i + n_j) / 2               the offset of p_j across p_i's surface
     w_ij = exp(-|p_j - p_i|^2 / (2 h_i^2)) * max(0, n_i . n_j)^sharpness
 
 ``h_i`` is the mean distance to the k - 1 others. Averaging over both normals makes the offset
 exact on planes and spheres (zero for noise-free points), so a clean smooth surface does not
-shrink; the normal term keeps neighbours across a sharp edge or a thin wall out of the mean.
-Units are those of the points (the filter is scale-free). Only the positions move.
+shrink; the normal term keeps neighbours across a sharp edge or a thin wall out of the median,
+and the median (not the mean) keeps points on their own face where two parallel faces lie
+within reach of each other (a step, a pocket's floor under its rim). Units are those of the
+points (the filter is scale-free). Only the positions move.
 
 Why the model needs it: the network answers each noisy point at 128^3 with a bump of its own
 (a 3 000-point sphere with noise 0.005 comes out with normal consistency 0.963 against DPSR's
-0.989); on the tuning split of docs/results.md two passes take Chamfer-L1 at noise 0.005 from
-0.00382 to 0.0034 and at noise 0.025 from 0.0102 to 0.0077.
+0.989); on the tuning split of docs/results.md the shipped 3 passes take Chamfer-L1 at noise
+0.005 from 0.00382 to 0.00344 and at noise 0.025 from 0.01018 to 0.00852.
 """
 from __future__ import annotations
 
 import torch
-from scipy.spatial import cKDTree
+
+from .normals import nearest_neighbours
 
 DENOISE_K = 16          # neighbours per point, the point itself included
 DENOISE_ITERATIONS = 3  # passes in the shipped default
@@ -31,8 +34,6 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
             k: int = DENOISE_K, sharpness: float = DENOISE_SHARPNESS) -> torch.Tensor:
     """(N, 3) points moved along their (N, 3) unit normals; returns a new (N, 3) tensor.
 
-    The offset is a weighted median, not a mean: where two parallel faces lie within reach of each
-    other (a step, a pocket's floor under its rim) the points keep to their own face.
     The neighbours are found once, on the detached input, with a KD-tree; the result is
     differentiable with respect to both inputs. ``iterations=0`` returns ``points`` unchanged.
     """
@@ -41,9 +42,8 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
     k = min(k, len(points))
     if iterations <= 0 or k < 2:
         return points
-    pd = points.detach().cpu().double().numpy()
-    _, idx = cKDTree(pd).query(pd, k=k, workers=-1)   # found once: the points move by about the noise
-    idx = torch.as_tensor(idx, device=points.device)     # (N, k), column 0 is the point itself
+    # found once: the points move by about the noise; (N, k), column 0 is the point itself
+    idx = torch.as_tensor(nearest_neighbours(points.detach().cpu().double().numpy(), k), device=points.device)
     nj = normals[idx]                                     # (N, k, 3)
     wn = (normals[:, None] * nj).sum(-1).clamp_min(0) ** sharpness
     p = points

@@ -25,7 +25,7 @@ from .errors import NpsrError
 DEFAULT_K = 16
 
 
-def _neighbours(points: np.ndarray, k: int) -> np.ndarray:
+def nearest_neighbours(points: np.ndarray, k: int) -> np.ndarray:
     """(N, k) indices of each point's k nearest neighbours (itself included)."""
     k = min(k, len(points))
     _, idx = cKDTree(points).query(points, k=k, workers=-1)
@@ -50,7 +50,7 @@ def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndar
         raise NpsrError(f"normal estimation needs an (N, 3) cloud with N >= 3, got {p.shape}")
     if k < 3:
         raise NpsrError(f"normal estimation needs k >= 3 neighbours, got {k}")
-    idx = _neighbours(p, k) if neighbours is None else neighbours
+    idx = nearest_neighbours(p, k) if neighbours is None else neighbours
     _, vec = np.linalg.eigh(_covariances(_centred(p, idx)))        # ascending eigenvalues
     n = vec[:, :, 0]
     length = np.linalg.norm(n, axis=1, keepdims=True)
@@ -69,7 +69,7 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarra
         away = np.einsum("ni,ni->n", n, v - p) < 0
         n[away] *= -1
         return n
-    idx = _neighbours(p, k) if neighbours is None else neighbours
+    idx = nearest_neighbours(p, k) if neighbours is None else neighbours
     rows = np.repeat(np.arange(len(p)), idx.shape[1])
     cols = idx.ravel()
     keep = rows != cols
@@ -122,7 +122,7 @@ def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, s
         raise NpsrError(f"noise estimation needs an (N, 3) cloud with N >= 4, got {p.shape}")
     if len(p) > sample:
         p = p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
-    q = _centred(p, _neighbours(p, k))                                # (M, k, 3)
+    q = _centred(p, nearest_neighbours(p, k))                                # (M, k, 3)
     k = q.shape[1]
     evals, frames = np.linalg.eigh(_covariances(q))                   # columns: normal, then tangents
     if k <= 6:  # too few neighbours for a quadric: the plane's residual

@@ -62,7 +62,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     """
     raw, n = check_cloud(points, normals)
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
-    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), rec.denoise).numpy() if getattr(rec, "denoise", 0) else raw
+    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), rec.denoise).numpy()
     if not (voxel_size > 0 and math.isfinite(voxel_size)):
         raise NpsrError(f"--voxel-size must be a positive number, got {voxel_size}")
     check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory)
