@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+from .defaults import MESH_SAMPLES
 from .errors import NpsrError
 
 
@@ -21,11 +22,15 @@ def _threads(n: int | None) -> None:
         torch.set_num_threads(n)
 
 
-def _estimate(cloud, viewpoint: str | None, k: int):
-    """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by propagation."""
+def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
+    """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by propagation.
+    For one object (not ``scene``), a single viewpoint inside the cloud's hull cannot orient it:
+    it is reported and propagation is used."""
+    import warnings
     import numpy as np
     from .checks import check_cloud
     from .normals import estimate_normals, orient_normals, plausible_viewpoint
+    from .orientation import inside_hull
     p = cloud.points
     check_cloud(p, np.ones_like(p))  # shape, count, finiteness of the points
     view = None
@@ -38,6 +43,10 @@ def _estimate(cloud, viewpoint: str | None, k: int):
             raise NpsrError(f"--viewpoint must be X,Y,Z (three numbers), got {viewpoint!r}")
     elif cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
         view = cloud.viewpoint
+    if view is not None and not scene and inside_hull(p, view):
+        warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
+                      "normals: orienting them by propagation instead (use --voxel-size for a scene scanned from inside)")
+        view = None
     n = estimate_normals(p, k)
     return p, orient_normals(p, n, view, k)
 
@@ -47,10 +56,12 @@ def _reconstruct(a: argparse.Namespace) -> int:
     from .denoise import DENOISE_ITERATIONS
     from .reconstruct import DPSR, Reconstructor
     out = check_output(a.output, inputs=(a.input,))
-    cloud = read_cloud_file(a.input)
+    if a.samples < 1:
+        raise NpsrError(f"--samples must be at least 1, got {a.samples}")
+    cloud = read_cloud_file(a.input, a.samples, fix_orientation=not a.keep_orientation)
     points, normals = cloud.points, cloud.normals
-    if a.estimate_normals:
-        points, normals = _estimate(cloud, a.viewpoint, a.k)
+    if a.estimate_normals:  # the file's own normals, if any, are replaced
+        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None)
     elif a.viewpoint:
         raise NpsrError("--viewpoint orients estimated normals: add --estimate-normals")
     _threads(a.threads)
@@ -61,6 +72,7 @@ def _reconstruct(a: argparse.Namespace) -> int:
     else:
         method = DPSR(device=a.device or "cpu", denoise=a.denoise or 0)
     method.max_memory = a.max_memory
+    method.fix_orientation = not a.keep_orientation
     t = time.perf_counter()
     if a.voxel_size is not None:
         from .scene import reconstruct_scene
@@ -163,7 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("reconstruct", help="reconstruct a mesh from an oriented point cloud",
                        description="Formats in: PLY, XYZ/PTS/TXT (6 columns), NPY (N, 6), NPZ (points, normals), "
-                                   "OBJ/OFF/STL/GLB meshes (vertices and vertex normals). Out: PLY, OBJ, STL, OFF, GLB.")
+                                   "PCD, KITTI .bin, LAS/LAZ, and meshes (PLY/OBJ/OFF/STL/GLB with faces: sampled by "
+                                   "area with face normals). Out: PLY, OBJ, STL, OFF, GLB.")
     r.add_argument("input")
     r.add_argument("-o", "--output", required=True)
     r.add_argument("--resolution", type=int, default=128, help="grid size, a positive multiple of 8 (default 128)")
@@ -176,9 +189,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="passes moving each point along its normal towards its neighbours' surface before "
                         "reconstructing (default: 3 for npsr, 0 for dpsr; 0 turns it off)")
     r.add_argument("--estimate-normals", action="store_true",
-                   help="estimate normals by kNN PCA and orient them (towards --viewpoint, the file's sensor, or by propagation)")
+                   help="estimate normals by kNN PCA and orient them (towards --viewpoint, the file's sensor, or by "
+                        "propagation); normals in the file are ignored")
     r.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position to orient estimated normals towards")
     r.add_argument("--k", type=int, default=16, help="neighbours for normal estimation (default 16)")
+    r.add_argument("--samples", type=int, default=MESH_SAMPLES, metavar="N",
+                   help=f"points drawn by area from a mesh input (default {MESH_SAMPLES})")
+    r.add_argument("--keep-orientation", action="store_true",
+                   help="keep normals that point inwards and bodies wound inside-out (by default they are flipped, "
+                        "with a warning)")
     r.add_argument("--voxel-size", type=float, metavar="S",
                    help="reconstruct a scene in overlapping windows of voxels of edge S (input units)")
     r.add_argument("--window", type=int, default=96, help="voxels per window edge with --voxel-size (default 96)")
@@ -243,8 +262,14 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _warn(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"npsr: warning: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    import warnings
+    warnings.showwarning = _warn  # one line on stderr, without the source location
     try:
         return args.func(args)
     except NpsrError as e:

@@ -68,12 +68,13 @@ def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int
 
 
 def generated_record(seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS, extent: float = DEFAULT_EXTENT,
-                     mc_resolution: int = 128) -> dict[str, np.ndarray]:
-    """One procedural shape as a training record, deterministic in ``seed``."""
+                     mc_resolution: int = 128, width: float = 0.0) -> dict[str, np.ndarray]:
+    """One procedural shape as a training record, deterministic in ``seed``; the occupancy is a ramp
+    ``width`` box units wide (0: one voxel of each grid, ``occupancy_from_sdf``)."""
     mesh, sdf_box, _ = generated_mesh(seed, extent, mc_resolution)
     rng = np.random.default_rng([seed, 1])
     pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
-    return _record(pts, nrm, lambda n: occupancy_from_sdf(sdf_box, n), resolutions)
+    return _record(pts, nrm, lambda n: occupancy_from_sdf(sdf_box, n, width), resolutions)
 
 
 def mesh_record(mesh: trimesh.Trimesh, seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS,
@@ -106,21 +107,23 @@ def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int =
 
 
 def _write_generated(args) -> str:
-    path, seed, resolutions, points = args
+    path, seed, resolutions, points, width = args
     if not os.path.exists(path):
         buf = io.BytesIO()
-        np.savez(buf, **generated_record(seed, resolutions, points))
+        np.savez(buf, **generated_record(seed, resolutions, points, width=width))
         write_atomic(path, buf.getvalue())
     return path
 
 
 def prepare_generated(cache: str | Path, seeds: range, resolutions=(32, 64), workers: int = 2,
-                      points: int = SURFACE_POINTS) -> list[Path]:
-    """Make (or reuse) the cached records of generated shapes with the given seeds."""
+                      points: int = SURFACE_POINTS, width: float = 0.0) -> list[Path]:
+    """Make (or reuse) the cached records of generated shapes with the given seeds (occupancy ramp
+    ``width`` box units wide, 0: one voxel)."""
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
     tag = "-".join(str(r) for r in resolutions) + ("" if points == SURFACE_POINTS else f"_p{points}")
-    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points) for s in seeds]
+    tag += f"_w{width:g}" if width > 0 else ""
+    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points, width) for s in seeds]
     todo = [j for j in jobs if not os.path.exists(j[0])]
     if todo and workers <= 1:
         for j in tqdm(todo, desc="preparing shapes", unit="shape"):

@@ -1,10 +1,9 @@
 """All file formats in one place: oriented clouds in, meshes out (atomically).
 
-Clouds: PLY (vertex x y z nx ny nz; a PLY mesh gives its vertices and vertex normals),
+Clouds: PLY (vertex x y z with nx ny nz or normal_x normal_y normal_z), OBJ (v, with vn),
 XYZ / PTS / TXT (6 columns, or 3 without normals), NPY ((N, 6) or (N, 3) array), NPZ
-(arrays ``points``, ``normals`` and optionally ``viewpoints``), meshes (OBJ, OFF, STL,
-GLB/GLTF: vertices with their vertex normals, area-weighted from the faces where the
-file has none), and scans: PCD (ascii, binary, binary_compressed; its VIEWPOINT is the
+(arrays ``points``, ``normals`` and optionally ``viewpoints``), meshes (PLY, OBJ, OFF,
+STL, GLB/GLTF with faces: sampled by area, with face normals), and scans: PCD (ascii, binary, binary_compressed; its VIEWPOINT is the
 sensor position), KITTI Velodyne .bin (float32 x y z intensity; the sensor at the
 origin) and LAS / LAZ (through laspy, the ``npsr[las]`` extra).
 Meshes out: PLY, OBJ, STL, OFF, GLB, chosen by the output's extension.
@@ -25,6 +24,9 @@ import numpy as np
 import trimesh
 
 from .errors import NpsrError
+from .orientation import fix_inverted_bodies
+from .defaults import MESH_SAMPLES
+from .sampling import sample_mesh_input
 
 CLOUD_FORMATS = (".ply", ".xyz", ".pts", ".txt", ".npy", ".npz", ".obj", ".off", ".stl", ".glb", ".gltf",
                  ".pcd", ".bin", ".las", ".laz")
@@ -42,30 +44,94 @@ def _load_mesh_like(path: Path):
         raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed file'}") from None
 
 
+NORMAL_NAMES = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"))  # PLY vertex properties
+
+
 def _ply_normals(geom) -> np.ndarray | None:
     raw = getattr(geom, "metadata", {}).get("_ply_raw", {})
     data = raw.get("vertex", {}).get("data") if isinstance(raw, dict) else None
     names = data.dtype.names if isinstance(data, np.ndarray) else (tuple(data) if isinstance(data, dict) else ())
-    if names and all(k in names for k in ("nx", "ny", "nz")):
-        return np.stack([np.asarray(data[k], dtype=np.float64).ravel() for k in ("nx", "ny", "nz")], axis=1)
+    for keys in NORMAL_NAMES:
+        if names and all(k in names for k in keys):
+            return np.stack([np.asarray(data[k], dtype=np.float64).ravel() for k in keys], axis=1)
     return None
 
 
-def _from_geometry(geom, path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+def _obj_normals(path: Path, count: int) -> np.ndarray | None:
+    """The ``vn`` lines of an OBJ point cloud (no faces), when there is one per vertex."""
+    vn = []
+    with open(path, "rb") as f:
+        for line in f:
+            if line.startswith(b"vn "):
+                vn.append(line.split()[1:4])
+    try:
+        a = np.array(vn, dtype=np.float64)
+    except ValueError:
+        raise NpsrError(f"cannot read {path}: malformed vn line") from None
+    return a if a.shape == (count, 3) else None
+
+
+def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points and normals of what trimesh read: a cloud's vertices, or ``samples`` area-weighted
+    samples of a mesh's faces with their face normals (inverted closed bodies repaired)."""
     if isinstance(geom, trimesh.Scene):
         meshes = [g for g in geom.dump() if isinstance(g, (trimesh.Trimesh, trimesh.PointCloud))]
         if not meshes:
             raise NpsrError(f"{path} holds no points")
         geom = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
-    if isinstance(geom, trimesh.PointCloud):
-        return np.asarray(geom.vertices, dtype=np.float64), _ply_normals(geom)
-    if isinstance(geom, trimesh.Trimesh):
+    if isinstance(geom, trimesh.Trimesh) and len(geom.faces) and geom.area > 0:
+        return mesh_cloud(geom, samples, fix_orientation, str(path))
+    if isinstance(geom, (trimesh.PointCloud, trimesh.Trimesh)):
         pts = np.asarray(geom.vertices, dtype=np.float64)
         nrm = _ply_normals(geom)
-        if nrm is None and len(geom.faces):
-            nrm = np.asarray(geom.vertex_normals, dtype=np.float64)
+        if nrm is None and _ext(path) == ".obj":
+            nrm = _obj_normals(path, len(pts))
         return pts, nrm
     raise NpsrError(f"{path} holds no points")
+
+
+def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
+               name: str = "the mesh") -> tuple[np.ndarray, np.ndarray]:
+    """A mesh as an oriented cloud: ((samples, 3) points, (samples, 3) face normals), float64.
+
+    Closed bodies wound inside-out are inverted first, with a warning, unless
+    ``fix_orientation`` is False. Face indices out of range are an NpsrError.
+    """
+    if samples < 1:
+        raise NpsrError(f"mesh samples must be at least 1, got {samples}")
+    faces = np.asarray(mesh.faces)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(mesh.vertices)):
+        raise NpsrError(f"{name} has face indices out of range (vertices 0..{len(mesh.vertices) - 1})")
+    if not np.isfinite(np.asarray(mesh.vertices)).all():
+        raise NpsrError(f"{name} has vertices with NaN or inf")
+    if fix_orientation:
+        mesh, flipped, total = fix_inverted_bodies(mesh)
+        if flipped:
+            warnings.warn(f"{flipped} of {total} bodies of {name} were wound inside-out and were inverted "
+                          "(fix_orientation=False, --keep-orientation, keeps them)", stacklevel=2)
+    try:
+        return sample_mesh_input(mesh, samples)
+    except ValueError as e:
+        raise NpsrError(f"cannot sample {name}: {e}") from None
+
+
+def cloud_of(obj, normals=None, samples: int = MESH_SAMPLES, fix_orientation: bool = True):
+    """What the API accepts as a cloud, as ((N, 3) points, (N, 3) normals or None).
+
+    ``obj`` is an (N, 3) array or tensor (with ``normals``), a ``trimesh.Trimesh`` (sampled by
+    area, ``mesh_cloud``), a ``trimesh.PointCloud`` (normals from its PLY properties or from
+    ``normals``) or an Open3D ``PointCloud`` (its normals, if it has them).
+    """
+    if isinstance(obj, trimesh.Trimesh) and len(obj.faces):
+        if normals is not None:
+            raise NpsrError("a mesh brings its own normals: pass normals=None")
+        return mesh_cloud(obj, samples, fix_orientation)
+    if isinstance(obj, (trimesh.PointCloud, trimesh.Trimesh)):
+        return np.asarray(obj.vertices, dtype=np.float64), normals if normals is not None else _ply_normals(obj)
+    if type(obj).__module__.startswith("open3d") and hasattr(obj, "points"):
+        n = np.asarray(obj.normals, dtype=np.float64) if obj.has_normals() else None
+        return np.asarray(obj.points, dtype=np.float64), normals if normals is not None else n
+    return obj, normals
 
 
 @dataclass
@@ -78,17 +144,20 @@ class CloudFile:
     viewpoint: np.ndarray | None = None
 
 
-def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+def read_cloud(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True
+               ) -> tuple[np.ndarray, np.ndarray | None]:
     """Read a cloud: ((N, 3) points, (N, 3) normals or None), float64.
 
+    A mesh file (faces) gives ``samples`` points drawn by area with their face normals.
     Raises NpsrError for a missing file, an unknown format or a malformed file.
     """
-    c = read_cloud_file(path)
+    c = read_cloud_file(path, samples, fix_orientation)
     return c.points, c.normals
 
 
-def read_cloud_file(path: str | Path) -> CloudFile:
-    """Read a cloud with its sensor position, if the format has one (see ``CloudFile``)."""
+def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True) -> CloudFile:
+    """Read a cloud with its sensor position, if the format has one (see ``CloudFile``);
+    a mesh gives ``samples`` area-weighted surface samples (``mesh_cloud``)."""
     path = Path(path)
     _check_input(path)
     ext = _ext(path)
@@ -101,7 +170,7 @@ def read_cloud_file(path: str | Path) -> CloudFile:
     elif ext == ".npz":
         c = _read_npz(path)
     else:
-        c = CloudFile(*_read_plain(path, ext))
+        c = CloudFile(*_read_plain(path, ext, samples, fix_orientation))
     p, n = c.points, c.normals
     if p.ndim != 2 or p.shape[1] != 3 or (n is not None and n.shape != p.shape):
         raise NpsrError(f"cannot read {path}: malformed file (points {p.shape}, normals {None if n is None else n.shape})")
@@ -120,7 +189,7 @@ def _check_input(path: Path) -> None:
         raise NpsrError(f"input file is empty: {path}")
 
 
-def _read_plain(path: Path, ext: str) -> tuple[np.ndarray, np.ndarray | None]:
+def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
     if ext in (".xyz", ".pts", ".txt"):
         try:
             with warnings.catch_warnings():  # an empty file is reported below
@@ -144,7 +213,7 @@ def _read_plain(path: Path, ext: str) -> tuple[np.ndarray, np.ndarray | None]:
         if a.shape[1] == 3:
             return a.astype(np.float64), None
         return a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64)
-    return _from_geometry(_load_mesh_like(path), path)
+    return _from_geometry(_load_mesh_like(path), path, samples, fix_orientation)
 
 
 def _read_npz(path: Path) -> CloudFile:

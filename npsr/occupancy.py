@@ -19,10 +19,12 @@ def centers(n: int) -> np.ndarray:
     return np.stack(np.meshgrid(c, c, c, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
-def occupancy_from_sdf(sdf: SDF, n: int) -> np.ndarray:
-    """Soft occupancy clip(0.5 - sdf / h, 0, 1), h = 1/n: a one-voxel ramp whose 0.5 level is the surface. (n, n, n) float32."""
+def occupancy_from_sdf(sdf: SDF, n: int, width: float = 0.0) -> np.ndarray:
+    """Soft occupancy clip(0.5 - sdf / w, 0, 1): a linear ramp of width ``w`` box units whose 0.5 level
+    is the surface; ``width`` 0 means one voxel (w = 1/n). (n, n, n) float32."""
     d = sdf(centers(n)).reshape(n, n, n)
-    return np.clip(0.5 - d * n, 0.0, 1.0).astype(np.float32)
+    w = width if width > 0 else 1.0 / n
+    return np.clip(0.5 - d / w, 0.0, 1.0).astype(np.float32)
 
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray, chunk: int = 4096) -> np.ndarray:

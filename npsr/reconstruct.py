@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +21,8 @@ from .extract import extract_mesh
 from .features import make_inputs, smoothing
 from .model import FNO3d
 from .normalize import UnitBox, normalize_torch
+from .io import cloud_of
+from .orientation import fix_inverted
 from .poisson import dpsr
 from .weights import load_model
 
@@ -41,6 +44,7 @@ class _Method:
     extent = 0.8
     max_memory: float | None = None  # GiB; None: $NPSR_MEMORY_BUDGET, else the memory available now
     denoise: int = 0  # passes of ``denoise.denoise`` on the normalised cloud before the field
+    fix_orientation: bool = True  # negate (with a warning) the normals of parts that point inwards
 
     def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
         raise NotImplementedError
@@ -52,8 +56,14 @@ class _Method:
         return check_resolution(resolution, width=0, proj_hidden=0, in_channels=1, budget=self.max_memory)
 
     def _prepare(self, points, normals) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
-        """Checked arrays -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals) on the device."""
-        p64, n64 = check_cloud(points, normals)
+        """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
+        on the device."""
+        p64, n64 = check_cloud(*cloud_of(points, normals, fix_orientation=self.fix_orientation))
+        if self.fix_orientation:
+            n64, flipped, total = fix_inverted(p64, n64)
+            if flipped:
+                warnings.warn(f"the normals of {flipped} of {total} connected parts pointed inwards and were "
+                              "flipped (fix_orientation=False, --keep-orientation, keeps them)", stacklevel=3)
         box = UnitBox.fit(p64, self.extent)
         p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
         n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
@@ -75,8 +85,13 @@ class _Method:
             _, p, n = self._prepare(points, normals)
         return self._field(p, n, r)[0]
 
-    def reconstruct(self, points, normals, resolution: int = 128, threshold: str = "points") -> trimesh.Trimesh:
-        """Watertight mesh of an oriented cloud ((N, 3) float arrays), in the input's coordinates.
+    def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points") -> trimesh.Trimesh:
+        """Watertight mesh of an oriented cloud, in the input's coordinates.
+
+        ``points`` is an (N, 3) array with (N, 3) ``normals``, or a ``trimesh.Trimesh`` (sampled by
+        area), a ``trimesh.PointCloud`` or an Open3D ``PointCloud`` with normals (``io.cloud_of``).
+        Parts whose normals point inwards are flipped with a warning unless ``fix_orientation``
+        is False.
 
         ``threshold``: where to cut the field (``extract.threshold``): "points" (default: through the
         input points), "otsu" (the paper), "iso" or "mean".

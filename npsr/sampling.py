@@ -12,6 +12,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from .defaults import MESH_SAMPLES
+
 
 def uniform_sample(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator,
                    smooth_normals: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -33,6 +35,15 @@ def uniform_sample(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator,
         nrm = mesh.face_normals[face]
     nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     return pts, nrm
+
+
+def sample_mesh_input(mesh: trimesh.Trimesh, count: int = MESH_SAMPLES, seed: int = 0
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh given as input, as a cloud: ``count`` area-weighted samples with their face normals,
+    deterministic in ``seed``: ((count, 3) points, (count, 3) unit normals), the mesh's units."""
+    if count < 1:
+        raise ValueError(f"the sample count must be at least 1, got {count}")
+    return uniform_sample(mesh, count, np.random.default_rng(seed))
 
 
 def _maximal_independent_set(n: int, pairs: np.ndarray, rng: np.random.Generator) -> np.ndarray:

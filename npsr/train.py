@@ -51,6 +51,8 @@ class TrainConfig:
     normal_noise_max: float = 0.1
     field_noise: float = 0.05    # paper 3.1, step 3
     denoise: int = 0             # passes of denoise.denoise on each training cloud (as reconstruct does)
+    target_width: float = 0.0    # occupancy ramp width, box units (0: one voxel of the training grid)
+    surface_weight: float = 0.0  # extra loss weight on voxels inside the ramp (0 < target < 1)
     val_every: int = 250
     ckpt_every: int = 100
     threads: int = 2
@@ -190,6 +192,14 @@ def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[s
             f"val_f_{resolution}": float(np.mean([f for _, f in scores]))}
 
 
+def _loss(pred: torch.Tensor, target: torch.Tensor, surface_weight: float) -> torch.Tensor:
+    """MSE between (B, n, n, n) grids, with voxels on the target's ramp weighted 1 + ``surface_weight``."""
+    err = (pred - target) ** 2
+    if surface_weight > 0:
+        err = err * (1.0 + surface_weight * ((target > 0) & (target < 1)).to(err.dtype))
+    return err.mean()
+
+
 def _lr(cfg: TrainConfig, step: int) -> float:
     t = min(step / max(cfg.steps, 1), 1.0)
     return cfg.lr * (cfg.lr_final + (1 - cfg.lr_final) * 0.5 * (1 + math.cos(math.pi * t)))
@@ -289,9 +299,10 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         for stale in out.glob(".*.tmp"):  # a temporary file of a write that a kill interrupted
             stale.unlink()
     res = cache_resolutions(cfg)
-    train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers, cfg.surface_points))
+    train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers, cfg.surface_points,
+                                                cfg.target_width))
     val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers,
-                                           cfg.surface_points))
+                                              cfg.surface_points, cfg.target_width))
     if writer:
         write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
         _trim_log(out / "log.jsonl", start)
@@ -308,7 +319,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         for g in opt.param_groups:
             g["lr"] = _lr(cfg, step)
         torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
-        loss = torch.nn.functional.mse_loss(net(x), occ)
+        loss = _loss(net(x), occ, cfg.surface_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -35,11 +35,12 @@ def test_ascii_ply_with_normals(tmp_path, cloud):
 
 
 @pytest.mark.parametrize("ext", [".obj", ".off", ".stl", ".ply", ".glb"])
-def test_meshes_give_vertices_with_normals(tmp_path, ext, sphere_mesh):
+def test_meshes_give_area_samples_with_face_normals(tmp_path, ext, sphere_mesh):
     path = tmp_path / f"m{ext}"
     write_mesh(sphere_mesh, path)
-    q, m = read_cloud(path)
-    assert m is not None and len(q) == len(m) >= len(sphere_mesh.vertices) * 0.9
+    q, m = read_cloud(path, samples=3000)
+    assert m is not None and q.shape == m.shape == (3000, 3)
+    assert np.abs(np.linalg.norm(q, axis=1) - 0.4).max() < 0.01  # on the surface
     outward = (m * q).sum(axis=1) > 0
     assert outward.mean() > 0.99
     assert abs(read_mesh(path).volume - sphere_mesh.volume) < 1e-3

@@ -1,0 +1,3 @@
+"""Defaults that the command line shows without importing the numerical stack."""
+
+MESH_SAMPLES = 50_000  # points drawn by area from a mesh given as input

@@ -1,0 +1,101 @@
+"""Checks on the sign of given normals: clouds and bodies whose normals point inwards.
+
+A closed surface with outward normals has a positive flux of the position field,
+``integral of (x - c) . n dA = 3 V > 0`` for any centre ``c``; inward normals make it
+negative. Over samples of one connected part of a cloud, the normalised sum
+
+    s = sum_i (p_i - c) . n_i / sum_i |p_i - c|      (c: the part's centroid)
+
+is near +1 for an outward sphere, near -1 for an inward one and near 0 for a flat patch.
+A part with ``s < -FLIP_SCORE`` is taken as inverted and its normals are negated. Tiny parts
+(the kNN graph of random samples has a few islands of a handful of points) are too flat to
+judge and are kept as they are.
+Parts are the connected components of the cloud's k-nearest-neighbour graph, so a
+two-body model with one body wound inside-out gets only that body repaired.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .normals import nearest_neighbours
+
+FLIP_SCORE = 0.2   # |s| below this is undecided (open patches): the normals are kept
+PART_K = 8         # neighbours that join points into one part
+MIN_PART = 0.01    # parts with fewer than this share of the points (and fewer than 200) are kept
+
+
+def parts(points: np.ndarray, k: int = PART_K) -> np.ndarray:
+    """(N,) int labels of the connected components of the symmetric kNN graph of (N, 3) points."""
+    n = len(points)
+    if n <= 1:
+        return np.zeros(n, dtype=np.int64)
+    idx = nearest_neighbours(points, min(k, n - 1) + 1)
+    rows = np.repeat(np.arange(n), idx.shape[1])
+    g = coo_matrix((np.ones(rows.size), (rows, idx.ravel())), shape=(n, n))
+    return connected_components(g, directed=False)[1]
+
+
+def outward_scores(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(P,) score ``s`` of each part label 0..P-1 (see the module docstring); 0 for an empty part."""
+    count = labels.max() + 1 if len(labels) else 0
+    w = np.bincount(labels, minlength=count).astype(np.float64)
+    centre = np.stack([np.bincount(labels, points[:, i], count) for i in range(3)], axis=1) / np.maximum(w, 1)[:, None]
+    r = points - centre[labels]
+    flux = np.bincount(labels, np.einsum("ni,ni->n", r, normals), count)
+    size = np.bincount(labels, np.linalg.norm(r, axis=1), count)
+    return np.where(size > 0, flux / np.maximum(size, 1e-300), 0.0)
+
+
+def fix_inverted(points: np.ndarray, normals: np.ndarray, k: int = PART_K) -> tuple[np.ndarray, int, int]:
+    """Negate the normals of every part that points inwards.
+
+    Args:
+        points, normals: (N, 3) arrays, the normals of unit length.
+    Returns:
+        ((N, 3) normals, a new array; the number of parts flipped; the number of parts).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    n = np.array(normals, dtype=np.float64)
+    labels = parts(p, k)
+    s = outward_scores(p, n, labels)
+    big = np.bincount(labels, minlength=len(s)) >= min(200, MIN_PART * len(p))
+    bad = (s < -FLIP_SCORE) & big
+    if bad.any():
+        n[bad[labels]] *= -1
+    return n, int(bad.sum()), int(big.sum())
+
+
+def inside_hull(points: np.ndarray, viewpoint: np.ndarray) -> bool:
+    """Whether one (3,) viewpoint lies inside the convex hull of the (N, 3) points."""
+    from scipy.spatial import ConvexHull, QhullError
+    v = np.asarray(viewpoint, dtype=np.float64)
+    if v.shape != (3,) or len(points) < 4:
+        return False
+    try:
+        hull = ConvexHull(points)
+    except QhullError:  # flat or degenerate clouds have no interior
+        return False
+    return bool((hull.equations[:, :3] @ v + hull.equations[:, 3] <= 0).all())
+
+
+def fix_inverted_bodies(mesh):
+    """Invert every closed body of a ``trimesh.Trimesh`` whose signed volume is negative.
+
+    Returns (the mesh, a new one where a body was inverted; the number of bodies inverted;
+    the number of bodies). Open bodies have no signed volume and are kept as they are.
+    """
+    import trimesh
+    merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    merged.merge_vertices()  # STL and other soups repeat each vertex per face
+    bodies = merged.split(only_watertight=False) if len(merged.faces) else []
+    bad = [b.is_watertight and b.volume < 0 for b in bodies]
+    if not any(bad):
+        return mesh, 0, len(bodies)
+    for b, inverted in zip(bodies, bad):
+        if inverted:
+            b.invert()
+    out = trimesh.util.concatenate(bodies)
+    return trimesh.Trimesh(out.vertices, out.faces, process=False), sum(bad), len(bodies)  # no stale normals
+

@@ -1,0 +1,170 @@
+"""Inverted normals and bodies, mesh inputs, reader conventions: through the API and the CLI."""
+import numpy as np
+import pytest
+import trimesh
+
+from npsr.cli import main
+from npsr.io import cloud_of, read_cloud, read_mesh
+from npsr.metrics import compare_meshes
+from npsr.normalize import to_unit_cube
+from npsr.orientation import fix_inverted, fix_inverted_bodies, inside_hull
+from npsr.reconstruct import DPSR, Reconstructor
+
+
+def _samples(mesh, n=3000, seed=0):
+    p, fi = trimesh.sample.sample_surface_even(mesh, n, seed=seed)
+    return p, mesh.face_normals[fi]
+
+
+def _two_bodies():
+    a = trimesh.creation.torus(0.3, 0.1)
+    b = trimesh.creation.icosphere(2, radius=0.2)
+    b.apply_translation((0.8, 0, 0))
+    return a, b
+
+
+def test_negated_cloud_is_flipped_back_exactly():
+    p, n = _samples(trimesh.creation.torus(0.3, 0.1))
+    fixed, flipped, total = fix_inverted(p, -n)
+    assert (flipped, total) == (1, 1) and np.array_equal(fixed, n)
+    assert fix_inverted(p, n)[1] == 0
+
+
+def test_only_the_inverted_part_is_flipped():
+    a, b = _two_bodies()
+    (pa, na), (pb, nb) = _samples(a), _samples(b)
+    fixed, flipped, total = fix_inverted(np.vstack([pa, pb]), np.vstack([na, -nb]))
+    assert (flipped, total) == (1, 2) and np.array_equal(fixed, np.vstack([na, nb]))
+
+
+def test_open_patch_is_left_alone():
+    g = np.random.default_rng(0).uniform(-0.5, 0.5, (2000, 2))
+    plane = np.c_[g, np.zeros(len(g))]
+    down = np.tile([0.0, 0.0, -1.0], (len(g), 1))
+    assert fix_inverted(plane, down)[1] == 0
+
+
+def test_inverted_body_of_a_mesh_is_repaired():
+    a, b = _two_bodies()
+    b.invert()
+    soup = trimesh.util.concatenate([a, b])
+    fixed, flipped, total = fix_inverted_bodies(soup)
+    assert (flipped, total) == (1, 2) and fixed.volume == pytest.approx(a.volume - b.volume, rel=1e-6)
+
+
+def test_inside_hull():
+    p, _ = _samples(trimesh.creation.icosphere(3, radius=0.5))
+    assert inside_hull(p, np.zeros(3)) and not inside_hull(p, np.array([2.0, 0, 0]))
+
+
+@pytest.mark.parametrize("method", ["npsr", "dpsr"])
+def test_negated_normals_give_the_same_mesh(method):
+    p, n = _samples(trimesh.creation.torus(0.3, 0.1), 2000)
+    rec = Reconstructor.load() if method == "npsr" else DPSR()
+    good = rec.reconstruct(p, n, 32)
+    with pytest.warns(UserWarning, match="pointed inwards"):
+        bad = rec.reconstruct(p, -n, 32)
+    assert np.array_equal(good.vertices, bad.vertices) and np.array_equal(good.faces, bad.faces)
+    rec.fix_orientation = False
+    assert rec.reconstruct(p, -n, 32).volume > 5 * good.volume  # the box fills: what the check prevents
+
+
+def _unit(mesh, like):
+    v, c, s = to_unit_cube(like.vertices)
+    a, b = mesh.copy(), like.copy()
+    a.vertices, b.vertices = (mesh.vertices - c) * s, v
+    return a, b
+
+
+@pytest.mark.parametrize("name", ["box", "capsule", "icosphere", "cylinder"])
+@pytest.mark.parametrize("ext", ["obj", "stl"])
+def test_coarse_meshes_come_back(tmp_path, name, ext):
+    shape = {"box": lambda: trimesh.creation.box((1, 1, 1)), "capsule": lambda: trimesh.creation.capsule(1.0, 0.3),
+             "icosphere": lambda: trimesh.creation.icosphere(1), "cylinder": lambda: trimesh.creation.cylinder(0.3, 1.0)}
+    path = tmp_path / f"{name}.{ext}"
+    shape[name]().export(path)
+    out = tmp_path / "out.ply"
+    assert main(["reconstruct", str(path), "-o", str(out), "--samples", "20000"]) == 0
+    score = compare_meshes(*_unit(trimesh.load(out), read_mesh(path)))
+    assert score.chamfer_l1 < 0.005
+
+
+def test_mesh_input_is_sampled_by_area(tmp_path):
+    path = tmp_path / "capsule.obj"
+    cap = trimesh.creation.capsule(1.0, 0.3)  # all of its vertices lie on the caps
+    cap.export(path)
+    p, n = read_cloud(path, samples=5000)
+    assert p.shape == n.shape == (5000, 3)
+    assert np.abs(p[:, 2]).min() < 0.05  # the side is sampled too
+    assert (np.einsum("ni,ni->n", n, p - [0, 0, 0]) > 0).mean() > 0.99
+
+
+def test_inverted_stl_is_repaired_with_a_warning_and_the_flag_keeps_it(tmp_path, capsys):
+    tor = trimesh.creation.torus(0.3, 0.1)
+    tor.invert()
+    path = tmp_path / "inv.stl"
+    tor.export(path)
+    assert main(["reconstruct", str(path), "-o", str(tmp_path / "a.ply"), "--resolution", "32"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("npsr: warning:") and "inside-out" in err[0]
+    assert trimesh.load(tmp_path / "a.ply").volume == pytest.approx(-tor.volume, rel=0.15)
+    assert main(["reconstruct", str(path), "-o", str(tmp_path / "b.ply"), "--resolution", "32", "--keep-orientation"]) == 0
+    assert trimesh.load(tmp_path / "b.ply").volume > 5 * -tor.volume
+
+
+def test_bad_sample_count_is_refused(tmp_path, capsys):
+    path = tmp_path / "c.obj"
+    trimesh.creation.box().export(path)
+    assert main(["reconstruct", str(path), "-o", str(tmp_path / "o.ply"), "--samples", "0"]) == 2
+    assert "--samples" in capsys.readouterr().err and not (tmp_path / "o.ply").exists()
+
+
+def _sphere(n=2000):
+    v = np.random.default_rng(0).standard_normal((n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_ply_normal_x_names(tmp_path):
+    p = _sphere()
+    v = np.empty(len(p), dtype=[(k, "<f4") for k in ("x", "y", "z", "normal_x", "normal_y", "normal_z")])
+    for i, k in enumerate("xyz"):
+        v[k], v["normal_" + k] = p[:, i], p[:, i]
+    hdr = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(p)}\n" + "".join(
+        f"property float {k}\n" for k in v.dtype.names) + "end_header\n"
+    (tmp_path / "c.ply").write_bytes(hdr.encode() + v.tobytes())
+    q, m = read_cloud(tmp_path / "c.ply")
+    assert np.allclose(q, p, atol=1e-6) and np.allclose(m, p, atol=1e-6)
+
+
+def test_obj_vn_lines(tmp_path, capsys):
+    p = _sphere()
+    (tmp_path / "c.obj").write_text("".join(f"v {a} {b} {c}\n" for a, b, c in p) + "".join(f"vn {a} {b} {c}\n" for a, b, c in p))
+    q, m = read_cloud(tmp_path / "c.obj")
+    assert np.allclose(q, p) and np.allclose(m, p)
+    assert main(["reconstruct", str(tmp_path / "c.obj"), "-o", str(tmp_path / "o.ply"), "--resolution", "32"]) == 0
+
+
+def test_api_takes_trimesh_and_open3d_objects():
+    mesh = trimesh.creation.icosphere(2, radius=0.4)
+    p, n = cloud_of(mesh, samples=3000)
+    assert p.shape == (3000, 3)
+    rec = DPSR()
+    a = rec.reconstruct(mesh, resolution=32)
+    assert a.is_watertight and abs(a.volume - mesh.volume) < 0.1 * mesh.volume
+    pc = trimesh.PointCloud(p)
+    assert np.array_equal(cloud_of(pc, n)[1], n)
+    o3d = pytest.importorskip("open3d")
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    cloud.normals = o3d.utility.Vector3dVector(n)
+    b = rec.reconstruct(cloud, resolution=32)
+    assert np.allclose(b.vertices, rec.reconstruct(p, n, 32).vertices)
+
+
+def test_viewpoint_inside_an_object_falls_back_to_propagation(tmp_path, capsys):
+    p = _sphere() * 0.4
+    np.savetxt(tmp_path / "c.xyz", p)
+    out = tmp_path / "o.ply"
+    assert main(["reconstruct", str(tmp_path / "c.xyz"), "-o", str(out), "--estimate-normals", "--viewpoint", "0,0,0",
+                 "--method", "dpsr", "--resolution", "32"]) == 0
+    assert "inside the cloud's convex hull" in capsys.readouterr().err
+    assert trimesh.load(out).volume == pytest.approx(4 / 3 * np.pi * 0.4 ** 3, rel=0.2)
