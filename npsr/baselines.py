@@ -47,6 +47,9 @@ class ScreenedPoisson:
 
     def reconstruct(self, points, normals, resolution: int = 128, threshold: str = "otsu") -> trimesh.Trimesh:
         o3d, pcd, _ = _cloud(points, normals)
+        return self._poisson(o3d, pcd, resolution)
+
+    def _poisson(self, o3d, pcd, resolution: int) -> trimesh.Trimesh:
         depth = int(round(math.log2(resolution)))
         mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
             pcd, depth=depth, width=0, scale=self.scale, linear_fit=False, n_threads=self.threads)
@@ -75,3 +78,36 @@ class BallPivoting:
         if len(out.faces) == 0:
             raise NpsrError("ball pivoting returned an empty mesh")
         return out
+
+
+class Unoriented:
+    """A method given x y z only: the normals passed in are dropped and estimated by npsr
+    (``orientation.oriented_normals``: kNN PCA, propagation, inverted parts flipped)."""
+
+    def __init__(self, method, name: str, k: int = 16):
+        self.method, self.name, self.k = method, name, k
+
+    def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points") -> trimesh.Trimesh:
+        from .orientation import oriented_normals
+        p = np.asarray(points, dtype=np.float64)
+        return self.method.reconstruct(p, oriented_normals(p, self.k), resolution)
+
+
+class Open3DRecipe(ScreenedPoisson):
+    """What an Open3D user does with x y z only: ``estimate_normals`` (k nearest), then
+    ``orient_normals_consistent_tangent_plane(k)``, then screened Poisson."""
+
+    name = "o3d_recipe"
+
+    def __init__(self, k: int = 16):
+        super().__init__()
+        self.k = k
+        self.name = "o3d_recipe"
+
+    def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "otsu") -> trimesh.Trimesh:
+        o3d = _open3d()
+        p = np.asarray(points, dtype=np.float64)
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(self.k))
+        pcd.orient_normals_consistent_tangent_plane(self.k)
+        return self._poisson(o3d, pcd, resolution)

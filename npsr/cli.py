@@ -12,6 +12,7 @@ from pathlib import Path
 
 from .defaults import MESH_SAMPLES
 from .errors import NpsrError
+from .methods import METHODS
 
 
 def _threads(n: int | None) -> None:
@@ -23,14 +24,12 @@ def _threads(n: int | None) -> None:
 
 
 def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
-    """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by propagation.
-    For one object (not ``scene``), a single viewpoint inside the cloud's hull cannot orient it:
-    it is reported and propagation is used."""
-    import warnings
+    """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by
+    propagation (``orientation.oriented_normals``)."""
     import numpy as np
     from .checks import check_cloud
-    from .normals import estimate_normals, orient_normals, plausible_viewpoint
-    from .orientation import inside_hull
+    from .normals import plausible_viewpoint
+    from .orientation import oriented_normals
     p = cloud.points
     check_cloud(p, np.ones_like(p))  # shape, count, finiteness of the points
     view = None
@@ -43,12 +42,7 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
             raise NpsrError(f"--viewpoint must be X,Y,Z (three numbers), got {viewpoint!r}")
     elif cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
         view = cloud.viewpoint
-    if view is not None and not scene and inside_hull(p, view):
-        warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
-                      "normals: orienting them by propagation instead (use --voxel-size for a scene scanned from inside)")
-        view = None
-    n = estimate_normals(p, k)
-    return p, orient_normals(p, n, view, k)
+    return p, oriented_normals(p, k, view, scene)
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
@@ -228,14 +222,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("folder")
     e.add_argument("--out", default="eval_results", help="folder for the CSV and Markdown table")
     e.add_argument("--resolution", type=int, nargs="+", default=[64, 128])
-    e.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=["npsr", "dpsr", "dpsr_denoise", "spsr", "spsr_trim0.05", "bpa"],
+    e.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=list(METHODS),
                    help="spsr (Open3D screened Poisson, depth log2 N), spsr_trim0.05 (density-trimmed), bpa (ball pivoting) "
                         "need npsr[open3d]")
     e.add_argument("--weights")
     e.add_argument("--limit", type=int, help="at most this many meshes")
     e.set_defaults(func=_evaluate)
 
-    methods = ["npsr", "dpsr", "dpsr_denoise", "spsr", "spsr_trim0.05", "bpa"]
+    methods = list(METHODS)
     b = sub.add_parser("bench", help="Tables 1 and 2 on a folder of meshes or voxel files: CSV, Markdown, PNG plots",
                        description="Every watertight mesh (OBJ/OFF/STL/PLY/GLB) and voxel file (binvox/.mat/.npz/.npy) "
                                    "under FOLDER, sampled at each --points with each --noise and --outliers. "

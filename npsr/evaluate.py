@@ -124,19 +124,14 @@ def summarise(csv_path: Path) -> str:
 def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int | None = None,
                    methods=("npsr", "dpsr"), conditions=DEFAULT_CONDITIONS, voxels: bool = False) -> Path:
     """Score ``methods`` on every usable shape of ``folder``; rows go to ``out/results.csv`` (resumable)."""
-    from .denoise import DENOISE_ITERATIONS
-    from .reconstruct import DPSR, Reconstructor
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     paths = find_meshes(folder, voxels)  # first: a bad folder writes nothing
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "results.csv"
     done = _done(csv_path)
-    from .baselines import BallPivoting, ScreenedPoisson
-    impl = {"dpsr": DPSR(), "dpsr_denoise": DPSR(denoise=DENOISE_ITERATIONS), "spsr": ScreenedPoisson(),
-            "spsr_trim0.05": ScreenedPoisson(trim=0.05), "bpa": BallPivoting()}
-    if "npsr" in methods:
-        impl["npsr"] = Reconstructor.load(weights)
+    from .methods import make_method
+    impl = {m: make_method(m, weights) for m in methods}
     new = not csv_path.exists()
     f = open(csv_path, "a", newline="")
     w = csv.DictWriter(f, fieldnames=FIELDS)

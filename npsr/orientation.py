@@ -99,3 +99,23 @@ def fix_inverted_bodies(mesh):
     out = trimesh.util.concatenate(bodies)
     return trimesh.Trimesh(out.vertices, out.faces, process=False), sum(bad), len(bodies)  # no stale normals
 
+
+
+def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | None = None,
+                     scene: bool = False) -> np.ndarray:
+    """Normals for a cloud without them: kNN PCA, oriented towards ``viewpoint`` ((3,) or one
+    (N, 3) sensor position per point) if given, else by propagation (``normals.orient_normals``).
+
+    For an object (not ``scene``), a single viewpoint inside the cloud's convex hull cannot
+    orient it: a warning says so and propagation is used. A room scanned from inside is a
+    scene, where an inside viewpoint is the usual case. Returns (N, 3) unit normals.
+    """
+    import warnings
+    from .normals import estimate_normals, orient_normals
+    p = np.asarray(points, dtype=np.float64)
+    if viewpoint is not None and not scene and np.shape(viewpoint) == (3,) and inside_hull(p, viewpoint):
+        warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
+                      "normals: orienting them by propagation instead (a scene scanned from inside needs "
+                      "voxel_size, --voxel-size)", stacklevel=2)
+        viewpoint = None
+    return orient_normals(p, estimate_normals(p, k), viewpoint, k)

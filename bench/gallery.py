@@ -1,0 +1,108 @@
+"""Pictures and a smoothness figure: npsr beside DPSR (same denoising), screened Poisson and the truth.
+
+    python bench/gallery.py --out docs/gallery [--meshes A.stl B.obj ...] [--weights W] [--resolution 128]
+
+Rows: a sphere, a torus and a box (made here), then each mesh given with ``--meshes``; each at
+25 000 clean points and at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
+with face normals, as ``npsr bench`` makes them). Columns: npsr, dpsr_denoise, spsr, the truth.
+The renderer is the project's flat-shaded one (``npsr.render``), so terraces and ripples show.
+
+``smoothness.md`` gives the median angle (degrees) between each output face's normal and the
+true normal at the nearest point of the true surface, for every row and method.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import logging
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from PIL import Image, ImageDraw
+from scipy.spatial import cKDTree
+
+from npsr.evaluate import Condition, case_seed, load_shape, make_input
+from npsr.io import write_atomic
+from npsr.methods import make_method
+from npsr.normalize import to_unit_cube
+from npsr.render import render_mesh
+
+CONDITIONS = (Condition("25000_clean", 25000, 0.0, 0.0), Condition("3000_noise0.005", 3000, 0.005, 0.0))
+COLUMNS = ("npsr", "dpsr_denoise", "spsr")
+
+
+def made_shapes() -> dict[str, trimesh.Trimesh]:
+    """The three analytic test shapes, in the unit box."""
+    shapes = {"sphere": trimesh.creation.icosphere(6, radius=0.5), "torus": trimesh.creation.torus(0.35, 0.15, 128, 64),
+              "box": trimesh.creation.box((1.0, 0.7, 0.5))}
+    for m in shapes.values():
+        m.vertices, _, _ = to_unit_cube(m.vertices)
+    return shapes
+
+
+def face_angles(mesh: trimesh.Trimesh, truth: trimesh.Trimesh, samples: int = 400_000) -> float:
+    """Median angle (degrees) between ``mesh``'s face normals and the truth's normal nearest each face centre."""
+    p, fi = trimesh.sample.sample_surface_even(truth, samples, seed=0) if len(truth.faces) < samples else (
+        truth.triangles_center, np.arange(len(truth.faces)))
+    tn = truth.face_normals[fi]
+    _, j = cKDTree(p).query(mesh.triangles_center, workers=-1)
+    cos = np.abs(np.einsum("ni,ni->n", mesh.face_normals, tn[j]))
+    return float(np.degrees(np.median(np.arccos(np.clip(cos, -1, 1)))))
+
+
+def _tile(mesh, label: str, size: int) -> Image.Image:
+    img = render_mesh(mesh, np.zeros(3), 0.85 * size / np.sqrt(3), size) if mesh is not None else Image.new("RGB", (size, size), "white")
+    ImageDraw.Draw(img).text((6, 6), label, fill="black")
+    return img
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="docs/gallery")
+    ap.add_argument("--meshes", nargs="*", default=[])
+    ap.add_argument("--weights")
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--size", type=int, default=256)
+    a = ap.parse_args()
+    logging.getLogger("trimesh").setLevel(logging.ERROR)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    shapes = made_shapes()
+    for m in a.meshes:
+        gt = load_shape(Path(m))
+        if gt is None:
+            raise SystemExit(f"{m} is not a watertight mesh")
+        shapes[Path(m).stem] = gt
+    methods = {name: make_method(name, a.weights) for name in COLUMNS}
+    rows, table = [], ["| shape | condition | " + " | ".join(COLUMNS) + " |", "|---|---|" + "---|" * len(COLUMNS)]
+    for name, gt in shapes.items():
+        for cond in CONDITIONS:
+            p, n = make_input(gt, cond, case_seed(name, cond))
+            tiles, cells = [], []
+            for col, method in methods.items():
+                mesh = method.reconstruct(p, n, a.resolution)
+                cells.append(f"{face_angles(mesh, gt):.2f}")
+                tiles.append(_tile(mesh, f"{col}  {name} {cond.name}", a.size))
+            tiles.append(_tile(gt, f"truth  {name}", a.size))
+            row = Image.new("RGB", (a.size * len(tiles), a.size), "white")
+            for i, t in enumerate(tiles):
+                row.paste(t, (i * a.size, 0))
+            rows.append(row)
+            table.append(f"| {name} | {cond.name} | " + " | ".join(cells) + " |")
+            print(table[-1], flush=True)
+    grid = Image.new("RGB", (rows[0].width, a.size * len(rows)), "white")
+    for i, r in enumerate(rows):
+        grid.paste(r, (0, i * a.size))
+    buf = io.BytesIO()
+    grid.save(buf, format="PNG", optimize=True)
+    write_atomic(out / "gallery.png", buf.getvalue())
+    text = (f"Median angle (degrees) between output face normals and the true normals, {a.resolution}³ "
+            f"(`python bench/gallery.py --out {a.out}" + (f" --meshes {' '.join(a.meshes)}" if a.meshes else "")
+            + (f" --weights {a.weights}" if a.weights else "") + "`).\n\n" + "\n".join(table) + "\n")
+    write_atomic(out / "smoothness.md", text.encode())
+    print(f"wrote {out / 'gallery.png'} and {out / 'smoothness.md'}")
+
+
+if __name__ == "__main__":
+    main()
