@@ -4,14 +4,32 @@ Oriented point clouds to watertight meshes, with the classical Poisson formulati
 solved in one forward pass by a 3D Fourier Neural Operator.
 
 Pipeline, one module per stage:
-    normalize -> rasterize (divergence field) -> poisson (DPSR) / model (FNO, layers)
-    -> extract (Otsu + marching cubes); data, shapes, sampling, occupancy for training;
-    metrics, evaluate and bench for evaluation; io for formats; normals for unoriented
-    scans; scene for sliding windows; reconstruct for the API; cli for the commands.
+    io (formats) -> orientation / normals (signs, estimation) -> normalize -> denoise
+    -> rasterize (divergence field) -> poisson (DPSR) / model (FNO, layers)
+    -> extract (level + marching cubes); reconstruct is the API, methods the registry,
+    scene the sliding windows; data, shapes, sampling, occupancy and train for training;
+    metrics, evaluate and bench for evaluation; cli for the commands.
+
+The public names load torch on first use, so ``import npsr`` and ``npsr --help`` are quick.
 """
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
 from .errors import NpsrError
-from .model import FNO3d, FNOConfig
-from .reconstruct import DPSR, Reconstructor
+
+if TYPE_CHECKING:
+    from .model import FNO3d, FNOConfig
+    from .reconstruct import DPSR, Reconstructor
 
 __version__ = "0.1.0"
 __all__ = ["Reconstructor", "DPSR", "FNO3d", "FNOConfig", "NpsrError", "__version__"]
+
+_LAZY = {"Reconstructor": "reconstruct", "DPSR": "reconstruct", "FNO3d": "model", "FNOConfig": "model"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'npsr' has no attribute {name!r}")

@@ -112,7 +112,11 @@ def run_bench(folder, out, points=(1000, 3000, 10000), noise=(0.0,), outliers=(0
     t2, t1 = tables(rows, conds, methods, list(resolutions))
     (out / "table2.md").write_text(t2)
     (out / "table1.md").write_text(t1)
-    plots(rows, conds, methods, list(resolutions), out)
+    try:
+        import matplotlib  # noqa: F401  (the optional extra npsr[plots])
+        plots(rows, conds, methods, list(resolutions), out)
+    except ImportError:
+        print("npsr: note: no plots without matplotlib: pip install 'npsr[plots]'")
     print(t2)
     print(t1)
     return out

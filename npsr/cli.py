@@ -165,6 +165,8 @@ def _ablate(a: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="npsr", description="Neural Poisson Surface Reconstruction: oriented points -> watertight mesh.")
+    from . import __version__
+    ap.add_argument("--version", action="version", version=f"npsr {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("reconstruct", help="reconstruct a mesh from an oriented point cloud",

@@ -43,7 +43,8 @@ def test_poisson_disk_samples_are_well_spaced(sphere_mesh):
 
 def test_corrupt_counts_noise_and_outliers():
     rng = np.random.default_rng(0)
-    p = np.zeros((1000, 3)); n = np.tile([0.0, 0, 1], (1000, 1))
+    p = np.zeros((1000, 3))
+    n = np.tile([0.0, 0, 1], (1000, 1))
     q, m = corrupt(p, n, rng, count=500, noise=0.01, outliers=0.5)
     assert q.shape == (500, 3) and m.shape == (500, 3)
     assert (np.abs(q) > 0.1).any(axis=1).mean() > 0.4
@@ -71,7 +72,8 @@ def test_extract_mesh_is_watertight_and_otsu_splits_modes():
     m = extract_mesh(occ)
     assert m.is_watertight and abs(m.volume - 4 / 3 * np.pi * 0.3 ** 3) < 0.01
     # touching the border still closes
-    full = np.ones((8, 8, 8), np.float32); full[0] = 0
+    full = np.ones((8, 8, 8), np.float32)
+    full[0] = 0
     assert mesh_from_field(full, 0.5).is_watertight
 
 

@@ -32,6 +32,8 @@ def test_normal_consistency_is_orientation_agnostic():
 
 
 def test_volume_iou():
-    a = np.zeros((4, 4, 4)); a[:2] = 1
-    b = np.zeros((4, 4, 4)); b[1:3] = 1
+    a = np.zeros((4, 4, 4))
+    a[:2] = 1
+    b = np.zeros((4, 4, 4))
+    b[1:3] = 1
     assert abs(volume_iou(a, b) - 1 / 3) < 1e-9
