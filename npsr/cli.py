@@ -78,6 +78,9 @@ def _reconstruct(a: argparse.Namespace) -> int:
         mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold)
         grid = f"resolution {a.resolution}"
     dt = time.perf_counter() - t
+    if cloud.colors is not None:
+        from .io import transfer_colors
+        mesh = transfer_colors(mesh, points, cloud.colors)
     write_mesh(mesh, out)
     print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
           f"watertight={mesh.is_watertight}, {grid}, {dt:.2f} s -> {out}")

@@ -57,6 +57,49 @@ def _ply_normals(geom) -> np.ndarray | None:
     return None
 
 
+def _ply_colors(geom, count: int) -> np.ndarray | None:
+    """(count, 3) uint8 vertex colours of a PLY point cloud (red green blue), if it has them."""
+    if isinstance(geom, trimesh.Trimesh) and len(geom.faces):
+        return None  # a mesh is sampled: its vertices are not the points
+    raw = getattr(geom, "metadata", {}).get("_ply_raw", {})
+    data = raw.get("vertex", {}).get("data") if isinstance(raw, dict) else None
+    names = data.dtype.names if isinstance(data, np.ndarray) else ()
+    if not names or not all(k in names for k in ("red", "green", "blue")):
+        return None
+    rgb = np.stack([np.asarray(data[k]).ravel() for k in ("red", "green", "blue")], axis=1)
+    if len(rgb) != count:
+        return None
+    if np.issubdtype(rgb.dtype, np.floating):  # colours in [0, 1]
+        rgb = np.clip(rgb, 0, 1) * 255
+    return np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+
+
+def transfer_colors(mesh: trimesh.Trimesh, points: np.ndarray, colors: np.ndarray) -> trimesh.Trimesh:
+    """Give each vertex the colour of its nearest input point (as PoissonRecon's --colors does).
+
+    Args: mesh (in the points' units), (N, 3) points, (N, 3) uint8 colours. Returns the mesh.
+    """
+    from .normals import nearest
+    idx = nearest(np.asarray(points, dtype=np.float64), np.asarray(mesh.vertices, dtype=np.float64))
+    rgba = np.concatenate([colors[idx], np.full((len(idx), 1), 255, np.uint8)], axis=1)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba)
+    return mesh
+
+
+def to_open3d(mesh: trimesh.Trimesh):
+    """The mesh as an ``open3d.geometry.TriangleMesh`` (needs npsr[open3d]), colours included."""
+    try:
+        import open3d as o3d
+    except ImportError as e:
+        raise NpsrError(f"to_open3d needs Open3D: pip install 'npsr[open3d]' ({e})") from None
+    out = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices, dtype=np.float64)),
+                                    o3d.utility.Vector3iVector(np.asarray(mesh.faces, dtype=np.int32)))
+    if mesh.visual.kind == "vertex":
+        out.vertex_colors = o3d.utility.Vector3dVector(np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0)
+    out.compute_vertex_normals()
+    return out
+
+
 def _obj_normals(path: Path, count: int) -> np.ndarray | None:
     """The ``vn`` lines of an OBJ point cloud (no faces), when there is one per vertex."""
     vn = []
@@ -142,6 +185,7 @@ class CloudFile:
     points: np.ndarray
     normals: np.ndarray | None = None
     viewpoint: np.ndarray | None = None
+    colors: np.ndarray | None = None  # (N, 3) uint8 RGB, from a PLY's red green blue
 
 
 def read_cloud(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True
@@ -170,7 +214,7 @@ def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientati
     elif ext == ".npz":
         c = _read_npz(path)
     else:
-        c = CloudFile(*_read_plain(path, ext, samples, fix_orientation))
+        c = _read_plain(path, ext, samples, fix_orientation)
     p, n = c.points, c.normals
     if p.ndim != 2 or p.shape[1] != 3 or (n is not None and n.shape != p.shape):
         raise NpsrError(f"cannot read {path}: malformed file (points {p.shape}, normals {None if n is None else n.shape})")
@@ -189,7 +233,7 @@ def _check_input(path: Path) -> None:
         raise NpsrError(f"input file is empty: {path}")
 
 
-def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
+def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> CloudFile:
     if ext in (".xyz", ".pts", ".txt"):
         try:
             with warnings.catch_warnings():  # an empty file is reported below
@@ -199,7 +243,7 @@ def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> tu
             raise NpsrError(f"cannot read {path}: expected 6 numeric columns per line ({str(e).splitlines()[0]})") from None
         if a.shape[1] < 3:
             raise NpsrError(f"{path} has {a.shape[1]} columns: need x y z (and nx ny nz for normals)")
-        return a[:, :3], (a[:, 3:6] if a.shape[1] >= 6 else None)
+        return CloudFile(a[:, :3], (a[:, 3:6] if a.shape[1] >= 6 else None))
     if ext == ".npy":
         try:
             a = np.load(path, allow_pickle=False)
@@ -211,9 +255,11 @@ def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> tu
         if a.ndim != 2 or a.shape[1] not in (3, 6) or not np.issubdtype(a.dtype, np.number):
             raise NpsrError(f"{path} must hold a numeric (N, 6) array of x y z nx ny nz, got {a.dtype} {a.shape}")
         if a.shape[1] == 3:
-            return a.astype(np.float64), None
-        return a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64)
-    return _from_geometry(_load_mesh_like(path), path, samples, fix_orientation)
+            return CloudFile(a.astype(np.float64))
+        return CloudFile(a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64))
+    geom = _load_mesh_like(path)
+    p, n = _from_geometry(geom, path, samples, fix_orientation)
+    return CloudFile(p, n, colors=_ply_colors(geom, len(p)) if ext == ".ply" else None)
 
 
 def _read_npz(path: Path) -> CloudFile:

@@ -32,6 +32,11 @@ def nearest_neighbours(points: np.ndarray, k: int) -> np.ndarray:
     return idx.reshape(len(points), k)
 
 
+def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(M,) index of the nearest of the (N, 3) points to each of the (M, 3) queries."""
+    return cKDTree(points).query(queries, k=1, workers=-1)[1]
+
+
 def _centred(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """(M, k, 3) neighbourhoods ``points[idx]`` ((M, k) indices), each minus its mean."""
     q = points[idx]

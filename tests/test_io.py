@@ -69,3 +69,29 @@ def test_output_checks(tmp_path, cloud):
     write_cloud_ply(*cloud, tmp_path / "in.ply")
     with pytest.raises(NpsrError, match="input"):
         check_output(tmp_path / "in.ply", inputs=(tmp_path / "in.ply",))
+
+
+def test_vertex_colours_carry_over_to_the_ply_mesh(tmp_path, tiny_weights):
+    from npsr.cli import main
+    p, n = sphere_cloud(3000, r=0.4)
+    red = p[:, 2] > 0  # top half red, bottom half blue
+    v = np.empty(len(p), dtype=[(k, "<f4") for k in ("x", "y", "z", "nx", "ny", "nz")] + [(k, "u1") for k in ("red", "green", "blue")])
+    for i, k in enumerate("xyz"):
+        v[k], v["n" + k] = p[:, i], n[:, i]
+    v["red"], v["green"], v["blue"] = np.where(red, 255, 0), 0, np.where(red, 0, 255)
+    hdr = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(p)}\n" + "".join(
+        f"property {'float' if k in 'xyznxnynz' else 'uchar'} {k}\n" for k in v.dtype.names) + "end_header\n"
+    (tmp_path / "c.ply").write_bytes(hdr.encode() + v.tobytes())
+    assert main(["reconstruct", str(tmp_path / "c.ply"), "-o", str(tmp_path / "m.ply"), "--resolution", "32", "--method", "dpsr"]) == 0
+    m = trimesh.load(tmp_path / "m.ply")
+    col = np.asarray(m.visual.vertex_colors)[:, :3]
+    top, bottom = m.vertices[:, 2] > 0.05, m.vertices[:, 2] < -0.05
+    assert (col[top] == [255, 0, 0]).all() and (col[bottom] == [0, 0, 255]).all()
+
+
+def test_to_open3d():
+    o3d = pytest.importorskip("open3d")
+    from npsr.io import to_open3d
+    m = trimesh.creation.icosphere(2)
+    out = to_open3d(m)
+    assert isinstance(out, o3d.geometry.TriangleMesh) and len(out.triangles) == len(m.faces)
