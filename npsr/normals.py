@@ -63,8 +63,15 @@ def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndar
 
 
 def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray | None = None,
-                   k: int = DEFAULT_K, neighbours: np.ndarray | None = None) -> np.ndarray:
-    """Signs fixed towards ``viewpoint`` ((3,) or (N, 3)) if given, else by propagation. Returns a new array."""
+                   k: int = DEFAULT_K, neighbours: np.ndarray | None = None, max_slope: float | None = None,
+                   return_parts: bool = False):
+    """Signs fixed towards ``viewpoint`` ((3,) or (N, 3)) if given, else by propagation. Returns a new array.
+
+    ``max_slope``: drop the graph's edges whose chord leaves either point's tangent plane by more
+    than this sine (edges across a thin wall or over a sharp edge), so that propagation stays on one
+    smooth sheet; the parts it leaves are oriented independently. ``return_parts`` also returns
+    the (N,) part label of each point (all 0 with a viewpoint).
+    """
     p = np.asarray(points, dtype=np.float64)
     n = np.array(normals, dtype=np.float64)
     if viewpoint is not None:
@@ -73,11 +80,16 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarra
             raise NpsrError(f"a viewpoint must be 3 finite numbers or one per point, got shape {v.shape}")
         away = np.einsum("ni,ni->n", n, v - p) < 0
         n[away] *= -1
-        return n
+        return (n, np.zeros(len(p), dtype=np.int64)) if return_parts else n
     idx = nearest_neighbours(p, k) if neighbours is None else neighbours
     rows = np.repeat(np.arange(len(p)), idx.shape[1])
     cols = idx.ravel()
     keep = rows != cols
+    if max_slope is not None:
+        d = p[cols] - p[rows]
+        length = np.maximum(np.linalg.norm(d, axis=1), 1e-300)
+        slope = np.maximum(np.abs(np.einsum("ni,ni->n", n[rows], d)), np.abs(np.einsum("ni,ni->n", n[cols], d))) / length
+        keep &= slope <= max_slope
     rows, cols = rows[keep], cols[keep]
     cost = 1.0 - np.abs(np.einsum("ni,ni->n", n[rows], n[cols])) + 1e-6  # > 0: an explicit edge
     graph = coo_matrix((cost, (rows, cols)), shape=(len(p), len(p))).tocsr()
@@ -94,7 +106,7 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarra
         for i in order[1:]:  # parents come before their children in breadth-first order
             if n[i] @ n[pred[i]] < 0:
                 n[i] *= -1
-    return n
+    return (n, label) if return_parts else n
 
 
 def plausible_viewpoint(points: np.ndarray, viewpoint: np.ndarray) -> bool:

@@ -118,4 +118,46 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
                       "normals: orienting them by propagation instead (a scene scanned from inside needs "
                       "voxel_size, --voxel-size)", stacklevel=2)
         viewpoint = None
-    return orient_normals(p, estimate_normals(p, k), viewpoint, k)
+    if viewpoint is not None:
+        return orient_normals(p, estimate_normals(p, k), viewpoint, k)
+    n, labels = orient_normals(p, estimate_normals(p, k), None, k, max_slope=SHEET_SLOPE, return_parts=True)
+    return orient_parts(p, n, labels)
+
+
+SHEET_SLOPE = 0.5   # propagation keeps to edges within 30 degrees of both tangent planes
+VOTE_RESOLUTION = 128
+
+
+def orient_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, passes: int = 8,
+                 extent: float = 0.8) -> np.ndarray:
+    """Choose the sign of each part (``labels``, from propagation) by the indicator they all imply.
+
+    Each pass solves DPSR at ``VOTE_RESOLUTION`` for the current normals; every point votes
+    whether its normal points down the indicator, out of the solid, reading chi one voxel either
+    side; a part whose votes say inward by a margin is flipped. Parts move together, so one wrong
+    point cannot flip its sheet, and a sheet that propagation could not reach from the rest is
+    oriented by the solid the others describe. Returns new (N, 3) normals.
+    """
+    import torch
+    from .normalize import UnitBox
+    from .poisson import dpsr
+    from .rasterize import sample_grid
+    count = labels.max() + 1
+    if count <= 1:
+        return np.array(normals, dtype=np.float64)
+    p = torch.as_tensor(UnitBox.fit(points, extent).forward(points), dtype=torch.float32)
+    n = torch.as_tensor(np.asarray(normals), dtype=torch.float32).clone()
+    lab = torch.as_tensor(labels)
+    size = torch.bincount(lab, minlength=count).float()
+    res = VOTE_RESOLUTION
+    with torch.inference_mode():
+        for _ in range(passes):
+            chi = dpsr(p, n, res, 1.0 / res)
+            h = n / res
+            out = sample_grid(chi, (p - h)[None])[0] - sample_grid(chi, (p + h)[None])[0]  # > 0: outward
+            vote = torch.zeros(count).index_add_(0, lab, torch.sign(out))
+            flip = vote < -0.2 * size
+            if not flip.any():
+                break
+            n[flip[lab]] *= -1
+    return n.double().numpy()
