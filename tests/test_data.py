@@ -108,3 +108,25 @@ def test_mesh_file_record(sphere_mesh):
     assert rec["points"].shape == (2000, 3) and np.abs(np.linalg.norm(rec["points"], axis=1) - 0.4).max() < 0.01
     occ = rec["occ16"] / 255.0
     assert abs(occ.mean() - 4 / 3 * np.pi * 0.4 ** 3) < 0.04
+
+
+def test_occupancy_ramp_width_is_in_box_units():
+    from npsr.occupancy import centers, occupancy_from_sdf
+    from npsr.shapes import sphere
+    for n in (32, 64):
+        occ = occupancy_from_sdf(sphere(0.3), n, width=0.05).ravel()
+        d = np.linalg.norm(centers(n), axis=1) - 0.3
+        ramp = np.abs(d) < 0.025
+        assert np.allclose(occ[ramp], 0.5 - d[ramp] / 0.05, atol=1e-6)  # the same ramp at every grid
+        assert (occ[d <= -0.025] == 1).all() and (occ[d >= 0.025] == 0).all()
+    one_voxel = occupancy_from_sdf(sphere(0.3), 32)
+    assert np.allclose(one_voxel, occupancy_from_sdf(sphere(0.3), 32, width=1 / 32))
+
+
+def test_surface_weight_weights_the_ramp():
+    import torch
+    from npsr.train import _loss
+    target = torch.tensor([0.0, 0.5, 1.0])
+    pred = torch.tensor([0.1, 0.6, 0.9])
+    assert torch.isclose(_loss(pred, target, 0.0), torch.tensor(0.01))
+    assert torch.isclose(_loss(pred, target, 4.0), torch.tensor((0.01 + 5 * 0.01 + 0.01) / 3))
