@@ -1,6 +1,7 @@
 """Checks of user input, each failing with one clear NpsrError line."""
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -10,8 +11,16 @@ from .errors import NpsrError
 MIN_POINTS = 10
 
 
+MAX_COORDINATE = 1e100  # |coordinate| at most this: squared distances stay finite in float64
+MIN_EXTENT = 1e-100     # the cloud's longest bounding-box edge at least this: its inverse stays finite
+
+
 def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
-    """Validate an oriented cloud; returns float64 (N, 3) points and unit normals."""
+    """Validate an oriented cloud; returns float64 (N, 3) points and unit normals.
+
+    Coordinates must be finite and at most ``MAX_COORDINATE``, the cloud at least ``MIN_EXTENT``
+    across; normals of any non-zero finite length are normalised in float64 without overflow.
+    """
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64) if normals is not None else None
     if n is None:
@@ -28,12 +37,41 @@ def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
         raise NpsrError(f"points contain NaN or inf ({int((~np.isfinite(p)).any(axis=1).sum())} points)")
     if not np.isfinite(n).all():
         raise NpsrError(f"normals contain NaN or inf ({int((~np.isfinite(n)).any(axis=1).sum())} points)")
-    length = np.linalg.norm(n, axis=1)
-    if (length < 1e-12).any():
-        raise NpsrError(f"{int((length < 1e-12).sum())} normals have zero length")
-    if float((p.max(axis=0) - p.min(axis=0)).max()) <= 0:
+    big = float(np.abs(p).max())
+    if big > MAX_COORDINATE:
+        raise NpsrError(f"points reach {big:.3g} from the origin (at most {MAX_COORDINATE:g}): rescale the cloud")
+    edge = float((p.max(axis=0) - p.min(axis=0)).max())
+    if edge <= 0:
         raise NpsrError("all points are identical: nothing to reconstruct")
-    return p, n / length[:, None]
+    if edge < MIN_EXTENT:
+        raise NpsrError(f"the cloud is only {edge:.3g} across (at least {MIN_EXTENT:g}): rescale the cloud")
+    top = np.abs(n).max(axis=1)  # scaled first: the length of a normal of 1e300 would overflow
+    if (top == 0).any():
+        raise NpsrError(f"{int((top == 0).sum())} normals have zero length")
+    n = n / top[:, None]
+    return p, n / np.linalg.norm(n, axis=1)[:, None]
+
+
+def check_count(name: str, value, low: int = 1, high: int | None = None) -> int:
+    """An integer (not a bool) in [low, high], else an NpsrError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise NpsrError(f"{name} must be an integer, got {value!r}")
+    if value < low or (high is not None and value > high):
+        bound = f"at least {low}" if high is None else f"between {low} and {high}"
+        raise NpsrError(f"{name} must be {bound}, got {value}")
+    return int(value)
+
+
+def check_number(name: str, value, low: float = 0.0, high: float = math.inf, low_open: bool = False,
+                 high_open: bool = False) -> float:
+    """A finite real number (not a bool) in the interval from ``low`` to ``high`` (open ends as asked)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise NpsrError(f"{name} must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or v < low or v > high or (low_open and v == low) or (high_open and v == high):
+        lo, hi = "(" if low_open else "[", ")" if high_open else "]"
+        raise NpsrError(f"{name} must be a finite number in {lo}{low:g}, {high:g}{hi}, got {value!r}")
+    return v
 
 
 def available_memory() -> int:
@@ -63,39 +101,89 @@ def memory_budget(budget: float | None = None) -> tuple[int, str]:
         src = BUDGET_ENV
     else:
         return available_memory(), "available memory"
-    if not budget > 0:
-        raise NpsrError(f"the memory budget must be a positive number of GiB, got {budget}")
+    if not (budget > 0 and math.isfinite(budget)):
+        raise NpsrError(f"the memory budget ({src}) must be a finite positive number of GiB, got {budget}")
     return int(budget * 2 ** 30), src
 
 
+POINT_BYTES = 1600   # bytes a point at the peak of reading, checking, denoising and rasterising (float64
+                     # copies, the 16 neighbours' indices, offsets and weights), a bound on bench/highres.py-style
+                     # peaks of the whole command
+MAX_RESOLUTION = 4096
+
+
 def estimate_bytes(resolution: int, width: int, proj_hidden: int, in_channels: int, autograd: bool = False,
-                   blocks: int = 4, batch: int = 1) -> int:
-    """Peak bytes of one float32 reconstruction at resolution^3, beyond the loaded process.
+                   blocks: int = 4, batch: int = 1, points: int = 0, parameters: int = 0) -> int:
+    """Peak bytes of one float32 reconstruction (or training step) at resolution^3 with ``points``
+    input points and a model of ``parameters`` parameters, beyond the loaded process.
 
     Inference keeps the input grid, one (width,) feature buffer and a few one-channel
     grids (rasteriser spectra, the output, marching cubes): 4 (in + width + 12) bytes a
     voxel, a bound on the peak measured by bench/highres.py. With autograd every block's
-    activations are kept.
+    activations are kept, and each parameter has a gradient and two Adam moments.
+    Each point costs ``POINT_BYTES``.
     """
     per_voxel = in_channels + width + 12
     if autograd:
         per_voxel += blocks * 4 * width + 2 * proj_hidden
-    return int(batch * resolution ** 3 * 4 * per_voxel + 64 * 2 ** 20)
+    return int(batch * resolution ** 3 * 4 * per_voxel + 64 * 2 ** 20 + POINT_BYTES * points
+               + 4 * parameters * (4 if autograd else 1))
+
+
+def check_memory(need: int, what: str, budget: float | None = None, way_out: str = "") -> None:
+    """Refuse ``need`` bytes over the budget (``memory_budget``): "<what> needs about X GiB but ..."."""
+    have, src = memory_budget(budget)
+    if need > have:
+        raise NpsrError(f"{what} needs about {need / 2**30:.1f} GiB but the budget is {have / 2**30:.1f} GiB ({src})"
+                        + (f"; {way_out}" if way_out else ""))
 
 
 def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_channels: int = 5,
-                     budget: float | None = None, autograd: bool = False, batch: int = 1) -> int:
-    """A positive multiple of 8 whose grid fits in the memory budget (GiB; see ``memory_budget``)."""
+                     budget: float | None = None, autograd: bool = False, batch: int = 1, points: int = 0,
+                     parameters: int = 0, name: str = "resolution") -> int:
+    """A positive multiple of 8 (at most ``MAX_RESOLUTION``) whose grid, with ``points`` points and a model
+    of ``parameters`` parameters, fits in the memory budget (GiB; see ``memory_budget``)."""
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
-        raise NpsrError(f"resolution must be an integer, got {resolution!r}")
+        raise NpsrError(f"{name} must be an integer, got {resolution!r}")
     r = int(resolution)
     if r <= 0 or r % 8:
-        raise NpsrError(f"resolution must be a positive multiple of 8, got {r}")
+        raise NpsrError(f"{name} must be a positive multiple of 8, got {r}")
+    if r > MAX_RESOLUTION:
+        raise NpsrError(f"{name} {r} is over the largest grid, {MAX_RESOLUTION}: use --voxel-size to reconstruct in windows")
     have, src = memory_budget(budget)
-    need = estimate_bytes(r, width, proj_hidden, in_channels, autograd, batch=batch)
+    est = lambda q: estimate_bytes(q, width, proj_hidden, in_channels, autograd, batch=batch, points=points,
+                                   parameters=parameters)
+    need = est(r)
     if need > have:
-        fits = [q for q in range(8, r, 8) if estimate_bytes(q, width, proj_hidden, in_channels, autograd, batch=batch) <= have]
-        way_out = f"use --resolution {fits[-1]} or lower" if fits else "free some memory"
-        raise NpsrError(f"resolution {r} needs about {need / 2**30:.1f} GiB but the budget is {have / 2**30:.1f} GiB "
+        fixed = est(0)
+        q = 8 * int(((max(have - fixed, 0) / max(est(8) - fixed, 1) * 512) ** (1 / 3)) // 8) if have > fixed else 0
+        q = min(q + 16, r - 8)  # the cube root is exact up to round-off: step down to the largest that fits
+        while q >= 8 and est(q) > have:
+            q -= 8
+        way_out = (f"use --resolution {q} or lower" if q >= 8 else "use fewer points" if points and est(0) > have
+                   else "free some memory")
+        what = f"{name} {r}" + (f" with {points} points" if points else "")
+        raise NpsrError(f"{what} needs about {need / 2**30:.1f} GiB but the budget is {have / 2**30:.1f} GiB "
                         f"({src}); {way_out}, or --voxel-size to reconstruct in windows")
     return r
+
+
+def check_fields(obj, spec: dict[str, tuple], prefix: str = "") -> None:
+    """Check (and coerce in place: ints to floats) the fields of a config dataclass ``obj``.
+
+    ``spec`` maps a field to ("int", low, high), ("float", low, high[, low_open]), ("bool",) or
+    ("str", allowed values or None); errors name the field as ``prefix + name``.
+    """
+    for name, (kind, *args) in spec.items():
+        value, label = getattr(obj, name), prefix + name
+        if kind == "int":
+            check_count(label, value, *args)
+        elif kind == "float":
+            lo, hi, *open_ = args
+            setattr(obj, name, check_number(label, value, lo, hi, low_open=bool(open_ and open_[0])))
+        elif kind == "bool":
+            if not isinstance(value, bool):
+                raise NpsrError(f"{label} must be true or false, got {value!r}")
+        elif not isinstance(value, str) or (args[0] is not None and value not in args[0]):
+            allowed = f"one of {', '.join(args[0])}" if args[0] is not None else "a string"
+            raise NpsrError(f"{label} must be {allowed}, got {value!r}")

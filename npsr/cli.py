@@ -16,10 +16,57 @@ from .errors import NpsrError
 
 def _threads(n: int | None) -> None:
     if n is not None:
-        if n < 1:
-            raise NpsrError(f"--threads must be at least 1, got {n}")
+        from .checks import check_count
+        check_count("--threads", n, 1, 4096)
         import torch
         torch.set_num_threads(n)
+
+
+def _viewpoint(text: str | None):
+    """--viewpoint X,Y,Z -> (3,) array, or None."""
+    import numpy as np
+    if not text:
+        return None
+    try:
+        view = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        view = np.zeros(0)
+    if view.shape != (3,) or not np.isfinite(view).all():
+        raise NpsrError(f"--viewpoint must be X,Y,Z (three numbers), got {text!r}")
+    return view
+
+
+def _check_options(a: argparse.Namespace) -> None:
+    """Every value of ``reconstruct`` checked before any work, each error naming its flag."""
+    from .checks import check_count, check_number, check_resolution, memory_budget
+    check_count("--samples", a.samples, 1, 10 ** 8)
+    check_count("--k", a.k, 3, 1000)
+    if a.threads is not None:
+        check_count("--threads", a.threads, 1, 4096)
+    if a.denoise is not None:
+        if a.denoise < 0:
+            raise NpsrError(f"--denoise must be 0 or more passes, got {a.denoise}")
+        check_count("--denoise", a.denoise, 0, 100)
+    if a.max_memory is not None:
+        check_number("--max-memory", a.max_memory, 0.0, low_open=True)
+    memory_budget(a.max_memory)  # $NPSR_MEMORY_BUDGET too
+    if a.viewpoint and not a.estimate_normals:
+        raise NpsrError("--viewpoint orients estimated normals: add --estimate-normals")
+    _viewpoint(a.viewpoint)
+    if a.voxel_size is None:
+        if a.trim is not None:
+            raise NpsrError("--trim drops faces of a windowed reconstruction: add --voxel-size")
+        check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--resolution")
+        return
+    if a.method != "npsr":
+        raise NpsrError("--voxel-size (windows) needs --method npsr")
+    check_number("--voxel-size", a.voxel_size, 0.0, low_open=True)
+    check_resolution(a.window, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--window")
+    check_count("--overlap", a.overlap, 2, a.window // 2)
+    if a.overlap % 2:
+        raise NpsrError(f"--overlap must be even, got {a.overlap}")
+    if a.trim is not None:
+        check_number("--trim", a.trim, 0.0, low_open=True)
 
 
 def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
@@ -33,15 +80,8 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
     from .orientation import inside_hull
     p = cloud.points
     check_cloud(p, np.ones_like(p))  # shape, count, finiteness of the points
-    view = None
-    if viewpoint:
-        try:
-            view = np.array([float(v) for v in viewpoint.split(",")])
-        except ValueError:
-            view = np.zeros(0)
-        if view.shape != (3,) or not np.isfinite(view).all():
-            raise NpsrError(f"--viewpoint must be X,Y,Z (three numbers), got {viewpoint!r}")
-    elif cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
+    view = _viewpoint(viewpoint)
+    if view is None and cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
         view = cloud.viewpoint
     if view is not None and not scene and inside_hull(p, view):
         warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
@@ -55,29 +95,26 @@ def _reconstruct(a: argparse.Namespace) -> int:
     from .io import check_output, read_cloud_file, write_mesh
     from .denoise import DENOISE_ITERATIONS
     from .reconstruct import DPSR, Reconstructor
+    _check_options(a)
     out = check_output(a.output, inputs=(a.input,))
-    if a.samples < 1:
-        raise NpsrError(f"--samples must be at least 1, got {a.samples}")
-    cloud = read_cloud_file(a.input, a.samples, fix_orientation=not a.keep_orientation)
-    points, normals = cloud.points, cloud.normals
-    if a.estimate_normals:  # the file's own normals, if any, are replaced
-        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None)
-    elif a.viewpoint:
-        raise NpsrError("--viewpoint orients estimated normals: add --estimate-normals")
     _threads(a.threads)
-    if a.denoise is not None and a.denoise < 0:
-        raise NpsrError(f"--denoise must be 0 or more passes, got {a.denoise}")
     if a.method == "npsr":
         method = Reconstructor.load(a.weights, a.device, DENOISE_ITERATIONS if a.denoise is None else a.denoise)
     else:
         method = DPSR(device=a.device or "cpu", denoise=a.denoise or 0)
     method.max_memory = a.max_memory
     method.fix_orientation = not a.keep_orientation
+    if a.voxel_size is None:
+        method.check_grid(a.resolution)
+    cloud = read_cloud_file(a.input, a.samples, fix_orientation=not a.keep_orientation, max_memory=a.max_memory)
+    if a.voxel_size is None:
+        method.check_grid(a.resolution, points=len(cloud.points))
+    points, normals = cloud.points, cloud.normals
+    if a.estimate_normals:  # the file's own normals, if any, are replaced
+        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None)
     t = time.perf_counter()
     if a.voxel_size is not None:
         from .scene import reconstruct_scene
-        if a.method != "npsr":
-            raise NpsrError("--voxel-size (windows) needs --method npsr")
         mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
     else:
@@ -99,17 +136,36 @@ def _demo(a: argparse.Namespace) -> int:
     from .reconstruct import Reconstructor
     from .render import side_by_side
     from .sampling import poisson_disk_sample
+    from .checks import check_count, check_resolution
+    from .io import check_writable
+    check_count("--seed", a.seed, 0, 2 ** 32 - 1)
+    check_count("--points", a.points, 10, 10 ** 7)
+    check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, points=a.points, name="--resolution")
     out = Path(a.out_dir)
+    if out.exists() and not out.is_dir():
+        raise NpsrError(f"--out-dir {out} is not a folder")
+    made = [] if out.exists() else [p for p in [out, *out.parents] if not p.exists()]
     out.mkdir(parents=True, exist_ok=True)
-    gt, _, desc = generated_mesh(a.seed)
-    rng = np.random.default_rng(a.seed)
-    points, normals = poisson_disk_sample(gt, a.points, rng)
-    rec = Reconstructor.load(a.weights, a.device)
-    t = time.perf_counter()
-    mesh = rec.reconstruct(points, normals, a.resolution)
-    dt = time.perf_counter() - t
-    write_mesh(mesh, out / "demo_mesh.ply")
-    write_atomic(out / "demo.png", side_by_side(points, mesh))
+    try:
+        for name in ("demo_mesh.ply", "demo.png"):
+            check_writable(out / name)
+        rec = Reconstructor.load(a.weights, a.device)
+        rec.check_grid(a.resolution, a.points)
+        gt, _, desc = generated_mesh(a.seed)
+        rng = np.random.default_rng(a.seed)
+        points, normals = poisson_disk_sample(gt, a.points, rng)
+        t = time.perf_counter()
+        mesh = rec.reconstruct(points, normals, a.resolution)
+        dt = time.perf_counter() - t
+        write_mesh(mesh, out / "demo_mesh.ply")
+        write_atomic(out / "demo.png", side_by_side(points, mesh))
+    except BaseException:
+        for p in made:  # the folders this run made, if they are still empty
+            try:
+                p.rmdir()
+            except OSError:
+                break
+        raise
     # evaluation frame: the ground truth's bounding box centred, longest edge 1
     gv, c, s = to_unit_cube(gt.vertices)
     gt_u = gt.copy()
@@ -142,18 +198,25 @@ def _train(a: argparse.Namespace) -> int:
 
 
 def _evaluate(a: argparse.Namespace) -> int:
+    from .checks import check_count, check_resolution
     from .evaluate import run_evaluation
+    for r in a.resolution:
+        check_resolution(r, name="--resolution")
+    if a.limit is not None:
+        check_count("--limit", a.limit, 1)
     run_evaluation(a.folder, a.out, resolutions=a.resolution, weights=a.weights, limit=a.limit, methods=a.method)
     return 0
 
 
 def _bench(a: argparse.Namespace) -> int:
     from .bench import run_bench
-    from .checks import check_resolution
+    from .checks import check_count, check_resolution
     if any(p < 10 for p in a.points) or any(not 0 <= x < 1 for x in a.noise + a.outliers):
         raise NpsrError("--points must be >= 10; --noise and --outliers must be in [0, 1)")
     for r in a.resolution:
-        check_resolution(r)
+        check_resolution(r, name="--resolution")
+    if a.limit is not None:
+        check_count("--limit", a.limit, 1)
     run_bench(a.folder, a.out, a.points, a.noise, a.outliers, a.resolution, a.method, a.weights, a.limit)
     return 0
 
@@ -169,8 +232,15 @@ def _ablate(a: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors as one ``npsr: error:`` line (exit 2), like every other error."""
+
+    def error(self, message: str):
+        raise NpsrError(message)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="npsr", description="Neural Poisson Surface Reconstruction: oriented points -> watertight mesh.")
+    ap = _Parser(prog="npsr", description="Neural Poisson Surface Reconstruction: oriented points -> watertight mesh.")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("reconstruct", help="reconstruct a mesh from an oriented point cloud",
@@ -266,11 +336,23 @@ def _warn(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"npsr: warning: {message}", file=sys.stderr)
 
 
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that every ``with`` and ``finally`` cleans up on the way out."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    import signal
+    import threading
     import warnings
     warnings.showwarning = _warn  # one line on stderr, without the source location
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
     try:
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except NpsrError as e:
         print(f"npsr: error: {e}", file=sys.stderr)
@@ -278,6 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("npsr: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print("npsr: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except MemoryError:
         print("npsr: error: out of memory; use a lower --resolution", file=sys.stderr)
         return 2
@@ -285,6 +370,9 @@ def main(argv: list[str] | None = None) -> int:
         where = f": {e.filename}" if e.filename else ""
         print(f"npsr: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -125,8 +125,11 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
                    methods=("npsr", "dpsr"), conditions=DEFAULT_CONDITIONS, voxels: bool = False) -> Path:
     """Score ``methods`` on every usable shape of ``folder``; rows go to ``out/results.csv`` (resumable)."""
     from .denoise import DENOISE_ITERATIONS
+    from .checks import check_resolution
     from .reconstruct import DPSR, Reconstructor
     logging.getLogger("trimesh").setLevel(logging.ERROR)
+    for r in resolutions:  # a bad grid would score every shape as a failure
+        check_resolution(r)
     paths = find_meshes(folder, voxels)  # first: a bad folder writes nothing
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,9 @@ Voxel grids (training and evaluation ground truth): binvox, ModelNet .mat (key
 from __future__ import annotations
 
 import errno
+import math
 import os
+import stat
 import tempfile
 import warnings
 import zipfile
@@ -144,37 +146,94 @@ class CloudFile:
     viewpoint: np.ndarray | None = None
 
 
-def read_cloud(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True
-               ) -> tuple[np.ndarray, np.ndarray | None]:
+def read_cloud(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
+               max_memory: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Read a cloud: ((N, 3) points, (N, 3) normals or None), float64.
 
     A mesh file (faces) gives ``samples`` points drawn by area with their face normals.
     Raises NpsrError for a missing file, an unknown format or a malformed file.
     """
-    c = read_cloud_file(path, samples, fix_orientation)
+    c = read_cloud_file(path, samples, fix_orientation, max_memory)
     return c.points, c.normals
 
 
-def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True) -> CloudFile:
+def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
+                    max_memory: float | None = None) -> CloudFile:
     """Read a cloud with its sensor position, if the format has one (see ``CloudFile``);
-    a mesh gives ``samples`` area-weighted surface samples (``mesh_cloud``)."""
+    a mesh gives ``samples`` area-weighted surface samples (``mesh_cloud``).
+
+    Where the header says how many points the file holds (NPY, NPZ, PLY, PCD, KITTI), a count
+    whose points would not fit in the memory budget (``max_memory`` GiB, ``checks.memory_budget``)
+    is refused before anything is allocated.
+    """
     path = Path(path)
     _check_input(path)
     ext = _ext(path)
+    claim = lambda count: _check_claim(path, count, max_memory)
     if ext == ".pcd":
-        c = _read_pcd(path)
+        c = _read_pcd(path, claim)
     elif ext == ".bin":
+        claim(path.stat().st_size // 16)
         c = _read_kitti(path)
     elif ext in (".las", ".laz"):
         c = _read_las(path)
     elif ext == ".npz":
-        c = _read_npz(path)
+        c = _read_npz(path, claim)
     else:
+        if ext == ".npy":
+            claim(_npy_rows(path))
+        elif ext == ".ply":
+            claim(_ply_vertex_count(path))
         c = CloudFile(*_read_plain(path, ext, samples, fix_orientation))
+
     p, n = c.points, c.normals
     if p.ndim != 2 or p.shape[1] != 3 or (n is not None and n.shape != p.shape):
         raise NpsrError(f"cannot read {path}: malformed file (points {p.shape}, normals {None if n is None else n.shape})")
+    if c.viewpoint is not None:
+        v = c.viewpoint
+        if v.shape not in ((3,), c.points.shape) or not np.isfinite(v).all():
+            raise NpsrError(f"cannot read {path}: its sensor positions (viewpoints) must be 3 finite numbers "
+                            f"or one (x, y, z) per point, got shape {v.shape}")
     return c
+
+
+def _check_claim(path: Path, count: int, budget: float | None) -> None:
+    """Refuse a file whose header claims more points than the memory budget holds."""
+    from .checks import POINT_BYTES, check_memory
+    check_memory(POINT_BYTES * count, f"{path} claims {count} points, which", budget,
+                 "use a smaller cloud, or a larger --max-memory if the memory is there")
+
+
+def _npy_header(f) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) from the header of an open .npy stream, reading nothing else; ValueError if malformed."""
+    fmt = np.lib.format
+    version = fmt.read_magic(f)
+    read = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(version)
+    if read is None:
+        raise ValueError(f"unsupported .npy version {version}")
+    shape, _, dtype = read(f)
+    return shape, dtype
+
+
+def _npy_rows(path: Path) -> int:
+    """Rows an .npy file's header claims (0 where the header cannot be read: ``np.load`` reports it)."""
+    try:
+        with open(path, "rb") as f:
+            shape, _ = _npy_header(f)
+    except (ValueError, OSError, EOFError):
+        return 0
+    return int(shape[0]) if shape else 0
+
+
+def _ply_vertex_count(path: Path) -> int:
+    """Vertices a PLY header claims (0 where the header cannot be read: the reader reports it)."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    for line in head.split(b"end_header")[0].splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == b"element" and parts[1] == b"vertex" and parts[2].isdigit():
+            return int(parts[2])
+    return 0
 
 
 def _check_input(path: Path) -> None:
@@ -216,19 +275,38 @@ def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> tu
     return _from_geometry(_load_mesh_like(path), path, samples, fix_orientation)
 
 
-def _read_npz(path: Path) -> CloudFile:
+NPZ_ARRAYS = ("points", "normals", "viewpoints")
+
+
+def _read_npz(path: Path, claim=lambda count: None) -> CloudFile:
+    """``points``, ``normals`` and ``viewpoints`` of an npz. The members' sizes come from the zip
+    directory and their .npy headers, and are checked (``claim``) before anything is decompressed."""
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as f:
+            npy = f.read(6) == b"\x93NUMPY"
+        raise NpsrError(f"{path} is an .npy array, not an npz archive with 'points' and 'normals'" if npy
+                        else f"cannot read {path}: not an npz (zip) archive")
     try:
-        z = np.load(path, allow_pickle=False)
-        if isinstance(z, np.ndarray):
-            raise NpsrError(f"{path} is an .npy array, not an npz archive with 'points' and 'normals'")
-        with z:
-            if "points" not in z.files:
-                raise NpsrError(f"{path} has no array 'points' (found {', '.join(z.files) or 'none'})")
+        with zipfile.ZipFile(path) as zf:
+            names = {n[:-4]: zf.getinfo(n) for n in zf.namelist() if n.endswith(".npy")}
+            if "points" not in names:
+                raise NpsrError(f"{path} has no array 'points' (found {', '.join(names) or 'none'})")
+            for key in NPZ_ARRAYS:
+                if key in names:
+                    with zf.open(names[key]) as f:
+                        shape, dtype = _npy_header(f)
+                        head = f.tell()
+                    claimed = head + int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+                    if claimed > names[key].file_size:
+                        raise NpsrError(f"cannot read {path}: array {key!r} claims {claimed} bytes, "
+                                        f"its zip entry holds {names[key].file_size}")
+                    claim(int(shape[0]) if shape else 0)
+        with np.load(path, allow_pickle=False) as z:
             get = lambda k: np.asarray(z[k], dtype=np.float64) if k in z.files else None
             return CloudFile(get("points"), get("normals"), get("viewpoints"))
     except NpsrError:
         raise
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile, KeyError) as e:
         raise NpsrError(f"cannot read {path}: {e}") from None
 
 
@@ -290,7 +368,11 @@ def _pcd_header(data: bytes, path: Path) -> tuple[dict[str, list[str]], int]:
     return header, pos
 
 
-def _read_pcd(path: Path) -> CloudFile:
+LZF_MAX_RATIO = 88  # an LZF back reference of 3 bytes makes at most 264 bytes
+
+
+def _read_pcd(path: Path, claim=lambda count: None) -> CloudFile:
+    """A PCD file; the point count of its header is checked (``claim``) before the data is decoded."""
     import struct
     data = path.read_bytes()
     h, pos = _pcd_header(data, path)
@@ -301,9 +383,13 @@ def _read_pcd(path: Path) -> CloudFile:
         counts = [int(v) for v in h.get("COUNT", ["1"] * len(names))]
         count = int(h["POINTS"][0]) if "POINTS" in h else int(h["WIDTH"][0]) * int(h.get("HEIGHT", ["1"])[0])
         mode = h["DATA"][0].lower()
-        view = np.array([float(v) for v in h.get("VIEWPOINT", ["0"] * 7)][:3])
+        view = np.array([float(v) for v in h.get("VIEWPOINT", ["0"] * 7)])
     except (KeyError, ValueError, IndexError) as e:
         raise NpsrError(f"cannot read {path}: bad PCD header ({type(e).__name__}: {e})") from None
+    if view.shape != (7,) or not np.isfinite(view).all():
+        raise NpsrError(f"cannot read {path}: a PCD VIEWPOINT is 7 finite numbers (tx ty tz qw qx qy qz), "
+                        f"got {' '.join(h['VIEWPOINT'])!r}")
+    view = view[:3]
     if not (len(names) == len(sizes) == len(types) == len(counts)) or count < 0 or min(counts, default=0) < 1:
         raise NpsrError(f"cannot read {path}: PCD FIELDS, SIZE, TYPE and COUNT disagree")
     if any((t, z) not in _PCD_KINDS for t, z in zip(types, sizes)):
@@ -312,6 +398,7 @@ def _read_pcd(path: Path) -> CloudFile:
         raise NpsrError(f"{path} has no x y z fields (found {' '.join(names)})")
     dts = [np.dtype(_PCD_KINDS[t, z]) for t, z in zip(types, sizes)]
     row = sum(z * c for z, c in zip(sizes, counts))
+    claim(count)
     body = data[pos:]
     cols: dict[str, np.ndarray] = {}
     if mode == "ascii":
@@ -336,6 +423,9 @@ def _read_pcd(path: Path) -> CloudFile:
                 raise NpsrError(f"cannot read {path}: truncated (compressed size {csize}, {len(body) - 8} bytes left)")
             if usize != count * row:
                 raise NpsrError(f"cannot read {path}: {usize} uncompressed bytes, but {count} points x {row} bytes")
+            if usize > LZF_MAX_RATIO * csize + 32:
+                raise NpsrError(f"cannot read {path}: {csize} bytes of LZF data cannot hold {usize} bytes "
+                                "(corrupt compressed PCD data)")
             try:
                 raw = _lzf_decompress(body[8:8 + csize], usize)
             except ValueError as e:
@@ -396,18 +486,49 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
     return geom
 
 
+TMP_TAG = ".npsr-"  # temporary files of ``write_atomic`` are named ``.NAME.npsr-XXXXXXXX.tmp``
+
+
+def temp_name_glob(name: str) -> str:
+    """The glob that matches the temporary files ``write_atomic`` makes for a file called ``name``
+    (and no other file)."""
+    from glob import escape
+    return f".{escape(name)}{TMP_TAG}*.tmp"
+
+
+def _temp_file(path: Path) -> tuple[int, str]:
+    """A new temporary file beside ``path``: (fd, name)."""
+    folder = path.parent if str(path.parent) else Path(".")
+    return tempfile.mkstemp(prefix=f".{path.name}{TMP_TAG}", suffix=".tmp", dir=folder)
+
+
+def check_writable(path: str | Path, what: str = "output") -> Path:
+    """Refuse, before any work, a path that ``write_atomic`` could not write: a folder that is
+    missing or read-only, a directory in the way, a name too long for the file system."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise NpsrError(f"{what} folder does not exist: {parent}")
+    if path.is_dir():
+        raise NpsrError(f"{what} {path} is a directory")
+    try:  # the one sure test: make (and remove) the temporary file the write will make
+        fd, tmp = _temp_file(path)
+    except OSError as e:
+        raise NpsrError(f"cannot write {what} {path}: {e.strerror}") from None
+    os.close(fd)
+    _unlink(tmp)
+    return path
+
+
 def check_output(path: str | Path, inputs: tuple[str | Path, ...] = ()) -> Path:
-    """Validate an output path before any work: known extension, writable folder, not an input."""
+    """Validate an output path before any work: known extension, writable (``check_writable``), not an input."""
     path = Path(path)
     if _ext(path) not in MESH_FORMATS:
         raise NpsrError(f"unknown output format {_ext(path) or '(none)'!r} for {path}; expected one of {', '.join(MESH_FORMATS)}")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise NpsrError(f"output folder does not exist: {parent}")
     for i in inputs:
         if Path(i).exists() and path.exists() and os.path.samefile(i, path):
             raise NpsrError(f"output {path} is the input file; refusing to overwrite an input")
-    return path
+    return check_writable(path)
 
 
 def _umask() -> int:
@@ -419,12 +540,18 @@ def _umask() -> int:
 def write_atomic(path: str | Path, data: bytes) -> None:
     """Write bytes to a temporary file beside ``path``, flush it to disk, and rename it into place.
 
-    A reader never sees a half-written file, and an existing file is replaced only whole.
+    A reader never sees a half-written file, and an existing file is replaced only whole,
+    keeping its permissions. The temporary file is ``.NAME.npsr-XXXXXXXX.tmp``
+    (``temp_name_glob``), so that a later run can tell its own leftovers from other files.
     """
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+        mode = stat.S_IMODE(os.stat(path).st_mode)
+    except OSError:
+        mode = 0o666 & ~_umask()  # the permissions of a plainly created file
+    try:
+        fd, tmp = _temp_file(path)
     except OSError as e:
         raise NpsrError(f"cannot write {path}: {e.strerror}") from None
     try:
@@ -432,7 +559,7 @@ def write_atomic(path: str | Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # the permissions of a plainly created file
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     except OSError as e:
         _unlink(tmp)
@@ -452,12 +579,66 @@ def _unlink(path: str) -> None:
         pass
 
 
+FLOAT32_FORMATS = (".stl", ".glb")  # formats whose coordinates are float32 (GLB: relative to a float64 node offset)
+FLOAT32_TOLERANCE = 0.01          # of the median edge: the most float32 may move a vertex
+
+
+def _ply_bytes(mesh: trimesh.Trimesh) -> bytes:
+    """Binary little-endian PLY with float64 (``double``) vertices and int32 triangles."""
+    v = np.ascontiguousarray(mesh.vertices, dtype="<f8")
+    f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    f["n"], f["i"] = 3, mesh.faces
+    header = ("ply\nformat binary_little_endian 1.0\ncomment npsr\n" f"element vertex {len(v)}\n"
+              + "".join(f"property double {k}\n" for k in "xyz")
+              + f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
+    return header.encode() + v.tobytes() + f.tobytes()
+
+
+def _check_float32(mesh: trimesh.Trimesh, path: Path, offset: np.ndarray) -> None:
+    """Refuse a mesh that float32 coordinates (after subtracting ``offset``) would distort: any vertex
+    moved by more than ``FLOAT32_TOLERANCE`` of the median edge length."""
+    v = np.asarray(mesh.vertices, dtype=np.float64) - offset
+    with np.errstate(over="ignore"):
+        moved = np.abs(v.astype(np.float32).astype(np.float64) - v).max() if len(v) else 0.0
+    edges = mesh.edges_unique_length if len(mesh.faces) else np.zeros(0)
+    scale = float(np.median(edges)) if len(edges) else 0.0
+    if not moved <= FLOAT32_TOLERANCE * scale:
+        far = float(np.abs(np.asarray(mesh.vertices)).max())
+        raise NpsrError(f"{_ext(path)[1:].upper()} stores float32 coordinates, which would move vertices of this mesh "
+                        f"({far:.3g} from the origin) by up to {moved:.3g}, {moved / scale if scale else np.inf:.0%} of "
+                        "its median edge: write .ply, .obj or .off (float64), or move the cloud nearer the origin")
+
+
+def mesh_bytes(mesh: trimesh.Trimesh, ext: str, path: Path | None = None) -> bytes:
+    """A mesh in format ``ext`` (".ply", ".obj", ".stl", ".off", ".glb") without losing its coordinates:
+    PLY float64, OBJ and OFF with enough decimals for the mesh's size, GLB as float32 relative to a
+    node translation (float64 in its JSON) at the mesh's centre, STL float32; a mesh that float32
+    would distort is refused (``_check_float32``)."""
+    path = path or Path(f"mesh{ext}")
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    if ext == ".ply":
+        return _ply_bytes(mesh)
+    if ext in (".obj", ".off"):
+        span = float(np.ptp(v, axis=0).max()) if len(v) else 1.0
+        digits = int(min(120, max(8, 8 - math.floor(math.log10(span))))) if span > 0 else 8
+        data = mesh.export(file_type=ext[1:], digits=digits)
+        return data if isinstance(data, bytes) else data.encode()
+    if ext == ".glb":
+        offset = (v.min(axis=0) + v.max(axis=0)) / 2 if len(v) else np.zeros(3)
+        _check_float32(mesh, path, offset)
+        local = trimesh.Trimesh(v - offset, mesh.faces, process=False)
+        scene = trimesh.Scene()
+        scene.add_geometry(local, node_name="mesh", geom_name="mesh",
+                           transform=trimesh.transformations.translation_matrix(offset))
+        return scene.export(file_type="glb")
+    _check_float32(mesh, path, np.zeros(3))
+    return mesh.export(file_type=ext[1:])
+
+
 def write_mesh(mesh: trimesh.Trimesh, path: str | Path) -> None:
-    """Export by extension (PLY binary, OBJ, STL binary, OFF, GLB), atomically."""
+    """Export by extension (``mesh_bytes``: PLY binary float64, OBJ, STL binary, OFF, GLB), atomically."""
     path = check_output(path)
-    ext = _ext(path)[1:]
-    data = mesh.export(file_type=ext)
-    write_atomic(path, data if isinstance(data, bytes) else data.encode())
+    write_atomic(path, mesh_bytes(mesh, _ext(path), path))
 
 
 def write_cloud_ply(points: np.ndarray, normals: np.ndarray, path: str | Path) -> None:

@@ -41,6 +41,23 @@ class FNOConfig:
     extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
     residual: bool = False          # output 0.5 + a * (DPSR channel) + network: the network learns a correction
 
+    # the bounds of every field (checks.check_fields): a value outside them is an NpsrError naming it
+    SPEC = {"width": ("int", 1, 1024), "modes": ("int", 1, 64), "blocks": ("int", 1, 32),
+            "dropout": ("float", 0.0, 0.99), "proj_hidden": ("int", 1, 4096),
+            "input_kind": ("str", ("divergence", "normals", "indicator")), "dpsr_channel": ("bool",),
+            "coords": ("bool",), "sigma": ("float", 0.0, 0.25), "sigma_voxels": ("float", 0.0, 64.0),
+            "sigma_noise": ("float", 0.0, 100.0), "block": ("str", ("fourier", "conv3d")),
+            "extent": ("float", 0.0, 1.0, True), "residual": ("bool",)}
+
+    def __post_init__(self) -> None:
+        from .checks import check_fields
+        from .errors import NpsrError
+        check_fields(self, self.SPEC)
+        if not (self.sigma > 0 or self.sigma_voxels > 0 or self.sigma_noise > 0):
+            raise NpsrError("one of sigma, sigma_voxels and sigma_noise must be positive (the rasteriser's smoothing)")
+        if self.residual and not self.has_dpsr:
+            raise NpsrError("residual needs the DPSR channel (dpsr_channel or input_kind 'indicator')")
+
     @property
     def in_channels(self) -> int:
         field = {"normals": 3, "indicator": 0}.get(self.input_kind, 1)
@@ -60,13 +77,18 @@ class FNOConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def parameter_count(self) -> int:
+        """Parameters of ``FNO3d(self)``, counted on the meta device (nothing is allocated)."""
+        with torch.device("meta"):
+            return sum(p.numel() for p in FNO3d(self).parameters())
+
     @staticmethod
     def from_dict(d: dict) -> "FNOConfig":
         known = {f.name for f in fields(FNOConfig)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown model config keys: {sorted(unknown)}")
-        return FNOConfig(**d)
+        return FNOConfig(**d)  # checked in __post_init__
 
 
 def pointwise(layer: nn.Linear, x: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:

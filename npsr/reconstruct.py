@@ -36,6 +36,13 @@ def _device(device) -> torch.device:
     return d
 
 
+def _point_count(points) -> int:
+    """How many points an array, tensor or list holds (0 where that is not known before reading it)."""
+    if isinstance(points, (np.ndarray, torch.Tensor)) and points.ndim >= 1:
+        return int(points.shape[0])
+    return len(points) if isinstance(points, (list, tuple)) else 0
+
+
 class _Method:
     """What npsr and its baselines share: validation, normalisation, meshing in input coordinates."""
 
@@ -52,8 +59,13 @@ class _Method:
     def _level(self, field: np.ndarray, threshold: str) -> float | None:
         return None
 
-    def _check_resolution(self, resolution, autograd: bool = False) -> int:
-        return check_resolution(resolution, width=0, proj_hidden=0, in_channels=1, budget=self.max_memory)
+    def _check_resolution(self, resolution, autograd: bool = False, points: int = 0) -> int:
+        return check_resolution(resolution, width=0, proj_hidden=0, in_channels=1, budget=self.max_memory, points=points)
+
+    def check_grid(self, resolution: int, points: int = 0) -> int:
+        """Refuse (NpsrError) a resolution that is not a positive multiple of 8, or whose grid with
+        ``points`` points would not fit in the memory budget (``max_memory``), before any work."""
+        return self._check_resolution(resolution, points=points)
 
     def _prepare(self, points, normals) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
         """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
@@ -96,7 +108,7 @@ class _Method:
         ``threshold``: where to cut the field (``extract.threshold``): "points" (default: through the
         input points), "otsu" (the paper), "iso" or "mean".
         """
-        r = self._check_resolution(resolution)
+        r = self._check_resolution(resolution, points=_point_count(points))
         box, p, n = self._prepare(points, normals)
         with torch.inference_mode():
             field = self._field(p, n, r)[0].float().cpu().numpy()
@@ -130,9 +142,9 @@ class Reconstructor(_Method):
         d = _device(device)
         return cls(load_model(weights, d), d, denoise)
 
-    def _check_resolution(self, resolution, autograd: bool = False) -> int:
+    def _check_resolution(self, resolution, autograd: bool = False, points: int = 0) -> int:
         return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels,
-                                budget=self.max_memory, autograd=autograd)
+                                budget=self.max_memory, autograd=autograd, points=points)
 
     def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
         return self.model(make_inputs(p, n, resolution, self.cfg))

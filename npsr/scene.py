@@ -26,7 +26,7 @@ import trimesh
 from skimage import measure
 from tqdm import tqdm
 
-from .checks import check_cloud, check_resolution
+from .checks import check_cloud, check_number, check_resolution
 from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
@@ -34,6 +34,31 @@ from .features import cloud_sigma, make_inputs
 
 
 REACH = 2  # voxels
+MIN_VOXELS = 8         # the cloud's longest edge spans at least this many voxels
+MAX_VOXELS = 2 ** 40   # ... and at most this many (voxel indices stay exact in float64 and int64)
+
+
+def _check_window_space(count: int, window: int, voxel_size: float) -> None:
+    """Refuse, before any window is made, ``count`` window fields (float32, window^3) that the
+    temporary folder has no room for."""
+    import shutil
+    folder = tempfile.gettempdir()
+    need = count * (window ** 3 * 4 + 128)
+    free = shutil.disk_usage(folder).free
+    if need > free:
+        raise NpsrError(f"--voxel-size {voxel_size:g} gives {count} windows of {window}^3, which need "
+                        f"{need / 2**30:.1f} GiB in the temporary folder {folder} ({free / 2**30:.1f} GiB free); "
+                        "use a larger --voxel-size, or set TMPDIR to a folder with more space")
+
+
+def _save_window(path: Path, field: np.ndarray, count: int) -> None:
+    """One window's field into the temporary folder; a full disk is an NpsrError."""
+    try:
+        np.save(path, field)
+    except OSError as e:
+        raise NpsrError(f"cannot write the windows to the temporary folder {path.parent.parent} ({e.strerror or e}; "
+                        f"{count} windows of {field.nbytes / 2**20:.1f} MiB): free some space there, or set TMPDIR "
+                        "to a folder with more") from None
 
 
 def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
@@ -61,14 +86,27 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
         A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given.
     """
     raw, n = check_cloud(points, normals)
+    check_number("voxel_size (--voxel-size)", voxel_size, 0.0, low_open=True)
+    check_resolution(window, 0, 0, 1, budget=rec.max_memory, name="window (--window)")
+    if overlap % 2 or not 2 <= overlap <= window // 2:
+        raise NpsrError(f"overlap (--overlap) must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
+    if trim is not None:
+        check_number("trim (--trim)", trim, 0.0, low_open=True)
+    half, stride = overlap // 2, window - overlap
+    edge = float((raw.max(axis=0) - raw.min(axis=0)).max())
+    if edge / voxel_size < MIN_VOXELS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too large: the cloud ({edge:.3g} across) would span "
+                        f"{edge / voxel_size:.3g} voxels (at least {MIN_VOXELS}); use --voxel-size {edge / MIN_VOXELS:.3g} or smaller")
+    if edge / voxel_size > MAX_VOXELS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: the cloud ({edge:.3g} across) would span "
+                        f"{edge / voxel_size:.3g} voxels (at most {MAX_VOXELS:g})")
+    check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory,
+                     points=len(raw), name="window (--window)")
+    origin = raw.min(axis=0) - 2 * voxel_size          # global voxel g has its centre at origin + (g + 0.5) S
+    count = len(np.unique(np.floor((raw - origin) / voxel_size / stride).astype(np.int64), axis=0))
+    _check_window_space(count, window, voxel_size)
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), rec.denoise).numpy()
-    if not (voxel_size > 0 and math.isfinite(voxel_size)):
-        raise NpsrError(f"--voxel-size must be a positive number, got {voxel_size}")
-    check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory)
-    if overlap % 2 or not 2 <= overlap <= window // 2:
-        raise NpsrError(f"overlap must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
-    half, stride = overlap // 2, window - overlap
     origin = p.min(axis=0) - 2 * voxel_size            # global voxel g has its centre at origin + (g + 0.5) S
     g = (p - origin) / voxel_size                      # points in global voxel units
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close
@@ -98,7 +136,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
                 nt = torch.as_tensor(n[inside], dtype=torch.float32, device=rec.device)
                 with torch.inference_mode():
                     field = rec.model(make_inputs(pt, nt, window, cfg))[0].float().cpu().numpy()
-            np.save(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field)
+            _save_window(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field, len(window_list))
             core = field[half:-half:4, half:-half:4, half:-half:4]
             pooled.append(core.ravel())
         bar.close()
@@ -147,8 +185,6 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     v, f = _drop_unsupported(v, f, g - 0.5)
     if trim is not None:
         from scipy.spatial import cKDTree
-        if not trim > 0:
-            raise NpsrError(f"--trim must be a positive number of voxels, got {trim}")
         far = cKDTree((raw - origin) / voxel_size - 0.5).query(v[f].mean(axis=1), distance_upper_bound=trim)[0] == np.inf
         v, f = _compact(v, f[~far])
     if not len(f):

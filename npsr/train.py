@@ -22,13 +22,14 @@ from .denoise import denoise
 from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs
-from .io import write_atomic
+from .io import temp_name_glob, write_atomic
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .sampling import corrupt
 from .weights import atomic_save_file, load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
+RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "config.json", "log.jsonl")  # what a run writes in out
 
 
 @dataclass
@@ -61,10 +62,40 @@ class TrainConfig:
     model: FNOConfig = field(default_factory=FNOConfig)
     init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
 
+    SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
+            "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
+            "resolution": ("int", 8, 4096), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
+            "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
+            "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
+            "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
+            "surface_weight": ("float", 0.0, 1e6), "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
+            "threads": ("int", 1, 4096), "workers": ("int", 1, 1024), "surface_points": ("int", 100, 10 ** 7),
+            "init": ("str", None)}
+
+    def __post_init__(self) -> None:
+        from .checks import check_fields
+        check_fields(self, self.SPEC)
+        if not isinstance(self.model, FNOConfig):
+            raise NpsrError(f"model must be a model config, got {self.model!r}")
+        if self.max_points < self.min_points:
+            raise NpsrError(f"max_points ({self.max_points}) must be at least min_points ({self.min_points})")
+        if self.resolution % 8:
+            raise NpsrError(f"resolution must be a positive multiple of 8, got {self.resolution}")
+        if not self.out:
+            raise NpsrError("out must name a folder")
+
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":
+        if not isinstance(d, dict):
+            raise NpsrError(f"a training config is a JSON object of fields, got {type(d).__name__}")
         d = dict(d)
-        m = FNOConfig.from_dict(d.pop("model", {}))
+        model = d.pop("model", {})
+        if not isinstance(model, dict):
+            raise NpsrError(f"model must be an object of model fields, got {model!r}")
+        try:
+            m = FNOConfig.from_dict(model)
+        except NpsrError as e:
+            raise NpsrError(f"model.{e}") from None
         known = {f.name for f in fields(TrainConfig)}
         if set(d) - known:
             raise ValueError(f"unknown training config keys: {sorted(set(d) - known)}")
@@ -84,7 +115,9 @@ class TrainConfig:
             target = d
             *path, last = k.split(".")
             for p in path:
-                target = target[p]
+                target = target.get(p) if isinstance(target, dict) else None
+                if not isinstance(target, dict):
+                    raise ValueError(f"unknown config key {k!r}")
             if last not in target:
                 raise ValueError(f"unknown config key {k!r}")
             target[last] = val
@@ -222,21 +255,56 @@ def save_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam, step: int, c
     write_atomic(out / "ckpt.json", json.dumps(meta, indent=1).encode())  # a readable copy
 
 
+def _non_finite(tensors: dict[str, torch.Tensor]) -> str | None:
+    """The name of the first floating tensor with a NaN or inf, else None."""
+    return next((k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+
+
 def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
-    """Restore model and optimiser from ``ckpt.safetensors``; returns the step to continue from."""
+    """Restore model and optimiser from ``ckpt.safetensors``; returns the step to continue from.
+
+    Refused (NpsrError, with --no-resume as the way out): a torn or malformed file, metadata
+    without an integer ``step`` or the ``adam_steps``, a checkpoint of another architecture
+    (``ARCHITECTURE``) or of other tensor shapes, and non-finite weights or moments.
+    """
     from safetensors.torch import load_file
     from .weights import read_metadata
+    path = out / "ckpt.safetensors"
+    again = "use --no-resume to start over"
     try:
-        meta = json.loads(read_metadata(out / "ckpt.safetensors")["npsr_ckpt"])
-        t = load_file(str(out / "ckpt.safetensors"))
+        meta = json.loads(read_metadata(path)["npsr_ckpt"])
+        t = load_file(str(path))
     except Exception as e:
-        raise NpsrError(f"cannot resume from {out / 'ckpt.safetensors'} ({e}); use --no-resume to start over") from None
-    model.load_state_dict({k[6:]: v for k, v in t.items() if k.startswith("model.")})
+        raise NpsrError(f"cannot resume from {path} ({e}); {again}") from None
+    step = meta.get("step") if isinstance(meta, dict) else None
+    adam = meta.get("adam_steps") if isinstance(meta, dict) else None
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise NpsrError(f"cannot resume from {path}: its step is {step!r}, not a count of steps; {again}")
+    if not isinstance(adam, dict) or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in adam.values()):
+        raise NpsrError(f"cannot resume from {path}: its metadata has no valid adam_steps; {again}")
+    saved = meta.get("config", {}).get("model", {}) if isinstance(meta.get("config"), dict) else {}
+    diff = [k for k in ARCHITECTURE if k in saved and saved[k] != getattr(model.cfg, k)]
+    if diff:
+        raise NpsrError(f"cannot resume from {path}: it was trained with " + ", ".join(
+            f"model.{k}={saved[k]!r}" for k in diff) + " but this run has " + ", ".join(
+            f"model.{k}={getattr(model.cfg, k)!r}" for k in diff) + f"; use the same model settings, or {again}")
+    expected = model.state_dict()
+    weights = {k[6:]: v for k, v in t.items() if k.startswith("model.")}
+    wrong = [k for k in expected if k not in weights or tuple(weights[k].shape) != tuple(expected[k].shape)]
+    if wrong or set(weights) - set(expected):
+        raise NpsrError(f"cannot resume from {path}: its tensors do not match this model "
+                        f"({(wrong or sorted(set(weights) - set(expected)))[0]}); {again}")
+    bad = _non_finite(t)
+    if bad:
+        raise NpsrError(f"cannot resume from {path}: tensor {bad} has NaN or inf values (step {step}); {again}")
+    model.load_state_dict(weights)
     for k, p in model.named_parameters():
         if f"adam.exp_avg.{k}" in t:
-            opt.state[p] = {"step": torch.tensor(meta["adam_steps"][k]), "exp_avg": t[f"adam.exp_avg.{k}"],
+            if k not in adam:
+                raise NpsrError(f"cannot resume from {path}: its metadata has no adam_steps for {k}; {again}")
+            opt.state[p] = {"step": torch.tensor(float(adam[k])), "exp_avg": t[f"adam.exp_avg.{k}"],
                             "exp_avg_sq": t[f"adam.exp_avg_sq.{k}"]}
-    return int(meta["step"])
+    return step
 
 
 def _trim_log(path: Path, step: int) -> None:
@@ -284,7 +352,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     torch.set_num_threads(max(1, cfg.threads // world))
     torch.manual_seed(cfg.seed)
     m = cfg.model
-    check_resolution(cfg.resolution, m.width, m.proj_hidden, m.in_channels, autograd=True, batch=cfg.batch)
+    check_resolution(cfg.resolution, m.width, m.proj_hidden, m.in_channels, autograd=True, batch=cfg.batch,
+                     parameters=m.parameter_count(), name="resolution")
     model = FNO3d(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
@@ -296,8 +365,9 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     writer = rank == 0  # one process writes checkpoints, weights and the log
     if writer:
         out.mkdir(parents=True, exist_ok=True)
-        for stale in out.glob(".*.tmp"):  # a temporary file of a write that a kill interrupted
-            stale.unlink()
+        for name in RUN_FILES:  # temporary files of this run's own writes that a kill interrupted
+            for stale in out.glob(temp_name_glob(name)):
+                stale.unlink(missing_ok=True)
     res = cache_resolutions(cfg)
     train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers, cfg.surface_points,
                                                 cfg.target_width))
@@ -320,6 +390,9 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
             g["lr"] = _lr(cfg, step)
         torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
         loss = _loss(net(x), occ, cfg.surface_weight)
+        if not torch.isfinite(loss):
+            raise NpsrError(f"training diverged at step {step + 1}: the loss is {loss.item()}; nothing of this step "
+                            "was saved (the last checkpoint is intact): lower lr and resume")
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -346,6 +419,10 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         log.write(json.dumps(row) + "\n")
         log.flush()
         if (step + 1) % cfg.ckpt_every == 0 or step + 1 == cfg.steps or step + 1 == stop_at:
+            bad = _non_finite(dict(model.named_parameters()))
+            if bad:
+                raise NpsrError(f"training diverged at step {step + 1}: parameter {bad} has NaN or inf values; "
+                                "not saved (the last checkpoint is intact): lower lr and resume")
             save_checkpoint(out, model, opt, step + 1, cfg)
             save_model(model, out / "model.safetensors")
         if stop_at is not None and step + 1 >= stop_at:

@@ -46,34 +46,55 @@ def read_metadata(path: str | Path) -> dict[str, str]:
         return dict(f.metadata() or {})
 
 
+FLOAT_DTYPES = ("F16", "BF16", "F32", "F64")  # safetensors' names of the dtypes a weights file may hold
+
+
 def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> FNO3d:
     """Load a model from a weights file (default: the shipped one), in eval mode, float32.
 
-    Raises NpsrError for a missing, corrupt or mismatched file.
+    The config (``FNOConfig``'s bounds) and every tensor's name, shape and dtype are checked
+    from the file's header, against a model built on the meta device, before any tensor is
+    read or any model memory is allocated. Raises NpsrError for a missing, corrupt or
+    mismatched file.
     """
+    from safetensors import safe_open
     path = Path(path) if path is not None else default_weights_path()
     if not path.is_file():
         raise NpsrError(f"weights file not found: {path}")
     try:
-        meta = read_metadata(path)
-        tensors = load_file(str(path))
+        with safe_open(str(path), framework="pt") as f:
+            meta = dict(f.metadata() or {})
+            header = {k: (f.get_slice(k).get_dtype(), tuple(f.get_slice(k).get_shape())) for k in f.keys()}
     except (SafetensorError, OSError, ValueError) as e:
         raise NpsrError(f"cannot read weights file {path}: not a valid safetensors file ({e})") from None
     if meta.get("npsr_format") != FORMAT or "npsr_config" not in meta:
         raise NpsrError(f"weights file {path} has no npsr config (format {FORMAT}) in its metadata")
     try:
-        cfg = FNOConfig.from_dict(json.loads(meta["npsr_config"]))
-        model = FNO3d(cfg)
+        raw = json.loads(meta["npsr_config"])
+        if not isinstance(raw, dict):
+            raise ValueError("not a JSON object")
+        cfg = FNOConfig.from_dict(raw)
+        with torch.device("meta"):
+            expected = {k: tuple(v.shape) for k, v in FNO3d(cfg).state_dict().items()}
     except (ValueError, TypeError) as e:
         raise NpsrError(f"weights file {path} has an invalid config: {e}") from None
-    expected = model.state_dict()
-    missing, unexpected = set(expected) - set(tensors), set(tensors) - set(expected)
+    missing, unexpected = set(expected) - set(header), set(header) - set(expected)
     if missing or unexpected:
         raise NpsrError(f"weights file {path} does not match its config: missing {sorted(missing)[:3]}, unexpected {sorted(unexpected)[:3]}")
-    for k, v in expected.items():
-        if tuple(tensors[k].shape) != tuple(v.shape):
-            raise NpsrError(f"weights file {path}: tensor {k} has shape {tuple(tensors[k].shape)}, expected {tuple(v.shape)}")
-        if not torch.isfinite(tensors[k].float()).all():
+    for k, shape in expected.items():
+        dtype, got = header[k]
+        if got != shape:
+            raise NpsrError(f"weights file {path}: tensor {k} has shape {got}, expected {shape}")
+        if dtype not in FLOAT_DTYPES:
+            raise NpsrError(f"weights file {path}: tensor {k} has dtype {dtype}; weights are floating point "
+                            f"({', '.join(FLOAT_DTYPES)})")
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise NpsrError(f"cannot read weights file {path}: not a valid safetensors file ({e})") from None
+    for k, t in tensors.items():
+        if not torch.isfinite(t.float()).all():
             raise NpsrError(f"weights file {path}: tensor {k} has non-finite values")
+    model = FNO3d(cfg)
     model.load_state_dict({k: t.float() for k, t in tensors.items()})
     return model.to(device).eval()
