@@ -81,6 +81,8 @@ def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool) -> tup
         if not meshes:
             raise NpsrError(f"{path} holds no points")
         geom = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+    if isinstance(geom, trimesh.Trimesh):
+        _check_faces(geom, str(path))
     if isinstance(geom, trimesh.Trimesh) and len(geom.faces) and geom.area > 0:
         return mesh_cloud(geom, samples, fix_orientation, str(path))
     if isinstance(geom, (trimesh.PointCloud, trimesh.Trimesh)):
@@ -92,6 +94,14 @@ def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool) -> tup
     raise NpsrError(f"{path} holds no points")
 
 
+def _check_faces(mesh: trimesh.Trimesh, name: str) -> None:
+    """Face indices out of range are an NpsrError (trimesh would index past its vertices)."""
+    faces = np.asarray(mesh.faces)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(mesh.vertices)):
+        raise NpsrError(f"{name} has face indices out of range (vertices 0..{len(mesh.vertices) - 1}, "
+                        f"faces use {faces.min()}..{faces.max()})")
+
+
 def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
                name: str = "the mesh") -> tuple[np.ndarray, np.ndarray]:
     """A mesh as an oriented cloud: ((samples, 3) points, (samples, 3) face normals), float64.
@@ -101,9 +111,7 @@ def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientati
     """
     if samples < 1:
         raise NpsrError(f"mesh samples must be at least 1, got {samples}")
-    faces = np.asarray(mesh.faces)
-    if faces.size and (faces.min() < 0 or faces.max() >= len(mesh.vertices)):
-        raise NpsrError(f"{name} has face indices out of range (vertices 0..{len(mesh.vertices) - 1})")
+    _check_faces(mesh, name)
     if not np.isfinite(np.asarray(mesh.vertices)).all():
         raise NpsrError(f"{name} has vertices with NaN or inf")
     if fix_orientation:
@@ -483,6 +491,7 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
         geom = trimesh.util.concatenate(parts) if parts else None
     if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
         raise NpsrError(f"{path} holds no triangle mesh")
+    _check_faces(geom, str(path))
     return geom
 
 

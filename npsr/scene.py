@@ -38,6 +38,22 @@ MIN_VOXELS = 8         # the cloud's longest edge spans at least this many voxel
 MAX_VOXELS = 2 ** 40   # ... and at most this many (voxel indices stay exact in float64 and int64)
 
 
+WINDOW_POINTS = 10     # a window with fewer points is left empty
+
+
+def _densest_window(g: np.ndarray, stride: int, half: int, window: int) -> int:
+    """The most points that one window holds, for (N, 3) points in global voxel units: a point lies in
+    the windows of at most two blocks along each axis (window b spans [b stride - half, + window))."""
+    base = np.floor((g + half) / stride).astype(np.int64)
+    found = []
+    for d in itertools.product((0, -1), repeat=3):
+        b = base + np.array(d)
+        u = g - (b * stride - half)
+        found.append(b[((u >= 0) & (u < window)).all(axis=1)])
+    _, counts = np.unique(np.concatenate(found), axis=0, return_counts=True)
+    return int(counts.max()) if len(counts) else 0
+
+
 def _check_window_space(count: int, window: int, voxel_size: float) -> None:
     """Refuse, before any window is made, ``count`` window fields (float32, window^3) that the
     temporary folder has no room for."""
@@ -103,7 +119,12 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory,
                      points=len(raw), name="window (--window)")
     origin = raw.min(axis=0) - 2 * voxel_size          # global voxel g has its centre at origin + (g + 0.5) S
-    count = len(np.unique(np.floor((raw - origin) / voxel_size / stride).astype(np.int64), axis=0))
+    g0 = (raw - origin) / voxel_size
+    count = len(np.unique(np.floor(g0 / stride).astype(np.int64), axis=0))
+    densest = _densest_window(g0, stride, half, window)
+    if densest < WINDOW_POINTS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: no window of {window}^3 voxels holds "
+                        f"{WINDOW_POINTS} points (the densest holds {densest}); use a larger --voxel-size")
     _check_window_space(count, window, voxel_size)
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), rec.denoise).numpy()
@@ -129,7 +150,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
             lo = np.array(b) * stride - half           # the window's first global voxel
             box = (g - lo) / window - 0.5              # window box units
             inside = (np.abs(box) < 0.5).all(axis=1)
-            if inside.sum() < 10:
+            if inside.sum() < WINDOW_POINTS:
                 field = np.zeros((window,) * 3, np.float32)
             else:
                 pt = torch.as_tensor(box[inside], dtype=torch.float32, device=rec.device)

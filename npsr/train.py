@@ -346,6 +346,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     ``stop_at`` ends this process after that step (checkpointed), as an interruption would.
     """
     out = Path(cfg.out)
+    if out.exists() and not out.is_dir():
+        raise NpsrError(f"out {out} is a file, not a folder")
     rank, world = _distributed()
     if cfg.batch % world:
         raise NpsrError(f"batch {cfg.batch} must be a multiple of the {world} processes")

@@ -143,3 +143,304 @@ def test_a_full_disk_stops_training_with_a_clear_message(tmp_path, train_cache, 
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("npsr:")]
     assert code == 2 and len(err) == 1 and "no space left" in err[0], err
     assert (tmp_path / "full" / "ckpt.safetensors").read_bytes() == before  # the last checkpoint is intact
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad inputs and faults through the CLI (issue 19): each gives exactly one ``npsr: error:`` line,
+# exit code 2, no traceback, no output file and no leftover temporary file.
+
+def _weights_with(d, name, change=None, tensors=None, meta=None):
+    """A copy of a tiny model's weights file with its config changed, or its tensors replaced."""
+    import torch
+    from safetensors.torch import save_file
+    from npsr.model import FNO3d, FNOConfig
+    torch.manual_seed(0)
+    cfg = FNOConfig(width=4, modes=2, proj_hidden=4, dropout=0.0).to_dict()
+    sd = {k: v.contiguous() for k, v in FNO3d(FNOConfig(**cfg)).state_dict().items()}
+    cfg.update(change or {})
+    if tensors is not None:
+        sd = {k: tensors(v) for k, v in sd.items()}
+    m = {"npsr_format": "1", "npsr_config": json.dumps(cfg)} if meta is None else meta
+    save_file(sd, str(d / name), metadata=m)
+    return d / name
+
+
+def _pcd(path, viewpoint):
+    p, _ = sphere_cloud(100)
+    head = (f"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 100\nHEIGHT 1\n"
+            f"VIEWPOINT {viewpoint}\nPOINTS 100\nDATA ascii\n")
+    path.write_text(head + "\n".join(" ".join(f"{v:.6f}" for v in r) for r in p) + "\n")
+
+
+def _npy_header_only(path, shape):
+    """An .npy file whose header claims ``shape`` float64, followed by a few bytes."""
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": shape})
+        f.write(b"\0" * 64)
+
+
+def _zip_bomb(path, rows):
+    """An npz whose ``points`` and ``normals`` are ``rows`` x 3 float64 zeros, deflated (about 1000:1)."""
+    import zipfile
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        for key in ("points", "normals"):
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": (rows, 3)})
+                chunk = b"\0" * (1 << 22)
+                left = rows * 24
+                while left > 0:
+                    f.write(chunk[:left])
+                    left -= len(chunk)
+
+
+def _checkpoint(d, name, width=4, modes=2, step=3, edit=None, nan=False):
+    """A real training checkpoint of a tiny model (``train.save_checkpoint``), its metadata edited."""
+    import torch
+    from safetensors.torch import load_file, save_file
+    from npsr.model import FNO3d
+    from npsr.train import save_checkpoint
+    out = d / name
+    out.mkdir()
+    cfg = TrainConfig(out=str(out), cache=str(d / "cache")).override(
+        [f"model.width={width}", f"model.modes={modes}", "model.proj_hidden=4"])
+    model = FNO3d(cfg.model)
+    opt = torch.optim.Adam(model.parameters())
+    model(torch.zeros(1, cfg.model.in_channels, 8, 8, 8)).mean().backward()
+    opt.step()
+    save_checkpoint(out, model, opt, step, cfg)
+    if edit or nan:
+        from npsr.weights import read_metadata
+        meta = json.loads(read_metadata(out / "ckpt.safetensors")["npsr_ckpt"])
+        t = load_file(str(out / "ckpt.safetensors"))
+        if nan:
+            t["model.lift.weight"][0, 0] = float("nan")
+        edit and edit(meta)
+        save_file(t, str(out / "ckpt.safetensors"), metadata={"step": "3", "npsr_ckpt": json.dumps(meta)})
+    return out
+
+
+TINY = ["--set", "model.width=4", "--set", "model.modes=2", "--set", "model.proj_hidden=4"]
+R = ["--resolution", "32"]
+V = ["--voxel-size", "0.05"]
+# (id, argv after the command with {ok} the good cloud, {d} the folder, {w} tiny weights, {o} the output;
+#  words the message must hold; environment)
+FAULTS = [
+    # argparse's own errors, now one line
+    ("resolution-abc", "reconstruct {ok} -o {o} --resolution abc", "--resolution", {}),
+    ("threads-abc", "reconstruct {ok} -o {o} --threads abc", "--threads", {}),
+    ("denoise-float", "reconstruct {ok} -o {o} --denoise 1.5", "--denoise", {}),
+    ("device-choice", "reconstruct {ok} -o {o} --device tpu", "--device", {}),
+    ("unknown-option", "reconstruct {ok} -o {o} --bogus 1", "--bogus", {}),
+    ("missing-output", "reconstruct {ok}", "--output", {}),
+    ("no-command", "", "COMMAND", {}),
+    ("demo-seed-abc", "demo --seed abc --out-dir {d}/demo_abc", "--seed", {}),
+    # resolutions: refused at once, whatever their size
+    ("resolution-huge", "reconstruct {ok} -o {o} --resolution 99999999999999999999992", "largest grid", {}),
+    ("resolution-1e9", "reconstruct {ok} -o {o} --resolution 1000000000", "largest grid", {}),
+    ("resolution-negative", "reconstruct {ok} -o {o} --resolution -8", "multiple of 8", {}),
+    ("resolution-over-budget", "reconstruct {ok} -o {o} --resolution 512 --max-memory 1", "use --resolution", {}),
+    # windows
+    ("window-0", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 0", "--window", {}),
+    ("window-20", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 20", "--window", {}),
+    ("window-huge", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 99999999999999999992", "--window", {}),
+    ("overlap-odd", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 32 --overlap 3", "--overlap", {}),
+    ("overlap-too-big", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 32 --overlap 24", "--overlap", {}),
+    ("overlap-0", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 32 --overlap 0", "--overlap", {}),
+    ("voxel-size-tiny", "reconstruct {ok} -o {o} --voxel-size 1e-300 --window 32 --overlap 8 --weights {w}", "too small", {}),
+    ("voxel-size-1e-9", "reconstruct {ok} -o {o} --voxel-size 1e-9 --window 32 --overlap 8 --weights {w}", "too small", {}),
+    ("voxel-size-1e-5", "reconstruct {ok} -o {o} --voxel-size 1e-5 --window 32 --overlap 8 --weights {w}",
+     "no window", {}),
+    ("voxel-size-1e9", "reconstruct {ok} -o {o} --voxel-size 1e9 --window 32 --overlap 8 --weights {w}", "too large", {}),
+    ("voxel-size-0", "reconstruct {ok} -o {o} --voxel-size 0", "--voxel-size", {}),
+    ("voxel-size-negative", "reconstruct {ok} -o {o} --voxel-size -1", "--voxel-size", {}),
+    ("voxel-size-nan", "reconstruct {ok} -o {o} --voxel-size nan", "--voxel-size", {}),
+    ("voxel-size-inf", "reconstruct {ok} -o {o} --voxel-size inf", "--voxel-size", {}),
+    ("voxel-size-dpsr", "reconstruct {ok} -o {o} --voxel-size 0.05 --method dpsr", "--method npsr", {}),
+    ("trim-without-voxel-size", "reconstruct {ok} -o {o} --trim -5", "--voxel-size", {}),
+    ("trim-positive-without-voxel-size", "reconstruct {ok} -o {o} --trim 2", "--voxel-size", {}),
+    ("trim-negative", "reconstruct {ok} -o {o} --voxel-size 0.05 --trim -5", "--trim", {}),
+    ("trim-nan", "reconstruct {ok} -o {o} --voxel-size 0.05 --trim nan", "--trim", {}),
+    # the other options
+    ("max-memory-inf", "reconstruct {ok} -o {o} --max-memory inf", "--max-memory", {}),
+    ("max-memory-1e400", "reconstruct {ok} -o {o} --max-memory 1e400", "--max-memory", {}),
+    ("max-memory-nan", "reconstruct {ok} -o {o} --max-memory nan", "--max-memory", {}),
+    ("max-memory-0", "reconstruct {ok} -o {o} --max-memory 0", "--max-memory", {}),
+    ("budget-env-inf", "reconstruct {ok} -o {o}", "NPSR_MEMORY_BUDGET", {"NPSR_MEMORY_BUDGET": "inf"}),
+    ("budget-env-nan", "reconstruct {ok} -o {o}", "NPSR_MEMORY_BUDGET", {"NPSR_MEMORY_BUDGET": "nan"}),
+    ("budget-env-negative", "reconstruct {ok} -o {o}", "NPSR_MEMORY_BUDGET", {"NPSR_MEMORY_BUDGET": "-3"}),
+    ("k-2", "reconstruct {ok} -o {o} --estimate-normals --k 2", "--k", {}),
+    ("k-0", "reconstruct {ok} -o {o} --k 0", "--k", {}),
+    ("samples-0", "reconstruct {ok} -o {o} --samples 0", "--samples", {}),
+    ("threads-negative", "reconstruct {ok} -o {o} --threads -1", "--threads", {}),
+    ("denoise-1000", "reconstruct {ok} -o {o} --denoise 1000", "--denoise", {}),
+    ("viewpoint-2-numbers", "reconstruct {ok} -o {o} --estimate-normals --viewpoint 1,2", "--viewpoint", {}),
+    ("viewpoint-nan", "reconstruct {ok} -o {o} --estimate-normals --viewpoint 1,2,nan", "--viewpoint", {}),
+    ("viewpoint-without-estimate", "reconstruct {ok} -o {o} --viewpoint 0,0,0", "--estimate-normals", {}),
+    # outputs refused before the work
+    ("output-a-directory", "reconstruct {ok} -o {d}/adir.ply", "directory", {}),
+    ("output-name-too-long", "reconstruct {ok} -o {d}/" + "n" * 250 + ".ply", "too long", {}),
+    ("output-read-only-folder", "reconstruct {ok} -o {ro}/m.ply", "cannot write", {}),
+    ("output-stl-far-from-origin", "reconstruct {far} -o {d}/far.stl --method dpsr --resolution 32",
+     "float32", {}),
+    # clouds
+    ("points-1e-310", "reconstruct {d}/tiny_scale.npz -o {o}", "across", {}),
+    ("points-1e200", "reconstruct {d}/huge_scale.npz -o {o}", "from the origin", {}),
+    ("pcd-viewpoint-2-values", "reconstruct {d}/view2.pcd -o {o} --estimate-normals", "VIEWPOINT", {}),
+    ("pcd-viewpoint-nan", "reconstruct {d}/viewnan.pcd -o {o} --estimate-normals", "VIEWPOINT", {}),
+    ("npz-viewpoints-shape-2", "reconstruct {d}/view2.npz -o {o} --estimate-normals", "viewpoints", {}),
+    ("npz-viewpoints-n-by-2", "reconstruct {d}/viewn2.npz -o {o} --estimate-normals", "viewpoints", {}),
+    ("npz-viewpoints-nan", "reconstruct {d}/viewnan.npz -o {o} --estimate-normals", "viewpoints", {}),
+    ("ply-face-out-of-range", "reconstruct {d}/badface.ply -o {o}", "out of range", {}),
+    ("npy-claims-1e12-points", "reconstruct {d}/claim.npy -o {o}", "claims 1000000000000 points", {}),
+    ("npy-claims-10m-points", "reconstruct {d}/claim10m.npy -o {o} --max-memory 1", "claims 10000000 points", {}),
+    ("ply-claims-10m-points", "reconstruct {d}/claim10m.ply -o {o} --max-memory 1", "claims 10000000 points", {}),
+    ("pcd-inflated", "reconstruct {d}/inflated.pcd -o {o}", "points", {}),
+    ("npz-zip-bomb", "reconstruct {d}/bomb.npz -o {o} --max-memory 1", "claims 10000000 points", {}),
+    ("npz-member-header-lies", "reconstruct {d}/lies.npz -o {o}", "zip entry", {}),
+    ("npz-not-a-zip", "reconstruct {d}/notzip.npz -o {o}", "zip", {}),
+    ("kitti-odd-size", "reconstruct {d}/odd.bin -o {o} --estimate-normals", "16 bytes", {}),
+    ("points-over-budget", "reconstruct {d}/c30k.npz -o {o} --resolution 8 --max-memory 0.07", "with 30000 points", {}),
+    # weights
+    ("weights-input-kind", "reconstruct {ok} -o {o} --weights {d}/w_kind.safetensors", "input_kind", {}),
+    ("weights-width-negative", "reconstruct {ok} -o {o} --weights {d}/w_wneg.safetensors", "width", {}),
+    ("weights-width-huge", "reconstruct {ok} -o {o} --weights {d}/w_whuge.safetensors", "width", {}),
+    ("weights-modes-huge", "reconstruct {ok} -o {o} --weights {d}/w_mhuge.safetensors", "modes", {}),
+    ("weights-modes-40", "reconstruct {ok} -o {o} --weights {d}/w_m40.safetensors", "shape", {}),
+    ("weights-extent-0", "reconstruct {ok} -o {o} --weights {d}/w_e0.safetensors", "extent", {}),
+    ("weights-extent-5", "reconstruct {ok} -o {o} --weights {d}/w_e5.safetensors", "extent", {}),
+    ("weights-extent-negative", "reconstruct {ok} -o {o} --weights {d}/w_eneg.safetensors", "extent", {}),
+    ("weights-extent-nan", "reconstruct {ok} -o {o} --weights {d}/w_enan.safetensors", "extent", {}),
+    ("weights-sigma-1e6", "reconstruct {ok} -o {o} --weights {d}/w_s1e6.safetensors", "sigma", {}),
+    ("weights-sigma-negative", "reconstruct {ok} -o {o} --weights {d}/w_sneg.safetensors", "sigma", {}),
+    ("weights-sigma-nan", "reconstruct {ok} -o {o} --weights {d}/w_snan.safetensors", "sigma", {}),
+    ("weights-no-smoothing", "reconstruct {ok} -o {o} --weights {d}/w_s0.safetensors", "smoothing", {}),
+    ("weights-dropout-2", "reconstruct {ok} -o {o} --weights {d}/w_drop.safetensors", "dropout", {}),
+    ("weights-block", "reconstruct {ok} -o {o} --weights {d}/w_block.safetensors", "block", {}),
+    ("weights-config-not-object", "reconstruct {ok} -o {o} --weights {d}/w_list.safetensors", "config", {}),
+    ("weights-bool-tensors", "reconstruct {ok} -o {o} --weights {d}/w_bool.safetensors", "dtype BOOL", {}),
+    ("weights-int8-tensors", "reconstruct {ok} -o {o} --weights {d}/w_i8.safetensors", "dtype I8", {}),
+    ("weights-nan-tensor", "reconstruct {ok} -o {o} --weights {d}/w_nan.safetensors", "non-finite", {}),
+    # training configs, refused before any shape is generated
+    *[(f"train-{s.replace('=', '-')}", f"train --set out={{d}}/run_x --set cache={{d}}/cache --set {s}", words, {})
+      for s, words in [("steps=abc", "steps"), ("steps=-1", "steps"), ("steps=0", "steps"), ("lr=NaN", "lr"),
+                       ("lr=-1", "lr"), ("lr=Infinity", "lr"), ("model.width=0", "model.width"), ("batch=0", "batch"),
+                       ("ckpt_every=0", "ckpt_every"), ("shapes=0", "shapes"), ("val_every=0", "val_every"),
+                       ("model.modes=100", "model.modes"), ("model.modes=0", "model.modes"),
+                       ("resolution=12", "resolution"), ("seed=-1", "seed"), ("max_points=50", "max_points"),
+                       ("model.extent=0", "model.extent"), ("model.input_kind=bogus", "model.input_kind"),
+                       ("model.dropout=1.5", "model.dropout"), ("clean_prob=2", "clean_prob"), ("threads=0", "threads"),
+                       ("model=5", "model"), ("steps.x=1", "steps.x"), ("model.sigma=1e6", "model.sigma")]],
+    ("train-too-big-for-memory", "train --set out={d}/run_x --set cache={d}/cache --set model.modes=60 "
+     "--set model.width=1000", "needs about", {}),
+    ("train-config-a-list", "train --config {d}/list.json", "config", {}),
+    ("train-config-steps-text", "train --config {d}/steps_text.json", "steps", {}),
+    ("train-out-is-a-file", "train --set out={d}/c.npz --set cache={d}/cache", "not a folder", {}),
+    ("resume-other-width", "train --set out={d}/ck_width --set cache={d}/cache " + " ".join(TINY).replace("width=4", "width=8"),
+     "model.width", {}),
+    ("resume-other-modes", "train --set out={d}/ck_modes --set cache={d}/cache " + " ".join(TINY).replace("modes=2", "modes=3"),
+     "model.modes", {}),
+    ("resume-step-not-int", "train --set out={d}/ck_step --set cache={d}/cache " + " ".join(TINY), "step", {}),
+    ("resume-no-adam-steps", "train --set out={d}/ck_adam --set cache={d}/cache " + " ".join(TINY), "adam_steps", {}),
+    ("resume-nan-weights", "train --set out={d}/ck_nan --set cache={d}/cache " + " ".join(TINY), "NaN", {}),
+    # demo, evaluate, bench
+    ("demo-seed-negative", "demo --seed -1 --out-dir {d}/demo_a/b", "--seed", {}),
+    ("demo-points-5", "demo --points 5 --out-dir {d}/demo_b", "--points", {}),
+    ("demo-resolution-12", "demo --resolution 12 --out-dir {d}/demo_c", "--resolution", {}),
+    ("demo-out-dir-a-file", "demo --out-dir {d}/c.npz", "not a folder", {}),
+    ("demo-bad-weights", "demo --out-dir {d}/demo_d --weights {d}/w_e0.safetensors --resolution 32", "extent", {}),
+    ("evaluate-resolution-7", "evaluate {d}/meshes --resolution 7 --out {d}/ev", "multiple of 8", {}),
+    ("evaluate-resolution-12", "evaluate {d}/meshes --resolution 12 --out {d}/ev", "multiple of 8", {}),
+    ("bench-resolution-7", "bench {d}/meshes --resolution 7 --out {d}/be", "multiple of 8", {}),
+]
+
+
+@pytest.fixture(scope="module")
+def faults_dir(tmp_path_factory, tiny_weights):
+    """Every file the FAULTS cases name, made once."""
+    import trimesh
+    d = tmp_path_factory.mktemp("faults")
+    p, n = sphere_cloud(100)
+    np.savez(d / "c.npz", points=p, normals=n)
+    (d / "adir.ply").mkdir()
+    np.savez(d / "c30k.npz", **dict(zip(("points", "normals"), sphere_cloud(30000))))
+    np.savez(d / "tiny_scale.npz", points=p * 1e-310, normals=n)
+    np.savez(d / "huge_scale.npz", points=p * 1e200, normals=n)
+    m = trimesh.creation.icosphere(subdivisions=2, radius=0.5)
+    np.savez(d / "far.npz", points=m.vertices * 1.0 + 1e7, normals=m.vertex_normals)
+    _pcd(d / "view2.pcd", "0 0")
+    _pcd(d / "viewnan.pcd", "0 0 nan 1 0 0 0")
+    np.savez(d / "view2.npz", points=p, viewpoints=np.zeros(2))
+    np.savez(d / "viewn2.npz", points=p, viewpoints=np.zeros((100, 2)))
+    np.savez(d / "viewnan.npz", points=p, viewpoints=np.full(3, np.nan))
+    ply = ("ply\nformat ascii 1.0\nelement vertex 100\nproperty float x\nproperty float y\nproperty float z\n"
+           "element face 2\nproperty list uchar int vertex_indices\nend_header\n")
+    (d / "badface.ply").write_text(ply + "\n".join(" ".join(map(str, r)) for r in p) + "\n3 0 1 2\n3 3 4 100\n")
+    _npy_header_only(d / "claim.npy", (10 ** 12, 6))
+    _npy_header_only(d / "claim10m.npy", (10 ** 7, 6))
+    (d / "claim10m.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 10000000\n"
+                                     + b"".join(b"property float %s\n" % k for k in (b"x", b"y", b"z", b"nx", b"ny", b"nz"))
+                                     + b"end_header\n" + b"\0" * 64)
+    (d / "inflated.pcd").write_bytes(b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 268435456\n"
+                                     b"HEIGHT 1\nPOINTS 268435456\nDATA binary_compressed\n"
+                                     + np.array([12, 3 * 4 * 268435456], "<u4").tobytes() + b"\x1f" + b"\0" * 11)
+    _zip_bomb(d / "bomb.npz", 10 ** 7)
+    import zipfile
+    with zipfile.ZipFile(d / "lies.npz", "w") as zf:
+        with zf.open("points.npy", "w") as f:
+            np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": (10 ** 6, 3)})
+            f.write(b"\0" * 240)
+    (d / "notzip.npz").write_bytes(b"not a zip archive at all")
+    (d / "odd.bin").write_bytes(b"\0" * 100)
+    for name, change in [("kind", {"input_kind": "bogus"}), ("wneg", {"width": -3}), ("whuge", {"width": 10 ** 9}),
+                         ("mhuge", {"modes": 10 ** 6}), ("m40", {"modes": 40}), ("e0", {"extent": 0}), ("e5", {"extent": 5}),
+                         ("eneg", {"extent": -0.8}), ("enan", {"extent": float("nan")}), ("s1e6", {"sigma": 1e6}),
+                         ("sneg", {"sigma": -1}), ("snan", {"sigma": float("nan")}), ("drop", {"dropout": 2}),
+                         ("s0", {"sigma": 0.0, "sigma_voxels": 0.0, "sigma_noise": 0.0}), ("block", {"block": "mlp"})]:
+        _weights_with(d, f"w_{name}.safetensors", change)
+    import torch
+    _weights_with(d, "w_list.safetensors", meta={"npsr_format": "1", "npsr_config": "[1, 2]"})
+    _weights_with(d, "w_bool.safetensors", tensors=lambda t: t > 0)
+    _weights_with(d, "w_i8.safetensors", tensors=lambda t: t.to(torch.int8))
+    _weights_with(d, "w_nan.safetensors", tensors=lambda t: t * float("nan"))
+    (d / "list.json").write_text("[1, 2]")
+    (d / "steps_text.json").write_text(json.dumps({"steps": "abc"}))
+    _checkpoint(d, "ck_width")
+    _checkpoint(d, "ck_modes")
+    _checkpoint(d, "ck_step", edit=lambda m: m.update(step="abc"))
+    _checkpoint(d, "ck_adam", edit=lambda m: m.pop("adam_steps"))
+    _checkpoint(d, "ck_nan", nan=True)
+    (d / "meshes").mkdir()
+    trimesh.creation.icosphere(subdivisions=1).export(d / "meshes" / "s.obj")
+    ro = d / "readonly"
+    ro.mkdir()
+    ro.chmod(0o500)
+    return d, ("/proc" if os.geteuid() == 0 else str(ro))  # root may write anywhere outside /proc
+
+
+def _temp_leftovers(*folders):
+    return [p for f in folders for p in f.rglob("*") if ".npsr-" in p.name or p.name.startswith("npsr_scene_")]
+
+
+@pytest.mark.parametrize("case", FAULTS, ids=[c[0] for c in FAULTS])
+def test_a_fault_gives_one_error_line_and_exit_2(case, faults_dir, tiny_weights, tmp_path, monkeypatch, capsys):
+    import tempfile
+    name, template, words, env = case
+    d, ro = faults_dir
+    monkeypatch.delenv("NPSR_MEMORY_BUDGET", raising=False)
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    out = tmp_path / "out.ply"
+    before = sorted(p.name for p in d.iterdir())
+    argv = template.format(ok=d / "c.npz", d=d, w=tiny_weights, o=out, ro=ro, far=d / "far.npz").split()
+    code = main(argv)
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if not line.startswith("npsr: warning:")]
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("npsr: error: "), (name, code, err)
+    assert words in lines[0], (name, lines[0])
+    assert "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.glob("*.stl"))
+    assert sorted(p.name for p in d.iterdir()) == before, name  # nothing made: no output, no demo folder
+    assert not _temp_leftovers(d, tmp_path), name
