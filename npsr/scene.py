@@ -145,22 +145,21 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     cfg = replace(rec.cfg, sigma=sig, sigma_voxels=0.0, sigma_noise=0.0)
     with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
         pooled = []
-        bar = tqdm(window_list, desc="windows", unit="window", disable=not progress)
-        for b in bar:
-            lo = np.array(b) * stride - half           # the window's first global voxel
-            box = (g - lo) / window - 0.5              # window box units
-            inside = (np.abs(box) < 0.5).all(axis=1)
-            if inside.sum() < WINDOW_POINTS:
-                field = np.zeros((window,) * 3, np.float32)
-            else:
-                pt = torch.as_tensor(box[inside], dtype=torch.float32, device=rec.device)
-                nt = torch.as_tensor(n[inside], dtype=torch.float32, device=rec.device)
-                with torch.inference_mode():
-                    field = rec.model(make_inputs(pt, nt, window, cfg))[0].float().cpu().numpy()
-            _save_window(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field, len(window_list))
-            core = field[half:-half:4, half:-half:4, half:-half:4]
-            pooled.append(core.ravel())
-        bar.close()
+        with tqdm(window_list, desc="windows", unit="window", disable=not progress) as bar:
+            for b in bar:
+                lo = np.array(b) * stride - half           # the window's first global voxel
+                box = (g - lo) / window - 0.5              # window box units
+                inside = (np.abs(box) < 0.5).all(axis=1)
+                if inside.sum() < WINDOW_POINTS:
+                    field = np.zeros((window,) * 3, np.float32)
+                else:
+                    pt = torch.as_tensor(box[inside], dtype=torch.float32, device=rec.device)
+                    nt = torch.as_tensor(n[inside], dtype=torch.float32, device=rec.device)
+                    with torch.inference_mode():
+                        field = rec.model(make_inputs(pt, nt, window, cfg))[0].float().cpu().numpy()
+                _save_window(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field, len(window_list))
+                core = field[half:-half:4, half:-half:4, half:-half:4]
+                pooled.append(core.ravel())
         if level is None:
             level = threshold(np.concatenate(pooled))
         # One global field: blended in meshed blocks, "outside" in every other block. Meshing the

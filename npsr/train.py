@@ -387,49 +387,51 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     model.train()
     bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", dynamic_ncols=True, disable=not writer)
     t0, seen = time.time(), 0
-    for step, x, occ in loader:
-        for g in opt.param_groups:
-            g["lr"] = _lr(cfg, step)
-        torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
-        loss = _loss(net(x), occ, cfg.surface_weight)
-        if not torch.isfinite(loss):
-            raise NpsrError(f"training diverged at step {step + 1}: the loss is {loss.item()}; nothing of this step "
-                            "was saved (the last checkpoint is intact): lower lr and resume")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if world > 1:  # the global batch's loss, for the log
-            import torch.distributed as dist
-            loss = loss.detach().clone()
-            dist.all_reduce(loss)
-            loss /= world
-        seen += x.shape[0] * world
-        if not writer:
+    try:
+        for step, x, occ in loader:
+            for g in opt.param_groups:
+                g["lr"] = _lr(cfg, step)
+            torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
+            loss = _loss(net(x), occ, cfg.surface_weight)
+            if not torch.isfinite(loss):
+                raise NpsrError(f"training diverged at step {step + 1}: the loss is {loss.item()}; nothing of this step "
+                                "was saved (the last checkpoint is intact): lower lr and resume")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if world > 1:  # the global batch's loss, for the log
+                import torch.distributed as dist
+                loss = loss.detach().clone()
+                dist.all_reduce(loss)
+                loss /= world
+            seen += x.shape[0] * world
+            if not writer:
+                if stop_at is not None and step + 1 >= stop_at:
+                    break
+                continue
+            rate = seen / (time.time() - t0)
+            bar.set_postfix(loss=f"{loss.item():.4f}", samples_s=f"{rate:.1f}")
+            bar.update(1)
+            row = {"step": step + 1, "loss": loss.item(), "lr": _lr(cfg, step), "samples_per_s": rate, "time": time.time(),
+                   "processes": world}
+            if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
+                row.update(validate(model, val_recs, cfg, cfg.resolution))
+                if cfg.resolution != 64:
+                    row.update(validate(model, val_recs[:4], cfg, 64))
+                tqdm.write(json.dumps(row))
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+            if (step + 1) % cfg.ckpt_every == 0 or step + 1 == cfg.steps or step + 1 == stop_at:
+                bad = _non_finite(dict(model.named_parameters()))
+                if bad:
+                    raise NpsrError(f"training diverged at step {step + 1}: parameter {bad} has NaN or inf values; "
+                                    "not saved (the last checkpoint is intact): lower lr and resume")
+                save_checkpoint(out, model, opt, step + 1, cfg)
+                save_model(model, out / "model.safetensors")
             if stop_at is not None and step + 1 >= stop_at:
                 break
-            continue
-        rate = seen / (time.time() - t0)
-        bar.set_postfix(loss=f"{loss.item():.4f}", samples_s=f"{rate:.1f}")
-        bar.update(1)
-        row = {"step": step + 1, "loss": loss.item(), "lr": _lr(cfg, step), "samples_per_s": rate, "time": time.time(),
-               "processes": world}
-        if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
-            row.update(validate(model, val_recs, cfg, cfg.resolution))
-            if cfg.resolution != 64:
-                row.update(validate(model, val_recs[:4], cfg, 64))
-            tqdm.write(json.dumps(row))
-        log.write(json.dumps(row) + "\n")
-        log.flush()
-        if (step + 1) % cfg.ckpt_every == 0 or step + 1 == cfg.steps or step + 1 == stop_at:
-            bad = _non_finite(dict(model.named_parameters()))
-            if bad:
-                raise NpsrError(f"training diverged at step {step + 1}: parameter {bad} has NaN or inf values; "
-                                "not saved (the last checkpoint is intact): lower lr and resume")
-            save_checkpoint(out, model, opt, step + 1, cfg)
-            save_model(model, out / "model.safetensors")
-        if stop_at is not None and step + 1 >= stop_at:
-            break
-    bar.close()
+    finally:  # an error's line starts on a line of its own
+        bar.close()
     if writer:
         log.close()
         save_model(model, out / "model.safetensors")

@@ -180,10 +180,10 @@ def _npy_header_only(path, shape):
 
 
 def _zip_bomb(path, rows):
-    """An npz whose ``points`` and ``normals`` are ``rows`` x 3 float64 zeros, deflated (about 1000:1)."""
+    """An npz whose ``points`` are ``rows`` x 3 float64 zeros, deflated (about 1000:1)."""
     import zipfile
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
-        for key in ("points", "normals"):
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for key in ("points",):
             with zf.open(f"{key}.npy", "w", force_zip64=True) as f:
                 np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": (rows, 3)})
                 chunk = b"\0" * (1 << 22)
@@ -295,7 +295,7 @@ FAULTS = [
     ("npy-claims-10m-points", "reconstruct {d}/claim10m.npy -o {o} --max-memory 1", "claims 10000000 points", {}),
     ("ply-claims-10m-points", "reconstruct {d}/claim10m.ply -o {o} --max-memory 1", "claims 10000000 points", {}),
     ("pcd-inflated", "reconstruct {d}/inflated.pcd -o {o}", "points", {}),
-    ("npz-zip-bomb", "reconstruct {d}/bomb.npz -o {o} --max-memory 1", "claims 10000000 points", {}),
+    ("npz-zip-bomb", "reconstruct {d}/bomb.npz -o {o} --max-memory 1", "claims 1000000 points", {}),
     ("npz-member-header-lies", "reconstruct {d}/lies.npz -o {o}", "zip entry", {}),
     ("npz-not-a-zip", "reconstruct {d}/notzip.npz -o {o}", "zip", {}),
     ("kitti-odd-size", "reconstruct {d}/odd.bin -o {o} --estimate-normals", "16 bytes", {}),
@@ -383,7 +383,7 @@ def faults_dir(tmp_path_factory, tiny_weights):
     (d / "inflated.pcd").write_bytes(b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 268435456\n"
                                      b"HEIGHT 1\nPOINTS 268435456\nDATA binary_compressed\n"
                                      + np.array([12, 3 * 4 * 268435456], "<u4").tobytes() + b"\x1f" + b"\0" * 11)
-    _zip_bomb(d / "bomb.npz", 10 ** 7)
+    _zip_bomb(d / "bomb.npz", 10 ** 6)
     import zipfile
     with zipfile.ZipFile(d / "lies.npz", "w") as zf:
         with zf.open("points.npy", "w") as f:
@@ -444,3 +444,168 @@ def test_a_fault_gives_one_error_line_and_exit_2(case, faults_dir, tiny_weights,
     assert not out.exists() and not list(tmp_path.glob("*.stl"))
     assert sorted(p.name for p in d.iterdir()) == before, name  # nothing made: no output, no demo folder
     assert not _temp_leftovers(d, tmp_path), name
+
+
+def test_training_into_an_existing_folder_keeps_files_it_did_not_make(tmp_path, train_cache, capsys):
+    cfg = _cfg(tmp_path, "run", train_cache, steps=1)
+    out = tmp_path / "run"
+    out.mkdir()
+    notes = {".notes.tmp": b"my notes", ".ckpt.safetensors.tmp": b"someone else's", "x.npsr-1.tmp": b"other"}
+    for name, data in notes.items():
+        (out / name).write_bytes(data)
+    (out / ".model.safetensors.npsr-abcd1234.tmp").write_bytes(b"a torn write of this run")
+    from dataclasses import asdict
+    (tmp_path / "c.json").write_text(json.dumps(asdict(cfg)))
+    assert main(["train", "--config", str(tmp_path / "c.json")]) == 0, capsys.readouterr().err
+    assert all((out / name).read_bytes() == data for name, data in notes.items())
+    assert not (out / ".model.safetensors.npsr-abcd1234.tmp").exists()
+    assert (out / "model.safetensors").exists()
+
+
+def test_a_non_finite_loss_stops_training_with_the_step_named(tmp_path, train_cache, monkeypatch, capsys):
+    import torch
+    import npsr.train as tr
+    cfg = _cfg(tmp_path, "nan", train_cache, steps=4)
+    from dataclasses import asdict
+    (tmp_path / "c.json").write_text(json.dumps(asdict(cfg)))
+    real, calls = tr._loss, []
+
+    def loss(pred, target, w):
+        calls.append(1)
+        value = real(pred, target, w)
+        return value * torch.tensor(float("nan")) if len(calls) == 2 else value
+    monkeypatch.setattr(tr, "_loss", loss)
+    code = main(["train", "--config", str(tmp_path / "c.json")])
+    cap = capsys.readouterr()
+    err = [line for line in cap.err.replace("\r", "\n").splitlines() if line.startswith("npsr:")]
+    assert code == 2 and len(err) == 1 and "step 2" in err[0] and "loss" in err[0], cap
+    meta = json.loads((tmp_path / "nan" / "ckpt.json").read_text())
+    assert meta["step"] == 1  # the checkpoint of step 1 is kept; nothing of step 2 was saved
+
+
+def test_overwriting_an_output_keeps_its_mode(tmp_path):
+    import trimesh
+    from npsr.io import write_mesh
+    out = tmp_path / "m.ply"
+    out.write_bytes(b"old")
+    out.chmod(0o600)
+    write_mesh(trimesh.creation.icosphere(subdivisions=1), out)
+    assert (out.stat().st_mode & 0o777) == 0o600 and out.read_bytes()[:3] == b"ply"
+
+
+def _far_sphere(offset):
+    import trimesh
+    m = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    return trimesh.Trimesh(m.vertices + offset, m.faces, process=False)
+
+
+@pytest.mark.parametrize("ext", ["ply", "glb", "off"])
+def test_a_sphere_far_from_the_origin_keeps_its_vertices_in_every_format(tmp_path, ext):
+    import trimesh
+    from npsr.io import write_mesh
+    mesh = _far_sphere(1e7)
+    counts = {}
+    for e in ("obj", ext):
+        write_mesh(mesh, tmp_path / f"m.{e}")
+        back = trimesh.load(tmp_path / f"m.{e}", force="mesh", process=False)
+        counts[e] = len(np.unique(np.asarray(back.vertices), axis=0))
+        assert np.abs(np.asarray(back.vertices) - mesh.vertices).max() < 1e-6
+    assert counts[ext] == counts["obj"] == len(mesh.vertices)
+
+
+def test_stl_refuses_a_mesh_that_float32_would_collapse(tmp_path):
+    from npsr import NpsrError
+    from npsr.io import write_mesh
+    with pytest.raises(NpsrError, match="STL stores float32"):
+        write_mesh(_far_sphere(1e7), tmp_path / "m.stl")
+    assert not list(tmp_path.iterdir())
+    write_mesh(_far_sphere(10.0), tmp_path / "m.stl")  # near the origin float32 is enough
+
+
+def test_normals_of_length_1e300_are_normalised_not_zeroed(tmp_path, capsys):
+    p, n = sphere_cloud(2000)
+    meshes = []
+    for scale in (1.0, 1e300):
+        np.savez(tmp_path / "c.npz", points=p, normals=n * scale)
+        out = tmp_path / f"m{len(meshes)}.ply"
+        assert main(["reconstruct", str(tmp_path / "c.npz"), "-o", str(out), "--method", "dpsr", "--resolution", "32"]) == 0
+        meshes.append(out.read_bytes())
+    assert meshes[0] == meshes[1]
+
+
+def test_windows_without_room_in_tmpdir_are_refused_first(tmp_path, tiny_weights, monkeypatch, capsys):
+    import shutil
+    from collections import namedtuple
+    np.savez(tmp_path / "c.npz", **dict(zip(("points", "normals"), sphere_cloud(2000))))
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10 ** 6, 10 ** 6 - 4064, 4064))
+    code = main(["reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "m.ply"), "--voxel-size", "0.02",
+                 "--window", "32", "--overlap", "8", "--weights", str(tiny_weights)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "temporary folder" in err[0] and "GiB free" in err[0], err
+
+
+def test_a_full_tmpdir_during_the_windows_is_a_clear_error(tmp_path, tiny_weights, monkeypatch, capsys):
+    import tempfile
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    np.savez(tmp_path / "c.npz", **dict(zip(("points", "normals"), sphere_cloud(2000))))
+    monkeypatch.setattr("npsr.scene.np.save", _no_space)
+    code = main(["reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "m.ply"), "--voxel-size", "0.02",
+                 "--window", "32", "--overlap", "8", "--weights", str(tiny_weights)])
+    err = [line for line in capsys.readouterr().err.replace("\r", "\n").splitlines() if line.startswith("npsr:")]
+    assert code == 2 and len(err) == 1 and "No space left" in err[0] and "TMPDIR" in err[0], err
+    assert not list((tmp_path / "tmp").iterdir()) and not (tmp_path / "m.ply").exists()
+
+
+def test_sigterm_during_windows_leaves_nothing_in_tmpdir(tmp_path, tiny_weights):
+    np.savez(tmp_path / "c.npz", **dict(zip(("points", "normals"), sphere_cloud(20000))))
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "npsr", "reconstruct", str(tmp_path / "c.npz"), "-o",
+                             str(tmp_path / "m.ply"), "--voxel-size", "0.002", "--window", "32", "--overlap", "8",
+                             "--weights", str(tiny_weights), "--threads", "1"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**ENV, "TMPDIR": str(tmp)})
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(tmp.glob("npsr_scene_*/*.npy")):
+        time.sleep(0.005)
+    assert list(tmp.glob("npsr_scene_*/*.npy")), "no window was written"
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 128 + signal.SIGTERM and "npsr: terminated" in err and "Traceback" not in err, err
+    assert not list(tmp.glob("npsr_scene_*")) and not list(tmp.rglob("*.npy")) and not (tmp_path / "m.ply").exists()
+
+
+# VmHWM, the peak RSS of this process image (ru_maxrss would keep the forking test process's peak)
+_RSS = "import sys; from npsr.cli import main; c = main(sys.argv[1:]); " \
+       "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0]); sys.exit(c)"
+
+
+def _peak_mib(*argv):
+    r = subprocess.run([sys.executable, "-c", _RSS, *map(str, argv)], capture_output=True, text=True, env=ENV, timeout=120)
+    return r.returncode, r.stderr, int(r.stdout.split()[-1]) / 1024
+
+
+def test_big_claims_are_refused_before_they_are_allocated(tmp_path):
+    """10 M real points and a zip-bomb npz at --max-memory 1, and an inflated PCD: refused with at most
+    200 MiB beyond the RSS of the same command on a missing file (the loaded interpreter, torch)."""
+    code, _, base = _peak_mib("reconstruct", tmp_path / "none.npy", "-o", tmp_path / "m.ply")
+    assert code == 2
+    big = np.lib.format.open_memmap(tmp_path / "ten_million.npy", "w+", np.float32, (10 ** 7, 6))
+    rng = np.random.default_rng(0)
+    for i in range(0, 10 ** 7, 10 ** 6):
+        big[i:i + 10 ** 6] = rng.random((10 ** 6, 6), dtype=np.float32) - 0.5
+    big.flush()
+    del big
+    _zip_bomb(tmp_path / "bomb.npz", 4 * 10 ** 7)  # 960 MB of points in about 1 MB
+    assert (tmp_path / "bomb.npz").stat().st_size < 2 ** 22
+    (tmp_path / "inflated.pcd").write_bytes(
+        b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 268435456\nHEIGHT 1\n"
+        b"POINTS 268435456\nDATA binary_compressed\n" + np.array([12, 12 * 268435456], "<u4").tobytes() + b"\x1f" + b"\0" * 11)
+    assert (tmp_path / "inflated.pcd").stat().st_size <= 200
+    for name, extra, words in [("ten_million.npy", ["--max-memory", "1"], "claims 10000000 points"),
+                               ("bomb.npz", ["--max-memory", "1"], "claims 40000000 points"),
+                               ("inflated.pcd", [], "points")]:
+        code, err, peak = _peak_mib("reconstruct", tmp_path / name, "-o", tmp_path / "m.ply", *extra)
+        assert code == 2 and words in err and len(err.strip().splitlines()) == 1, (name, err)
+        assert peak - base < 200, (name, peak, base)
