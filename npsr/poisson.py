@@ -11,7 +11,7 @@ import math
 
 import torch
 
-from .rasterize import DEFAULT_SIGMA, _batch, _unit_rms, divergence_spectrum, frequencies, sample_grid
+from .rasterize import DEFAULT_SIGMA, _batch, _unit_rms, divergence_spectrum, frequencies, sample_grid, serial_mean
 
 
 def solve_spectrum(div_hat: torch.Tensor, n: int) -> torch.Tensor:
@@ -26,7 +26,7 @@ def solve_spectrum(div_hat: torch.Tensor, n: int) -> torch.Tensor:
 
 def shift_to_points(chi: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Subtract the mean of the field at the points, so the surface is the 0 level: (B, n, n, n)."""
-    return chi - sample_grid(chi, points).mean(dim=1).view(-1, 1, 1, 1)
+    return chi - serial_mean(sample_grid(chi, points), 1).view(-1, 1, 1, 1)
 
 
 def dpsr(points: torch.Tensor, normals: torch.Tensor, n: int, sigma: float = DEFAULT_SIGMA) -> torch.Tensor:

@@ -107,9 +107,22 @@ def divergence_spectrum(points: torch.Tensor, normals: torch.Tensor, n: int, sig
     return div * g2
 
 
+def serial_mean(x: torch.Tensor, dim, keepdim: bool = False) -> torch.Tensor:
+    """``x.mean(dim)`` summed by one CPU thread: a parallel float reduction splits the sum by the
+    thread count, and its rounding with it (meshes are byte-identical for any --threads)."""
+    if x.device.type != "cpu":
+        return x.mean(dim=dim, keepdim=keepdim)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return x.mean(dim=dim, keepdim=keepdim)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _unit_rms(x: torch.Tensor) -> torch.Tensor:
     dims = tuple(range(1, x.dim()))
-    return x / (x.pow(2).mean(dim=dims, keepdim=True).sqrt() + 1e-12)
+    return x / (serial_mean(x.pow(2), dims, keepdim=True).sqrt() + 1e-12)
 
 
 def rasterize(points: torch.Tensor, normals: torch.Tensor, n: int, sigma: float = DEFAULT_SIGMA) -> torch.Tensor:

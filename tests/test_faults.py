@@ -609,3 +609,27 @@ def test_big_claims_are_refused_before_they_are_allocated(tmp_path):
         code, err, peak = _peak_mib("reconstruct", tmp_path / name, "-o", tmp_path / "m.ply", *extra)
         assert code == 2 and words in err and len(err.strip().splitlines()) == 1, (name, err)
         assert peak - base < 200, (name, peak, base)
+
+
+@pytest.mark.parametrize("path", ["estimate-normals", "voxel-size"])
+def test_same_mesh_bytes_with_1_or_2_threads_for_estimated_normals_and_windows(tmp_path, path, capsys):
+    import torch
+    rng = np.random.default_rng(1)
+    p, n = sphere_cloud(20000, seed=1)
+    p = p * [1.0, 0.7, 0.5] + 0.002 * rng.standard_normal(p.shape)
+    if path == "estimate-normals":
+        np.save(tmp_path / "in.npy", p)
+        args = [str(tmp_path / "in.npy"), "--estimate-normals", "--resolution", "48"]
+    else:
+        write_cloud_ply(p, n, tmp_path / "in.ply")
+        args = [str(tmp_path / "in.ply"), "--voxel-size", "0.012", "--window", "40", "--overlap", "8"]
+    before = torch.get_num_threads()
+    outs = []
+    try:
+        for i, threads in enumerate([1, 2]):
+            out = tmp_path / f"o{i}.ply"
+            assert main(["reconstruct", *args, "-o", str(out), "--threads", str(threads)]) == 0, capsys.readouterr().err
+            outs.append(out.read_bytes())
+    finally:
+        torch.set_num_threads(before)
+    assert len(outs[0]) > 10_000 and outs[0] == outs[1]
