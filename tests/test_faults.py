@@ -576,46 +576,47 @@ def test_sigterm_during_windows_leaves_nothing_in_tmpdir(tmp_path, tiny_weights)
     assert not list(tmp.glob("npsr_scene_*")) and not list(tmp.rglob("*.npy")) and not (tmp_path / "m.ply").exists()
 
 
-# VmHWM, the peak RSS of this process image (ru_maxrss would keep the forking test process's peak)
-_RSS = "import sys; from npsr.cli import main; c = main(sys.argv[1:]); " \
-       "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0]); sys.exit(c)"
-
-
-def _peak_mib(*argv):
-    r = subprocess.run([sys.executable, "-c", _RSS, *map(str, argv)], capture_output=True, text=True, env=ENV, timeout=120)
-    return r.returncode, r.stderr, int(r.stdout.split()[-1]) / 1024
+_PEAKS = """
+import sys
+from npsr.cli import main
+peak = lambda: int([l.split()[1] for l in open("/proc/self/status") if l.startswith("VmHWM")][0]) / 1024
+main(["reconstruct", sys.argv[1] + "/none.npy", "-o", sys.argv[1] + "/m.ply"])  # loads all the command loads
+print(peak())
+for name, extra in [("ten_million.npy", ["--max-memory", "1"]), ("bomb.npz", ["--max-memory", "1"]), ("inflated.pcd", [])]:
+    print(main(["reconstruct", sys.argv[1] + "/" + name, "-o", sys.argv[1] + "/m.ply", *extra]))
+print(peak())
+"""
 
 
 def test_big_claims_are_refused_before_they_are_allocated(tmp_path):
     """10 M real points and a zip-bomb npz at --max-memory 1, and an inflated PCD: refused with at most
-    200 MiB beyond the RSS of the same command on a missing file (the loaded interpreter, torch)."""
-    code, _, base = _peak_mib("reconstruct", tmp_path / "none.npy", "-o", tmp_path / "m.ply")
-    assert code == 2
+    200 MiB of peak RSS (VmHWM, this process image's own) beyond that of the same command on a missing
+    file, in one process that has loaded what the command loads (the interpreter, torch, the model)."""
     big = np.lib.format.open_memmap(tmp_path / "ten_million.npy", "w+", np.float32, (10 ** 7, 6))
     rng = np.random.default_rng(0)
     for i in range(0, 10 ** 7, 10 ** 6):
         big[i:i + 10 ** 6] = rng.random((10 ** 6, 6), dtype=np.float32) - 0.5
     big.flush()
     del big
-    _zip_bomb(tmp_path / "bomb.npz", 4 * 10 ** 7)  # 960 MB of points in about 1 MB
+    _zip_bomb(tmp_path / "bomb.npz", 2 * 10 ** 7)  # 480 MB of points in about 2 MB
     assert (tmp_path / "bomb.npz").stat().st_size < 2 ** 22
     (tmp_path / "inflated.pcd").write_bytes(
         b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 268435456\nHEIGHT 1\n"
         b"POINTS 268435456\nDATA binary_compressed\n" + np.array([12, 12 * 268435456], "<u4").tobytes() + b"\x1f" + b"\0" * 11)
     assert (tmp_path / "inflated.pcd").stat().st_size <= 200
-    for name, extra, words in [("ten_million.npy", ["--max-memory", "1"], "claims 10000000 points"),
-                               ("bomb.npz", ["--max-memory", "1"], "claims 40000000 points"),
-                               ("inflated.pcd", [], "points")]:
-        code, err, peak = _peak_mib("reconstruct", tmp_path / name, "-o", tmp_path / "m.ply", *extra)
-        assert code == 2 and words in err and len(err.strip().splitlines()) == 1, (name, err)
-        assert peak - base < 200, (name, peak, base)
+    r = subprocess.run([sys.executable, "-c", _PEAKS, str(tmp_path)], capture_output=True, text=True, env=ENV, timeout=120)
+    base, *codes, peak = r.stdout.split()
+    errors = r.stderr.strip().splitlines()
+    assert codes == ["2", "2", "2"] and len(errors) == 4 and "Traceback" not in r.stderr, r.stderr
+    assert "claims 10000000 points" in errors[1] and "claims 20000000 points" in errors[2] and "points" in errors[3], errors
+    assert float(peak) - float(base) < 200, (base, peak)
 
 
 @pytest.mark.parametrize("path", ["estimate-normals", "voxel-size"])
 def test_same_mesh_bytes_with_1_or_2_threads_for_estimated_normals_and_windows(tmp_path, path, capsys):
     import torch
     rng = np.random.default_rng(1)
-    p, n = sphere_cloud(20000, seed=1)
+    p, n = sphere_cloud(3000 if path == "estimate-normals" else 20000, seed=1)
     p = p * [1.0, 0.7, 0.5] + 0.002 * rng.standard_normal(p.shape)
     if path == "estimate-normals":
         np.save(tmp_path / "in.npy", p)

@@ -51,9 +51,10 @@ def test_fine_tuning_starts_from_the_init_weights(runs, train_cache):
     import torch
     from npsr.errors import NpsrError
     src = runs / "whole" / "model.safetensors"
-    # learning rate 0: the run's weights are the init weights, with the new smoothing rule in its config
+    # a learning rate of 1e-30 (it must be positive) moves no float32 weight: the run's weights are the init
+    # weights, with the new smoothing rule in its config
     cfg = tiny_cfg(runs, "tuned", train_cache).override(
-        [f"init={src}", "lr=0", "steps=1", "val_every=1000", "model.sigma=0", "model.sigma_voxels=0.5", "model.sigma_noise=0.75"])
+        [f"init={src}", "lr=1e-30", "steps=1", "val_every=1000", "model.sigma=0", "model.sigma_voxels=0.5", "model.sigma_noise=0.75"])
     train(cfg)
     a, b = load_model(src), load_model(runs / "tuned" / "model.safetensors")
     assert b.cfg.sigma_voxels == 0.5 and b.cfg.sigma_noise == 0.75
