@@ -92,7 +92,8 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
-    from .io import check_output, read_cloud_file, write_mesh
+    import numpy as np
+    from .io import check_float32_room, check_output, read_cloud_file, write_mesh
     from .denoise import DENOISE_ITERATIONS
     from .reconstruct import DPSR, Reconstructor
     _check_options(a)
@@ -110,6 +111,10 @@ def _reconstruct(a: argparse.Namespace) -> int:
     if a.voxel_size is None:
         method.check_grid(a.resolution, points=len(cloud.points))
     points, normals = cloud.points, cloud.normals
+    if len(points) and np.isfinite(points).all():  # mesh edges are about half a voxel of the grid over the cloud
+        span = float((points.max(axis=0) - points.min(axis=0)).max())
+        voxel = a.voxel_size if a.voxel_size is not None else span / (method.extent * a.resolution)
+        check_float32_room(out, points, 0.5 * voxel)
     if a.estimate_normals:  # the file's own normals, if any, are replaced
         points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None)
     t = time.perf_counter()
@@ -364,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
         print("npsr: terminated", file=sys.stderr)
         return 128 + signal.SIGTERM
     except MemoryError:
-        print("npsr: error: out of memory; use a lower --resolution", file=sys.stderr)
+        print("npsr: error: out of memory; use a lower --resolution or fewer points", file=sys.stderr)
         return 2
     except OSError as e:  # e.g. a full disk while appending to a log
         where = f": {e.filename}" if e.filename else ""

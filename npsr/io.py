@@ -184,7 +184,7 @@ def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientati
         claim(path.stat().st_size // 16)
         c = _read_kitti(path)
     elif ext in (".las", ".laz"):
-        c = _read_las(path)
+        c = _read_las(path, claim)
     elif ext == ".npz":
         c = _read_npz(path, claim)
     else:
@@ -467,11 +467,18 @@ def _read_kitti(path: Path) -> CloudFile:
     return CloudFile(p[np.isfinite(p).all(axis=1)], None, np.zeros(3))
 
 
-def _read_las(path: Path) -> CloudFile:
+def _read_las(path: Path, claim=lambda count: None) -> CloudFile:
+    """A LAS / LAZ file; the point count of its header is checked (``claim``) before the points are read."""
     try:
         import laspy
     except ImportError:
         raise NpsrError(f"reading {path.suffix} needs laspy: pip install 'npsr[las]'") from None
+    try:
+        with laspy.open(str(path)) as f:
+            count = int(f.header.point_count)
+    except Exception as e:  # laspy raises its own and lazrs errors
+        raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed'}") from None
+    claim(count)
     try:
         las = laspy.read(str(path))
         p = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1).astype(np.float64)
@@ -603,19 +610,35 @@ def _ply_bytes(mesh: trimesh.Trimesh) -> bytes:
     return header.encode() + v.tobytes() + f.tobytes()
 
 
+def _float32_refusal(path: Path, far: float, moved: float, scale: float) -> None:
+    """Refuse a float32 format where rounding moves vertices by more than ``FLOAT32_TOLERANCE`` x ``scale``
+    (the mesh's median edge); ``far``: the largest coordinate."""
+    if not moved <= FLOAT32_TOLERANCE * scale:
+        share = f"{moved / scale:.0%}" if scale > 0 else "all"
+        raise NpsrError(f"{_ext(path)[1:].upper()} stores float32 coordinates, which would move vertices of this mesh "
+                        f"({far:.3g} from the origin) by up to {moved:.3g}, {share} of its median edge: write .ply, "
+                        ".obj or .off (float64), or move the cloud nearer the origin")
+
+
+def check_float32_room(path: str | Path, points: np.ndarray, edge: float) -> None:
+    """Before the work: refuse an STL output for a cloud so far from the origin that float32 would
+    distort a mesh of edges about ``edge`` long (input units); the written mesh is checked exactly."""
+    path = Path(path)
+    if _ext(path) == ".stl" and len(points):
+        far = float(np.abs(points).max())
+        _float32_refusal(path, far, far * 2.0 ** -24, edge)
+
+
 def _check_float32(mesh: trimesh.Trimesh, path: Path, offset: np.ndarray) -> None:
     """Refuse a mesh that float32 coordinates (after subtracting ``offset``) would distort: any vertex
     moved by more than ``FLOAT32_TOLERANCE`` of the median edge length."""
     v = np.asarray(mesh.vertices, dtype=np.float64) - offset
     with np.errstate(over="ignore"):
-        moved = np.abs(v.astype(np.float32).astype(np.float64) - v).max() if len(v) else 0.0
+        moved = float(np.abs(v.astype(np.float32).astype(np.float64) - v).max()) if len(v) else 0.0
     edges = mesh.edges_unique_length if len(mesh.faces) else np.zeros(0)
     scale = float(np.median(edges)) if len(edges) else 0.0
-    if not moved <= FLOAT32_TOLERANCE * scale:
-        far = float(np.abs(np.asarray(mesh.vertices)).max())
-        raise NpsrError(f"{_ext(path)[1:].upper()} stores float32 coordinates, which would move vertices of this mesh "
-                        f"({far:.3g} from the origin) by up to {moved:.3g}, {moved / scale if scale else np.inf:.0%} of "
-                        "its median edge: write .ply, .obj or .off (float64), or move the cloud nearer the origin")
+    far = float(np.abs(np.asarray(mesh.vertices)).max()) if len(v) else 0.0
+    _float32_refusal(path, far, moved, scale)
 
 
 def mesh_bytes(mesh: trimesh.Trimesh, ext: str, path: Path | None = None) -> bytes:

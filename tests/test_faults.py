@@ -634,3 +634,18 @@ def test_same_mesh_bytes_with_1_or_2_threads_for_estimated_normals_and_windows(t
     finally:
         torch.set_num_threads(before)
     assert len(outs[0]) > 10_000 and outs[0] == outs[1]
+
+
+@pytest.mark.parametrize("output", ["adir.ply", "n" * 250 + ".ply", "{ro}/m.ply", "far.stl"])
+def test_an_unwritable_output_is_refused_before_the_reconstruction(output, faults_dir, monkeypatch, capsys):
+    from npsr.reconstruct import DPSR
+
+    def never(*a, **k):
+        raise AssertionError("the reconstruction ran")
+    monkeypatch.setattr(DPSR, "reconstruct", never)
+    d, ro = faults_dir
+    target = output.format(ro=ro)
+    code = main(["reconstruct", str(d / ("far.npz" if output == "far.stl" else "c.npz")), "-o",
+                 target if target.startswith("/") else str(d / target), "--method", "dpsr", "--resolution", "32"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("npsr: error: "), err
