@@ -106,9 +106,8 @@ def memory_budget(budget: float | None = None) -> tuple[int, str]:
     return int(budget * 2 ** 30), src
 
 
-POINT_BYTES = 1600   # bytes a point at the peak of reading, checking, denoising and rasterising (float64
-                     # copies, the 16 neighbours' indices, offsets and weights), a bound on bench/highres.py-style
-                     # peaks of the whole command
+POINT_BYTES = 1600   # bytes a point at the peak of a command: the file's array, float64 copies, and the
+                     # 16 neighbours' indices, offsets and weights of normal estimation and denoising
 MAX_RESOLUTION = 4096
 
 

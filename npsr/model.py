@@ -17,6 +17,8 @@ from dataclasses import asdict, dataclass, fields
 import torch
 from torch import nn
 
+from .checks import check_fields
+from .errors import NpsrError
 from .layers import SpectralConv3d
 from .normalize import DEFAULT_EXTENT
 from .rasterize import DEFAULT_SIGMA
@@ -50,8 +52,6 @@ class FNOConfig:
             "extent": ("float", 0.0, 1.0, True), "residual": ("bool",)}
 
     def __post_init__(self) -> None:
-        from .checks import check_fields
-        from .errors import NpsrError
         check_fields(self, self.SPEC)
         if not (self.sigma > 0 or self.sigma_voxels > 0 or self.sigma_noise > 0):
             raise NpsrError("one of sigma, sigma_voxels and sigma_noise must be positive (the rasteriser's smoothing)")

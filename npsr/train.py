@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .checks import check_resolution
+from .checks import check_fields, check_resolution
 from .data import load_records, prepare_generated
 from .denoise import denoise
 from .errors import NpsrError
@@ -73,7 +73,6 @@ class TrainConfig:
             "init": ("str", None)}
 
     def __post_init__(self) -> None:
-        from .checks import check_fields
         check_fields(self, self.SPEC)
         if not isinstance(self.model, FNOConfig):
             raise NpsrError(f"model must be a model config, got {self.model!r}")
