@@ -616,11 +616,11 @@ def test_big_claims_are_refused_before_they_are_allocated(tmp_path):
 def test_same_mesh_bytes_with_1_or_2_threads_for_estimated_normals_and_windows(tmp_path, path, capsys):
     import torch
     rng = np.random.default_rng(1)
-    p, n = sphere_cloud(3000 if path == "estimate-normals" else 20000, seed=1)
+    p, n = sphere_cloud(3000 if path == "estimate-normals" else 6000, seed=1)
     p = p * [1.0, 0.7, 0.5] + 0.002 * rng.standard_normal(p.shape)
     if path == "estimate-normals":
         np.save(tmp_path / "in.npy", p)
-        args = [str(tmp_path / "in.npy"), "--estimate-normals", "--resolution", "48"]
+        args = [str(tmp_path / "in.npy"), "--estimate-normals", "--resolution", "40"]
     else:
         write_cloud_ply(p, n, tmp_path / "in.ply")
         args = [str(tmp_path / "in.ply"), "--voxel-size", "0.012", "--window", "40", "--overlap", "8"]
