@@ -124,7 +124,10 @@ def summarise(csv_path: Path) -> str:
 def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int | None = None,
                    methods=("npsr", "dpsr"), conditions=DEFAULT_CONDITIONS, voxels: bool = False) -> Path:
     """Score ``methods`` on every usable shape of ``folder``; rows go to ``out/results.csv`` (resumable)."""
+    from .checks import check_resolution
     logging.getLogger("trimesh").setLevel(logging.ERROR)
+    for r in resolutions:  # a bad grid would score every shape as a failure
+        check_resolution(r)
     paths = find_meshes(folder, voxels)  # first: a bad folder writes nothing
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,6 @@ Shapes: points and normals (N, 3) in input units; window fields (W, W, W) float3
 from __future__ import annotations
 
 import itertools
-import math
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -26,7 +25,7 @@ import trimesh
 from skimage import measure
 from tqdm import tqdm
 
-from .checks import check_cloud, check_resolution
+from .checks import check_cloud, check_number, check_resolution
 from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
@@ -34,6 +33,47 @@ from .features import cloud_sigma, make_inputs
 
 
 REACH = 2  # voxels
+MIN_VOXELS = 8         # the cloud's longest edge spans at least this many voxels
+MAX_VOXELS = 2 ** 40   # ... and at most this many (voxel indices stay exact in float64 and int64)
+
+
+WINDOW_POINTS = 10     # a window with fewer points is left empty
+
+
+def _densest_window(g: np.ndarray, stride: int, half: int, window: int) -> int:
+    """The most points that one window holds, for (N, 3) points in global voxel units: a point lies in
+    the windows of at most two blocks along each axis (window b spans [b stride - half, + window))."""
+    base = np.floor((g + half) / stride).astype(np.int64)
+    found = []
+    for d in itertools.product((0, -1), repeat=3):
+        b = base + np.array(d)
+        u = g - (b * stride - half)
+        found.append(b[((u >= 0) & (u < window)).all(axis=1)])
+    _, counts = np.unique(np.concatenate(found), axis=0, return_counts=True)
+    return int(counts.max()) if len(counts) else 0
+
+
+def _check_window_space(count: int, window: int, voxel_size: float) -> None:
+    """Refuse, before any window is made, ``count`` window fields (float32, window^3) that the
+    temporary folder has no room for."""
+    import shutil
+    folder = tempfile.gettempdir()
+    need = count * (window ** 3 * 4 + 128)
+    free = shutil.disk_usage(folder).free
+    if need > free:
+        raise NpsrError(f"--voxel-size {voxel_size:g} gives {count} windows of {window}^3, which need "
+                        f"{need / 2**30:.1f} GiB in the temporary folder {folder} ({free / 2**30:.1f} GiB free); "
+                        "use a larger --voxel-size, or set TMPDIR to a folder with more space")
+
+
+def _save_window(path: Path, field: np.ndarray, count: int) -> None:
+    """One window's field into the temporary folder; a full disk is an NpsrError."""
+    try:
+        np.save(path, field)
+    except OSError as e:
+        raise NpsrError(f"cannot write the windows to the temporary folder {path.parent.parent} ({e.strerror or e}; "
+                        f"{count} windows of {field.nbytes / 2**20:.1f} MiB): free some space there, or set TMPDIR "
+                        "to a folder with more") from None
 
 
 def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
@@ -61,14 +101,32 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
         A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given.
     """
     raw, n = check_cloud(points, normals)
+    check_number("voxel_size (--voxel-size)", voxel_size, 0.0, low_open=True)
+    check_resolution(window, 0, 0, 1, budget=rec.max_memory, name="window (--window)")
+    if overlap % 2 or not 2 <= overlap <= window // 2:
+        raise NpsrError(f"overlap (--overlap) must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
+    if trim is not None:
+        check_number("trim (--trim)", trim, 0.0, low_open=True)
+    half, stride = overlap // 2, window - overlap
+    edge = float((raw.max(axis=0) - raw.min(axis=0)).max())
+    if edge / voxel_size < MIN_VOXELS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too large: the cloud ({edge:.3g} across) would span "
+                        f"{edge / voxel_size:.3g} voxels (at least {MIN_VOXELS}); use --voxel-size {edge / MIN_VOXELS:.3g} or smaller")
+    if edge / voxel_size > MAX_VOXELS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: the cloud ({edge:.3g} across) would span "
+                        f"{edge / voxel_size:.3g} voxels (at most {MAX_VOXELS:g})")
+    check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory,
+                     points=len(raw), name="window (--window)")
+    origin = raw.min(axis=0) - 2 * voxel_size          # global voxel g has its centre at origin + (g + 0.5) S
+    g0 = (raw - origin) / voxel_size
+    count = len(np.unique(np.floor(g0 / stride).astype(np.int64), axis=0))
+    densest = _densest_window(g0, stride, half, window)
+    if densest < WINDOW_POINTS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: no window of {window}^3 voxels holds "
+                        f"{WINDOW_POINTS} points (the densest holds {densest}); use a larger --voxel-size")
+    _check_window_space(count, window, voxel_size)
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), rec.denoise).numpy()
-    if not (voxel_size > 0 and math.isfinite(voxel_size)):
-        raise NpsrError(f"--voxel-size must be a positive number, got {voxel_size}")
-    check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory)
-    if overlap % 2 or not 2 <= overlap <= window // 2:
-        raise NpsrError(f"overlap must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
-    half, stride = overlap // 2, window - overlap
     origin = p.min(axis=0) - 2 * voxel_size            # global voxel g has its centre at origin + (g + 0.5) S
     g = (p - origin) / voxel_size                      # points in global voxel units
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close
@@ -86,22 +144,21 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     cfg = replace(rec.cfg, sigma=sig, sigma_voxels=0.0, sigma_noise=0.0)
     with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
         pooled = []
-        bar = tqdm(window_list, desc="windows", unit="window", disable=not progress)
-        for b in bar:
-            lo = np.array(b) * stride - half           # the window's first global voxel
-            box = (g - lo) / window - 0.5              # window box units
-            inside = (np.abs(box) < 0.5).all(axis=1)
-            if inside.sum() < 10:
-                field = np.zeros((window,) * 3, np.float32)
-            else:
-                pt = torch.as_tensor(box[inside], dtype=torch.float32, device=rec.device)
-                nt = torch.as_tensor(n[inside], dtype=torch.float32, device=rec.device)
-                with torch.inference_mode():
-                    field = rec.model(make_inputs(pt, nt, window, cfg))[0].float().cpu().numpy()
-            np.save(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field)
-            core = field[half:-half:4, half:-half:4, half:-half:4]
-            pooled.append(core.ravel())
-        bar.close()
+        with tqdm(window_list, desc="windows", unit="window", disable=not progress) as bar:
+            for b in bar:
+                lo = np.array(b) * stride - half           # the window's first global voxel
+                box = (g - lo) / window - 0.5              # window box units
+                inside = (np.abs(box) < 0.5).all(axis=1)
+                if inside.sum() < WINDOW_POINTS:
+                    field = np.zeros((window,) * 3, np.float32)
+                else:
+                    pt = torch.as_tensor(box[inside], dtype=torch.float32, device=rec.device)
+                    nt = torch.as_tensor(n[inside], dtype=torch.float32, device=rec.device)
+                    with torch.inference_mode():
+                        field = rec.model(make_inputs(pt, nt, window, cfg))[0].float().cpu().numpy()
+                _save_window(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field, len(window_list))
+                core = field[half:-half:4, half:-half:4, half:-half:4]
+                pooled.append(core.ravel())
         if level is None:
             level = threshold(np.concatenate(pooled))
         # One global field: blended in meshed blocks, "outside" in every other block. Meshing the
@@ -147,8 +204,6 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     v, f = _drop_unsupported(v, f, g - 0.5)
     if trim is not None:
         from scipy.spatial import cKDTree
-        if not trim > 0:
-            raise NpsrError(f"--trim must be a positive number of voxels, got {trim}")
         far = cKDTree((raw - origin) / voxel_size - 0.5).query(v[f].mean(axis=1), distance_upper_bound=trim)[0] == np.inf
         v, f = _compact(v, f[~far])
     if not len(f):
