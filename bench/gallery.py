@@ -62,6 +62,7 @@ def main() -> None:
     ap.add_argument("--out", default="docs/gallery")
     ap.add_argument("--meshes", nargs="*", default=[])
     ap.add_argument("--weights")
+    ap.add_argument("--compare", metavar="W", help="also show npsr with these weights, as a column 'npsr W-name'")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--size", type=int, default=256)
     a = ap.parse_args()
@@ -75,7 +76,10 @@ def main() -> None:
             raise SystemExit(f"{m} is not a watertight mesh")
         shapes[Path(m).stem] = gt
     methods = {name: make_method(name, a.weights) for name in COLUMNS}
-    rows, table = [], ["| shape | condition | " + " | ".join(COLUMNS) + " |", "|---|---|" + "---|" * len(COLUMNS)]
+    if a.compare:
+        methods = {"npsr": methods.pop("npsr"), f"npsr {Path(a.compare).parent.name}": make_method("npsr", a.compare), **methods}
+    cols = list(methods)
+    rows, table = [], ["| shape | condition | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     for name, gt in shapes.items():
         for cond in CONDITIONS:
             p, n = make_input(gt, cond, case_seed(name, cond))
@@ -99,7 +103,8 @@ def main() -> None:
     write_atomic(out / "gallery.png", buf.getvalue())
     text = (f"Median angle (degrees) between output face normals and the true normals, {a.resolution}³ "
             f"(`python bench/gallery.py --out {a.out}" + (f" --meshes {' '.join(a.meshes)}" if a.meshes else "")
-            + (f" --weights {a.weights}" if a.weights else "") + "`).\n\n" + "\n".join(table) + "\n")
+            + (f" --weights {a.weights}" if a.weights else "") + (f" --compare {a.compare}" if a.compare else "")
+            + "`).\n\n" + "\n".join(table) + "\n")
     write_atomic(out / "smoothness.md", text.encode())
     print(f"wrote {out / 'gallery.png'} and {out / 'smoothness.md'}")
 

@@ -7,7 +7,9 @@ negative. Over samples of one connected part of a cloud, the normalised sum
     s = sum_i (p_i - c) . n_i / sum_i |p_i - c|      (c: the part's centroid)
 
 is near +1 for an outward sphere, near -1 for an inward one and near 0 for a flat patch.
-A part with ``s < -FLIP_SCORE`` is taken as inverted and its normals are negated. Tiny parts
+A part with ``s < -FLIP_SCORE`` is taken as inverted and its normals are negated. Then, for the
+parts too thin or too open to decide that way, the whole cloud is negated if its Poisson indicator
+reads inside at the border of the padded box (``border_reads_inside``). Tiny parts
 (the kNN graph of random samples has a few islands of a handful of points) are too flat to
 judge and are kept as they are.
 Parts are the connected components of the cloud's k-nearest-neighbour graph, so a
@@ -64,7 +66,32 @@ def fix_inverted(points: np.ndarray, normals: np.ndarray, k: int = PART_K) -> tu
     bad = (s < -FLIP_SCORE) & big
     if bad.any():
         n[bad[labels]] *= -1
+    if border_reads_inside(p, n):  # thin or open-looking parts the flux could not decide
+        n *= -1
+        bad = ~bad & big
     return n, int(bad.sum()), int(big.sum())
+
+
+BORDER_RESOLUTION = 64
+
+
+def border_reads_inside(points: np.ndarray, normals: np.ndarray, extent: float = 0.8) -> bool:
+    """Whether the Poisson indicator of the whole cloud reads inside at the border of the padded box.
+
+    DPSR's indicator, shifted to 0 at the points, is about -1/2 far outside a surface whose normals
+    point out and +1/2 where they point in, however thin the solid; the median over the grid's
+    outer layer (at ``BORDER_RESOLUTION``) decides. (N, 3) points and normals, any units.
+    """
+    import torch
+    from .normalize import UnitBox
+    from .poisson import dpsr
+    r = BORDER_RESOLUTION
+    p = torch.as_tensor(UnitBox.fit(points, extent).forward(points), dtype=torch.float32)
+    with torch.inference_mode():
+        chi = dpsr(p, torch.as_tensor(normals, dtype=torch.float32), r, 1.0 / r)[0]
+    border = torch.cat([chi[0].ravel(), chi[-1].ravel(), chi[:, 0].ravel(), chi[:, -1].ravel(),
+                        chi[:, :, 0].ravel(), chi[:, :, -1].ravel()])
+    return bool(border.median() > 0)
 
 
 def inside_hull(points: np.ndarray, viewpoint: np.ndarray) -> bool:

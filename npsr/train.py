@@ -54,6 +54,7 @@ class TrainConfig:
     denoise: int = 0             # passes of denoise.denoise on each training cloud (as reconstruct does)
     target_width: float = 0.0    # occupancy ramp width, box units (0: one voxel of the training grid)
     surface_weight: float = 0.0  # extra loss weight on voxels inside the ramp (0 < target < 1)
+    target_gain: float = 1.0     # steepen the cached ramp: clip(0.5 + gain (occ - 0.5)), i.e. width / gain
     val_every: int = 250
     ckpt_every: int = 100
     threads: int = 2
@@ -68,7 +69,8 @@ class TrainConfig:
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
-            "surface_weight": ("float", 0.0, 1e6), "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
+            "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
+            "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
             "threads": ("int", 1, 4096), "workers": ("int", 1, 1024), "surface_points": ("int", 100, 10 ** 7),
             "init": ("str", None)}
 
@@ -155,7 +157,10 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         p, n, o = _apply_symmetry(p, n, rec[f"occ{cfg.resolution}"], *_symmetry(rng))
         ps.append(p), ns.append(n), os_.append(o)
     to = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32)
-    return to(ps), to(ns), to(os_) / 255.0
+    occ = to(os_) / 255.0
+    if cfg.target_gain != 1.0:
+        occ = (0.5 + cfg.target_gain * (occ - 0.5)).clamp_(0.0, 1.0)
+    return to(ps), to(ns), occ
 
 
 class _Batches(torch.utils.data.IterableDataset):

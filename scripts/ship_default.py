@@ -14,6 +14,22 @@ import torch
 from npsr.weights import default_weights_path, load_model, save_model
 
 
+def write_card_md(card: dict, path: Path) -> None:
+    """The model card as a Markdown page (docs/model_card.md), from the same dictionary."""
+    def rows(d: dict, prefix: str = "") -> list[str]:
+        out = []
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out += rows(v, f"{prefix}{k}.")
+            else:
+                out.append(f"| {prefix}{k} | {v} |")
+        return out
+    text = (f"# Model card: {card['name']}\n\nThe weights ship inside the package as `npsr/weights/default.safetensors` "
+            "(float16, safetensors); the same card is in the file's metadata and in `npsr/weights/MODEL_CARD.json`. "
+            "Written by `scripts/ship_default.py`.\n\n| field | value |\n|---|---|\n" + "\n".join(rows(card)) + "\n")
+    path.write_text(text)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("run")
@@ -38,7 +54,11 @@ def main() -> None:
             "resolution": cfg["resolution"],
             "steps": rows[-1]["step"],
             "batch": cfg["batch"],
-            "optimiser": f"Adam lr {cfg['lr']} (cosine to {cfg['lr_final']}x), weight decay {cfg['weight_decay']}, MSE loss",
+            "optimiser": f"Adam lr {cfg['lr']} (cosine to {cfg['lr_final']}x), weight decay {cfg['weight_decay']}, MSE loss"
+                         + (f" weighted 1 + {cfg['surface_weight']:g} on the target's ramp" if cfg.get("surface_weight") else ""),
+            "target": (f"occupancy ramp clip(0.5 - sdf / w, 0, 1), w = {cfg['target_width']:g} box units"
+                       if cfg.get("target_width") else "occupancy ramp one voxel wide at the training grid"),
+            "denoise_passes": cfg.get("denoise", 0),
             "wall_time_minutes": round(wall / 60, 1),
             "machine": a.machine,
             **({"started_from": a.init_note or cfg["init"]} if cfg.get("init") else {}),
@@ -56,6 +76,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     save_model(model, out, half=True, extra={"npsr_card": json.dumps(card)})
     (out.parent / "MODEL_CARD.json").write_text(json.dumps(card, indent=1) + "\n")
+    write_card_md(card, Path(__file__).resolve().parent.parent / "docs" / "model_card.md")
     print(json.dumps(card, indent=1))
     print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB)")
 

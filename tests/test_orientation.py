@@ -168,3 +168,13 @@ def test_viewpoint_inside_an_object_falls_back_to_propagation(tmp_path, capsys):
                  "--method", "dpsr", "--resolution", "32"]) == 0
     assert "inside the cloud's convex hull" in capsys.readouterr().err
     assert trimesh.load(out).volume == pytest.approx(4 / 3 * np.pi * 0.4 ** 3, rel=0.2)
+
+
+def test_thin_plate_is_repaired_by_the_border_check():
+    plate = trimesh.creation.box((0.8, 0.8, 0.02))
+    p, n = _samples(plate, 3000)
+    from npsr.orientation import outward_scores, parts
+    assert abs(outward_scores(p, -n, parts(p))[0]) < 0.2  # too thin for the flux to decide
+    fixed, flipped, _ = fix_inverted(p, -n)
+    assert flipped == 1 and np.array_equal(fixed, n)
+    assert np.array_equal(fix_inverted(p, n)[0], n)
