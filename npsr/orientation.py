@@ -72,7 +72,7 @@ def fix_inverted(points: np.ndarray, normals: np.ndarray, k: int = PART_K) -> tu
     return n, int(bad.sum()), int(big.sum())
 
 
-BORDER_RESOLUTION = 64
+BORDER_RESOLUTION = 32
 
 
 def border_reads_inside(points: np.ndarray, normals: np.ndarray, extent: float = 0.8) -> bool:
