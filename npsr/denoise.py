@@ -21,6 +21,7 @@ Why the model needs it: the network answers each noisy point at 128^3 with a bum
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from .normals import nearest_neighbours
@@ -31,11 +32,12 @@ DENOISE_SHARPNESS = 32.0  # exponent of the normal term: cos 15 deg -> 0.33, cos
 
 
 def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOISE_ITERATIONS,
-            k: int = DENOISE_K, sharpness: float = DENOISE_SHARPNESS) -> torch.Tensor:
+            k: int = DENOISE_K, sharpness: float = DENOISE_SHARPNESS, neighbours: np.ndarray | None = None) -> torch.Tensor:
     """(N, 3) points moved along their (N, 3) unit normals; returns a new (N, 3) tensor.
 
-    The neighbours are found once, on the detached input, with a KD-tree; the result is
-    differentiable with respect to both inputs. ``iterations=0`` returns ``points`` unchanged.
+    The neighbours are found once, on the detached input, with a KD-tree, unless ``neighbours``
+    ((N, >= k) indices from ``normals.nearest_neighbours`` of the same points) are given; the result
+    is differentiable with respect to both inputs. ``iterations=0`` returns ``points`` unchanged.
     """
     if points.dim() != 2 or points.shape[1] != 3 or normals.shape != points.shape:
         raise ValueError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
@@ -43,7 +45,9 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
     if iterations <= 0 or k < 2:
         return points
     # found once: the points move by about the noise; (N, k), column 0 is the point itself
-    idx = torch.as_tensor(nearest_neighbours(points.detach().cpu().double().numpy(), k), device=points.device)
+    if neighbours is None:
+        neighbours = nearest_neighbours(points.detach().cpu().double().numpy(), k)
+    idx = torch.as_tensor(np.ascontiguousarray(neighbours[:, :k]), device=points.device)
     nj = normals[idx]                                     # (N, k, 3)
     wn = (normals[:, None] * nj).sum(-1).clamp_min(0) ** sharpness
     p = points

@@ -28,12 +28,13 @@ PART_K = 8         # neighbours that join points into one part
 MIN_PART = 0.01    # parts with fewer than this share of the points (and fewer than 200) are kept
 
 
-def parts(points: np.ndarray, k: int = PART_K) -> np.ndarray:
-    """(N,) int labels of the connected components of the symmetric kNN graph of (N, 3) points."""
+def parts(points: np.ndarray, k: int = PART_K, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """(N,) int labels of the connected components of the symmetric kNN graph of (N, 3) points
+    (``neighbours``: (N, >= k + 1) indices of the same points' nearest neighbours, if already found)."""
     n = len(points)
     if n <= 1:
         return np.zeros(n, dtype=np.int64)
-    idx = nearest_neighbours(points, min(k, n - 1) + 1)
+    idx = nearest_neighbours(points, min(k, n - 1) + 1) if neighbours is None else neighbours[:, :k + 1]
     rows = np.repeat(np.arange(n), idx.shape[1])
     g = coo_matrix((np.ones(rows.size), (rows, idx.ravel())), shape=(n, n))
     return connected_components(g, directed=False)[1]
@@ -50,17 +51,19 @@ def outward_scores(points: np.ndarray, normals: np.ndarray, labels: np.ndarray) 
     return np.where(size > 0, flux / np.maximum(size, 1e-300), 0.0)
 
 
-def fix_inverted(points: np.ndarray, normals: np.ndarray, k: int = PART_K) -> tuple[np.ndarray, int, int]:
+def fix_inverted(points: np.ndarray, normals: np.ndarray, k: int = PART_K,
+                 neighbours: np.ndarray | None = None) -> tuple[np.ndarray, int, int]:
     """Negate the normals of every part that points inwards.
 
     Args:
         points, normals: (N, 3) arrays, the normals of unit length.
+        neighbours: (N, >= k + 1) nearest-neighbour indices of the points, if already found.
     Returns:
         ((N, 3) normals, a new array; the number of parts flipped; the number of parts).
     """
     p = np.asarray(points, dtype=np.float64)
     n = np.array(normals, dtype=np.float64)
-    labels = parts(p, k)
+    labels = parts(p, k, neighbours)
     s = outward_scores(p, n, labels)
     big = np.bincount(labels, minlength=len(s)) >= min(200, MIN_PART * len(p))
     bad = (s < -FLIP_SCORE) & big

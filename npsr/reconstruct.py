@@ -15,14 +15,15 @@ import torch
 import trimesh
 
 from .checks import check_cloud, check_resolution
-from .denoise import DENOISE_ITERATIONS, denoise
+from .denoise import DENOISE_ITERATIONS, DENOISE_K, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs, smoothing
 from .model import FNO3d
 from .normalize import UnitBox, normalize_torch
 from .io import cloud_of
-from .orientation import fix_inverted
+from .normals import nearest_neighbours
+from .orientation import PART_K, fix_inverted
 from .poisson import dpsr
 from .weights import load_model
 
@@ -71,15 +72,18 @@ class _Method:
         """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
         on the device."""
         p64, n64 = check_cloud(*cloud_of(points, normals, fix_orientation=self.fix_orientation))
+        box = UnitBox.fit(p64, self.extent)
+        p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
+        # one neighbour query for the orientation check and the denoising
+        idx = nearest_neighbours(p.cpu().double().numpy(), max(DENOISE_K, PART_K + 1)) \
+            if self.fix_orientation or self.denoise > 0 else None
         if self.fix_orientation:
-            n64, flipped, total = fix_inverted(p64, n64)
+            n64, flipped, total = fix_inverted(p64, n64, neighbours=idx)
             if flipped:
                 warnings.warn(f"the normals of {flipped} of {total} connected parts pointed inwards and were "
                               "flipped (fix_orientation=False, --keep-orientation, keeps them)", stacklevel=3)
-        box = UnitBox.fit(p64, self.extent)
-        p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
         n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
-        return box, denoise(p, n, self.denoise), n
+        return box, denoise(p, n, self.denoise, neighbours=idx), n
 
     def occupancy(self, points, normals, resolution: int = 64) -> torch.Tensor:
         """The (resolution,)*3 field over the cloud's padded bounding box.
