@@ -76,14 +76,17 @@ def fix_inverted(points: np.ndarray, normals: np.ndarray, k: int = PART_K,
 
 
 BORDER_RESOLUTION = 32
+BORDER_SHARE = 0.9  # an open sheet (terrain) splits the border in two halves: undecided, kept
 
 
 def border_reads_inside(points: np.ndarray, normals: np.ndarray, extent: float = 0.8) -> bool:
     """Whether the Poisson indicator of the whole cloud reads inside at the border of the padded box.
 
     DPSR's indicator, shifted to 0 at the points, is about -1/2 far outside a surface whose normals
-    point out and +1/2 where they point in, however thin the solid; the median over the grid's
-    outer layer (at ``BORDER_RESOLUTION``) decides. (N, 3) points and normals, any units.
+    point out and +1/2 where they point in, however thin the solid. It reads inside where more than
+    ``BORDER_SHARE`` of the grid's outer layer (at ``BORDER_RESOLUTION``) does; an open sheet such
+    as terrain leaves about half the border on each side and is undecided. (N, 3) points and
+    normals, any units.
     """
     import torch
     from .normalize import UnitBox
@@ -94,7 +97,7 @@ def border_reads_inside(points: np.ndarray, normals: np.ndarray, extent: float =
         chi = dpsr(p, torch.as_tensor(normals, dtype=torch.float32), r, 1.0 / r)[0]
     border = torch.cat([chi[0].ravel(), chi[-1].ravel(), chi[:, 0].ravel(), chi[:, -1].ravel(),
                         chi[:, :, 0].ravel(), chi[:, :, -1].ravel()])
-    return bool(border.median() > 0)
+    return bool((border > 0).double().mean() > BORDER_SHARE)
 
 
 def inside_hull(points: np.ndarray, viewpoint: np.ndarray) -> bool:

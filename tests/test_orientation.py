@@ -178,3 +178,13 @@ def test_thin_plate_is_repaired_by_the_border_check():
     fixed, flipped, _ = fix_inverted(p, -n)
     assert flipped == 1 and np.array_equal(fixed, n)
     assert np.array_equal(fix_inverted(p, n)[0], n)
+
+
+def test_an_open_terrain_sheet_is_not_flipped_by_the_border_check():
+    from npsr.orientation import border_reads_inside
+    g = np.random.default_rng(0).uniform(-0.5, 0.5, (4000, 2))
+    z = 0.05 * np.sin(6 * g[:, 0]) * np.cos(5 * g[:, 1])
+    sheet = np.c_[g, z]
+    up = np.tile([0.0, 0.0, 1.0], (len(g), 1))
+    assert not border_reads_inside(sheet, up) and not border_reads_inside(sheet, -up)
+    assert np.array_equal(fix_inverted(sheet, up)[0], up) and np.array_equal(fix_inverted(sheet, -up)[0], -up)
