@@ -97,12 +97,9 @@ class Open3DRecipe(ScreenedPoisson):
     """What an Open3D user does with x y z only: ``estimate_normals`` (k nearest), then
     ``orient_normals_consistent_tangent_plane(k)``, then screened Poisson."""
 
-    name = "o3d_recipe"
-
     def __init__(self, k: int = 16):
         super().__init__()
-        self.k = k
-        self.name = "o3d_recipe"
+        self.k, self.name = k, "o3d_recipe"
 
     def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "otsu") -> trimesh.Trimesh:
         o3d = _open3d()

@@ -49,10 +49,16 @@ def _load_mesh_like(path: Path):
 NORMAL_NAMES = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"))  # PLY vertex properties
 
 
-def _ply_normals(geom) -> np.ndarray | None:
+def _ply_vertex_data(geom):
+    """(the raw PLY vertex data trimesh kept, its property names), or (None, ()) for other files."""
     raw = getattr(geom, "metadata", {}).get("_ply_raw", {})
     data = raw.get("vertex", {}).get("data") if isinstance(raw, dict) else None
     names = data.dtype.names if isinstance(data, np.ndarray) else (tuple(data) if isinstance(data, dict) else ())
+    return data, names or ()
+
+
+def _ply_normals(geom) -> np.ndarray | None:
+    data, names = _ply_vertex_data(geom)
     for keys in NORMAL_NAMES:
         if names and all(k in names for k in keys):
             return np.stack([np.asarray(data[k], dtype=np.float64).ravel() for k in keys], axis=1)
@@ -63,9 +69,7 @@ def _ply_colors(geom, count: int) -> np.ndarray | None:
     """(count, 3) uint8 vertex colours of a PLY point cloud (red green blue), if it has them."""
     if isinstance(geom, trimesh.Trimesh) and len(geom.faces):
         return None  # a mesh is sampled: its vertices are not the points
-    raw = getattr(geom, "metadata", {}).get("_ply_raw", {})
-    data = raw.get("vertex", {}).get("data") if isinstance(raw, dict) else None
-    names = data.dtype.names if isinstance(data, np.ndarray) else ()
+    data, names = _ply_vertex_data(geom)
     if not names or not all(k in names for k in ("red", "green", "blue")):
         return None
     rgb = np.stack([np.asarray(data[k]).ravel() for k in ("red", "green", "blue")], axis=1)
