@@ -5,6 +5,7 @@ axes x, y, z) and hold soft occupancy in [0, 1]: 1 inside, 0 outside.
 """
 from __future__ import annotations
 
+import math
 import numpy as np
 import torch
 import trimesh
@@ -25,6 +26,21 @@ def occupancy_from_sdf(sdf: SDF, n: int, width: float = 0.0) -> np.ndarray:
     d = sdf(centers(n)).reshape(n, n, n)
     w = width if width > 0 else 1.0 / n
     return np.clip(0.5 - d / w, 0.0, 1.0).astype(np.float32)
+
+
+def narrow_thin(occ: torch.Tensor, width_voxels: float) -> torch.Tensor:
+    """Narrow a ramp target where the body is thinner than the ramp, keeping its 0.5 level.
+
+    ``occ`` (B, n, n, n) is the ramp clip(0.5 - sdf / w, 0, 1) with w = ``width_voxels`` voxels.
+    ``m``, the largest value within ceil(w) voxels, reads the depth of the nearest inside: below 1,
+    the body there is 2 (m - 0.5) w thick, and the ramp is steepened to that width (gain
+    0.5 / (m - 0.5)), but never below one voxel. Thick parts keep the full ramp. Returns (B, n, n, n).
+    """
+    k = 2 * math.ceil(width_voxels) + 1
+    m = torch.nn.functional.max_pool3d(occ[:, None], k, stride=1, padding=k // 2)[:, 0]
+    top = max(float(width_voxels), 1.0)
+    gain = torch.where(m > 0.5, (0.5 / (m - 0.5).clamp_min(1e-6)).clamp(1.0, top), torch.ones_like(m))
+    return (0.5 + gain * (occ - 0.5)).clamp_(0.0, 1.0)
 
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray, chunk: int = 4096) -> np.ndarray:

@@ -25,6 +25,7 @@ from .features import make_inputs
 from .io import temp_name_glob, write_atomic
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
+from .occupancy import narrow_thin
 from .sampling import corrupt
 from .weights import atomic_save_file, load_model, save_model
 
@@ -55,6 +56,7 @@ class TrainConfig:
     target_width: float = 0.0    # occupancy ramp width, box units (0: one voxel of the training grid)
     surface_weight: float = 0.0  # extra loss weight on voxels inside the ramp (0 < target < 1)
     target_gain: float = 1.0     # steepen the cached ramp: clip(0.5 + gain (occ - 0.5)), i.e. width / gain
+    thin_walls: bool = False     # narrow the ramp to the local thickness where a body is thinner (occupancy.narrow_thin)
     val_every: int = 250
     ckpt_every: int = 100
     threads: int = 2
@@ -70,6 +72,7 @@ class TrainConfig:
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
             "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
+            "thin_walls": ("bool",),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
             "threads": ("int", 1, 4096), "workers": ("int", 1, 1024), "surface_points": ("int", 100, 10 ** 7),
             "init": ("str", None)}
@@ -160,6 +163,8 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
     occ = to(os_) / 255.0
     if cfg.target_gain != 1.0:
         occ = (0.5 + cfg.target_gain * (occ - 0.5)).clamp_(0.0, 1.0)
+    if cfg.thin_walls:
+        occ = narrow_thin(occ, (cfg.target_width or 1.0 / cfg.resolution) * cfg.resolution / cfg.target_gain)
     return to(ps), to(ns), occ
 
 
