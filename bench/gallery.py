@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from npsr.evaluate import Condition, case_seed, load_shape, make_input
 from npsr.io import write_atomic
 from npsr.methods import make_method
-from npsr.normalize import to_unit_cube
+from npsr.grid import to_unit_cube
 from npsr.render import render_mesh
 
 CONDITIONS = (Condition("25000_clean", 25000, 0.0, 0.0), Condition("3000_noise0.005", 3000, 0.005, 0.0))

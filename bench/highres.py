@@ -21,7 +21,7 @@ from npsr import Reconstructor
 from npsr.checks import estimate_bytes
 from npsr.data import generated_mesh
 from npsr.metrics import compare_meshes
-from npsr.normalize import to_unit_cube
+from npsr.grid import to_unit_cube
 from npsr.sampling import poisson_disk_sample
 r = int(sys.argv[1])
 gt, _, _ = generated_mesh(7)

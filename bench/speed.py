@@ -36,7 +36,7 @@ def main() -> None:
     from npsr.data import generated_mesh
     from npsr.extract import extract_mesh, threshold
     from npsr.features import make_inputs
-    from npsr.normalize import UnitBox
+    from npsr.grid import UnitBox
     from npsr.sampling import poisson_disk_sample
 
     ap = argparse.ArgumentParser()

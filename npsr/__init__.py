@@ -4,7 +4,7 @@ Oriented point clouds to watertight meshes, with the classical Poisson formulati
 solved in one forward pass by a 3D Fourier Neural Operator.
 
 Pipeline, one module per stage:
-    io (formats) -> orientation / normals (signs, estimation) -> normalize -> denoise
+    io (formats) -> orientation / normals (signs, estimation) -> grid -> denoise
     -> rasterize (divergence field) -> poisson (DPSR) / model (FNO, layers)
     -> extract (level + marching cubes); reconstruct is the API, methods the registry,
     scene the sliding windows; data, shapes, sampling, occupancy and train for training;

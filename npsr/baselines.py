@@ -12,6 +12,7 @@ import trimesh
 
 from .checks import check_cloud
 from .errors import NpsrError
+from .knn import knn
 
 
 def _open3d():
@@ -69,8 +70,7 @@ class BallPivoting:
 
     def reconstruct(self, points, normals, resolution: int = 128, threshold: str = "otsu") -> trimesh.Trimesh:
         o3d, pcd, p = _cloud(points, normals)
-        from scipy.spatial import cKDTree
-        d, _ = cKDTree(p).query(p, k=2)
+        d, _ = knn(p, k=2)
         r = float(np.mean(d[:, 1]))
         mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(
             pcd, o3d.utility.DoubleVector([r, 2 * r, 4 * r]))

@@ -134,7 +134,7 @@ def _demo(a: argparse.Namespace) -> int:
     from .data import generated_mesh
     from .io import write_atomic, write_mesh
     from .metrics import compare_meshes
-    from .normalize import to_unit_cube
+    from .grid import to_unit_cube
     from .reconstruct import Reconstructor
     from .render import side_by_side
     from .sampling import poisson_disk_sample

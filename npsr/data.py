@@ -17,9 +17,9 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from .grid import DEFAULT_EXTENT, centers, fit_bounds
 from .io import write_atomic
-from .normalize import DEFAULT_EXTENT
-from .occupancy import centers, mesh_from_field, occupancy_from_mesh, occupancy_from_sdf
+from .occupancy import mesh_from_field, occupancy_from_mesh, occupancy_from_sdf
 from .sampling import poisson_disk_sample, uniform_sample
 from .shapes import random_shape
 
@@ -28,8 +28,7 @@ SURFACE_POINTS = 50_000
 
 def _into_box(mesh: trimesh.Trimesh, extent: float) -> tuple[np.ndarray, float]:
     """Move and scale ``mesh`` in place into the box frame; returns (center, scale), box = (x - center) * scale."""
-    lo, hi = mesh.bounds
-    center, scale = (lo + hi) / 2, extent / float((hi - lo).max())
+    center, scale = fit_bounds(*mesh.bounds, extent)
     mesh.apply_translation(-center)
     mesh.apply_scale(scale)
     return center, scale

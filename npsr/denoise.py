@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .normals import nearest_neighbours
+from .knn import neighbours as knn_neighbours
 
 DENOISE_K = 16          # neighbours per point, the point itself included
 DENOISE_ITERATIONS = 3  # passes in the shipped default
@@ -36,7 +36,7 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
     """(N, 3) points moved along their (N, 3) unit normals; returns a new (N, 3) tensor.
 
     The neighbours are found once, on the detached input, with a KD-tree, unless ``neighbours``
-    ((N, >= k) indices from ``normals.nearest_neighbours`` of the same points) are given; the result
+    ((N, >= k) indices from ``knn.neighbours`` of the same points) are given; the result
     is differentiable with respect to both inputs. ``iterations=0`` returns ``points`` unchanged.
     """
     if points.dim() != 2 or points.shape[1] != 3 or normals.shape != points.shape:
@@ -46,7 +46,7 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
         return points
     # found once: the points move by about the noise; (N, k), column 0 is the point itself
     if neighbours is None:
-        neighbours = nearest_neighbours(points.detach().cpu().double().numpy(), k)
+        neighbours = knn_neighbours(points.detach().cpu().double().numpy(), k)
     idx = torch.as_tensor(np.ascontiguousarray(neighbours[:, :k]), device=points.device)
     nj = normals[idx]                                     # (N, k, 3)
     wn = (normals[:, None] * nj).sum(-1).clamp_min(0) ** sharpness

@@ -23,7 +23,7 @@ from .errors import NpsrError
 from .io import VOXEL_FORMATS, read_voxels
 from .metrics import compare_meshes
 from .occupancy import mesh_from_field
-from .normalize import to_unit_cube
+from .grid import to_unit_cube
 from .sampling import corrupt, poisson_disk_sample
 
 MESH_EXTS = (".stl", ".obj", ".off", ".ply", ".glb")

@@ -29,9 +29,10 @@ import math
 import numpy as np
 import torch
 import trimesh
-from scipy.spatial import cKDTree
 from skimage.filters import threshold_otsu
 
+from .grid import index_to_box
+from .knn import knn, within
 from .occupancy import mesh_from_field
 from .rasterize import sample_grid
 
@@ -88,8 +89,7 @@ def _near_band(occ: np.ndarray, lo: float, hi: float, points: np.ndarray, voxels
     band = np.argwhere((occ > lo) & (occ < hi))
     if len(band) == 0:
         return np.zeros(len(points), dtype=bool)
-    d, _ = cKDTree((band + 0.5) / n - 0.5).query(points, distance_upper_bound=voxels / n, workers=-1)
-    return np.isfinite(d)
+    return within(index_to_box(band, n), points, voxels / n)
 
 
 def _dense(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
@@ -97,7 +97,7 @@ def _dense(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
     ``factor`` times the median of that distance (statistical outlier removal)."""
     if len(points) <= k:
         return np.ones(len(points), dtype=bool)
-    d, _ = cKDTree(points).query(points, k=k + 1, workers=-1)
+    d, _ = knn(points, k=k + 1)
     m = d[:, 1:].mean(axis=1)
     return m <= factor * np.median(m)
 
@@ -106,7 +106,7 @@ def _midpoints(points: np.ndarray, normals: np.ndarray | None = None, k: int = M
     """(N * k, 3) midpoints between each of the (N, 3) ``points`` and its ``k`` nearest neighbours;
     with (N, 3) unit ``normals``, the Hermite midpoints (corrected for the chord's sagitta)."""
     k = min(k, len(points) - 1)
-    _, idx = cKDTree(points).query(points, k=k + 1, workers=-1)
+    _, idx = knn(points, k=k + 1)
     pj = points[idx[:, 1:]]                                   # (N, k, 3)
     mid = 0.5 * (points[:, None] + pj)
     if normals is not None:

@@ -17,7 +17,8 @@ import torch
 from .model import FNOConfig
 from .normals import estimate_noise
 from .poisson import divergence_and_dpsr, dpsr
-from .rasterize import _batch, grid_centers, normal_field, rasterize
+from .grid import grid_centers
+from .rasterize import _batch, normal_field, rasterize
 
 
 def smoothing(points: torch.Tensor | np.ndarray, n: int, sigma: float, sigma_voxels: float = 0.0,

@@ -85,7 +85,7 @@ def transfer_colors(mesh: trimesh.Trimesh, points: np.ndarray, colors: np.ndarra
 
     Args: mesh (in the points' units), (N, 3) points, (N, 3) uint8 colours. Returns the mesh.
     """
-    from .normals import nearest
+    from .knn import nearest
     idx = nearest(np.asarray(points, dtype=np.float64), np.asarray(mesh.vertices, dtype=np.float64))
     rgba = np.concatenate([colors[idx], np.full((len(idx), 1), 255, np.uint8)], axis=1)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba)

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
+
+from .knn import knn
 
 WORST_CHAMFER = float(np.sqrt(3.0))
 
@@ -45,8 +46,8 @@ def compare_points(pred_p: np.ndarray, pred_n: np.ndarray | None, gt_p: np.ndarr
     """Scores between two oriented samples ((P, 3) and (G, 3))."""
     if len(pred_p) == 0:
         return SurfaceScores(WORST_CHAMFER, {t: 0.0 for t in taus}, 0.0)
-    d_pg, i_pg = cKDTree(gt_p).query(pred_p, workers=-1)  # accuracy (pred -> GT)
-    d_gp, i_gp = cKDTree(pred_p).query(gt_p, workers=-1)  # completeness (GT -> pred)
+    d_pg, i_pg = knn(gt_p, pred_p)  # accuracy (pred -> GT)
+    d_gp, i_gp = knn(pred_p, gt_p)  # completeness (GT -> pred)
     chamfer = 0.5 * (d_pg.mean() + d_gp.mean())
     fs = {}
     for t in taus:

@@ -20,7 +20,7 @@ from torch import nn
 from .checks import check_fields
 from .errors import NpsrError
 from .layers import SpectralConv3d
-from .normalize import DEFAULT_EXTENT
+from .grid import DEFAULT_EXTENT
 from .rasterize import DEFAULT_SIGMA
 
 

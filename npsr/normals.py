@@ -18,23 +18,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
-from scipy.spatial import cKDTree
 
 from .errors import NpsrError
+from .knn import neighbours as knn_neighbours
 
 DEFAULT_K = 16
-
-
-def nearest_neighbours(points: np.ndarray, k: int) -> np.ndarray:
-    """(N, k) indices of each point's k nearest neighbours (itself included)."""
-    k = min(k, len(points))
-    _, idx = cKDTree(points).query(points, k=k, workers=-1)
-    return idx.reshape(len(points), k)
-
-
-def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
-    """(M,) index of the nearest of the (N, 3) points to each of the (M, 3) queries."""
-    return cKDTree(points).query(queries, k=1, workers=-1)[1]
 
 
 def _centred(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -55,7 +43,7 @@ def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndar
         raise NpsrError(f"normal estimation needs an (N, 3) cloud with N >= 3, got {p.shape}")
     if k < 3:
         raise NpsrError(f"normal estimation needs k >= 3 neighbours, got {k}")
-    idx = nearest_neighbours(p, k) if neighbours is None else neighbours
+    idx = knn_neighbours(p, k) if neighbours is None else neighbours
     _, vec = np.linalg.eigh(_covariances(_centred(p, idx)))        # ascending eigenvalues
     n = vec[:, :, 0]
     length = np.linalg.norm(n, axis=1, keepdims=True)
@@ -81,7 +69,7 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarra
         away = np.einsum("ni,ni->n", n, v - p) < 0
         n[away] *= -1
         return (n, np.zeros(len(p), dtype=np.int64)) if return_parts else n
-    idx = nearest_neighbours(p, k) if neighbours is None else neighbours
+    idx = knn_neighbours(p, k) if neighbours is None else neighbours
     rows = np.repeat(np.arange(len(p)), idx.shape[1])
     cols = idx.ravel()
     keep = rows != cols
@@ -139,7 +127,7 @@ def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, s
         raise NpsrError(f"noise estimation needs an (N, 3) cloud with N >= 4, got {p.shape}")
     if len(p) > sample:
         p = p[np.random.default_rng(seed).choice(len(p), sample, replace=False)]
-    q = _centred(p, nearest_neighbours(p, k))                                # (M, k, 3)
+    q = _centred(p, knn_neighbours(p, k))                                # (M, k, 3)
     k = q.shape[1]
     evals, frames = np.linalg.eigh(_covariances(q))                   # columns: normal, then tangents
     if k <= 6:  # too few neighbours for a quadric: the plane's residual

@@ -11,13 +11,8 @@ import torch
 import trimesh
 from skimage import measure
 
+from .grid import cell_centres, centers
 from .shapes import SDF
-
-
-def centers(n: int) -> np.ndarray:
-    """Voxel centres of the n^3 grid, box units: (n^3, 3), x slowest."""
-    c = (np.arange(n) + 0.5) / n - 0.5
-    return np.stack(np.meshgrid(c, c, c, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
 def occupancy_from_sdf(sdf: SDF, n: int, width: float = 0.0) -> np.ndarray:
@@ -85,7 +80,7 @@ def mesh_from_field(field: np.ndarray, level: float, lo: float = -0.5, hi: float
     pad = np.pad(field.astype(np.float32), 1, mode="constant", constant_values=min(float(field.min()), level) - 1.0)
     verts, faces, _, _ = measure.marching_cubes(pad, level=level, method="lewiner")
     h = (hi - lo) / n
-    verts = lo + (verts - 1 + 0.5) * h
+    verts = cell_centres(verts - 1, lo, h)
     # no vertex merging: marching cubes already shares vertices, and merging two that lie
     # within round-off of each other (a crossing next to a grid point) breaks the manifold
     mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=False)

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .normals import nearest_neighbours
+from .knn import neighbours as knn_neighbours
 
 FLIP_SCORE = 0.2   # |s| below this is undecided (open patches): the normals are kept
 PART_K = 8         # neighbours that join points into one part
@@ -34,7 +34,7 @@ def parts(points: np.ndarray, k: int = PART_K, neighbours: np.ndarray | None = N
     n = len(points)
     if n <= 1:
         return np.zeros(n, dtype=np.int64)
-    idx = nearest_neighbours(points, min(k, n - 1) + 1) if neighbours is None else neighbours[:, :k + 1]
+    idx = knn_neighbours(points, min(k, n - 1) + 1) if neighbours is None else neighbours[:, :k + 1]
     rows = np.repeat(np.arange(n), idx.shape[1])
     g = coo_matrix((np.ones(rows.size), (rows, idx.ravel())), shape=(n, n))
     return connected_components(g, directed=False)[1]
@@ -89,7 +89,7 @@ def border_reads_inside(points: np.ndarray, normals: np.ndarray, extent: float =
     normals, any units.
     """
     import torch
-    from .normalize import UnitBox
+    from .grid import UnitBox
     from .poisson import dpsr
     r = BORDER_RESOLUTION
     p = torch.as_tensor(UnitBox.fit(points, extent).forward(points), dtype=torch.float32)
@@ -172,7 +172,7 @@ def orient_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, pa
     oriented by the solid the others describe. Returns new (N, 3) normals.
     """
     import torch
-    from .normalize import UnitBox
+    from .grid import UnitBox
     from .poisson import dpsr
     from .rasterize import sample_grid
     count = labels.max() + 1

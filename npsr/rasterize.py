@@ -1,8 +1,7 @@
 """Rasterisation of oriented points into the smoothed divergence field (paper 3.1).
 
-Grid convention (used by every module): an ``n^3`` grid covers the box
-``[-0.5, 0.5]^3``; voxel ``i`` along an axis has its centre at
-``-0.5 + (i + 0.5) / n``; array axes are ordered (x, y, z); boundaries are periodic.
+The grid is ``npsr.grid``'s: n^3 voxels over the box ``[-0.5, 0.5]^3``, axes (x, y, z);
+here its boundaries are periodic.
 
 Steps, all differentiable with respect to positions and normals:
 
@@ -22,6 +21,8 @@ from __future__ import annotations
 import math
 
 import torch
+
+from .grid import box_to_index
 
 DEFAULT_SIGMA = 2.0 / 64.0
 
@@ -47,7 +48,7 @@ def splat(points: torch.Tensor, values: torch.Tensor, n: int) -> torch.Tensor:
     """
     b, npts, _ = points.shape
     c = values.shape[-1]
-    u = (points + 0.5) * n - 0.5  # voxel-centre coordinates
+    u = box_to_index(points, n)
     i0 = torch.floor(u.detach())
     f = u - i0  # (B, N, 3) fractional parts, carry gradients
     i0 = i0.long()
@@ -153,9 +154,3 @@ def sample_grid(field: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     grid = (2.0 * points).flip(-1)[:, None, None]  # (B, 1, 1, N, 3) ordered (z, y, x) for grid_sample
     out = torch.nn.functional.grid_sample(field[:, None], grid, mode="bilinear", padding_mode="border", align_corners=False)
     return out[:, 0, 0, 0]
-
-
-def grid_centers(n: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    """Voxel centres of the n^3 grid, box units: (n, n, n, 3)."""
-    c = (torch.arange(n, device=device, dtype=dtype) + 0.5) / n - 0.5
-    return torch.stack(torch.meshgrid(c, c, c, indexing="ij"), dim=-1)

@@ -20,9 +20,9 @@ from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs, smoothing
 from .model import FNO3d
-from .normalize import UnitBox, normalize_torch
+from .grid import UnitBox, normalize_torch
+from .knn import neighbours
 from .io import cloud_of
-from .normals import nearest_neighbours
 from .orientation import PART_K, fix_inverted
 from .poisson import dpsr
 from .weights import load_model
@@ -75,7 +75,7 @@ class _Method:
         box = UnitBox.fit(p64, self.extent)
         p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
         # one neighbour query for the orientation check and the denoising
-        idx = nearest_neighbours(p.cpu().double().numpy(), max(DENOISE_K, PART_K + 1)) \
+        idx = neighbours(p.cpu().double().numpy(), max(DENOISE_K, PART_K + 1)) \
             if self.fix_orientation or self.denoise > 0 else None
         if self.fix_orientation:
             n64, flipped, total = fix_inverted(p64, n64, neighbours=idx)

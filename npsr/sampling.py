@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 
 from .defaults import MESH_SAMPLES
+from .knn import pairs_within
 
 
 def uniform_sample(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator,
@@ -72,9 +72,8 @@ def poisson_disk_sample(mesh: trimesh.Trimesh, count: int, rng: np.random.Genera
     """Blue-noise surface samples: ((count, 3) points, (count, 3) unit normals)."""
     cand_p, cand_n = uniform_sample(mesh, 4 * count, rng, smooth_normals)
     radius = 0.75 * np.sqrt(mesh.area / count)
-    tree = cKDTree(cand_p)
     for _ in range(6):
-        idx = _maximal_independent_set(len(cand_p), tree.query_pairs(radius, output_type="ndarray"), rng)
+        idx = _maximal_independent_set(len(cand_p), pairs_within(cand_p, radius), rng)
         if len(idx) >= count:
             break
         radius *= 0.85

@@ -30,6 +30,8 @@ from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
 from .features import cloud_sigma, make_inputs
+from .grid import cell_centres
+from .knn import within
 
 
 REACH = 2  # voxels
@@ -203,12 +205,11 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     v, f = _merge_block_faces(v, f, stride)
     v, f = _drop_unsupported(v, f, g - 0.5)
     if trim is not None:
-        from scipy.spatial import cKDTree
-        far = cKDTree((raw - origin) / voxel_size - 0.5).query(v[f].mean(axis=1), distance_upper_bound=trim)[0] == np.inf
+        far = ~within((raw - origin) / voxel_size - 0.5, v[f].mean(axis=1), trim)
         v, f = _compact(v, f[~far])
     if not len(f):
         raise NpsrError("no surface found near the points")
-    return trimesh.Trimesh(vertices=origin + (v + 0.5) * voxel_size, faces=f, process=False)
+    return trimesh.Trimesh(vertices=cell_centres(v, origin, voxel_size), faces=f, process=False)
 
 
 def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -219,11 +220,10 @@ def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
     _, label = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v))),
                                     directed=False)
-    near = cKDTree(pts).query(v, distance_upper_bound=REACH + 1.0)[0] < np.inf
+    near = within(pts, v, REACH + 1.0)
     keep_label = np.zeros(label.max() + 1, bool)
     keep_label[label[near]] = True
     return _compact(v, f[keep_label[label[f[:, 0]]]])

@@ -21,7 +21,7 @@ import numpy as np
 
 from npsr.evaluate import Condition, case_seed, load_shape, make_input
 from npsr.metrics import compare_meshes
-from npsr.normalize import UnitBox
+from npsr.grid import UnitBox
 from npsr.normals import estimate_noise
 from npsr.reconstruct import Reconstructor
 

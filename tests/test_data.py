@@ -3,7 +3,8 @@ import trimesh
 
 from npsr.data import generated_mesh, generated_record
 from npsr.extract import extract_mesh, threshold
-from npsr.occupancy import centers, mesh_from_field, occupancy_from_mesh, winding_numbers
+from npsr.grid import centers
+from npsr.occupancy import mesh_from_field, occupancy_from_mesh, winding_numbers
 from npsr.sampling import corrupt, poisson_disk_sample
 
 
@@ -111,7 +112,8 @@ def test_mesh_file_record(sphere_mesh):
 
 
 def test_occupancy_ramp_width_is_in_box_units():
-    from npsr.occupancy import centers, occupancy_from_sdf
+    from npsr.grid import centers
+    from npsr.occupancy import occupancy_from_sdf
     from npsr.shapes import sphere
     for n in (32, 64):
         occ = occupancy_from_sdf(sphere(0.3), n, width=0.05).ravel()

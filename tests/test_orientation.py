@@ -6,7 +6,7 @@ import trimesh
 from npsr.cli import main
 from npsr.io import cloud_of, read_cloud, read_mesh
 from npsr.metrics import compare_meshes
-from npsr.normalize import to_unit_cube
+from npsr.grid import to_unit_cube
 from npsr.orientation import fix_inverted, fix_inverted_bodies, inside_hull
 from npsr.reconstruct import DPSR, Reconstructor
 

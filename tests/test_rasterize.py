@@ -2,7 +2,8 @@ import numpy as np
 import torch
 
 from npsr.poisson import dpsr
-from npsr.rasterize import grid_centers, rasterize, sample_grid, splat
+from npsr.grid import grid_centers
+from npsr.rasterize import rasterize, sample_grid, splat
 
 from conftest import sphere_cloud
 

@@ -87,7 +87,7 @@ def test_dpsr_baseline_reads_the_models_field():
 
 def test_points_threshold_puts_the_surface_through_the_points_and_ignores_outliers():
     from npsr.extract import extract_mesh, threshold
-    from npsr.rasterize import grid_centers
+    from npsr.grid import grid_centers
     g = grid_centers(48).numpy()
     occ = np.clip(0.5 + (0.3 - np.linalg.norm(g, axis=-1)) / 0.1, 0, 1).astype(np.float32)  # 0.5 at r = 0.3
     on, _ = sphere_cloud(2000, r=0.32)                      # the points say r = 0.32: occ 0.3 there
@@ -104,7 +104,7 @@ def test_points_threshold_puts_the_surface_through_the_points_and_ignores_outlie
 
 def test_points_threshold_is_not_pulled_by_noise_where_the_field_saturates_on_one_side():
     from npsr.extract import extract_mesh
-    from npsr.rasterize import grid_centers
+    from npsr.grid import grid_centers
     g = grid_centers(64).numpy()
     d = 0.3 - np.linalg.norm(g, axis=-1)                    # > 0 inside the sphere r = 0.3
     occ = np.where(d > 0, np.clip(0.5 + d / 0.01, 0, 1), np.clip(0.5 + d / 0.08, 0, 1)).astype(np.float32)
@@ -119,7 +119,7 @@ def test_points_threshold_is_not_set_by_the_fields_response_at_each_point():
     """Sparse points on a fine grid: the field dips at each point's own splat (as the network's
     does at 1 000 points and 128^3) and is 0.5 between them; the level must follow the surface."""
     from npsr.extract import extract_mesh, threshold
-    from npsr.rasterize import grid_centers
+    from npsr.grid import grid_centers
     n = 96
     g = grid_centers(n).numpy()
     on, _ = sphere_cloud(600, r=0.3)                         # about 7 voxels apart
@@ -134,7 +134,7 @@ def test_points_threshold_is_not_set_by_the_fields_response_at_each_point():
 def test_points_threshold_with_normals_corrects_the_sagitta_of_sparse_points_on_a_curved_surface():
     """Midpoints of chords lie inside a sphere; the Hermite midpoints (with the normals) lie on it."""
     from npsr.extract import extract_mesh
-    from npsr.rasterize import grid_centers
+    from npsr.grid import grid_centers
     g = grid_centers(64).numpy()
     occ = np.clip(0.5 + (0.3 - np.linalg.norm(g, axis=-1)) / 0.05, 0, 1).astype(np.float32)
     on, nrm = sphere_cloud(300, r=0.3)                        # about 0.06 apart: a sagitta of about 0.002

@@ -1,0 +1,40 @@
+"""Nearest-neighbour queries: the one KD-tree helper of every stage (scipy's cKDTree, all threads).
+
+Units are those of the points given; nothing is normalised here.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+WORKERS = -1  # query threads: all
+
+
+def knn(points: np.ndarray, queries: np.ndarray | None = None, k: int = 1,
+        max_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """(distances, indices) of the ``k`` nearest of the (N, D) ``points`` to each (Q, D) query
+    (the points themselves by default, each its own first neighbour): (Q,) each for k = 1, else
+    (Q, k). A neighbour farther than ``max_distance`` reads distance inf and index N."""
+    q = points if queries is None else queries
+    return cKDTree(points).query(q, k=k, distance_upper_bound=max_distance, workers=WORKERS)
+
+
+def neighbours(points: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) indices of each point's k nearest neighbours (itself included; k is capped at N)."""
+    k = min(k, len(points))
+    return knn(points, k=k)[1].reshape(len(points), k)
+
+
+def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """(M,) index of the nearest of the (N, D) points to each of the (M, D) queries."""
+    return knn(points, queries)[1]
+
+
+def within(points: np.ndarray, queries: np.ndarray, radius: float) -> np.ndarray:
+    """(M,) mask: whether some point lies within ``radius`` of each query."""
+    return np.isfinite(knn(points, queries, max_distance=radius)[0])
+
+
+def pairs_within(points: np.ndarray, radius: float) -> np.ndarray:
+    """(P, 2) index pairs i < j of points at most ``radius`` apart."""
+    return cKDTree(points).query_pairs(radius, output_type="ndarray")
