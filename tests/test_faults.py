@@ -124,7 +124,7 @@ def test_a_full_disk_is_a_clear_error_and_replaces_nothing(tmp_path, monkeypatch
     write_cloud_ply(p, n, src)
     out = tmp_path / "out.ply"
     write_atomic(out, b"old mesh")
-    monkeypatch.setattr("npsr.io.os.fsync", _no_space)
+    monkeypatch.setattr("npsr.io.atomic.os.fsync", _no_space)
     code = main(["reconstruct", str(src), "-o", str(out), "--resolution", "16", "--method", "dpsr"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "no space left" in err[0], err
@@ -138,7 +138,7 @@ def test_a_full_disk_stops_training_with_a_clear_message(tmp_path, train_cache, 
     cfg_file = tmp_path / "full.json"
     from dataclasses import asdict
     cfg_file.write_text(json.dumps(asdict(cfg)))
-    monkeypatch.setattr("npsr.io.os.fsync", _no_space)
+    monkeypatch.setattr("npsr.io.atomic.os.fsync", _no_space)
     code = main(["train", "--config", str(cfg_file)])
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("npsr:")]
     assert code == 2 and len(err) == 1 and "no space left" in err[0], err

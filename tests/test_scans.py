@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 
 from npsr import NpsrError
 from npsr.cli import main
-from npsr.io import _lzf_decompress, read_cloud_file
+from npsr.io import read_cloud_file
+from npsr.io.pcd import _lzf_decompress
 from npsr.normals import estimate_normals, orient_normals
 
 from conftest import sphere_cloud

@@ -1,0 +1,96 @@
+"""Atomic writes: ``write_atomic`` puts bytes in a temporary file beside the target
+(``.NAME.npsr-XXXXXXXX.tmp``, ``TMP_TAG`` / ``temp_name_glob``), flushes it to disk and renames it
+into place, so a reader sees the old file or the whole new one; ``check_writable`` refuses, before
+any work, a path that could not be written. Depends on no other ``npsr.io`` module.
+"""
+from __future__ import annotations
+
+import errno
+import os
+import stat
+import tempfile
+from pathlib import Path
+
+from ..errors import NpsrError
+
+
+TMP_TAG = ".npsr-"  # temporary files of ``write_atomic`` are named ``.NAME.npsr-XXXXXXXX.tmp``
+
+
+def temp_name_glob(name: str) -> str:
+    """The glob that matches the temporary files ``write_atomic`` makes for a file called ``name``
+    (and no other file)."""
+    from glob import escape
+    return f".{escape(name)}{TMP_TAG}*.tmp"
+
+
+def _temp_file(path: Path) -> tuple[int, str]:
+    """A new temporary file beside ``path``: (fd, name)."""
+    folder = path.parent if str(path.parent) else Path(".")
+    return tempfile.mkstemp(prefix=f".{path.name}{TMP_TAG}", suffix=".tmp", dir=folder)
+
+
+def check_writable(path: str | Path, what: str = "output") -> Path:
+    """Refuse, before any work, a path that ``write_atomic`` could not write: a folder that is
+    missing or read-only, a directory in the way, a name too long for the file system."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise NpsrError(f"{what} folder does not exist: {parent}")
+    if path.is_dir():
+        raise NpsrError(f"{what} {path} is a directory")
+    try:  # the one sure test: make (and remove) the temporary file the write will make
+        fd, tmp = _temp_file(path)
+    except OSError as e:
+        raise NpsrError(f"cannot write {what} {path}: {e.strerror}") from None
+    os.close(fd)
+    _unlink(tmp)
+    return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """Write bytes to a temporary file beside ``path``, flush it to disk, and rename it into place.
+
+    A reader never sees a half-written file, and an existing file is replaced only whole,
+    keeping its permissions. The temporary file is ``.NAME.npsr-XXXXXXXX.tmp``
+    (``temp_name_glob``), so that a later run can tell its own leftovers from other files.
+    """
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        mode = stat.S_IMODE(os.stat(path).st_mode)
+    except OSError:
+        mode = 0o666 & ~_umask()  # the permissions of a plainly created file
+    try:
+        fd, tmp = _temp_file(path)
+    except OSError as e:
+        raise NpsrError(f"cannot write {path}: {e.strerror}") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, mode)
+        os.replace(tmp, path)
+    except OSError as e:
+        _unlink(tmp)
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise NpsrError(f"no space left on the disk of {folder} writing {path.name} ({len(data) / 2**20:.1f} MiB); "
+                            f"nothing was replaced: free some space and run again") from None
+        raise NpsrError(f"cannot write {path}: {e.strerror}") from None
+    except BaseException:
+        _unlink(tmp)
+        raise
+
+
+def _unlink(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass

@@ -1,0 +1,344 @@
+"""Oriented clouds in: ``read_cloud`` / ``read_cloud_file`` pick a reader by extension and give
+(N, 3) float64 points with (N, 3) normals or None (``CloudFile`` adds a sensor position and RGB
+colours). Plain files (PLY, OBJ, XYZ / PTS / TXT, NPY), NPZ, KITTI .bin and LAS / LAZ are read here,
+PCD in ``pcd``; a mesh (faces) is sampled by area with its face normals (``mesh_cloud``). A header
+whose point count would not fit the memory budget is refused before anything is allocated.
+``cloud_of`` takes the API's in-memory clouds; ``transfer_colors`` colours a mesh from its cloud.
+"""
+from __future__ import annotations
+
+import warnings
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from ..errors import NpsrError
+from ..orientation import fix_inverted_bodies
+from ..defaults import MESH_SAMPLES
+from ..sampling import sample_mesh_input
+from .base import CloudFile, _ext
+from .meshes import _check_faces, _load_mesh_like
+from .pcd import _read_pcd
+
+CLOUD_FORMATS = (".ply", ".xyz", ".pts", ".txt", ".npy", ".npz", ".obj", ".off", ".stl", ".glb", ".gltf",
+                 ".pcd", ".bin", ".las", ".laz")
+
+
+NORMAL_NAMES = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"))  # PLY vertex properties
+
+
+def _ply_vertex_data(geom):
+    """(the raw PLY vertex data trimesh kept, its property names), or (None, ()) for other files."""
+    raw = getattr(geom, "metadata", {}).get("_ply_raw", {})
+    data = raw.get("vertex", {}).get("data") if isinstance(raw, dict) else None
+    names = data.dtype.names if isinstance(data, np.ndarray) else (tuple(data) if isinstance(data, dict) else ())
+    return data, names or ()
+
+
+def _ply_normals(geom) -> np.ndarray | None:
+    data, names = _ply_vertex_data(geom)
+    for keys in NORMAL_NAMES:
+        if names and all(k in names for k in keys):
+            return np.stack([np.asarray(data[k], dtype=np.float64).ravel() for k in keys], axis=1)
+    return None
+
+
+def _ply_colors(geom, count: int) -> np.ndarray | None:
+    """(count, 3) uint8 vertex colours of a PLY point cloud (red green blue), if it has them."""
+    if isinstance(geom, trimesh.Trimesh) and len(geom.faces):
+        return None  # a mesh is sampled: its vertices are not the points
+    data, names = _ply_vertex_data(geom)
+    if not names or not all(k in names for k in ("red", "green", "blue")):
+        return None
+    rgb = np.stack([np.asarray(data[k]).ravel() for k in ("red", "green", "blue")], axis=1)
+    if len(rgb) != count:
+        return None
+    if np.issubdtype(rgb.dtype, np.floating):  # colours in [0, 1]
+        rgb = np.clip(rgb, 0, 1) * 255
+    return np.clip(np.round(rgb), 0, 255).astype(np.uint8)
+
+
+def transfer_colors(mesh: trimesh.Trimesh, points: np.ndarray, colors: np.ndarray) -> trimesh.Trimesh:
+    """Give each vertex the colour of its nearest input point (as PoissonRecon's --colors does).
+
+    Args: mesh (in the points' units), (N, 3) points, (N, 3) uint8 colours. Returns the mesh.
+    """
+    from ..normals import nearest
+    idx = nearest(np.asarray(points, dtype=np.float64), np.asarray(mesh.vertices, dtype=np.float64))
+    rgba = np.concatenate([colors[idx], np.full((len(idx), 1), 255, np.uint8)], axis=1)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba)
+    return mesh
+
+
+def _obj_normals(path: Path, count: int) -> np.ndarray | None:
+    """The ``vn`` lines of an OBJ point cloud (no faces), when there is one per vertex."""
+    vn = []
+    with open(path, "rb") as f:
+        for line in f:
+            if line.startswith(b"vn "):
+                vn.append(line.split()[1:4])
+    try:
+        a = np.array(vn, dtype=np.float64)
+    except ValueError:
+        raise NpsrError(f"cannot read {path}: malformed vn line") from None
+    return a if a.shape == (count, 3) else None
+
+
+def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points and normals of what trimesh read: a cloud's vertices, or ``samples`` area-weighted
+    samples of a mesh's faces with their face normals (inverted closed bodies repaired)."""
+    if isinstance(geom, trimesh.Scene):
+        meshes = [g for g in geom.dump() if isinstance(g, (trimesh.Trimesh, trimesh.PointCloud))]
+        if not meshes:
+            raise NpsrError(f"{path} holds no points")
+        geom = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+    if isinstance(geom, trimesh.Trimesh):
+        _check_faces(geom, str(path))
+    if isinstance(geom, trimesh.Trimesh) and len(geom.faces) and geom.area > 0:
+        return mesh_cloud(geom, samples, fix_orientation, str(path))
+    if isinstance(geom, (trimesh.PointCloud, trimesh.Trimesh)):
+        pts = np.asarray(geom.vertices, dtype=np.float64)
+        nrm = _ply_normals(geom)
+        if nrm is None and _ext(path) == ".obj":
+            nrm = _obj_normals(path, len(pts))
+        return pts, nrm
+    raise NpsrError(f"{path} holds no points")
+
+
+def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
+               name: str = "the mesh") -> tuple[np.ndarray, np.ndarray]:
+    """A mesh as an oriented cloud: ((samples, 3) points, (samples, 3) face normals), float64.
+
+    Closed bodies wound inside-out are inverted first, with a warning, unless
+    ``fix_orientation`` is False. Face indices out of range are an NpsrError.
+    """
+    if samples < 1:
+        raise NpsrError(f"mesh samples must be at least 1, got {samples}")
+    _check_faces(mesh, name)
+    if not np.isfinite(np.asarray(mesh.vertices)).all():
+        raise NpsrError(f"{name} has vertices with NaN or inf")
+    if fix_orientation:
+        mesh, flipped, total = fix_inverted_bodies(mesh)
+        if flipped:
+            warnings.warn(f"{flipped} of {total} bodies of {name} were wound inside-out and were inverted "
+                          "(fix_orientation=False, --keep-orientation, keeps them)", stacklevel=2)
+    try:
+        return sample_mesh_input(mesh, samples)
+    except ValueError as e:
+        raise NpsrError(f"cannot sample {name}: {e}") from None
+
+
+def cloud_of(obj, normals=None, samples: int = MESH_SAMPLES, fix_orientation: bool = True):
+    """What the API accepts as a cloud, as ((N, 3) points, (N, 3) normals or None).
+
+    ``obj`` is an (N, 3) array or tensor (with ``normals``), a ``trimesh.Trimesh`` (sampled by
+    area, ``mesh_cloud``), a ``trimesh.PointCloud`` (normals from its PLY properties or from
+    ``normals``) or an Open3D ``PointCloud`` (its normals, if it has them).
+    """
+    if isinstance(obj, trimesh.Trimesh) and len(obj.faces):
+        if normals is not None:
+            raise NpsrError("a mesh brings its own normals: pass normals=None")
+        return mesh_cloud(obj, samples, fix_orientation)
+    if isinstance(obj, (trimesh.PointCloud, trimesh.Trimesh)):
+        return np.asarray(obj.vertices, dtype=np.float64), normals if normals is not None else _ply_normals(obj)
+    if type(obj).__module__.startswith("open3d") and hasattr(obj, "points"):
+        n = np.asarray(obj.normals, dtype=np.float64) if obj.has_normals() else None
+        return np.asarray(obj.points, dtype=np.float64), normals if normals is not None else n
+    return obj, normals
+
+
+def read_cloud(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
+               max_memory: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read a cloud: ((N, 3) points, (N, 3) normals or None), float64.
+
+    A mesh file (faces) gives ``samples`` points drawn by area with their face normals.
+    Raises NpsrError for a missing file, an unknown format or a malformed file.
+    """
+    c = read_cloud_file(path, samples, fix_orientation, max_memory)
+    return c.points, c.normals
+
+
+def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
+                    max_memory: float | None = None) -> CloudFile:
+    """Read a cloud with its sensor position, if the format has one (see ``CloudFile``);
+    a mesh gives ``samples`` area-weighted surface samples (``mesh_cloud``).
+
+    Where the header says how many points the file holds (NPY, NPZ, PLY, PCD, KITTI), a count
+    whose points would not fit in the memory budget (``max_memory`` GiB, ``checks.memory_budget``)
+    is refused before anything is allocated.
+    """
+    path = Path(path)
+    _check_input(path)
+    ext = _ext(path)
+    claim = lambda count: _check_claim(path, count, max_memory)
+    if ext == ".pcd":
+        c = _read_pcd(path, claim)
+    elif ext == ".bin":
+        claim(path.stat().st_size // 16)
+        c = _read_kitti(path)
+    elif ext in (".las", ".laz"):
+        c = _read_las(path, claim)
+    elif ext == ".npz":
+        c = _read_npz(path, claim)
+    else:
+        if ext == ".npy":
+            claim(_npy_rows(path))
+        elif ext == ".ply":
+            claim(_ply_vertex_count(path))
+        c = _read_plain(path, ext, samples, fix_orientation)
+    p, n = c.points, c.normals
+    if p.ndim != 2 or p.shape[1] != 3 or (n is not None and n.shape != p.shape):
+        raise NpsrError(f"cannot read {path}: malformed file (points {p.shape}, normals {None if n is None else n.shape})")
+    if c.viewpoint is not None:
+        v = c.viewpoint
+        if v.shape not in ((3,), c.points.shape) or not np.isfinite(v).all():
+            raise NpsrError(f"cannot read {path}: its sensor positions (viewpoints) must be 3 finite numbers "
+                            f"or one (x, y, z) per point, got shape {v.shape}")
+    return c
+
+
+def _check_claim(path: Path, count: int, budget: float | None) -> None:
+    """Refuse a file whose header claims more points than the memory budget holds."""
+    from ..checks import POINT_BYTES, check_memory
+    check_memory(POINT_BYTES * count, f"{path} claims {count} points, which", budget,
+                 "use a smaller cloud, or a larger --max-memory if the memory is there")
+
+
+def _npy_header(f) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) from the header of an open .npy stream, reading nothing else; ValueError if malformed."""
+    fmt = np.lib.format
+    version = fmt.read_magic(f)
+    read = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(version)
+    if read is None:
+        raise ValueError(f"unsupported .npy version {version}")
+    shape, _, dtype = read(f)
+    return shape, dtype
+
+
+def _npy_rows(path: Path) -> int:
+    """Rows an .npy file's header claims (0 where the header cannot be read: ``np.load`` reports it)."""
+    try:
+        with open(path, "rb") as f:
+            shape, _ = _npy_header(f)
+    except (ValueError, OSError, EOFError):
+        return 0
+    return int(shape[0]) if shape else 0
+
+
+def _ply_vertex_count(path: Path) -> int:
+    """Vertices a PLY header claims (0 where the header cannot be read: the reader reports it)."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    for line in head.split(b"end_header")[0].splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == b"element" and parts[1] == b"vertex" and parts[2].isdigit():
+            return int(parts[2])
+    return 0
+
+
+def _check_input(path: Path) -> None:
+    if not path.exists():
+        raise NpsrError(f"input file not found: {path}")
+    if not path.is_file():
+        raise NpsrError(f"input is not a file: {path}")
+    ext = _ext(path)
+    if ext not in CLOUD_FORMATS:
+        raise NpsrError(f"unknown input format {ext or '(none)'!r} for {path}; expected one of {', '.join(CLOUD_FORMATS)}")
+    if path.stat().st_size == 0:
+        raise NpsrError(f"input file is empty: {path}")
+
+
+def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> CloudFile:
+    if ext in (".xyz", ".pts", ".txt"):
+        try:
+            with warnings.catch_warnings():  # an empty file is reported below
+                warnings.simplefilter("ignore", UserWarning)
+                a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"))
+        except (ValueError, UnicodeDecodeError) as e:
+            raise NpsrError(f"cannot read {path}: expected 6 numeric columns per line ({str(e).splitlines()[0]})") from None
+        if a.shape[1] < 3:
+            raise NpsrError(f"{path} has {a.shape[1]} columns: need x y z (and nx ny nz for normals)")
+        return CloudFile(a[:, :3], (a[:, 3:6] if a.shape[1] >= 6 else None))
+    if ext == ".npy":
+        try:
+            a = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+            raise NpsrError(f"cannot read {path}: {e}") from None
+        if not isinstance(a, np.ndarray):
+            a.close()
+            raise NpsrError(f"{path} is an npz archive, not an .npy array; rename it to .npz")
+        if a.ndim != 2 or a.shape[1] not in (3, 6) or not np.issubdtype(a.dtype, np.number):
+            raise NpsrError(f"{path} must hold a numeric (N, 6) array of x y z nx ny nz, got {a.dtype} {a.shape}")
+        if a.shape[1] == 3:
+            return CloudFile(a.astype(np.float64))
+        return CloudFile(a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64))
+    geom = _load_mesh_like(path)
+    p, n = _from_geometry(geom, path, samples, fix_orientation)
+    return CloudFile(p, n, colors=_ply_colors(geom, len(p)) if ext == ".ply" else None)
+
+
+NPZ_ARRAYS = ("points", "normals", "viewpoints")
+
+
+def _read_npz(path: Path, claim=lambda count: None) -> CloudFile:
+    """``points``, ``normals`` and ``viewpoints`` of an npz. The members' sizes come from the zip
+    directory and their .npy headers, and are checked (``claim``) before anything is decompressed."""
+    if not zipfile.is_zipfile(path):
+        with open(path, "rb") as f:
+            npy = f.read(6) == b"\x93NUMPY"
+        raise NpsrError(f"{path} is an .npy array, not an npz archive with 'points' and 'normals'" if npy
+                        else f"cannot read {path}: not an npz (zip) archive")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = {n[:-4]: zf.getinfo(n) for n in zf.namelist() if n.endswith(".npy")}
+            if "points" not in names:
+                raise NpsrError(f"{path} has no array 'points' (found {', '.join(names) or 'none'})")
+            for key in NPZ_ARRAYS:
+                if key in names:
+                    with zf.open(names[key]) as f:
+                        shape, dtype = _npy_header(f)
+                        head = f.tell()
+                    claimed = head + int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+                    if claimed > names[key].file_size:
+                        raise NpsrError(f"cannot read {path}: array {key!r} claims {claimed} bytes, "
+                                        f"its zip entry holds {names[key].file_size}")
+                    claim(int(shape[0]) if shape else 0)
+        with np.load(path, allow_pickle=False) as z:
+            get = lambda k: np.asarray(z[k], dtype=np.float64) if k in z.files else None
+            return CloudFile(get("points"), get("normals"), get("viewpoints"))
+    except NpsrError:
+        raise
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile, KeyError) as e:
+        raise NpsrError(f"cannot read {path}: {e}") from None
+
+
+def _read_kitti(path: Path) -> CloudFile:
+    size = path.stat().st_size
+    if size % 16:
+        raise NpsrError(f"cannot read {path}: a KITTI .bin holds float32 x y z intensity (16 bytes a point), "
+                        f"but the file has {size} bytes")
+    a = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    p = a[:, :3].astype(np.float64)
+    return CloudFile(p[np.isfinite(p).all(axis=1)], None, np.zeros(3))
+
+
+def _read_las(path: Path, claim=lambda count: None) -> CloudFile:
+    """A LAS / LAZ file; the point count of its header is checked (``claim``) before the points are read."""
+    try:
+        import laspy
+    except ImportError:
+        raise NpsrError(f"reading {path.suffix} needs laspy: pip install 'npsr[las]'") from None
+    try:
+        with laspy.open(str(path)) as f:
+            count = int(f.header.point_count)
+    except Exception as e:  # laspy raises its own and lazrs errors
+        raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed'}") from None
+    claim(count)
+    try:
+        las = laspy.read(str(path))
+        p = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1).astype(np.float64)
+    except Exception as e:  # laspy raises its own and lazrs errors
+        raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed'}") from None
+    return CloudFile(p)
