@@ -2,8 +2,9 @@
 
 Every shape is normalised to the unit box, sampled at each point count (Poisson-disk, face
 normals) with each corruption (Gaussian noise in box units, a share of outliers), and
-reconstructed by each method at each resolution; ``npsr.evaluate`` does the work and keeps
-``results.csv`` resumable. This module turns the rows into:
+reconstructed by each method at each resolution; ``npsr.evaluate`` does the work, keeps
+``results.csv`` resumable and aggregates the rows (``evaluate.aggregate``, the means that
+``summary.md`` shows too). This module turns the means into (each file written atomically):
 
 - ``table2.md``: method x condition (CD-L1, F@1%, NC, seconds), one table per resolution;
 - ``table1.md``: the resolution sweep, method x resolution, one table per condition;
@@ -12,13 +13,11 @@ reconstructed by each method at each resolution; ``npsr.evaluate`` does the work
 """
 from __future__ import annotations
 
-import csv
 import itertools
+from io import BytesIO
 from pathlib import Path
 
-import numpy as np
-
-from .evaluate import Condition, run_evaluation
+from .evaluate import Condition, aggregate, read_results, run_evaluation, write_report
 
 METRICS = (("chamfer_l1", "CD-L1", "{:.4f}"), ("fscore@0.01", "F@1%", "{:.3f}"),
            ("normal_consistency", "NC", "{:.3f}"), ("seconds", "s", "{:.2f}"))
@@ -33,17 +32,9 @@ def conditions(points, noise=(0.0,), outliers=(0.0,)) -> list[Condition]:
     return out
 
 
-def _means(rows):
-    groups: dict[tuple[str, str, int], list[dict]] = {}
-    for r in rows:
-        groups.setdefault((r["condition"], r["method"], int(r["resolution"])), []).append(r)
-    return {k: {m: float(np.mean([float(r[m]) for r in rs])) for m, _, _ in METRICS} | {"n": len(rs),
-            "watertight": sum(r["watertight"] == "True" for r in rs)} for k, rs in groups.items()}
-
-
 def tables(rows, conds: list[Condition], methods, resolutions) -> tuple[str, str]:
-    """(Table 2, Table 1) as Markdown, from results rows."""
-    mean = _means(rows)
+    """(Table 2, Table 1) as Markdown, from results rows (``evaluate.read_results``)."""
+    mean = aggregate(rows)
     names = [c.name for c in conds]
     t2 = []
     for res in resolutions:
@@ -71,11 +62,18 @@ def tables(rows, conds: list[Condition], methods, resolutions) -> tuple[str, str
     return "\n".join(t2), "\n".join(t1)
 
 
+def _png(fig) -> bytes:
+    buf = BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return buf.getvalue()
+
+
 def plots(rows, conds: list[Condition], methods, resolutions, out: Path) -> None:
+    """``points.png`` and ``resolution.png`` in ``out`` (needs npsr[plots]), from results rows."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    mean = _means(rows)
+    mean = aggregate(rows)
     base = conds[0]
     same = [c for c in conds if c.noise == base.noise and c.outliers == base.outliers]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
@@ -87,7 +85,7 @@ def plots(rows, conds: list[Condition], methods, resolutions, out: Path) -> None
         ax.set_xscale("log"), ax.set_xlabel("points"), ax.set_ylabel(label), ax.grid(True, alpha=0.3)
     axes[0].legend()
     fig.suptitle(f"{max(resolutions)}³, noise {base.noise:g}, outliers {base.outliers:g}")
-    fig.tight_layout(), fig.savefig(out / "points.png", dpi=110), plt.close(fig)
+    fig.tight_layout(), write_report(out, "points.png", _png(fig)), plt.close(fig)
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, (k, label, _) in zip(axes, METRICS):
         for m in methods:
@@ -97,7 +95,7 @@ def plots(rows, conds: list[Condition], methods, resolutions, out: Path) -> None
         ax.set_xscale("log", base=2), ax.set_xlabel("resolution"), ax.set_ylabel(label), ax.grid(True, alpha=0.3)
     axes[0].legend()
     fig.suptitle(base.name)
-    fig.tight_layout(), fig.savefig(out / "resolution.png", dpi=110), plt.close(fig)
+    fig.tight_layout(), write_report(out, "resolution.png", _png(fig)), plt.close(fig)
 
 
 def run_bench(folder, out, points=(1000, 3000, 10000), noise=(0.0,), outliers=(0.0,), resolutions=(64, 128),
@@ -106,12 +104,11 @@ def run_bench(folder, out, points=(1000, 3000, 10000), noise=(0.0,), outliers=(0
     out = Path(out)
     conds = conditions(points, noise, outliers)
     csv_path = run_evaluation(folder, out, resolutions, weights, limit, methods, conds, voxels=True)
-    with open(csv_path) as f:
-        rows = [r for r in csv.DictReader(f) if r["condition"] in {c.name for c in conds}
-                and r["method"] in methods and int(r["resolution"]) in resolutions]
+    rows = [r for r in read_results(csv_path) if r["condition"] in {c.name for c in conds}
+            and r["method"] in methods and int(r["resolution"]) in resolutions]
     t2, t1 = tables(rows, conds, methods, list(resolutions))
-    (out / "table2.md").write_text(t2)
-    (out / "table1.md").write_text(t1)
+    write_report(out, "table2.md", t2)
+    write_report(out, "table1.md", t1)
     try:
         import matplotlib  # noqa: F401  (the optional extra npsr[plots])
         plots(rows, conds, methods, list(resolutions), out)

@@ -19,11 +19,30 @@ METHODS = {
 }
 
 
+OPEN3D_METHODS = frozenset({"spsr", "spsr_trim0.05", "bpa", "o3d_recipe"})  # need the extra npsr[open3d]
+
+
+def check_method(name: str) -> None:
+    """Refuse, before any work, a method that is unknown or whose optional dependency is not installed."""
+    from .errors import NpsrError
+    if name not in METHODS:
+        raise NpsrError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+    if name in OPEN3D_METHODS:
+        try:
+            import open3d  # noqa: F401
+        except ImportError as e:
+            why = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise NpsrError(f"method {name} needs Open3D: pip install 'npsr[open3d]' ({why})") from None
+
+
 def make_method(name: str, weights=None):
-    """The method object called ``name`` (a key of ``METHODS``); ``weights`` for the npsr ones."""
+    """The method object called ``name`` (a key of ``METHODS``); ``weights`` for the npsr ones.
+
+    Checked first by ``check_method``: an unknown name or a missing Open3D fails here, not on the first shape.
+    """
+    check_method(name)
     from .baselines import BallPivoting, Open3DRecipe, ScreenedPoisson, Unoriented
     from .denoise import DENOISE_ITERATIONS
-    from .errors import NpsrError
     from .reconstruct import DPSR, Reconstructor
     factories = {
         "npsr": lambda: Reconstructor.load(weights),
@@ -36,6 +55,4 @@ def make_method(name: str, weights=None):
         "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS), "dpsr_unoriented"),
         "o3d_recipe": lambda: Open3DRecipe(),
     }
-    if name not in factories:
-        raise NpsrError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
     return factories[name]()

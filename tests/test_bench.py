@@ -1,7 +1,10 @@
-"""npsr bench on a tiny folder: rows, Tables 1 and 2, plots, and a resumed rerun."""
+"""npsr bench and npsr evaluate on a tiny folder: rows, Tables 1 and 2, plots, resumed reruns,
+the refusal of Open3D methods without Open3D, the progress bar under --limit."""
 import csv
+import sys
 
 import numpy as np
+import pytest
 import trimesh
 
 from npsr.cli import main
@@ -42,3 +45,105 @@ def test_inverted_bodies_are_loaded_with_outward_normals(tmp_path):
     trimesh.util.concatenate([a, b]).export(tmp_path / "two.stl")
     m = load_watertight(tmp_path / "two.stl")
     assert all(body.volume > 0 for body in m.split(only_watertight=False))
+
+
+def _folder(path, open_mesh=False):
+    path.mkdir()
+    trimesh.creation.icosphere(subdivisions=2).export(path / "ball.obj")
+    trimesh.creation.box(extents=(1.0, 0.6, 0.4)).export(path / "box.stl")
+    if open_mesh:  # sorted first, and skipped: not watertight
+        box = trimesh.creation.box()
+        box.faces = box.faces[:-2]
+        box.export(path / "a_open.ply")
+    return path
+
+
+@pytest.mark.parametrize("cmd", ["bench", "evaluate"])
+@pytest.mark.parametrize("method", ["spsr", "o3d_recipe"])
+def test_open3d_methods_refused_without_open3d(tmp_path, capsys, monkeypatch, cmd, method):
+    data = _folder(tmp_path / "shapes")
+    monkeypatch.setitem(sys.modules, "open3d", None)  # ``import open3d`` raises ImportError
+    out = tmp_path / "out"
+    assert main([cmd, str(data), "--out", str(out), "--resolution", "16", "--method", "dpsr", method]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("npsr: error: method ") and method in err
+    assert "pip install 'npsr[open3d]'" in err
+    assert not out.exists()
+
+
+def test_resume_drops_a_torn_last_line(tmp_path, capsys):
+    data = tmp_path / "shapes"
+    data.mkdir()
+    trimesh.creation.icosphere(subdivisions=2).export(data / "ball.obj")
+    out = tmp_path / "bench"
+    argv = ["bench", str(data), "--out", str(out), "--points", "200", "--resolution", "16", "32", "--method", "dpsr"]
+    assert main(argv) == 0
+    whole = (out / "results.csv").read_bytes()
+    lines = whole.split(b"\r\n")
+    assert len(lines) == 4 and lines[-1] == b""  # header, two rows, nothing after the last newline
+    head = whole[:-len(lines[-2]) - 2]  # header and first row, each with its newline
+    (out / "results.csv").write_bytes(head + lines[-2][:len(lines[-2]) // 2])  # a kill in the middle of the last row
+    capsys.readouterr()
+    assert main(argv) == 0
+    assert "torn last line" in capsys.readouterr().err
+    again = (out / "results.csv").read_bytes()
+    assert again.startswith(head) and again.endswith(b"\r\n") and again.count(b"\r\n") == 3
+    rows = list(csv.DictReader(open(out / "results.csv", newline="")))
+    first = list(csv.DictReader(whole.decode().splitlines()))
+    assert len(rows) == 2
+    cut = lambda r: {k: v for k, v in r.items() if k != "seconds"}  # noqa: E731
+    assert [cut(r) for r in rows] == [cut(r) for r in first]  # the torn row scored again, the same
+
+
+@pytest.fixture(scope="module")
+def limited_run(tmp_path_factory):
+    """bench with --limit 2 over 3 candidates (the first not watertight): (output folder, the progress bars)."""
+    import npsr.evaluate
+    from tqdm import tqdm
+    bars = []
+
+    class Recorder(tqdm):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.first_total = self.total
+            bars.append(self)
+
+    root = tmp_path_factory.mktemp("limit")
+    data = _folder(root / "shapes", open_mesh=True)
+    trimesh.creation.cylinder(radius=0.3, height=0.8).export(data / "c_cyl.stl")
+    out = root / "bench"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(npsr.evaluate, "tqdm", Recorder)
+        assert main(["bench", str(data), "--out", str(out), "--points", "200", "400", "--resolution", "16", "32",
+                     "--method", "dpsr", "--limit", "2"]) == 0
+    return out, bars
+
+
+def test_progress_total_follows_limit(limited_run):
+    out, bars = limited_run
+    assert len(bars) == 1
+    bar = bars[0]
+    assert bar.first_total == 2  # min(--limit, 4 candidates)
+    assert bar.n == bar.total == 2  # two shapes scored; the skipped one did not advance the bar
+    rows = list(csv.DictReader(open(out / "results.csv", newline="")))
+    assert {r["shape"] for r in rows} == {"ball.obj", "box.stl"}
+    assert (out / "skipped.txt").read_text() == "a_open.ply\n"
+
+
+def test_summary_and_tables_agree(limited_run):
+    out, _ = limited_run
+    summary = {}
+    for line in (out / "summary.md").read_text().splitlines()[2:]:
+        c, m, res, n, cd, f, nc, wt, _ = (x.strip() for x in line.strip("|").split("|"))
+        summary[(c, m, res)] = (n, cd, f, nc, wt)
+    table1, cond = {}, None
+    for line in (out / "table1.md").read_text().splitlines():
+        if line.startswith("### "):
+            cond = line[4:]
+        elif line.startswith("| dpsr"):
+            m, res, n, cd, f, nc, _, wt = (x.strip() for x in line.strip("|").split("|"))
+            table1[(cond, m, res)] = (n, cd, f, nc, wt)
+    assert len(summary) == 4 and summary == table1
+    t2 = (out / "table2.md").read_text()
+    for (c, m, res), (n, cd, f, nc, wt) in summary.items():
+        assert f"### {res}³" in t2 and f"| {cd} | {f} | {nc} |" in t2
