@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .defaults import MESH_SAMPLES
 from .errors import NpsrError
-from .methods import METHODS
+from .methods import GRID_METHODS, METHODS
 
 
 def _threads(n: int | None) -> None:
@@ -59,8 +59,6 @@ def _check_options(a: argparse.Namespace) -> None:
             raise NpsrError("--trim drops faces of a windowed reconstruction: add --voxel-size")
         check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--resolution")
         return
-    if a.method != "npsr":
-        raise NpsrError("--voxel-size (windows) needs --method npsr")
     check_number("--voxel-size", a.voxel_size, 0.0, low_open=True)
     check_resolution(a.window, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--window")
     check_count("--overlap", a.overlap, 2, a.window // 2)
@@ -88,15 +86,11 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
 def _reconstruct(a: argparse.Namespace) -> int:
     import numpy as np
     from .io import check_float32_room, check_output, read_cloud_file, write_mesh
-    from .denoise import DENOISE_ITERATIONS
-    from .reconstruct import DPSR, Reconstructor
+    from .methods import make_method
     _check_options(a)
     out = check_output(a.output, inputs=(a.input,))
     _threads(a.threads)
-    if a.method == "npsr":
-        method = Reconstructor.load(a.weights, a.device, DENOISE_ITERATIONS if a.denoise is None else a.denoise)
-    else:
-        method = DPSR(device=a.device or "cpu", denoise=a.denoise or 0)
+    method = make_method(a.method, a.weights, a.device, a.denoise)
     method.max_memory = a.max_memory
     method.fix_orientation = not a.keep_orientation
     if a.voxel_size is None:
@@ -256,7 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resolution", type=int, default=128, help="grid size, a positive multiple of 8 (default 128)")
     r.add_argument("--weights", help="safetensors weights (default: the shipped model)")
     r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
-    r.add_argument("--method", choices=["npsr", "dpsr"], default="npsr", help="dpsr: the classical spectral Poisson solver")
+    r.add_argument("--method", choices=GRID_METHODS, default="npsr", help="dpsr: the classical spectral Poisson solver")
     r.add_argument("--threshold", choices=["points", "otsu", "iso", "mean"], default="points",
                    help="where to cut the field: through the input points (default), Otsu (the paper), 0.5, the mean")
     r.add_argument("--denoise", type=int, metavar="N",

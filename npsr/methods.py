@@ -1,10 +1,62 @@
-"""The one registry of reconstruction methods: names for the CLI, objects for evaluate and bench.
+"""The one registry of reconstruction methods: names for the CLI, objects for evaluate, bench and scenes.
 
-Every method has ``reconstruct(points, normals, resolution) -> trimesh.Trimesh``. The
-``*_unoriented`` and ``o3d_recipe`` methods ignore the given normals: they are what a user
-with x y z only gets. Importing this module is cheap (the numerical stack loads on use).
+Every method is a ``Method``: ``reconstruct(points, normals, resolution) -> trimesh.Trimesh``.
+The grid methods (npsr, DPSR) are also ``FieldMethod``s: a differentiable ``occupancy`` and the
+window ``field`` that scenes blend. The ``*_unoriented`` and ``o3d_recipe`` methods ignore the
+given normals: they are what a user with x y z only gets. Importing this module is cheap (the
+numerical stack loads on use). To add a method: a class with these members, a line in
+``METHODS`` and one in ``make_method``.
 """
 from __future__ import annotations
+
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    import numpy as np
+    import torch
+    import trimesh
+
+
+@runtime_checkable
+class Method(Protocol):
+    """A reconstruction method: an oriented cloud in, a mesh in the input's coordinates out."""
+
+    name: str
+
+    def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points") -> "trimesh.Trimesh":
+        """(N, 3) points and (N, 3) normals (input units) -> a mesh; ``resolution`` sets the grid or octree depth."""
+        ...
+
+
+@runtime_checkable
+class FieldMethod(Method, Protocol):
+    """A ``Method`` that solves on the n^3 grid of ``npsr.grid``: what scenes and gradients need."""
+
+    device: "torch.device"
+    extent: float
+    denoise: int                 # passes of denoise.denoise before the field
+    max_memory: float | None     # GiB
+    fix_orientation: bool
+
+    def occupancy(self, points, normals, resolution: int = 64) -> "torch.Tensor":
+        """(r, r, r) field over the cloud's padded box, differentiable in points and normals."""
+        ...
+
+    def field(self, p: "torch.Tensor", n: "torch.Tensor", resolution: int, sigma: float | None = None) -> "torch.Tensor":
+        """(1, r, r, r) field of box-unit points as they are, smoothed by ``sigma`` box units."""
+        ...
+
+    def cloud_sigma(self, p, resolution: int) -> float:
+        """The smoothing, box units, that ``field`` uses for these box-unit points by default."""
+        ...
+
+    def level(self, field: "np.ndarray", threshold: str) -> float | None:
+        """Where to cut ``field``, or None for ``extract.threshold``."""
+        ...
+
+    def check_grid(self, resolution: int, points: int = 0, name: str = "resolution") -> int:
+        """Refuse a grid that is invalid or would not fit in memory, before any work."""
+        ...
 
 METHODS = {
     "npsr": "the shipped FNO (or --weights), 3 passes of denoising",
@@ -19,6 +71,7 @@ METHODS = {
 }
 
 
+GRID_METHODS = ("npsr", "dpsr")  # FieldMethods: what ``npsr reconstruct`` (single grids and scenes) offers
 OPEN3D_METHODS = frozenset({"spsr", "spsr_trim0.05", "bpa", "o3d_recipe"})  # need the extra npsr[open3d]
 
 
@@ -35,8 +88,9 @@ def check_method(name: str) -> None:
             raise NpsrError(f"method {name} needs Open3D: pip install 'npsr[open3d]' ({why})") from None
 
 
-def make_method(name: str, weights=None):
-    """The method object called ``name`` (a key of ``METHODS``); ``weights`` for the npsr ones.
+def make_method(name: str, weights=None, device=None, denoise: int | None = None) -> Method:
+    """The method object called ``name`` (a key of ``METHODS``); ``weights`` and ``device`` for the npsr
+    ones; ``denoise`` passes for npsr and dpsr (default: each method's own).
 
     Checked first by ``check_method``: an unknown name or a missing Open3D fails here, not on the first shape.
     """
@@ -44,9 +98,10 @@ def make_method(name: str, weights=None):
     from .baselines import BallPivoting, Open3DRecipe, ScreenedPoisson, Unoriented
     from .denoise import DENOISE_ITERATIONS
     from .reconstruct import DPSR, Reconstructor
+    passes = DENOISE_ITERATIONS if denoise is None else denoise
     factories = {
-        "npsr": lambda: Reconstructor.load(weights),
-        "dpsr": lambda: DPSR(),
+        "npsr": lambda: Reconstructor.load(weights, device, passes),
+        "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0),
         "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS),
         "spsr": lambda: ScreenedPoisson(),
         "spsr_trim0.05": lambda: ScreenedPoisson(trim=0.05),
@@ -55,4 +110,6 @@ def make_method(name: str, weights=None):
         "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS), "dpsr_unoriented"),
         "o3d_recipe": lambda: Open3DRecipe(),
     }
-    return factories[name]()
+    method = factories[name]()
+    method.name = name  # e.g. dpsr_denoise is a DPSR named for its row
+    return method

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -44,8 +45,9 @@ def _point_count(points) -> int:
     return len(points) if isinstance(points, (list, tuple)) else 0
 
 
-class _Method:
-    """What npsr and its baselines share: validation, normalisation, meshing in input coordinates."""
+class GridMethod:
+    """A method with a field on the grid (npsr and DPSR; ``methods.FieldMethod``): validation,
+    normalisation, the orientation check, denoising and meshing in input coordinates."""
 
     name = "method"
     device = torch.device("cpu")
@@ -54,19 +56,27 @@ class _Method:
     denoise: int = 0  # passes of ``denoise.denoise`` on the normalised cloud before the field
     fix_orientation: bool = True  # negate (with a warning) the normals of parts that point inwards
 
-    def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
+    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
+        """The (1, r, r, r) field of (N, 3) box-unit points and unit normals as they are (no orientation
+        check, no denoising), smoothed by ``sigma`` box units (default: ``cloud_sigma`` of these points)."""
         raise NotImplementedError
 
-    def _level(self, field: np.ndarray, threshold: str) -> float | None:
+    def cloud_sigma(self, p, resolution: int) -> float:
+        """This method's rasteriser smoothing, box units, for (N, 3) box-unit points at grid size ``resolution``."""
+        return smoothing(p, resolution, self.sigma, self.sigma_voxels, self.sigma_noise)
+
+    def level(self, field: np.ndarray, threshold: str) -> float | None:
+        """The level to cut ``field`` at, or None to let ``extract.threshold`` choose by ``threshold``."""
         return None
 
-    def _check_resolution(self, resolution, autograd: bool = False, points: int = 0) -> int:
-        return check_resolution(resolution, width=0, proj_hidden=0, in_channels=1, budget=self.max_memory, points=points)
+    def _check_resolution(self, resolution, autograd: bool = False, points: int = 0, name: str = "resolution") -> int:
+        return check_resolution(resolution, width=0, proj_hidden=0, in_channels=1, budget=self.max_memory, points=points,
+                                name=name)
 
-    def check_grid(self, resolution: int, points: int = 0) -> int:
-        """Refuse (NpsrError) a resolution that is not a positive multiple of 8, or whose grid with
-        ``points`` points would not fit in the memory budget (``max_memory``), before any work."""
-        return self._check_resolution(resolution, points=points)
+    def check_grid(self, resolution: int, points: int = 0, name: str = "resolution") -> int:
+        """Refuse (NpsrError naming ``name``) a resolution that is not a positive multiple of 8, or whose
+        grid with ``points`` points would not fit in the memory budget (``max_memory``), before any work."""
+        return self._check_resolution(resolution, points=points, name=name)
 
     def _prepare(self, points, normals) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
         """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
@@ -99,7 +109,7 @@ class _Method:
             p = denoise(normalize_torch(points.to(self.device), self.extent), n, self.denoise)
         else:
             _, p, n = self._prepare(points, normals)
-        return self._field(p, n, r)[0]
+        return self.field(p, n, r)[0]
 
     def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points") -> trimesh.Trimesh:
         """Watertight mesh of an oriented cloud, in the input's coordinates.
@@ -115,9 +125,9 @@ class _Method:
         r = self._check_resolution(resolution, points=_point_count(points))
         box, p, n = self._prepare(points, normals)
         with torch.inference_mode():
-            field = self._field(p, n, r)[0].float().cpu().numpy()
+            field = self.field(p, n, r)[0].float().cpu().numpy()
         try:
-            mesh = extract_mesh(field, level=self._level(field, threshold), method=threshold,
+            mesh = extract_mesh(field, level=self.level(field, threshold), method=threshold,
                                 points=p.cpu().numpy(), normals=n.cpu().numpy())
         except ValueError as e:
             raise NpsrError(f"no surface found: {e}") from None
@@ -125,7 +135,7 @@ class _Method:
         return mesh
 
 
-class Reconstructor(_Method):
+class Reconstructor(GridMethod):
     """Neural Poisson Surface Reconstruction with a trained FNO."""
 
     name = "npsr"
@@ -135,6 +145,7 @@ class Reconstructor(_Method):
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg
         self.extent = model.cfg.extent
+        self.sigma, self.sigma_voxels, self.sigma_noise = model.cfg.sigma, model.cfg.sigma_voxels, model.cfg.sigma_noise
         self.denoise = denoise
 
     @classmethod
@@ -146,15 +157,16 @@ class Reconstructor(_Method):
         d = _device(device)
         return cls(load_model(weights, d), d, denoise)
 
-    def _check_resolution(self, resolution, autograd: bool = False, points: int = 0) -> int:
+    def _check_resolution(self, resolution, autograd: bool = False, points: int = 0, name: str = "resolution") -> int:
         return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels,
-                                budget=self.max_memory, autograd=autograd, points=points)
+                                budget=self.max_memory, autograd=autograd, points=points, name=name)
 
-    def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
-        return self.model(make_inputs(p, n, resolution, self.cfg))
+    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
+        cfg = self.cfg if sigma is None else replace(self.cfg, sigma=sigma, sigma_voxels=0.0, sigma_noise=0.0)
+        return self.model(make_inputs(p, n, resolution, cfg))
 
 
-class DPSR(_Method):
+class DPSR(GridMethod):
     """The classical spectral Poisson solver on the same rasteriser (the physics-only baseline).
 
     Smoothing as for a model (``features.smoothing``): max(sigma, sigma_voxels / n, sigma_noise * noise).
@@ -178,9 +190,8 @@ class DPSR(_Method):
         """The solver on exactly the field a model with config ``cfg`` reads (same smoothing rule)."""
         return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise)
 
-    def _field(self, p: torch.Tensor, n: torch.Tensor, resolution: int) -> torch.Tensor:
-        s = smoothing(p, resolution, self.sigma, self.sigma_voxels, self.sigma_noise)
-        return dpsr(p, n, resolution, s)
+    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
+        return dpsr(p, n, resolution, self.cloud_sigma(p, resolution) if sigma is None else sigma)
 
-    def _level(self, field: np.ndarray, threshold: str) -> float | None:
+    def level(self, field: np.ndarray, threshold: str) -> float | None:
         return 0.0  # the indicator is shifted so that the input points sit on its 0 level

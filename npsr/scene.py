@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import itertools
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +28,9 @@ from .checks import check_cloud, check_number, check_resolution
 from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
-from .features import cloud_sigma, make_inputs
 from .grid import cell_centres
 from .knn import within
+from .methods import FieldMethod
 
 
 REACH = 2  # voxels
@@ -84,13 +83,13 @@ def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
     return np.clip(w, 0.0, 1.0) * ((u >= 0) & (u < window))
 
 
-def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
+def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
                       sigma_voxels: float | None = None, level: float | None = None,
                       trim: float | None = None, progress: bool = True) -> trimesh.Trimesh:
     """Mesh of a large oriented cloud from overlapping windows of one model.
 
     Args:
-        rec: a ``Reconstructor``.
+        method: a ``methods.FieldMethod`` (npsr's ``Reconstructor``, or ``DPSR``).
         points, normals: (N, 3) arrays, input units.
         voxel_size: edge of a voxel, input units.
         window: voxels per window edge (a multiple of 8).
@@ -104,7 +103,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     """
     raw, n = check_cloud(points, normals)
     check_number("voxel_size (--voxel-size)", voxel_size, 0.0, low_open=True)
-    check_resolution(window, 0, 0, 1, budget=rec.max_memory, name="window (--window)")
+    check_resolution(window, 0, 0, 1, budget=method.max_memory, name="window (--window)")
     if overlap % 2 or not 2 <= overlap <= window // 2:
         raise NpsrError(f"overlap (--overlap) must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
     if trim is not None:
@@ -117,8 +116,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     if edge / voxel_size > MAX_VOXELS:
         raise NpsrError(f"--voxel-size {voxel_size:g} is too small: the cloud ({edge:.3g} across) would span "
                         f"{edge / voxel_size:.3g} voxels (at most {MAX_VOXELS:g})")
-    check_resolution(window, rec.cfg.width, rec.cfg.proj_hidden, rec.cfg.in_channels, budget=rec.max_memory,
-                     points=len(raw), name="window (--window)")
+    method.check_grid(window, points=len(raw), name="window (--window)")
     origin = raw.min(axis=0) - 2 * voxel_size          # global voxel g has its centre at origin + (g + 0.5) S
     g0 = (raw - origin) / voxel_size
     count = len(np.unique(np.floor(g0 / stride).astype(np.int64), axis=0))
@@ -128,7 +126,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
                         f"{WINDOW_POINTS} points (the densest holds {densest}); use a larger --voxel-size")
     _check_window_space(count, window, voxel_size)
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
-    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), rec.denoise).numpy()
+    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
     origin = p.min(axis=0) - 2 * voxel_size            # global voxel g has its centre at origin + (g + 0.5) S
     g = (p - origin) / voxel_size                      # points in global voxel units
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close
@@ -142,8 +140,7 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
     window_list = sorted(windows)
     # one smoothing for every window (seams need the same field on both sides): the model's rule
     # applied to the whole cloud, in window box units
-    sig = cloud_sigma(g / window, window, rec.cfg) if sigma_voxels is None else sigma_voxels / window
-    cfg = replace(rec.cfg, sigma=sig, sigma_voxels=0.0, sigma_noise=0.0)
+    sig = method.cloud_sigma(g / window, window) if sigma_voxels is None else sigma_voxels / window
     with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
         pooled = []
         with tqdm(window_list, desc="windows", unit="window", disable=not progress) as bar:
@@ -154,15 +151,17 @@ def reconstruct_scene(rec, points, normals, voxel_size: float, window: int = 96,
                 if inside.sum() < WINDOW_POINTS:
                     field = np.zeros((window,) * 3, np.float32)
                 else:
-                    pt = torch.as_tensor(box[inside], dtype=torch.float32, device=rec.device)
-                    nt = torch.as_tensor(n[inside], dtype=torch.float32, device=rec.device)
+                    pt = torch.as_tensor(box[inside], dtype=torch.float32, device=method.device)
+                    nt = torch.as_tensor(n[inside], dtype=torch.float32, device=method.device)
                     with torch.inference_mode():
-                        field = rec.model(make_inputs(pt, nt, window, cfg))[0].float().cpu().numpy()
+                        field = method.field(pt, nt, window, sig)[0].float().cpu().numpy()
                 _save_window(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field, len(window_list))
                 core = field[half:-half:4, half:-half:4, half:-half:4]
                 pooled.append(core.ravel())
         if level is None:
-            level = threshold(np.concatenate(pooled))
+            pooled = np.concatenate(pooled)
+            level = method.level(pooled, "otsu")
+            level = threshold(pooled) if level is None else level
         # One global field: blended in meshed blocks, "outside" in every other block. Meshing the
         # meshed blocks and their neighbours with it tiles space, so the mesh is closed everywhere.
         low = level - 1.0

@@ -70,3 +70,14 @@ def test_resolution_beyond_memory_is_refused_before_allocating():
     p, n = sphere_cloud(100)
     with pytest.raises(NpsrError, match="GiB"):
         tiny().reconstruct(p, n, 4096)
+
+
+def test_every_registered_method_is_a_method():
+    """The registry's objects meet the Method protocol; the grid methods are FieldMethods."""
+    from npsr.methods import GRID_METHODS, METHODS, OPEN3D_METHODS, FieldMethod, Method, make_method
+    for name in METHODS:
+        if name in OPEN3D_METHODS:
+            continue  # built only where Open3D is installed (tests/test_baselines.py)
+        m = make_method(name)
+        assert isinstance(m, Method) and m.name == name, name
+        assert isinstance(m, FieldMethod) == (name in GRID_METHODS or name == "dpsr_denoise"), name

@@ -142,3 +142,16 @@ def test_cli_scan_with_estimated_normals_and_windows(tmp_path):
                  "--viewpoint", "1,2"]) == 2
     assert main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(tmp_path / "m4.ply"), "--estimate-normals",
                  "--voxel-size", "-1"]) == 2
+
+
+def test_scenes_take_any_field_method_from_the_registry():
+    """The classical solver runs in windows through the same registry: a closed mesh near the shapes."""
+    from npsr.methods import FieldMethod, make_method
+    from npsr.scene import reconstruct_scene
+    p, n = _three_shapes(6000)
+    dpsr = make_method("dpsr")
+    assert isinstance(dpsr, FieldMethod)
+    mesh = reconstruct_scene(dpsr, p, n, 0.04, window=32, overlap=8, progress=False)
+    assert mesh.is_watertight
+    d = cKDTree(p).query(trimesh.sample.sample_surface(mesh, 5000, seed=0)[0])[0] / 0.04
+    assert np.median(d) < 0.5, np.median(d)

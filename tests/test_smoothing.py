@@ -82,7 +82,7 @@ def test_dpsr_baseline_reads_the_models_field():
     p, n = sphere_cloud(2000, r=0.3)
     pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
     from npsr.poisson import dpsr
-    assert torch.allclose(d._field(pt, nt, 32), dpsr(pt, nt, 32, cloud_sigma(pt, 32, cfg)))
+    assert torch.allclose(d.field(pt, nt, 32), dpsr(pt, nt, 32, cloud_sigma(pt, 32, cfg)))
 
 
 def test_points_threshold_puts_the_surface_through_the_points_and_ignores_outliers():
