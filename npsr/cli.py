@@ -84,9 +84,9 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
-    import numpy as np
-    from .io import check_float32_room, check_output, read_cloud_file, write_mesh
+    from .io import check_output, write_mesh
     from .methods import make_method
+    from .progress import Stages, expected_seconds, show_progress
     _check_options(a)
     out = check_output(a.output, inputs=(a.input,))
     _threads(a.threads)
@@ -95,6 +95,24 @@ def _reconstruct(a: argparse.Namespace) -> int:
     method.fix_orientation = not a.keep_orientation
     if a.voxel_size is None:
         method.check_grid(a.resolution)
+    # before reading, the point count is guessed from the file's size (about 24 bytes a point)
+    guess = Path(a.input).stat().st_size // 24 if Path(a.input).is_file() else 0
+    show = show_progress(a.progress, expected_seconds(guess, a.resolution, a.estimate_normals))
+    with Stages(show and a.voxel_size is None) as stage:
+        stage("read")
+        mesh, points, dt, grid = _run(a, method, out, stage)
+        stage("write")
+        write_mesh(mesh, out)
+    print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
+          f"watertight={mesh.is_watertight}, {grid}, {dt:.2f} s -> {out}")
+    return 0
+
+
+def _run(a: argparse.Namespace, method, out: Path, stage):
+    """Read, estimate normals if asked, reconstruct (one grid or windows), carry colours:
+    (mesh, the points used, seconds of the reconstruction, a description of the grid)."""
+    import numpy as np
+    from .io import check_float32_room, read_cloud_file
     cloud = read_cloud_file(a.input, a.samples, fix_orientation=not a.keep_orientation, max_memory=a.max_memory)
     if a.voxel_size is None:
         method.check_grid(a.resolution, points=len(cloud.points))
@@ -104,23 +122,23 @@ def _reconstruct(a: argparse.Namespace) -> int:
         voxel = a.voxel_size if a.voxel_size is not None else span / (method.extent * a.resolution)
         check_float32_room(out, points, 0.5 * voxel)
     if a.estimate_normals:  # the file's own normals, if any, are replaced
+        stage("normals")
         points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None)
     t = time.perf_counter()
     if a.voxel_size is not None:
+        from .progress import SHOW_AFTER_S, show_progress
         from .scene import reconstruct_scene
-        mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim)
+        show = show_progress(a.progress, 0.0 if a.progress == "always" else 2 * SHOW_AFTER_S)
+        mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
     else:
-        mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold)
+        mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold, progress=stage)
         grid = f"resolution {a.resolution}"
     dt = time.perf_counter() - t
     if cloud.colors is not None:
         from .io import transfer_colors
         mesh = transfer_colors(mesh, points, cloud.colors)
-    write_mesh(mesh, out)
-    print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
-          f"watertight={mesh.is_watertight}, {grid}, {dt:.2f} s -> {out}")
-    return 0
+    return mesh, points, dt, grid
 
 
 def _demo(a: argparse.Namespace) -> int:
@@ -273,6 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--trim", type=float, metavar="VOXELS",
                    help="with --voxel-size: drop faces farther than this from every point (an open mesh of the scanned surfaces)")
     r.add_argument("--threads", type=int, help="CPU threads (default: torch's choice); results are identical for any count")
+    r.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
+                   help="a progress line on stderr naming the stages (auto: on a terminal, for runs expected to take over 2 s)")
     r.add_argument("--max-memory", type=float, metavar="GIB",
                    help="memory budget in GiB (default: $NPSR_MEMORY_BUDGET, else the memory available now)")
     r.set_defaults(func=_reconstruct)

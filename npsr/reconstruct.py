@@ -10,6 +10,7 @@ import math
 import warnings
 from dataclasses import replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -26,6 +27,7 @@ from .knn import neighbours
 from .io import cloud_of
 from .orientation import PART_K, fix_inverted
 from .poisson import dpsr
+from .progress import quiet
 from .weights import load_model
 
 
@@ -78,7 +80,13 @@ class GridMethod:
         grid with ``points`` points would not fit in the memory budget (``max_memory``), before any work."""
         return self._check_resolution(resolution, points=points, name=name)
 
-    def _prepare(self, points, normals) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
+    def _solve(self, p: torch.Tensor, n: torch.Tensor, resolution: int, progress: Callable[[str], None]) -> torch.Tensor:
+        """``field`` with the stages named to ``progress``."""
+        progress("field")
+        return self.field(p, n, resolution)
+
+    def _prepare(self, points, normals, progress: Callable[[str], None] = quiet
+                 ) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
         """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
         on the device."""
         p64, n64 = check_cloud(*cloud_of(points, normals, fix_orientation=self.fix_orientation))
@@ -93,6 +101,7 @@ class GridMethod:
                 warnings.warn(f"the normals of {flipped} of {total} connected parts pointed inwards and were "
                               "flipped (fix_orientation=False, --keep-orientation, keeps them)", stacklevel=3)
         n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
+        progress("denoise")
         return box, denoise(p, n, self.denoise, neighbours=idx), n
 
     def occupancy(self, points, normals, resolution: int = 64) -> torch.Tensor:
@@ -111,7 +120,8 @@ class GridMethod:
             _, p, n = self._prepare(points, normals)
         return self.field(p, n, r)[0]
 
-    def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points") -> trimesh.Trimesh:
+    def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points",
+                    progress: Callable[[str], None] | None = None) -> trimesh.Trimesh:
         """Watertight mesh of an oriented cloud, in the input's coordinates.
 
         ``points`` is an (N, 3) array with (N, 3) ``normals``, or a ``trimesh.Trimesh`` (sampled by
@@ -121,11 +131,17 @@ class GridMethod:
 
         ``threshold``: where to cut the field (``extract.threshold``): "points" (default: through the
         input points), "otsu" (the paper), "iso" or "mean".
+
+        ``progress``: called with each stage's name as it starts ("normals", "denoise", "field",
+        "network", "mesh"; ``progress.Stages`` draws them).
         """
+        progress = quiet if progress is None else progress
         r = self._check_resolution(resolution, points=_point_count(points))
-        box, p, n = self._prepare(points, normals)
+        progress("normals")
+        box, p, n = self._prepare(points, normals, progress)
         with torch.inference_mode():
-            field = self.field(p, n, r)[0].float().cpu().numpy()
+            field = self._solve(p, n, r, progress)[0].float().cpu().numpy()
+        progress("mesh")
         try:
             mesh = extract_mesh(field, level=self.level(field, threshold), method=threshold,
                                 points=p.cpu().numpy(), normals=n.cpu().numpy())
@@ -164,6 +180,12 @@ class Reconstructor(GridMethod):
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
         cfg = self.cfg if sigma is None else replace(self.cfg, sigma=sigma, sigma_voxels=0.0, sigma_noise=0.0)
         return self.model(make_inputs(p, n, resolution, cfg))
+
+    def _solve(self, p: torch.Tensor, n: torch.Tensor, resolution: int, progress: Callable[[str], None]) -> torch.Tensor:
+        progress("field")
+        x = make_inputs(p, n, resolution, self.cfg)
+        progress("network")
+        return self.model(x)
 
 
 class DPSR(GridMethod):

@@ -176,3 +176,31 @@ def test_demo_runs_without_files(tmp_path, tiny_weights):
     assert "Chamfer-L1" in r.stdout and "F-score" in r.stdout
     assert (tmp_path / "d" / "demo.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "d" / "demo_mesh.ply").stat().st_size > 1000
+
+
+def test_progress_names_the_stages_only_when_asked_or_on_a_terminal(tmp_path, good_ply, tiny_weights):
+    """--progress always draws the stages on stderr; auto is silent when stderr is not a terminal
+    (as here, a pipe), and the mesh is the same either way."""
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    loud = npsr("reconstruct", good_ply, "-o", a, "--resolution", 16, "--weights", tiny_weights, "--progress", "always")
+    quiet = npsr("reconstruct", good_ply, "-o", b, "--resolution", 16, "--weights", tiny_weights)
+    assert loud.returncode == 0 and quiet.returncode == 0, loud.stderr + quiet.stderr
+    for name in ("read", "denoise", "field", "network", "mesh", "write", "7/7 stages"):
+        assert name in loud.stderr, (name, loud.stderr)
+    assert "stages" not in quiet.stderr
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_auto_progress_follows_the_expected_time():
+    import io
+
+    from npsr.progress import expected_seconds, show_progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+    assert expected_seconds(25_000, 256) > expected_seconds(25_000, 128) > expected_seconds(1_000, 128)
+    assert show_progress("auto", expected_seconds(25_000, 256), Tty())
+    assert not show_progress("auto", expected_seconds(25_000, 64), Tty())
+    assert not show_progress("auto", expected_seconds(25_000, 256), io.StringIO())  # not a terminal
+    assert show_progress("always", 0.0, io.StringIO()) and not show_progress("never", 99.0, Tty())
