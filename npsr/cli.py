@@ -15,12 +15,12 @@ from .errors import NpsrError
 from .methods import GRID_METHODS, METHODS
 
 
-def _threads(n: int | None) -> None:
-    if n is not None:
-        from .checks import check_count
-        check_count("--threads", n, 1, 4096)
-        import torch
-        torch.set_num_threads(n)
+def _thread_count(text: str) -> int | str:
+    """--threads: a count, or auto."""
+    return text if text == "auto" else int(text)
+
+
+_thread_count.__name__ = "thread count"  # argparse names the type in its error
 
 
 def _viewpoint(text: str | None):
@@ -42,7 +42,7 @@ def _check_options(a: argparse.Namespace) -> None:
     from .checks import check_count, check_number, check_resolution, memory_budget
     check_count("--samples", a.samples, 1, 10 ** 8)
     check_count("--k", a.k, 3, 1000)
-    if a.threads is not None:
+    if a.threads != "auto":
         check_count("--threads", a.threads, 1, 4096)
     if a.denoise is not None:
         if a.denoise < 0:
@@ -89,8 +89,8 @@ def _reconstruct(a: argparse.Namespace) -> int:
     from .progress import Stages, expected_seconds, show_progress
     _check_options(a)
     out = check_output(a.output, inputs=(a.input,))
-    _threads(a.threads)
     method = make_method(a.method, a.weights, a.device, a.denoise)
+    method.threads = a.threads
     method.max_memory = a.max_memory
     method.fix_orientation = not a.keep_orientation
     if a.voxel_size is None:
@@ -290,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--overlap", type=int, default=32, help="voxels shared by neighbouring windows (default 32)")
     r.add_argument("--trim", type=float, metavar="VOXELS",
                    help="with --voxel-size: drop faces farther than this from every point (an open mesh of the scanned surfaces)")
-    r.add_argument("--threads", type=int, help="CPU threads (default: torch's choice); results are identical for any count")
+    r.add_argument("--threads", type=_thread_count, default="auto",
+                   help="CPU threads (default auto: the cores no other running task holds now, at most torch's count)")
     r.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
                    help="a progress line on stderr naming the stages (auto: on a terminal, for runs expected to take over 2 s)")
     r.add_argument("--max-memory", type=float, metavar="GIB",

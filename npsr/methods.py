@@ -37,6 +37,7 @@ class FieldMethod(Method, Protocol):
     denoise: int                 # passes of denoise.denoise before the field
     max_memory: float | None     # GiB
     fix_orientation: bool
+    threads: int | str | None    # torch threads while reconstructing ("auto": threads.free_cores)
 
     def occupancy(self, points, normals, resolution: int = 64) -> "torch.Tensor":
         """(r, r, r) field over the cloud's padded box, differentiable in points and normals."""

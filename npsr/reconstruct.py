@@ -28,6 +28,7 @@ from .io import cloud_of
 from .orientation import PART_K, fix_inverted
 from .poisson import dpsr
 from .progress import quiet
+from .threads import limited_threads
 from .weights import load_model
 
 
@@ -57,6 +58,7 @@ class GridMethod:
     max_memory: float | None = None  # GiB; None: $NPSR_MEMORY_BUDGET, else the memory available now
     denoise: int = 0  # passes of ``denoise.denoise`` on the normalised cloud before the field
     fix_orientation: bool = True  # negate (with a warning) the normals of parts that point inwards
+    threads: int | str | None = "auto"  # torch threads for reconstruct ("auto": threads.free_cores; None: untouched)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
         """The (1, r, r, r) field of (N, 3) box-unit points and unit normals as they are (no orientation
@@ -137,6 +139,10 @@ class GridMethod:
         """
         progress = quiet if progress is None else progress
         r = self._check_resolution(resolution, points=_point_count(points))
+        with limited_threads(self.threads):
+            return self._reconstruct(points, normals, r, threshold, progress)
+
+    def _reconstruct(self, points, normals, r: int, threshold: str, progress: Callable[[str], None]) -> trimesh.Trimesh:
         progress("normals")
         box, p, n = self._prepare(points, normals, progress)
         with torch.inference_mode():

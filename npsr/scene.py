@@ -31,6 +31,7 @@ from .extract import threshold
 from .grid import cell_centres
 from .knn import within
 from .methods import FieldMethod
+from .threads import limited_threads
 
 
 REACH = 2  # voxels
@@ -141,7 +142,7 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     # one smoothing for every window (seams need the same field on both sides): the model's rule
     # applied to the whole cloud, in window box units
     sig = method.cloud_sigma(g / window, window) if sigma_voxels is None else sigma_voxels / window
-    with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
+    with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp, limited_threads(method.threads):
         pooled = []
         with tqdm(window_list, desc="windows", unit="window", disable=not progress) as bar:
             for b in bar:

@@ -1,0 +1,45 @@
+"""Thread counts under load (npsr.threads)."""
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from npsr import threads
+from npsr.errors import NpsrError
+
+
+def test_free_cores_subtracts_the_other_runnable_tasks(monkeypatch):
+    monkeypatch.setattr(threads, "_cores", lambda: 8)
+    readings = iter([4, 3, 5])                     # this process included: 3, 2 and 4 others
+    monkeypatch.setattr(threads, "_runnable", lambda: next(readings))
+    assert threads.free_cores(interval=0) == 6      # the fewest others count
+    monkeypatch.setattr(threads, "_runnable", lambda: 40)
+    assert threads.free_cores(interval=0) == 1      # never below one
+    monkeypatch.setattr(threads, "_runnable", lambda: None)
+    assert threads.free_cores(interval=0) == 8      # unknown: all cores
+
+
+def test_a_busy_process_takes_a_core():
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.3)
+        assert threads.free_cores() <= max(1, threads._cores() - 1)
+    finally:
+        busy.kill()
+        busy.wait()
+
+
+def test_limited_threads_restores_and_checks(monkeypatch):
+    before = torch.get_num_threads()
+    monkeypatch.setattr(threads, "free_cores", lambda: 1)
+    with threads.limited_threads("auto") as n:
+        assert n == 1 and torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with threads.limited_threads(None) as n:
+        assert n == before
+    with pytest.raises(NpsrError, match="threads"):
+        with threads.limited_threads(0):
+            pass
+    assert torch.get_num_threads() == before
