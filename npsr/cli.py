@@ -85,22 +85,25 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
 
 def _reconstruct(a: argparse.Namespace) -> int:
     from .io import check_output, write_mesh
-    from .methods import make_method
+    from .io import read_cloud_file
     from .progress import Stages, expected_seconds, show_progress
     _check_options(a)
     out = check_output(a.output, inputs=(a.input,))
-    method = make_method(a.method, a.weights, a.device, a.denoise)
-    method.threads = a.threads
-    method.max_memory = a.max_memory
-    method.fix_orientation = not a.keep_orientation
-    if a.voxel_size is None:
-        method.check_grid(a.resolution)
+    if a.voxel_size is None:  # a scene's model loads after its pre-flight, which needs the points
+        _method(a).check_grid(a.resolution)
     # before reading, the point count is guessed from the file's size (about 24 bytes a point)
     guess = Path(a.input).stat().st_size // 24 if Path(a.input).is_file() else 0
     show = show_progress(a.progress, expected_seconds(guess, a.resolution, a.estimate_normals))
     with Stages(show and a.voxel_size is None) as stage:
         stage("read")
-        mesh, points, dt, grid = _run(a, method, out, stage)
+        cloud = read_cloud_file(a.input, a.samples, fix_orientation=not a.keep_orientation, max_memory=a.max_memory)
+        if a.voxel_size is not None:
+            from .windows import plan_windows
+            plan = plan_windows(cloud.points, a.voxel_size, a.window, a.overlap, budget=a.max_memory)
+            show = show_progress(a.progress, plan.seconds)
+            if show:
+                print(f"npsr: {plan.describe()}", file=sys.stderr)
+        mesh, points, dt, grid = _run(a, _method(a), cloud, out, stage, show)
         stage("write")
         write_mesh(mesh, out)
     print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
@@ -108,12 +111,23 @@ def _reconstruct(a: argparse.Namespace) -> int:
     return 0
 
 
-def _run(a: argparse.Namespace, method, out: Path, stage):
-    """Read, estimate normals if asked, reconstruct (one grid or windows), carry colours:
+def _method(a: argparse.Namespace):
+    """The method the options ask for (loaded once per run)."""
+    if getattr(a, "_method", None) is None:
+        from .methods import make_method
+        method = make_method(a.method, a.weights, a.device, a.denoise)
+        method.threads = a.threads
+        method.max_memory = a.max_memory
+        method.fix_orientation = not a.keep_orientation
+        a._method = method
+    return a._method
+
+
+def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool):
+    """Estimate normals if asked, reconstruct (one grid or windows), carry colours:
     (mesh, the points used, seconds of the reconstruction, a description of the grid)."""
     import numpy as np
-    from .io import check_float32_room, read_cloud_file
-    cloud = read_cloud_file(a.input, a.samples, fix_orientation=not a.keep_orientation, max_memory=a.max_memory)
+    from .io import check_float32_room
     if a.voxel_size is None:
         method.check_grid(a.resolution, points=len(cloud.points))
     points, normals = cloud.points, cloud.normals
@@ -126,9 +140,7 @@ def _run(a: argparse.Namespace, method, out: Path, stage):
         points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None)
     t = time.perf_counter()
     if a.voxel_size is not None:
-        from .progress import SHOW_AFTER_S, show_progress
         from .scene import reconstruct_scene
-        show = show_progress(a.progress, 0.0 if a.progress == "always" else 2 * SHOW_AFTER_S)
         mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
     else:

@@ -24,7 +24,7 @@ import trimesh
 from skimage import measure
 from tqdm import tqdm
 
-from .checks import check_cloud, check_number, check_resolution
+from .checks import check_cloud, check_number
 from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
@@ -32,42 +32,10 @@ from .grid import cell_centres
 from .knn import within
 from .methods import FieldMethod
 from .threads import limited_threads
+from .windows import WINDOW_POINTS, plan_windows
 
 
 REACH = 2  # voxels
-MIN_VOXELS = 8         # the cloud's longest edge spans at least this many voxels
-MAX_VOXELS = 2 ** 40   # ... and at most this many (voxel indices stay exact in float64 and int64)
-
-
-WINDOW_POINTS = 10     # a window with fewer points is left empty
-
-
-def _densest_window(g: np.ndarray, stride: int, half: int, window: int) -> int:
-    """The most points that one window holds, for (N, 3) points in global voxel units: a point lies in
-    the windows of at most two blocks along each axis (window b spans [b stride - half, + window))."""
-    base = np.floor((g + half) / stride).astype(np.int64)
-    found = []
-    for d in itertools.product((0, -1), repeat=3):
-        b = base + np.array(d)
-        u = g - (b * stride - half)
-        found.append(b[((u >= 0) & (u < window)).all(axis=1)])
-    _, counts = np.unique(np.concatenate(found), axis=0, return_counts=True)
-    return int(counts.max()) if len(counts) else 0
-
-
-def _check_window_space(count: int, window: int, voxel_size: float) -> None:
-    """Refuse, before any window is made, ``count`` window fields (float32, window^3) that the
-    temporary folder has no room for."""
-    import shutil
-    folder = tempfile.gettempdir()
-    need = count * (window ** 3 * 4 + 128)
-    free = shutil.disk_usage(folder).free
-    if need > free:
-        raise NpsrError(f"--voxel-size {voxel_size:g} gives {count} windows of {window}^3, which need "
-                        f"{need / 2**30:.1f} GiB in the temporary folder {folder} ({free / 2**30:.1f} GiB free); "
-                        "use a larger --voxel-size, or set TMPDIR to a folder with more space")
-
-
 def _save_window(path: Path, field: np.ndarray, count: int) -> None:
     """One window's field into the temporary folder; a full disk is an NpsrError."""
     try:
@@ -103,29 +71,11 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
         A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given.
     """
     raw, n = check_cloud(points, normals)
-    check_number("voxel_size (--voxel-size)", voxel_size, 0.0, low_open=True)
-    check_resolution(window, 0, 0, 1, budget=method.max_memory, name="window (--window)")
-    if overlap % 2 or not 2 <= overlap <= window // 2:
-        raise NpsrError(f"overlap (--overlap) must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
+    plan_windows(raw, voxel_size, window, overlap, budget=method.max_memory)
     if trim is not None:
         check_number("trim (--trim)", trim, 0.0, low_open=True)
     half, stride = overlap // 2, window - overlap
-    edge = float((raw.max(axis=0) - raw.min(axis=0)).max())
-    if edge / voxel_size < MIN_VOXELS:
-        raise NpsrError(f"--voxel-size {voxel_size:g} is too large: the cloud ({edge:.3g} across) would span "
-                        f"{edge / voxel_size:.3g} voxels (at least {MIN_VOXELS}); use --voxel-size {edge / MIN_VOXELS:.3g} or smaller")
-    if edge / voxel_size > MAX_VOXELS:
-        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: the cloud ({edge:.3g} across) would span "
-                        f"{edge / voxel_size:.3g} voxels (at most {MAX_VOXELS:g})")
     method.check_grid(window, points=len(raw), name="window (--window)")
-    origin = raw.min(axis=0) - 2 * voxel_size          # global voxel g has its centre at origin + (g + 0.5) S
-    g0 = (raw - origin) / voxel_size
-    count = len(np.unique(np.floor(g0 / stride).astype(np.int64), axis=0))
-    densest = _densest_window(g0, stride, half, window)
-    if densest < WINDOW_POINTS:
-        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: no window of {window}^3 voxels holds "
-                        f"{WINDOW_POINTS} points (the densest holds {densest}); use a larger --voxel-size")
-    _check_window_space(count, window, voxel_size)
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
     origin = p.min(axis=0) - 2 * voxel_size            # global voxel g has its centre at origin + (g + 0.5) S

@@ -155,3 +155,25 @@ def test_scenes_take_any_field_method_from_the_registry():
     assert mesh.is_watertight
     d = cKDTree(p).query(trimesh.sample.sample_surface(mesh, 5000, seed=0)[0])[0] / 0.04
     assert np.median(d) < 0.5, np.median(d)
+
+
+def test_a_millimetre_cloud_with_a_metre_voxel_is_refused_before_the_model_loads(tmp_path):
+    """The pre-flight needs only the points: the refusal comes before the weights are read (here they
+    do not exist), and it gives the window count, the cost and a voxel size near the points' spacing."""
+    import subprocess
+    import sys
+
+    from npsr.io import write_cloud_ply
+    from npsr.windows import spacing
+    p, n = _three_shapes(20000)
+    p = p * 300.0                                                  # millimetres
+    src = tmp_path / "mm.ply"
+    write_cloud_ply(p, n, src)
+    r = subprocess.run([sys.executable, "-m", "npsr", "reconstruct", str(src), "-o", str(tmp_path / "o.ply"),
+                        "--voxel-size", "0.01", "--weights", str(tmp_path / "missing.safetensors")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "windows of 96^3" in r.stderr and "GiB" in r.stderr and "missing" not in r.stderr, r.stderr
+    suggested = float(r.stderr.split("use --voxel-size ")[1].split()[0])
+    assert 0.5 < suggested / spacing(p) < 2.0
+    assert not (tmp_path / "o.ply").exists()

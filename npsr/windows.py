@@ -1,0 +1,109 @@
+"""The pre-flight of a windowed scene: window geometry, counts, cost and refusals, before any work.
+
+A scene is cut into blocks of ``stride = window - overlap`` voxels; block ``b``'s window spans the
+global voxels ``[b stride - overlap / 2, + window)``, and global voxel ``g`` has its centre at
+``origin + (g + 0.5) voxel_size`` (``grid.cell_centres``). ``plan_windows`` needs only the points
+(numpy, no model), so a setting that cannot work is refused in well under a second with the numbers
+and a voxel size that fits the cloud.
+"""
+from __future__ import annotations
+
+import itertools
+import shutil
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+
+from .checks import check_count, check_number, check_resolution
+from .errors import NpsrError
+
+MIN_VOXELS = 8          # the cloud's longest edge spans at least this many voxels
+MAX_VOXELS = 2 ** 40    # ... and at most this many (voxel indices stay exact in float64 and int64)
+WINDOW_POINTS = 10      # a window with fewer points is left empty
+FINEST = 0.25           # voxels finer than this share of the points' spacing leave the surface in holes
+SPACING_SAMPLE = 4000   # points whose nearest-neighbour distance gives the spacing
+
+
+@dataclass(frozen=True)
+class WindowPlan:
+    """What a windowed run will do: ``windows`` fields of ``window``^3, ``temp_bytes`` of temporary
+    files, about ``seconds``; ``spacing`` is the points' median nearest-neighbour distance (input units)."""
+
+    windows: int
+    window: int
+    densest: int
+    temp_bytes: int
+    seconds: float
+    spacing: float
+
+    def describe(self) -> str:
+        return (f"{self.windows} windows of {self.window}^3, about {self.seconds:.0f} s and "
+                f"{self.temp_bytes / 2**30:.2f} GiB of temporary files")
+
+
+def densest_window(g: np.ndarray, stride: int, half: int, window: int) -> int:
+    """The most points that one window holds, for (N, 3) points in global voxel units: a point lies in
+    the windows of at most two blocks along each axis (window b spans [b stride - half, + window))."""
+    base = np.floor((g + half) / stride).astype(np.int64)
+    found = []
+    for d in itertools.product((0, -1), repeat=3):
+        b = base + np.array(d)
+        u = g - (b * stride - half)
+        found.append(b[((u >= 0) & (u < window)).all(axis=1)])
+    _, counts = np.unique(np.concatenate(found), axis=0, return_counts=True)
+    return int(counts.max()) if len(counts) else 0
+
+
+def spacing(points: np.ndarray, sample: int = SPACING_SAMPLE) -> float:
+    """Median distance from a point to its nearest neighbour, on an evenly strided subset (input units)."""
+    from .knn import knn
+    sub = points[:: max(1, len(points) // sample)]
+    d = knn(points, sub, k=2)[0][:, 1]
+    d = d[np.isfinite(d) & (d > 0)]
+    return float(np.median(d)) if len(d) else 0.0
+
+
+def _round(x: float) -> str:
+    return f"{float(f'{x:.2g}'):g}"
+
+
+def plan_windows(points: np.ndarray, voxel_size: float, window: int, overlap: int,
+                 budget: float | None = None) -> WindowPlan:
+    """Check a windowed run of the (N, 3) ``points`` (input units) and say what it will cost; every
+    refusal is an NpsrError that names the flag, the numbers and a setting that works."""
+    check_number("voxel_size (--voxel-size)", voxel_size, 0.0, low_open=True)
+    check_resolution(window, 0, 0, 1, budget=budget, name="window (--window)")
+    check_count("overlap (--overlap)", overlap, 2, window // 2)
+    if overlap % 2:
+        raise NpsrError(f"overlap (--overlap) must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
+    half, stride = overlap // 2, window - overlap
+    edge = float((points.max(axis=0) - points.min(axis=0)).max())
+    if edge / voxel_size < MIN_VOXELS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too large: the cloud ({edge:.3g} across) would span "
+                        f"{edge / voxel_size:.3g} voxels (at least {MIN_VOXELS}); use --voxel-size {edge / MIN_VOXELS:.3g} or smaller")
+    if edge / voxel_size > MAX_VOXELS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: the cloud ({edge:.3g} across) would span "
+                        f"{edge / voxel_size:.3g} voxels (at most {MAX_VOXELS:g}); "
+                        f"use --voxel-size {_round(max(spacing(points), edge / 4096))} (about the points' spacing)")
+    gap = spacing(points)
+    g = (points - points.min(axis=0)) / voxel_size + 2
+    windows = len(np.unique(np.floor(g / stride).astype(np.int64), axis=0))
+    densest = densest_window(g, stride, half, window)
+    from .progress import expected_seconds
+    plan = WindowPlan(windows, window, densest, windows * (window ** 3 * 4 + 128),
+                      windows * expected_seconds(min(len(points), densest), window), gap)
+    suggest = f"use --voxel-size {_round(gap)} (about the points' spacing, {gap:.3g})"
+    if densest < WINDOW_POINTS:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: no window of {window}^3 voxels holds "
+                        f"{WINDOW_POINTS} points (the densest holds {densest}; {plan.describe()}); {suggest}")
+    if gap > 0 and voxel_size < FINEST * gap:
+        raise NpsrError(f"--voxel-size {voxel_size:g} is too small for points {gap:.3g} apart: the surface would "
+                        f"come out in holes ({plan.describe()}); {suggest}")
+    folder = tempfile.gettempdir()
+    free = shutil.disk_usage(folder).free
+    if plan.temp_bytes > free:
+        raise NpsrError(f"--voxel-size {voxel_size:g} gives {windows} windows of {window}^3, which need "
+                        f"{plan.temp_bytes / 2**30:.1f} GiB in the temporary folder {folder} ({free / 2**30:.1f} GiB free); "
+                        "use a larger --voxel-size, or set TMPDIR to a folder with more space")
+    return plan
