@@ -21,7 +21,6 @@ from .checks import check_fields
 from .errors import NpsrError
 from .layers import SpectralConv3d
 from .grid import DEFAULT_EXTENT
-from .rasterize import DEFAULT_SIGMA
 
 
 @dataclass
@@ -29,16 +28,16 @@ class FNOConfig:
     """Everything that defines a model and the inputs it expects (saved beside its weights)."""
 
     width: int = 16
-    modes: int = 10          # +-10 frequencies per axis ("k_max = 20")
+    modes: int = 8           # +-8 frequencies per axis
     blocks: int = 4
-    dropout: float = 0.05
-    proj_hidden: int = 64
+    dropout: float = 0.0
+    proj_hidden: int = 32
     input_kind: str = "divergence"  # "divergence" (paper), "normals" (ablation, Table 8) or "indicator"
     dpsr_channel: bool = True       # the classical solution as an extra input channel (implied by "indicator")
     coords: bool = True             # three grid-coordinate channels
-    sigma: float = DEFAULT_SIGMA    # rasteriser smoothing, box units (a floor when the two below are set)
-    sigma_voxels: float = 0.0       # ... at least this many voxels of the grid being built
-    sigma_noise: float = 0.0        # ... at least this multiple of the cloud's estimated noise (box units)
+    sigma: float = 0.0              # rasteriser smoothing, box units (a floor when the two below are set)
+    sigma_voxels: float = 0.5       # ... at least this many voxels of the grid being built
+    sigma_noise: float = 0.75       # ... at least this multiple of the cloud's estimated noise (box units)
     block: str = "fourier"          # "fourier" (paper) or "conv3d" (3x3x3 periodic convolutions, Table 6)
     extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
     residual: bool = False          # output 0.5 + a * (DPSR channel) + network: the network learns a correction

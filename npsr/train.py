@@ -30,6 +30,7 @@ from .sampling import corrupt
 from .weights import atomic_save_file, load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
+RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "init")  # how a run executes
 RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "config.json", "log.jsonl")  # what a run writes in out
 
 
@@ -37,13 +38,13 @@ RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "config.json"
 class TrainConfig:
     out: str = "runs/default"
     cache: str = "cache"
-    shapes: int = 800            # generated training shapes (seeds 0 .. shapes-1)
+    shapes: int = 320            # generated training shapes (seeds 0 .. shapes-1)
     val_shapes: int = 8          # held-back generated shapes (seeds VAL_SEED0 ..)
     seed: int = 0
-    steps: int = 3000
-    batch: int = 8
-    resolution: int = 32
-    lr: float = 2.5e-3
+    steps: int = 300
+    batch: int = 4
+    resolution: int = 64
+    lr: float = 0.001
     weight_decay: float = 1e-4
     lr_final: float = 0.1        # cosine decay to lr * lr_final
     min_points: int = 1000
@@ -57,8 +58,8 @@ class TrainConfig:
     surface_weight: float = 0.0  # extra loss weight on voxels inside the ramp (0 < target < 1)
     target_gain: float = 1.0     # steepen the cached ramp: clip(0.5 + gain (occ - 0.5)), i.e. width / gain
     thin_walls: bool = False     # narrow the ramp to the local thickness where a body is thinner (occupancy.narrow_thin)
-    val_every: int = 250
-    ckpt_every: int = 100
+    val_every: int = 100
+    ckpt_every: int = 25
     threads: int = 2
     workers: int = 2             # processes preparing shapes
     surface_points: int = 50000  # Poisson-disk samples cached per shape
@@ -87,6 +88,12 @@ class TrainConfig:
             raise NpsrError(f"resolution must be a positive multiple of 8, got {self.resolution}")
         if not self.out:
             raise NpsrError("out must name a folder")
+
+    def recipe(self) -> dict:
+        """The fields that decide the trained weights (all but ``RUN_FIELDS``), the model's included:
+        what a model card records, and what the defaults of this class are for the shipped model."""
+        d = asdict(self)
+        return {k: v for k, v in d.items() if k not in RUN_FIELDS}
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":

@@ -1,6 +1,11 @@
 """Turn a finished training run into the shipped default model (float16 safetensors + model card).
 
-    python scripts/ship_default.py runs/default --eval-summary runs/eval_dev/summary.md
+    python scripts/ship_default.py runs/finetune64 --init-note "..."
+    python scripts/ship_default.py --recard configs/finetune64.json   # the shipped tensors, card refreshed
+
+The card's ``recipe`` is the run's ``TrainConfig.recipe()``; tests/test_default_model.py checks that
+the ``TrainConfig`` defaults equal it. ``--recard`` rewrites the card of the shipped weights (tensors
+unchanged) with the recipe of the config that trained them, for cards written before the field existed.
 """
 from __future__ import annotations
 
@@ -11,7 +16,8 @@ from pathlib import Path
 
 import torch
 
-from npsr.weights import default_weights_path, load_model, save_model
+from npsr.train import TrainConfig
+from npsr.weights import default_weights_path, load_model, read_metadata, save_model
 
 
 def write_card_md(card: dict, path: Path) -> None:
@@ -27,15 +33,38 @@ def write_card_md(card: dict, path: Path) -> None:
     text = (f"# Model card: {card['name']}\n\nThe weights ship inside the package as `npsr/weights/default.safetensors` "
             "(float16, safetensors); the same card is in the file's metadata and in `npsr/weights/MODEL_CARD.json`. "
             "Written by `scripts/ship_default.py`.\n\n| field | value |\n|---|---|\n" + "\n".join(rows(card)) + "\n")
+    old = path.read_text() if path.exists() else ""
+    if "\n## " in old:  # the hand-written sections after the table are kept
+        text += old[old.index("\n## "):]
     path.write_text(text)
+
+
+def recard(config: Path) -> None:
+    """Add the recipe of ``config`` to the shipped weights' card; the tensors are written back unchanged."""
+    out = default_weights_path()
+    card = json.loads(read_metadata(out)["npsr_card"])
+    card["recipe"] = TrainConfig.from_dict(json.loads(config.read_text())).recipe()
+    _write(load_model(out), card, out)
+
+
+def _write(model, card: dict, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_model(model, out, half=True, extra={"npsr_card": json.dumps(card)})
+    (out.parent / "MODEL_CARD.json").write_text(json.dumps(card, indent=1) + "\n")
+    write_card_md(card, Path(__file__).resolve().parent.parent / "docs" / "model_card.md")
+    print(json.dumps(card, indent=1))
+    print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB)")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("run")
+    ap.add_argument("run", nargs="?")
+    ap.add_argument("--recard", type=Path, help="a config: refresh the shipped card's recipe from it, tensors unchanged")
     ap.add_argument("--init-note", default="", help="how the init weights of a fine-tuning run were trained")
     ap.add_argument("--machine", default=f"{platform.machine()} CPU, {torch.get_num_threads()} threads, no GPU")
     a = ap.parse_args()
+    if a.recard:
+        return recard(a.recard)
     run = Path(a.run)
     cfg = json.loads((run / "config.json").read_text())
     rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
@@ -68,17 +97,11 @@ def main() -> None:
         "validation_protocol": "8 held-out generated shapes (seeds 10000000..), 3000 points, noise 0.005, "
                                "Chamfer-L1 and F-score@1% in the unit box",
         "model": cfg["model"],
+        "recipe": TrainConfig.from_dict(cfg).recipe(),
         "smoothing": "sigma = max({sigma}, {sigma_voxels} voxel, {sigma_noise} x estimated noise) in box units "
                      "(npsr.features.smoothing)".format(**{k: cfg["model"].get(k, 0) for k in ("sigma", "sigma_voxels", "sigma_noise")}),
     }
-    model = load_model(run / "model.safetensors")
-    out = default_weights_path()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_model(model, out, half=True, extra={"npsr_card": json.dumps(card)})
-    (out.parent / "MODEL_CARD.json").write_text(json.dumps(card, indent=1) + "\n")
-    write_card_md(card, Path(__file__).resolve().parent.parent / "docs" / "model_card.md")
-    print(json.dumps(card, indent=1))
-    print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB)")
+    _write(load_model(run / "model.safetensors"), card, default_weights_path())
 
 
 if __name__ == "__main__":

@@ -61,3 +61,15 @@ def test_runs_at_32_48_and_96_without_retraining(rec):
         mesh = rec.reconstruct(p, n, res)
         assert mesh.is_watertight
         assert compare_meshes(mesh, gt, samples=20_000).chamfer_l1 < 0.01
+
+
+def test_the_training_defaults_are_the_shipped_models_recipe():
+    """`npsr train` with no flags runs the recipe of the shipped weights' last stage: the dataclass
+    defaults equal the recipe recorded in the card inside the weights file."""
+    import json
+
+    from npsr.train import TrainConfig
+    from npsr.weights import default_weights_path, read_metadata
+    card = json.loads(read_metadata(default_weights_path())["npsr_card"])
+    assert TrainConfig().recipe() == card["recipe"]
+    assert card["recipe"]["model"] == card["model"] | {"residual": False}
