@@ -30,16 +30,29 @@ def _runnable() -> int | None:
         return None
 
 
+def _own_runnable() -> int:
+    """This process's threads that are runnable now (torch's idle workers may still be spinning)."""
+    count = 0
+    try:
+        for t in os.listdir("/proc/self/task"):
+            with open(f"/proc/self/task/{t}/stat") as f:
+                count += f.read().rsplit(")", 1)[1].split()[0] == "R"
+    except (OSError, IndexError):
+        return 1
+    return max(1, count)
+
+
 def free_cores(samples: int = 3, interval: float = 0.005) -> int:
-    """Cores not held by other runnable tasks (at least 1; all of them where this cannot be read).
-    The fewest other tasks over ``samples`` readings ``interval`` seconds apart counts."""
+    """Cores not held by other processes' runnable tasks (at least 1; all of them where this cannot
+    be read). The fewest other tasks over ``samples`` readings ``interval`` seconds apart counts."""
     cores = _cores()
     seen = []
     for i in range(samples):
+        own = _own_runnable()
         r = _runnable()
         if r is None:
             return cores
-        seen.append(r - 1)  # this process is one of them
+        seen.append(r - own)  # this process's own threads are not competition
         if i + 1 < samples:
             time.sleep(interval)
     return max(1, cores - max(0, min(seen)))

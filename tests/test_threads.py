@@ -12,6 +12,7 @@ from npsr.errors import NpsrError
 
 def test_free_cores_subtracts_the_other_runnable_tasks(monkeypatch):
     monkeypatch.setattr(threads, "_cores", lambda: 8)
+    monkeypatch.setattr(threads, "_own_runnable", lambda: 1)
     readings = iter([4, 3, 5])                     # this process included: 3, 2 and 4 others
     monkeypatch.setattr(threads, "_runnable", lambda: next(readings))
     assert threads.free_cores(interval=0) == 6      # the fewest others count
