@@ -24,6 +24,7 @@ from .features import make_inputs, smoothing
 from .model import FNO3d
 from .grid import UnitBox, normalize_torch
 from .knn import neighbours
+from .merge import merge_dense
 from .io import cloud_of
 from .orientation import PART_K, fix_inverted
 from .poisson import dpsr
@@ -87,13 +88,16 @@ class GridMethod:
         progress("field")
         return self.field(p, n, resolution)
 
-    def _prepare(self, points, normals, progress: Callable[[str], None] = quiet
+    def _prepare(self, points, normals, resolution: int, progress: Callable[[str], None] = quiet
                  ) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
         """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
-        on the device."""
+        on the device; a cloud denser than the ``resolution`` grid can use is merged (``merge``)."""
         p64, n64 = check_cloud(*cloud_of(points, normals, fix_orientation=self.fix_orientation))
         box = UnitBox.fit(p64, self.extent)
-        p = torch.as_tensor(box.forward(p64), dtype=torch.float32, device=self.device)
+        pb, n64 = merge_dense(box.forward(p64), n64, resolution)
+        if len(pb) < len(p64):
+            p64 = box.inverse(pb)
+        p = torch.as_tensor(pb, dtype=torch.float32, device=self.device)
         # one neighbour query for the orientation check and the denoising
         idx = neighbours(p.cpu().double().numpy(), max(DENOISE_K, PART_K + 1)) \
             if self.fix_orientation or self.denoise > 0 else None
@@ -119,7 +123,7 @@ class GridMethod:
             n = torch.nn.functional.normalize(normals.to(self.device), dim=1)
             p = denoise(normalize_torch(points.to(self.device), self.extent), n, self.denoise)
         else:
-            _, p, n = self._prepare(points, normals)
+            _, p, n = self._prepare(points, normals, r)
         return self.field(p, n, r)[0]
 
     def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points",
@@ -144,7 +148,7 @@ class GridMethod:
 
     def _reconstruct(self, points, normals, r: int, threshold: str, progress: Callable[[str], None]) -> trimesh.Trimesh:
         progress("normals")
-        box, p, n = self._prepare(points, normals, progress)
+        box, p, n = self._prepare(points, normals, r, progress)
         with torch.inference_mode():
             field = self._solve(p, n, r, progress)[0].float().cpu().numpy()
         progress("mesh")
