@@ -54,9 +54,9 @@ def _check_options(a: argparse.Namespace) -> None:
     if a.viewpoint and not a.estimate_normals:
         raise NpsrError("--viewpoint orients estimated normals: add --estimate-normals")
     _viewpoint(a.viewpoint)
+    if a.trim is not None:
+        check_number("--trim", a.trim, 0.0, low_open=True)
     if a.voxel_size is None:
-        if a.trim is not None:
-            raise NpsrError("--trim drops faces of a windowed reconstruction: add --voxel-size")
         check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--resolution")
         return
     check_number("--voxel-size", a.voxel_size, 0.0, low_open=True)
@@ -64,8 +64,6 @@ def _check_options(a: argparse.Namespace) -> None:
     check_count("--overlap", a.overlap, 2, a.window // 2)
     if a.overlap % 2:
         raise NpsrError(f"--overlap must be even, got {a.overlap}")
-    if a.trim is not None:
-        check_number("--trim", a.trim, 0.0, low_open=True)
 
 
 def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
@@ -144,7 +142,7 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool):
         mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
     else:
-        mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold, progress=stage)
+        mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold, progress=stage, trim=a.trim)
         grid = f"resolution {a.resolution}"
     dt = time.perf_counter() - t
     if cloud.colors is not None:
@@ -301,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--window", type=int, default=96, help="voxels per window edge with --voxel-size (default 96)")
     r.add_argument("--overlap", type=int, default=32, help="voxels shared by neighbouring windows (default 32)")
     r.add_argument("--trim", type=float, metavar="VOXELS",
-                   help="with --voxel-size: drop faces farther than this from every point (an open mesh of the scanned surfaces)")
+                   help="drop faces farther than this many voxels from every point (an open mesh of the scanned surfaces)")
     r.add_argument("--threads", type=_thread_count, default="auto",
                    help="CPU threads (default auto: the cores no other running task holds now, at most torch's count)")
     r.add_argument("--progress", choices=["auto", "always", "never"], default="auto",

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import trimesh
 
-from .checks import check_cloud, check_resolution
+from .checks import check_cloud, check_number, check_resolution
 from .denoise import DENOISE_ITERATIONS, DENOISE_K, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
@@ -30,6 +30,7 @@ from .orientation import PART_K, fix_inverted
 from .poisson import dpsr
 from .progress import quiet
 from .threads import limited_threads
+from .trim import open_mesh
 from .weights import load_model
 
 
@@ -127,7 +128,7 @@ class GridMethod:
         return self.field(p, n, r)[0]
 
     def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points",
-                    progress: Callable[[str], None] | None = None) -> trimesh.Trimesh:
+                    progress: Callable[[str], None] | None = None, trim: float | None = None) -> trimesh.Trimesh:
         """Watertight mesh of an oriented cloud, in the input's coordinates.
 
         ``points`` is an (N, 3) array with (N, 3) ``normals``, or a ``trimesh.Trimesh`` (sampled by
@@ -140,13 +141,19 @@ class GridMethod:
 
         ``progress``: called with each stage's name as it starts ("normals", "denoise", "field",
         "network", "mesh"; ``progress.Stages`` draws them).
+
+        ``trim``: drop the faces farther than this many voxels from every point, for an open surface
+        (``npsr.trim``); the mesh then carries the vertex attribute ``point_distance`` (voxels).
         """
         progress = quiet if progress is None else progress
         r = self._check_resolution(resolution, points=_point_count(points))
+        if trim is not None:
+            check_number("trim", trim, 0.0, low_open=True)
         with limited_threads(self.threads):
-            return self._reconstruct(points, normals, r, threshold, progress)
+            return self._reconstruct(points, normals, r, threshold, progress, trim)
 
-    def _reconstruct(self, points, normals, r: int, threshold: str, progress: Callable[[str], None]) -> trimesh.Trimesh:
+    def _reconstruct(self, points, normals, r: int, threshold: str, progress: Callable[[str], None],
+                     trim: float | None = None) -> trimesh.Trimesh:
         progress("normals")
         box, p, n = self._prepare(points, normals, r, progress)
         with torch.inference_mode():
@@ -157,6 +164,10 @@ class GridMethod:
                                 points=p.cpu().numpy(), normals=n.cpu().numpy())
         except ValueError as e:
             raise NpsrError(f"no surface found: {e}") from None
+        if trim is not None:
+            mesh = open_mesh(mesh, p.cpu().double().numpy(), 1.0 / r, trim)
+            if not len(mesh.faces):
+                raise NpsrError(f"no surface within trim = {trim:g} voxels of the points")
         mesh.vertices = box.inverse(mesh.vertices)
         return mesh
 

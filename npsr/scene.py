@@ -32,6 +32,7 @@ from .grid import cell_centres
 from .knn import within
 from .methods import FieldMethod
 from .threads import limited_threads
+from .trim import point_distance, trim_faces
 from .windows import WINDOW_POINTS, plan_windows
 
 
@@ -154,12 +155,14 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     v, f = np.concatenate(verts), np.concatenate(faces)
     v, f = _merge_block_faces(v, f, stride)
     v, f = _drop_unsupported(v, f, g - 0.5)
+    support = (raw - origin) / voxel_size - 0.5                # the raw points, in global voxel units
     if trim is not None:
-        far = ~within((raw - origin) / voxel_size - 0.5, v[f].mean(axis=1), trim)
-        v, f = _compact(v, f[~far])
+        v, f, _ = trim_faces(v, f, support, 1.0, trim)
     if not len(f):
         raise NpsrError("no surface found near the points")
-    return trimesh.Trimesh(vertices=cell_centres(v, origin, voxel_size), faces=f, process=False)
+    mesh = trimesh.Trimesh(vertices=cell_centres(v, origin, voxel_size), faces=f, process=False)
+    mesh.vertex_attributes["point_distance"] = point_distance(v, support, 1.0).astype(np.float32)
+    return mesh
 
 
 def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

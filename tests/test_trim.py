@@ -1,0 +1,52 @@
+"""Open surfaces (npsr.trim): a room scanned from inside comes out without slabs behind its walls."""
+import numpy as np
+import trimesh
+
+from npsr.methods import make_method
+from npsr.trim import point_distance
+
+
+def _room(count=20000, seed=0):
+    """Points on the floor and four walls of a 4 x 3 x 2.5 room (no ceiling), normals into the room."""
+    rng = np.random.default_rng(seed)
+    size = np.array([4.0, 3.0, 2.5])
+    faces = [(2, 0.0, 1.0), (0, 0.0, 1.0), (0, 1.0, -1.0), (1, 0.0, 1.0), (1, 1.0, -1.0)]  # axis, side, normal sign
+    p = rng.uniform(0, 1, (count, 3)) * size
+    which = rng.integers(len(faces), size=count)
+    n = np.zeros((count, 3))
+    for i, (axis, side, sign) in enumerate(faces):
+        m = which == i
+        p[m, axis] = side * size[axis]
+        n[m, axis] = sign
+    return p, n
+
+
+def test_a_room_from_inside_has_no_slabs_when_trimmed(tmp_path):
+    p, n = _room()
+    dpsr = make_method("dpsr")
+    dpsr.fix_orientation = False                               # the scanner's normals, into the room
+    closed = dpsr.reconstruct(p, n, 64)
+    voxel = float(np.ptp(p, axis=0).max()) / (dpsr.extent * 64)
+    far = lambda mesh: (point_distance(mesh.triangles_center, p, voxel) > 3).mean()
+    assert closed.is_watertight and far(closed) > 0.1          # the slabs behind the walls
+    room = dpsr.reconstruct(p, n, 64, trim=3)
+    assert not room.is_watertight and far(room) <= 0.01
+    d = point_distance(p[::20], trimesh.sample.sample_surface(room, 50000, seed=0)[0], voxel)
+    assert np.percentile(d, 99) < 1.5                          # and every wall is still there
+    assert room.vertex_attributes["point_distance"].shape == (len(room.vertices),)
+
+
+def test_trim_from_the_command_line_writes_point_distance(tmp_path):
+    import subprocess
+    import sys
+
+    from npsr.io import write_cloud_ply
+    p, n = _room(8000)
+    src, out = tmp_path / "room.ply", tmp_path / "mesh.ply"
+    write_cloud_ply(p, n, src)
+    r = subprocess.run([sys.executable, "-m", "npsr", "reconstruct", str(src), "-o", str(out), "--method", "dpsr",
+                        "--resolution", "48", "--trim", "3", "--keep-orientation"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    mesh = trimesh.load(out, process=False)
+    assert b"property float point_distance" in out.read_bytes()[:400]
+    assert len(mesh.faces) > 1000 and not mesh.is_watertight
