@@ -256,7 +256,7 @@ FAULTS = [
     ("voxel-size-nan", "reconstruct {ok} -o {o} --voxel-size nan", "--voxel-size", {}),
     ("voxel-size-inf", "reconstruct {ok} -o {o} --voxel-size inf", "--voxel-size", {}),
     ("voxel-size-finer-than-points", "reconstruct {ok} -o {o} --voxel-size 0.002 --weights {w}", "points' spacing", {}),
-    ("trim-negative", "reconstruct {ok} -o {o} --trim -5", "--trim", {}),
+    ("trim-negative-one-grid", "reconstruct {ok} -o {o} --trim -5", "--trim", {}),
     ("trim-negative", "reconstruct {ok} -o {o} --voxel-size 0.05 --trim -5", "--trim", {}),
     ("trim-nan", "reconstruct {ok} -o {o} --voxel-size 0.05 --trim nan", "--trim", {}),
     # the other options
