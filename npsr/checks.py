@@ -24,7 +24,7 @@ def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64) if normals is not None else None
     if n is None:
-        raise NpsrError("the point cloud has no normals: use --estimate-normals (estimate_normals in Python) or a file with nx ny nz")
+        raise NpsrError("the point cloud has no normals: use `estimate_normals` or a file with nx ny nz")
     if p.ndim != 2 or p.shape[1] != 3:
         raise NpsrError(f"points must have shape (N, 3), got {p.shape}")
     if n.ndim != 2 or n.shape[1] != 3:
@@ -92,7 +92,7 @@ BUDGET_ENV = "NPSR_MEMORY_BUDGET"  # GiB; the default budget is the memory avail
 def memory_budget(budget: float | None = None) -> tuple[int, str]:
     """(bytes, where the number came from): ``budget`` GiB, else $NPSR_MEMORY_BUDGET GiB, else MemAvailable."""
     if budget is not None:
-        src = "--max-memory"
+        src = "`max_memory`"
     elif os.environ.get(BUDGET_ENV):
         try:
             budget = float(os.environ[BUDGET_ENV])
@@ -139,7 +139,7 @@ def check_memory(need: int, what: str, budget: float | None = None, way_out: str
 
 def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_channels: int = 5,
                      budget: float | None = None, autograd: bool = False, batch: int = 1, points: int = 0,
-                     parameters: int = 0, name: str = "resolution") -> int:
+                     parameters: int = 0, name: str = "`resolution`") -> int:
     """A positive multiple of 8 (at most ``MAX_RESOLUTION``) whose grid, with ``points`` points and a model
     of ``parameters`` parameters, fits in the memory budget (GiB; see ``memory_budget``)."""
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
@@ -148,7 +148,7 @@ def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_chan
     if r <= 0 or r % 8:
         raise NpsrError(f"{name} must be a positive multiple of 8, got {r}")
     if r > MAX_RESOLUTION:
-        raise NpsrError(f"{name} {r} is over the largest grid, {MAX_RESOLUTION}: use --voxel-size to reconstruct in windows")
+        raise NpsrError(f"{name} {r} is over the largest grid, {MAX_RESOLUTION}: use `voxel_size` to reconstruct in windows")
     have, src = memory_budget(budget)
     est = lambda q: estimate_bytes(q, width, proj_hidden, in_channels, autograd, batch=batch, points=points,
                                    parameters=parameters)
@@ -159,11 +159,11 @@ def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_chan
         q = min(q + 16, r - 8)  # the cube root is exact up to round-off: step down to the largest that fits
         while q >= 8 and est(q) > have:
             q -= 8
-        way_out = (f"use --resolution {q} or lower" if q >= 8 else "use fewer points" if points and est(0) > have
+        way_out = (f"use `resolution` {q} or lower" if q >= 8 else "use fewer points" if points and est(0) > have
                    else "free some memory")
         what = f"{name} {r}" + (f" with {points} points" if points else "")
         raise NpsrError(f"{what} needs about {need / 2**30:.1f} GiB but the budget is {have / 2**30:.1f} GiB "
-                        f"({src}); {way_out}, or --voxel-size to reconstruct in windows")
+                        f"({src}); {way_out}, or `voxel_size` to reconstruct in windows")
     return r
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -361,8 +362,19 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+# the API's parameters that library messages name in backquotes, and the flags that set them
+FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overlap", "trim": "--trim",
+         "resolution": "--resolution", "max_memory": "--max-memory", "estimate_normals": "--estimate-normals",
+         "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out"}
+
+
+def _flags(message: str) -> str:
+    """A library message as the command line says it: ```voxel_size``` -> --voxel-size."""
+    return re.sub(r"`([\w=]+)`", lambda m: FLAGS.get(m.group(1), m.group(1)), message)
+
+
 def _warn(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f"npsr: warning: {message}", file=sys.stderr)
+    print(f"npsr: warning: {_flags(str(message))}", file=sys.stderr)
 
 
 class Terminated(BaseException):
@@ -384,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         return args.func(args)
     except NpsrError as e:
-        print(f"npsr: error: {e}", file=sys.stderr)
+        print(f"npsr: error: {_flags(str(e))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("npsr: interrupted", file=sys.stderr)

@@ -136,7 +136,7 @@ def open_results(csv_path: Path) -> tuple[set[tuple[str, str, str, str]], Binary
     rows = list(csv.reader(StringIO(keep.decode("utf-8", errors="replace"), newline="")))
     if rows and rows[0] != FIELDS:
         raise NpsrError(f"{csv_path} has other columns than npsr's results ({', '.join(rows[0][:4])}, ...); "
-                        f"use another --out")
+                        f"use another `out`")
     if len(keep) < len(data):
         os.truncate(csv_path, len(keep))
         print(f"npsr: note: dropped a torn last line of {csv_path}; it is scored again", file=sys.stderr)

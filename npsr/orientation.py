@@ -149,7 +149,7 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     if viewpoint is not None and not scene and np.shape(viewpoint) == (3,) and inside_hull(p, viewpoint):
         warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
                       "normals: orienting them by propagation instead (a scene scanned from inside needs "
-                      "voxel_size, --voxel-size)", stacklevel=2)
+                      "`voxel_size`)", stacklevel=2)
         viewpoint = None
     if viewpoint is not None:
         return orient_normals(p, estimate_normals(p, k), viewpoint, k)

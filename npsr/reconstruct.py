@@ -106,7 +106,7 @@ class GridMethod:
             n64, flipped, total = fix_inverted(p64, n64, neighbours=idx)
             if flipped:
                 warnings.warn(f"the normals of {flipped} of {total} connected parts pointed inwards and were "
-                              "flipped (fix_orientation=False, --keep-orientation, keeps them)", stacklevel=3)
+                              "flipped (`fix_orientation=False` keeps them)", stacklevel=3)
         n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
         progress("denoise")
         return box, denoise(p, n, self.denoise, neighbours=idx), n

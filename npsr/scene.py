@@ -74,9 +74,9 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     raw, n = check_cloud(points, normals)
     plan_windows(raw, voxel_size, window, overlap, budget=method.max_memory)
     if trim is not None:
-        check_number("trim (--trim)", trim, 0.0, low_open=True)
+        check_number("`trim`", trim, 0.0, low_open=True)
     half, stride = overlap // 2, window - overlap
-    method.check_grid(window, points=len(raw), name="window (--window)")
+    method.check_grid(window, points=len(raw), name="`window`")
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
     origin = p.min(axis=0) - 2 * voxel_size            # global voxel g has its centre at origin + (g + 0.5) S

@@ -286,7 +286,7 @@ def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
     from safetensors.torch import load_file
     from .weights import read_metadata
     path = out / "ckpt.safetensors"
-    again = "use --no-resume to start over"
+    again = "use `resume=False` to start over"
     try:
         meta = json.loads(read_metadata(path)["npsr_ckpt"])
         t = load_file(str(path))

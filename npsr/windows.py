@@ -72,20 +72,20 @@ def plan_windows(points: np.ndarray, voxel_size: float, window: int, overlap: in
                  budget: float | None = None) -> WindowPlan:
     """Check a windowed run of the (N, 3) ``points`` (input units) and say what it will cost; every
     refusal is an NpsrError that names the flag, the numbers and a setting that works."""
-    check_number("voxel_size (--voxel-size)", voxel_size, 0.0, low_open=True)
-    check_resolution(window, 0, 0, 1, budget=budget, name="window (--window)")
-    check_count("overlap (--overlap)", overlap, 2, window // 2)
+    check_number("`voxel_size`", voxel_size, 0.0, low_open=True)
+    check_resolution(window, 0, 0, 1, budget=budget, name="`window`")
+    check_count("`overlap`", overlap, 2, window // 2)
     if overlap % 2:
-        raise NpsrError(f"overlap (--overlap) must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
+        raise NpsrError(f"`overlap` must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
     half, stride = overlap // 2, window - overlap
     edge = float((points.max(axis=0) - points.min(axis=0)).max())
     if edge / voxel_size < MIN_VOXELS:
-        raise NpsrError(f"--voxel-size {voxel_size:g} is too large: the cloud ({edge:.3g} across) would span "
-                        f"{edge / voxel_size:.3g} voxels (at least {MIN_VOXELS}); use --voxel-size {edge / MIN_VOXELS:.3g} or smaller")
+        raise NpsrError(f"`voxel_size` {voxel_size:g} is too large: the cloud ({edge:.3g} across) would span "
+                        f"{edge / voxel_size:.3g} voxels (at least {MIN_VOXELS}); use `voxel_size` {edge / MIN_VOXELS:.3g} or smaller")
     if edge / voxel_size > MAX_VOXELS:
-        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: the cloud ({edge:.3g} across) would span "
+        raise NpsrError(f"`voxel_size` {voxel_size:g} is too small: the cloud ({edge:.3g} across) would span "
                         f"{edge / voxel_size:.3g} voxels (at most {MAX_VOXELS:g}); "
-                        f"use --voxel-size {_round(max(spacing(points), edge / 4096))} (about the points' spacing)")
+                        f"use `voxel_size` {_round(max(spacing(points), edge / 4096))} (about the points' spacing)")
     gap = spacing(points)
     g = (points - points.min(axis=0)) / voxel_size + 2
     windows = len(np.unique(np.floor(g / stride).astype(np.int64), axis=0))
@@ -93,17 +93,17 @@ def plan_windows(points: np.ndarray, voxel_size: float, window: int, overlap: in
     from .progress import expected_seconds
     plan = WindowPlan(windows, window, densest, windows * (window ** 3 * 4 + 128),
                       windows * expected_seconds(min(len(points), densest), window), gap)
-    suggest = f"use --voxel-size {_round(gap)} (about the points' spacing, {gap:.3g})"
+    suggest = f"use `voxel_size` {_round(gap)} (about the points' spacing, {gap:.3g})"
     if densest < WINDOW_POINTS:
-        raise NpsrError(f"--voxel-size {voxel_size:g} is too small: no window of {window}^3 voxels holds "
+        raise NpsrError(f"`voxel_size` {voxel_size:g} is too small: no window of {window}^3 voxels holds "
                         f"{WINDOW_POINTS} points (the densest holds {densest}; {plan.describe()}); {suggest}")
     if gap > 0 and voxel_size < FINEST * gap:
-        raise NpsrError(f"--voxel-size {voxel_size:g} is too small for points {gap:.3g} apart: the surface would "
+        raise NpsrError(f"`voxel_size` {voxel_size:g} is too small for points {gap:.3g} apart: the surface would "
                         f"come out in holes ({plan.describe()}); {suggest}")
     folder = tempfile.gettempdir()
     free = shutil.disk_usage(folder).free
     if plan.temp_bytes > free:
-        raise NpsrError(f"--voxel-size {voxel_size:g} gives {windows} windows of {window}^3, which need "
+        raise NpsrError(f"`voxel_size` {voxel_size:g} gives {windows} windows of {window}^3, which need "
                         f"{plan.temp_bytes / 2**30:.1f} GiB in the temporary folder {folder} ({free / 2**30:.1f} GiB free); "
-                        "use a larger --voxel-size, or set TMPDIR to a folder with more space")
+                        "use a larger `voxel_size`, or set TMPDIR to a folder with more space")
     return plan

@@ -81,3 +81,19 @@ def test_every_registered_method_is_a_method():
         m = make_method(name)
         assert isinstance(m, Method) and m.name == name, name
         assert isinstance(m, FieldMethod) == (name in GRID_METHODS or name == "dpsr_denoise"), name
+
+
+def test_library_errors_name_parameters_and_the_cli_names_flags():
+    """The API's message names the parameter (`voxel_size`); the CLI maps it to its flag."""
+    import numpy as np
+    import pytest
+
+    from npsr.cli import _flags
+    from npsr.errors import NpsrError
+    from npsr.windows import plan_windows
+    p = np.random.default_rng(0).uniform(0, 300.0, (2000, 3))
+    with pytest.raises(NpsrError, match="`voxel_size` 0.01 is too small") as e:
+        plan_windows(p, 0.01, 96, 32)
+    assert "--" not in str(e.value)
+    assert _flags(str(e.value)).startswith("--voxel-size 0.01 is too small") and "use --voxel-size" in _flags(str(e.value))
+    assert _flags("(`fix_orientation=False` keeps them)") == "(--keep-orientation keeps them)"

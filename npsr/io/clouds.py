@@ -123,7 +123,7 @@ def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientati
         mesh, flipped, total = fix_inverted_bodies(mesh)
         if flipped:
             warnings.warn(f"{flipped} of {total} bodies of {name} were wound inside-out and were inverted "
-                          "(fix_orientation=False, --keep-orientation, keeps them)", stacklevel=2)
+                          "(`fix_orientation=False` keeps them)", stacklevel=2)
     try:
         return sample_mesh_input(mesh, samples)
     except ValueError as e:
@@ -203,7 +203,7 @@ def _check_claim(path: Path, count: int, budget: float | None) -> None:
     """Refuse a file whose header claims more points than the memory budget holds."""
     from ..checks import POINT_BYTES, check_memory
     check_memory(POINT_BYTES * count, f"{path} claims {count} points, which", budget,
-                 "use a smaller cloud, or a larger --max-memory if the memory is there")
+                 "use a smaller cloud, or a larger `max_memory` if the memory is there")
 
 
 def _npy_header(f) -> tuple[tuple[int, ...], np.dtype]:
