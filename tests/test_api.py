@@ -40,10 +40,15 @@ def test_reconstruct_returns_mesh_in_input_coordinates():
     assert abs(np.median(r) - 1.5) < 0.08
 
 
-def test_tiny_model_reconstructs_something_watertight():
+def test_tiny_model_occupancy_is_differentiable_in_points_and_normals():
     p, n = sphere_cloud(1000)
-    occ = tiny().occupancy(p, n, 16)
-    assert occ.shape == (16, 16, 16)
+    pt = torch.tensor(p, dtype=torch.float32, requires_grad=True)
+    nt = torch.tensor(n, dtype=torch.float32, requires_grad=True)
+    occ = tiny().occupancy(pt, nt, 16)
+    assert occ.shape == (16, 16, 16) and torch.isfinite(occ).all()
+    occ.square().mean().backward()
+    for g in (pt.grad, nt.grad):
+        assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
 
 
 @pytest.mark.parametrize("bad,msg", [

@@ -1,0 +1,47 @@
+"""Weights files (npsr.weights): round trips, metadata, and refusals before any tensor is read."""
+import json
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from npsr.errors import NpsrError
+from npsr.model import FNO3d, FNOConfig
+from npsr.weights import load_model, read_metadata, save_model
+
+
+def _tiny():
+    torch.manual_seed(0)
+    return FNO3d(FNOConfig(width=4, modes=2, proj_hidden=4))
+
+
+def test_round_trip_in_float32_and_float16(tmp_path):
+    model = _tiny()
+    for half in (False, True):
+        path = tmp_path / f"m{half}.safetensors"
+        save_model(model, path, half=half, extra={"npsr_card": json.dumps({"name": "t"})})
+        back = load_model(path)
+        assert back.cfg == model.cfg and not back.training
+        for (k, a), (_, b) in zip(model.state_dict().items(), back.state_dict().items()):
+            assert b.dtype == torch.float32
+            assert torch.equal(a, b) if not half else torch.allclose(a, b, rtol=1e-3, atol=1e-4), k
+        assert json.loads(read_metadata(path)["npsr_card"])["name"] == "t"
+
+
+def test_files_that_are_not_npsr_weights_are_refused(tmp_path):
+    plain = tmp_path / "plain.safetensors"
+    save_file({"x": torch.zeros(2)}, str(plain))
+    with pytest.raises(NpsrError, match="no npsr config"):
+        load_model(plain)
+    with pytest.raises(NpsrError, match="not found"):
+        load_model(tmp_path / "missing.safetensors")
+    path = tmp_path / "m.safetensors"
+    save_model(_tiny(), path)
+    meta = read_metadata(path)
+    from safetensors.torch import load_file
+    tensors = load_file(str(path))
+    k = next(iter(tensors))
+    tensors[k] = torch.full_like(tensors[k], float("nan"))
+    save_file(tensors, str(tmp_path / "nan.safetensors"), metadata=meta)
+    with pytest.raises(NpsrError, match="non-finite"):
+        load_model(tmp_path / "nan.safetensors")
