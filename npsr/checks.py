@@ -137,11 +137,18 @@ def check_memory(need: int, what: str, budget: float | None = None, way_out: str
                         + (f"; {way_out}" if way_out else ""))
 
 
-def check_resolution(resolution, width: int = 16, proj_hidden: int = 32, in_channels: int = 5,
+def check_resolution(resolution, width: int | None = None, proj_hidden: int | None = None, in_channels: int | None = None,
                      budget: float | None = None, autograd: bool = False, batch: int = 1, points: int = 0,
                      parameters: int = 0, name: str = "`resolution`") -> int:
     """A positive multiple of 8 (at most ``MAX_RESOLUTION``) whose grid, with ``points`` points and a model
-    of ``parameters`` parameters, fits in the memory budget (GiB; see ``memory_budget``)."""
+    of ``parameters`` parameters, fits in the memory budget (GiB; see ``memory_budget``). The model's
+    sizes default to ``FNOConfig``'s (the shipped architecture)."""
+    if width is None or proj_hidden is None or in_channels is None:
+        from .model import FNOConfig
+        c = FNOConfig()
+        width = c.width if width is None else width
+        proj_hidden = c.proj_hidden if proj_hidden is None else proj_hidden
+        in_channels = c.in_channels if in_channels is None else in_channels
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)):
         raise NpsrError(f"{name} must be an integer, got {resolution!r}")
     r = int(resolution)
