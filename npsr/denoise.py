@@ -12,12 +12,8 @@ exact on planes and spheres (zero for noise-free points), so a clean smooth surf
 shrink; the normal term keeps neighbours across a sharp edge or a thin wall out of the median,
 and the median (not the mean) keeps points on their own face where two parallel faces lie
 within reach of each other (a step, a pocket's floor under its rim). Units are those of the
-points (the filter is scale-free). Only the positions move.
-
-Why the model needs it: the network answers each noisy point at 128^3 with a bump of its own
-(a 3 000-point sphere with noise 0.005 comes out with normal consistency 0.963 against DPSR's
-0.989); on the tuning split of docs/results.md the shipped 3 passes take Chamfer-L1 at noise
-0.005 from 0.00382 to 0.00344 and at noise 0.025 from 0.01018 to 0.00852.
+points (the filter is scale-free). Only the positions move. Why the model needs it, and what
+it gains, are in docs/design.md ("Denoising before the field") and docs/results.md.
 """
 from __future__ import annotations
 

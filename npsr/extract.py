@@ -5,12 +5,10 @@ the midpoints between the input points near the surface and their 8 nearest neig
 the surface passes through the points as DPSR's does.
 
 Midpoints, not the points themselves: at sparse points on a fine grid the network answers each
-point's own splat with a local dip or bump (a 1 000-point cube at 128^3 reads 0.33 at its points
-and 0.5 between them, which inflated the mesh by half a voxel); midpoints sit between splats,
-and under noise they average two draws. On a curved surface a chord's midpoint lies off the
-surface by its sagitta, about (spacing)^2 / (8 radius): for 1 000 points on a sphere of radius
-0.4 the median is 0.0008 of the box (0.1 voxel at 128^3). With the normals given, each midpoint
-is moved to the cubic Hermite midpoint of its two points, by ``(p_j - p_i) . (n_j - n_i) / 8``
+point's own splat with a local dip or bump, which would move the level (docs/design.md, "The
+level"); midpoints sit between splats, and under noise they average two draws. On a curved
+surface a chord's midpoint lies off the surface by its sagitta, about (spacing)^2 / (8 radius).
+With the normals given, each midpoint is moved to the cubic Hermite midpoint of its two points, by ``(p_j - p_i) . (n_j - n_i) / 8``
 along their mean normal, which is the sagitta on a sphere and 0 on a plane.
 
 "Near" is within ``BAND_VOXELS`` voxels of the transition band (the voxels between Otsu's two
