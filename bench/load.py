@@ -12,7 +12,6 @@ holding a core. The table gives each time and the ratio npsr / screened Poisson,
 from __future__ import annotations
 
 import argparse
-import statistics
 import subprocess
 import sys
 import time
@@ -20,26 +19,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-
-def _median(f, repeats: int) -> float:
-    f()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from timing import median_seconds
 
 
 def _times(rec, spsr, p, n, res: int, repeats: int) -> dict[str, float]:
     out = {}
     rec.threads = "auto"
-    out["npsr_auto"] = _median(lambda: rec.reconstruct(p, n, res), repeats)
+    out["npsr_auto"] = median_seconds(lambda: rec.reconstruct(p, n, res), repeats)
     rec.threads = None
-    out["npsr_fixed"] = _median(lambda: rec.reconstruct(p, n, res), repeats)
+    out["npsr_fixed"] = median_seconds(lambda: rec.reconstruct(p, n, res), repeats)
     rec.threads = "auto"
-    out["spsr"] = _median(lambda: spsr.reconstruct(p, n, res), repeats)
+    out["spsr"] = median_seconds(lambda: spsr.reconstruct(p, n, res), repeats)
     return out
 
 

@@ -13,31 +13,16 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from timing import median_seconds
 
 POINTS = (1_000, 10_000, 100_000, 1_000_000, 2_000_000)
 RESOLUTIONS = (32, 64, 128, 256)
-
-
-def _median(f, repeats: int) -> float:
-    t = time.perf_counter()
-    f()
-    first = time.perf_counter() - t
-    if first > 10:
-        return first
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def _cloud(count: int):
@@ -50,7 +35,7 @@ def _cloud(count: int):
 PEAK = """
 import resource, sys, numpy as np
 sys.path.insert(0, {root!r})
-from bench.scaling import _cloud
+from scaling import _cloud
 from npsr import Reconstructor
 p, n = _cloud({count})
 rec = Reconstructor.load(device="cpu")
@@ -72,13 +57,13 @@ def main() -> None:
     by_points, by_res = {}, {}
     for count in a.points:
         p, n = _cloud(count)
-        by_points[count] = {m: _median(lambda: f.reconstruct(p, n, 128), a.repeats) for m, f in methods.items()}
+        by_points[count] = {m: median_seconds(lambda: f.reconstruct(p, n, 128), a.repeats, once_after=10) for m, f in methods.items()}
         print(count, by_points[count], flush=True)
     p, n = _cloud(25_000)
     for r in a.resolution:
-        by_res[r] = {m: _median(lambda: f.reconstruct(p, n, r), a.repeats) for m, f in methods.items()}
+        by_res[r] = {m: median_seconds(lambda: f.reconstruct(p, n, r), a.repeats, once_after=10) for m, f in methods.items()}
         print(r, by_res[r], flush=True)
-    root = str(Path(__file__).resolve().parent.parent)
+    root = str(Path(__file__).resolve().parent)  # bench/, so that the snippet imports this file as scaling
     big = max(a.points)
     rss = subprocess.run([sys.executable, "-c", PEAK.format(root=root, count=big)], capture_output=True, text=True)
     peak = int(rss.stdout.split()[-1]) / 2**20 if rss.returncode == 0 else float("nan")

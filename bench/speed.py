@@ -12,22 +12,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import statistics
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
-
-
-def _median(f, repeats):
-    f()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+from timing import median_seconds
 
 
 def main() -> None:
@@ -64,15 +53,15 @@ def main() -> None:
             x = make_inputs(pt, nt, r, rec.cfg)
             occ = rec.model(x)[0].numpy()
             row = {"resolution": r,
-                   "rasterise": _median(lambda: make_inputs(pt, nt, r, rec.cfg), a.repeats),
-                   "fno": _median(lambda: rec.model(x), a.repeats)}
-        row["denoise"] = _median(lambda: denoise(pt, nt, rec.denoise), a.repeats)
+                   "rasterise": median_seconds(lambda: make_inputs(pt, nt, r, rec.cfg), a.repeats),
+                   "fno": median_seconds(lambda: rec.model(x), a.repeats)}
+        row["denoise"] = median_seconds(lambda: denoise(pt, nt, rec.denoise), a.repeats)
         pn, nn = pt.numpy(), nt.numpy()
-        row["threshold"] = _median(lambda: threshold(occ, "points", pn, nn), a.repeats)
+        row["threshold"] = median_seconds(lambda: threshold(occ, "points", pn, nn), a.repeats)
         lvl = threshold(occ, "points", pn, nn)
-        row["marching_cubes"] = _median(lambda: extract_mesh(occ, level=lvl), a.repeats)
-        row["reconstruct"] = _median(lambda: rec.reconstruct(p, n, r), a.repeats)
-        row["open3d_spsr"] = _median(lambda: spsr.reconstruct(p, n, r), a.repeats) if spsr else float("nan")
+        row["marching_cubes"] = median_seconds(lambda: extract_mesh(occ, level=lvl), a.repeats)
+        row["reconstruct"] = median_seconds(lambda: rec.reconstruct(p, n, r), a.repeats)
+        row["open3d_spsr"] = median_seconds(lambda: spsr.reconstruct(p, n, r), a.repeats) if spsr else float("nan")
         row["depth"] = int(round(math.log2(r)))
         rows.append(row)
         print(row, flush=True)
