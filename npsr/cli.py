@@ -83,13 +83,14 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
-    from .io import check_output, write_mesh
-    from .io import read_cloud_file
+    from .io import check_output, read_cloud_file, write_mesh
     from .progress import Stages, expected_seconds, show_progress
     _check_options(a)
     out = check_output(a.output, inputs=(a.input,))
+    method = plan = None
     if a.voxel_size is None:  # a scene's model loads after its pre-flight, which needs the points
-        _method(a).check_grid(a.resolution)
+        method = _method(a)
+        method.check_grid(a.resolution)
     # before reading, the point count is guessed from the file's size (about 24 bytes a point)
     guess = Path(a.input).stat().st_size // 24 if Path(a.input).is_file() else 0
     show = show_progress(a.progress, expected_seconds(guess, a.resolution, a.estimate_normals))
@@ -102,7 +103,7 @@ def _reconstruct(a: argparse.Namespace) -> int:
             show = show_progress(a.progress, plan.seconds)
             if show:
                 print(f"npsr: {plan.describe()}", file=sys.stderr)
-        mesh, points, dt, grid = _run(a, _method(a), cloud, out, stage, show)
+        mesh, points, dt, grid = _run(a, method or _method(a), cloud, out, stage, show, plan)
         stage("write")
         write_mesh(mesh, out)
     print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
@@ -111,18 +112,16 @@ def _reconstruct(a: argparse.Namespace) -> int:
 
 
 def _method(a: argparse.Namespace):
-    """The method the options ask for (loaded once per run)."""
-    if getattr(a, "_method", None) is None:
-        from .methods import make_method
-        method = make_method(a.method, a.weights, a.device, a.denoise)
-        method.threads = a.threads
-        method.max_memory = a.max_memory
-        method.fix_orientation = not a.keep_orientation
-        a._method = method
-    return a._method
+    """The method the options ask for, set up as they say."""
+    from .methods import make_method
+    method = make_method(a.method, a.weights, a.device, a.denoise)
+    method.threads = a.threads
+    method.max_memory = a.max_memory
+    method.fix_orientation = not a.keep_orientation
+    return method
 
 
-def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool):
+def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, plan=None):
     """Estimate normals if asked, reconstruct (one grid or windows), carry colours:
     (mesh, the points used, seconds of the reconstruction, a description of the grid)."""
     import numpy as np
@@ -140,7 +139,8 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool):
     t = time.perf_counter()
     if a.voxel_size is not None:
         from .scene import reconstruct_scene
-        mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show)
+        mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show,
+                                 plan=plan)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
     else:
         mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold, progress=stage, trim=a.trim)

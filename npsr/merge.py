@@ -29,5 +29,10 @@ def merge_dense(points: np.ndarray, normals: np.ndarray, n: int) -> tuple[np.nda
     p = mean(points) / count[:, None]
     nm = mean(normals)
     length = np.linalg.norm(nm, axis=1, keepdims=True)
-    nm = np.where(length > 1e-12, nm / np.maximum(length, 1e-300), normals[np.unique(inverse, return_index=True)[1]])
+    cancelled = length[:, 0] <= 1e-12          # normals that sum to nothing: the cell's first one stands
+    nm = nm / np.maximum(length, 1e-300)
+    if cancelled.any():
+        first = np.empty(len(count), dtype=np.int64)
+        first[inverse[::-1]] = np.arange(len(inverse))[::-1]
+        nm[cancelled] = normals[first[cancelled]]
     return p, nm

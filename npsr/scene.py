@@ -33,7 +33,7 @@ from .knn import within
 from .methods import FieldMethod
 from .threads import limited_threads
 from .trim import point_distance, trim_faces
-from .windows import WINDOW_POINTS, plan_windows
+from .windows import WINDOW_POINTS, WindowPlan, plan_windows
 
 
 REACH = 2  # voxels
@@ -55,7 +55,8 @@ def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
 
 def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
                       sigma_voxels: float | None = None, level: float | None = None,
-                      trim: float | None = None, progress: bool = True) -> trimesh.Trimesh:
+                      trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None
+                      ) -> trimesh.Trimesh:
     """Mesh of a large oriented cloud from overlapping windows of one model.
 
     Args:
@@ -68,11 +69,14 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
         level: occupancy level of the surface (default: Otsu over all windows).
         trim: if given, drop the faces farther than this many voxels from every input point (the
             caps that close the mesh where the data ends, e.g. behind the walls of a room).
+        plan: ``windows.plan_windows`` of these same points and settings, if already made (its
+            checks are then not run again).
     Returns:
         A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given.
     """
     raw, n = check_cloud(points, normals)
-    plan_windows(raw, voxel_size, window, overlap, budget=method.max_memory)
+    if plan is None:  # the CLI has made it before loading the model
+        plan_windows(raw, voxel_size, window, overlap, budget=method.max_memory)
     if trim is not None:
         check_number("`trim`", trim, 0.0, low_open=True)
     half, stride = overlap // 2, window - overlap
