@@ -20,12 +20,14 @@ from .errors import NpsrError
 
 if TYPE_CHECKING:
     from .model import FNO3d, FNOConfig
+    from .orientation import oriented_normals
     from .reconstruct import DPSR, Reconstructor
 
 __version__ = "0.1.0"
-__all__ = ["Reconstructor", "DPSR", "FNO3d", "FNOConfig", "NpsrError", "__version__"]
+__all__ = ["Reconstructor", "DPSR", "FNO3d", "FNOConfig", "NpsrError", "oriented_normals", "__version__"]
 
-_LAZY = {"Reconstructor": "reconstruct", "DPSR": "reconstruct", "FNO3d": "model", "FNOConfig": "model"}
+_LAZY = {"Reconstructor": "reconstruct", "DPSR": "reconstruct", "FNO3d": "model", "FNOConfig": "model",
+         "oriented_normals": "orientation"}
 
 
 def __getattr__(name: str):

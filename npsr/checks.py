@@ -24,7 +24,8 @@ def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64) if normals is not None else None
     if n is None:
-        raise NpsrError("the point cloud has no normals: use `estimate_normals` or a file with nx ny nz")
+        raise NpsrError("the point cloud has no normals: estimate them (`estimate_normals`; npsr.oriented_normals in Python) "
+                        "or use a file with nx ny nz")
     if p.ndim != 2 or p.shape[1] != 3:
         raise NpsrError(f"points must have shape (N, 3), got {p.shape}")
     if n.ndim != 2 or n.shape[1] != 3:

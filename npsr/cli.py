@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import MESH_SAMPLES
+from .defaults import MESH_SAMPLES, ORIENT_METHODS
 from .errors import NpsrError
 from .methods import GRID_METHODS, METHODS
 
@@ -67,9 +67,9 @@ def _check_options(a: argparse.Namespace) -> None:
         raise NpsrError(f"--overlap must be even, got {a.overlap}")
 
 
-def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
+def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "views"):
     """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by
-    propagation (``orientation.oriented_normals``)."""
+    ``--orient`` (``orientation.oriented_normals``)."""
     import numpy as np
     from .checks import check_cloud
     from .normals import plausible_viewpoint
@@ -79,7 +79,7 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool):
     view = _viewpoint(viewpoint)
     if view is None and cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
         view = cloud.viewpoint
-    return p, oriented_normals(p, k, view, scene)
+    return p, oriented_normals(p, k, view, scene, orient=orient)
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
@@ -135,7 +135,7 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
         check_float32_room(out, points, 0.5 * voxel)
     if a.estimate_normals:  # the file's own normals, if any, are replaced
         stage("normals")
-        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None)
+        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None, orient=a.orient)
     t = time.perf_counter()
     if a.voxel_size is not None:
         from .scene import reconstruct_scene
@@ -287,7 +287,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "reconstructing (default: 3 for npsr, 0 for dpsr; 0 turns it off)")
     r.add_argument("--estimate-normals", action="store_true",
                    help="estimate normals by kNN PCA and orient them (towards --viewpoint, the file's sensor, or by "
-                        "propagation); normals in the file are ignored")
+                        "--orient); normals in the file are ignored")
+    r.add_argument("--orient", choices=ORIENT_METHODS, default="views",
+                   help="how estimated normals of an object are oriented without a sensor: views (default: virtual "
+                        "views from all round, for closed objects) or propagation (along the neighbour graph); "
+                        "scenes are always propagated")
     r.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position to orient estimated normals towards")
     r.add_argument("--k", type=int, default=16, help="neighbours for normal estimation (default 16)")
     r.add_argument("--samples", type=int, default=MESH_SAMPLES, metavar="N",
@@ -365,6 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
 # the API's parameters that library messages name in backquotes, and the flags that set them
 FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overlap", "trim": "--trim",
          "resolution": "--resolution", "max_memory": "--max-memory", "estimate_normals": "--estimate-normals",
+         "orient": "--orient",
          "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out"}
 
 

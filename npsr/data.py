@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import os
 from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,7 @@ from .grid import DEFAULT_EXTENT, centers, fit_bounds
 from .io import write_atomic
 from .occupancy import mesh_from_field, occupancy_from_mesh, occupancy_from_sdf
 from .sampling import poisson_disk_sample, uniform_sample
-from .shapes import random_shape
+from .shapes import WALLED_SEED0, random_shape, random_walled_shape
 
 SURFACE_POINTS = 50_000
 
@@ -50,7 +51,7 @@ def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int
     """
     rng = np.random.default_rng(seed)
     for _ in range(20):
-        spec = random_shape(rng)
+        spec = random_walled_shape(rng) if seed >= WALLED_SEED0 else random_shape(rng)
         # surface by marching cubes on the SDF over [-1, 1]^3
         field = -spec.sdf(centers(mc_resolution) * 2.0).reshape((mc_resolution,) * 3)
         if (field > 0).mean() < 0.002:
@@ -114,7 +115,7 @@ def _write_generated(args) -> str:
     return path
 
 
-def prepare_generated(cache: str | Path, seeds: range, resolutions=(32, 64), workers: int = 2,
+def prepare_generated(cache: str | Path, seeds: Sequence[int], resolutions=(32, 64), workers: int = 2,
                       points: int = SURFACE_POINTS, width: float = 0.0) -> list[Path]:
     """Make (or reuse) the cached records of generated shapes with the given seeds (occupancy ramp
     ``width`` box units wide, 0: one voxel)."""

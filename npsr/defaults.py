@@ -1,3 +1,4 @@
 """Defaults that the command line shows without importing the numerical stack."""
 
 MESH_SAMPLES = 50_000  # points drawn by area from a mesh given as input
+ORIENT_METHODS = ("views", "propagation")  # orientation of estimated normals without a sensor; the first is the default

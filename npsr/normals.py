@@ -11,6 +11,12 @@ KD-tree) and returns the eigenvector of the smallest eigenvalue of their covaria
   child taking the sign that agrees with its parent. Each connected part is seeded at
   its highest point (largest z), whose normal is made to point up (+z).
 
+``orient_by_views`` orients a closed object without a sensor: virtual orthographic views
+from ``VIEWS`` directions around it each see the points nearest to them, and a point seen
+from a direction must face it. The views vote, and the votes are then spread along each
+smooth sheet of the cloud to the points no view saw (docs/design.md says why this beats
+propagation on thin walls).
+
 Units are those of the points; nothing is normalised here.
 """
 from __future__ import annotations
@@ -23,6 +29,13 @@ from .errors import NpsrError
 from .knn import neighbours as knn_neighbours
 
 DEFAULT_K = 16
+VIEWS = 96          # directions of the virtual views (a Fibonacci sphere)
+HIDE_RADIUS = 1.5   # a point is hidden by a front point within this many spacings across the view ...
+HIDE_OFFSET = 0.3   # ... that lies this many spacings in front of the point's tangent plane
+MIN_COS = 0.1       # views more grazing than this (|n . d|) do not vote
+SHEET_OFFSET = 0.5  # spacings off each other's tangent planes within which neighbours share a sheet
+SPREAD = 0.5        # weight of the neighbours' evidence against a point's own votes
+SPREAD_STEPS = 30
 
 
 def _centred(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -139,3 +152,88 @@ def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, s
     res = w - np.einsum("mki,mi->mk", a, coef)
     rms = np.sqrt((res ** 2).sum(axis=1) / (k - 6))
     return float(np.percentile(rms, quantile))
+
+
+def view_directions(count: int) -> np.ndarray:
+    """(count, 3) unit vectors spread evenly over the sphere (a Fibonacci lattice)."""
+    i = np.arange(count) + 0.5
+    polar = np.arccos(1 - 2 * i / count)
+    azimuth = np.pi * (1 + 5 ** 0.5) * i
+    return np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)], axis=1)
+
+
+def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: int = VIEWS) -> np.ndarray:
+    """(N,) signed evidence that each unit normal points outwards: the sum over the views that
+    see the point of ``-n . d`` (d the view direction, away from the viewer).
+
+    Each view is an orthographic image with pixels one ``spacing`` wide that keeps the point
+    nearest the viewer in each pixel. A point is hidden when one of those front points within
+    ``HIDE_RADIUS`` spacings across the view lies more than ``HIDE_OFFSET`` spacings in front
+    of the point's own tangent plane: the other side of a wall is hidden, while the point's own
+    sheet, even at a slant, is not.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    votes = np.zeros(len(p))
+    reach = (HIDE_RADIUS * spacing) ** 2
+    for d in view_directions(views):
+        a = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(d, a)
+        u, v, depth = p @ a, p @ b, p @ d
+        iu = np.floor(u / spacing).astype(np.int64)
+        iv = np.floor(v / spacing).astype(np.int64)
+        iu -= iu.min() - 1                                   # a free pixel ring around the image
+        iv -= iv.min() - 1
+        width = int(iv.max()) + 2
+        pixel = iu * width + iv
+        order = np.lexsort((depth, pixel))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = pixel[order][1:] != pixel[order][:-1]
+        front = np.full((int(iu.max()) + 2) * width, -1, dtype=np.int64)
+        front[pixel[order][first]] = order[first]
+        c = n @ d
+        facing = -np.sign(c)[:, None] * n                    # each normal turned towards the viewer
+        hidden = np.zeros(len(p), dtype=bool)
+        for du in (-1, 0, 1):
+            for dv in (-1, 0, 1):
+                f = front[pixel + du * width + dv]
+                f = np.where(f >= 0, f, np.arange(len(p)))   # an empty pixel hides nothing
+                near = (u[f] - u) ** 2 + (v[f] - v) ** 2 <= reach
+                ahead = np.einsum("ni,ni->n", p[f] - p, facing) > HIDE_OFFSET * spacing
+                hidden |= near & ahead
+        seen = ~hidden & (np.abs(c) > MIN_COS)
+        votes[seen] -= c[seen]
+    return votes
+
+
+def orient_by_views(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K, views: int = VIEWS,
+                    neighbours: np.ndarray | None = None) -> np.ndarray:
+    """Signs of (N, 3) unit normals of a closed object, from virtual views (``view_votes``), with
+    the evidence spread along smooth sheets: ``e = votes + SPREAD * A e`` iterated, where A averages
+    the neighbours that lie within ``SHEET_OFFSET`` spacings of each other's tangent planes,
+    signed by the agreement of their normals (the other side of a thin wall is not a neighbour).
+    ``neighbours``: (N, k) kNN indices, each point first. Returns new (N, 3) normals."""
+    from scipy.sparse import coo_matrix, diags
+    p = np.asarray(points, dtype=np.float64)
+    n = np.array(normals, dtype=np.float64)
+    if len(p) < 4:
+        return n
+    idx = knn_neighbours(p, k) if neighbours is None else neighbours
+    spacing = float(np.median(np.linalg.norm(p[idx[:, 1]] - p, axis=1)))
+    if spacing <= 0:
+        return n
+    votes = view_votes(p, n, spacing, views)
+    rows = np.repeat(np.arange(len(p)), idx.shape[1] - 1)
+    cols = idx[:, 1:].ravel()
+    d = p[cols] - p[rows]
+    off = np.maximum(np.abs(np.einsum("ni,ni->n", d, n[rows])), np.abs(np.einsum("ni,ni->n", d, n[cols])))
+    weight = np.einsum("ni,ni->n", n[rows], n[cols]) * (off <= SHEET_OFFSET * spacing)
+    a = coo_matrix((weight, (rows, cols)), shape=(len(p), len(p))).tocsr()
+    a = (a + a.T) * 0.5
+    a = diags(1.0 / np.maximum(np.asarray(abs(a).sum(axis=1)).ravel(), 1e-12)) @ a
+    e = votes.copy()
+    for _ in range(SPREAD_STEPS):
+        e = votes + SPREAD * (a @ e)
+    n[e < 0] *= -1
+    return n

@@ -21,6 +21,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .defaults import ORIENT_METHODS
 from .knn import neighbours as knn_neighbours
 
 FLIP_SCORE = 0.2   # |s| below this is undecided (open patches): the normals are kept
@@ -135,25 +136,36 @@ def fix_inverted_bodies(mesh):
 
 
 def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | None = None,
-                     scene: bool = False) -> np.ndarray:
+                     scene: bool = False, orient: str = "views") -> np.ndarray:
     """Normals for a cloud without them: kNN PCA, oriented towards ``viewpoint`` ((3,) or one
-    (N, 3) sensor position per point) if given, else by propagation (``normals.orient_normals``).
+    (N, 3) sensor position per point) if given, else by ``orient``: ``"views"``, virtual views
+    around a closed object (``normals.orient_by_views``), or ``"propagation"`` along the kNN
+    graph (``normals.orient_normals``), whose parts are then signed by the indicator they imply.
+    A scene (``scene``) is an open surface that views from all round cannot orient, so it is
+    always propagated.
 
-    For an object (not ``scene``), a single viewpoint inside the cloud's convex hull cannot
-    orient it: a warning says so and propagation is used. A room scanned from inside is a
-    scene, where an inside viewpoint is the usual case. Returns (N, 3) unit normals.
+    For an object, a single viewpoint inside the cloud's convex hull cannot orient it: a warning
+    says so and ``orient`` is used. A room scanned from inside is a scene, where an inside
+    viewpoint is the usual case. Returns (N, 3) unit normals.
     """
     import warnings
-    from .normals import estimate_normals, orient_normals
+    from .errors import NpsrError
+    from .normals import estimate_normals, orient_by_views, orient_normals
+    if orient not in ORIENT_METHODS:
+        raise NpsrError(f"`orient` must be one of {', '.join(ORIENT_METHODS)}, got {orient!r}")
     p = np.asarray(points, dtype=np.float64)
     if viewpoint is not None and not scene and np.shape(viewpoint) == (3,) and inside_hull(p, viewpoint):
         warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
-                      "normals: orienting them by propagation instead (a scene scanned from inside needs "
+                      f"normals: orienting them by {orient} instead (a scene scanned from inside needs "
                       "`voxel_size`)", stacklevel=2)
         viewpoint = None
     if viewpoint is not None:
         return orient_normals(p, estimate_normals(p, k), viewpoint, k)
-    n, labels = orient_normals(p, estimate_normals(p, k), None, k, max_slope=SHEET_SLOPE, return_parts=True)
+    idx = knn_neighbours(p, k)                                   # each point first
+    n = estimate_normals(p, k, neighbours=idx)
+    if orient == "views" and not scene:
+        return orient_by_views(p, n, k, neighbours=idx)
+    n, labels = orient_normals(p, n, None, k, neighbours=idx, max_slope=SHEET_SLOPE, return_parts=True)
     return orient_parts(p, n, labels)
 
 

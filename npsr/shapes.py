@@ -4,6 +4,9 @@ Everything it makes is the project's own and redistributable, so the default mod
 is trained on it. A shape is a union of 1-4 primitives (spheres, ellipsoids, rounded
 boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs), minus 0-2
 cutters (through-holes, slots, pockets), each randomly rotated, scaled and placed.
+Seeds from ``WALLED_SEED0`` on make thin-walled parts instead (``random_walled_shape``):
+shells of boxes, cylinders and spheres, mostly opened on one side (trays, cups, tubes),
+some with ribs, which the CSG shapes above hardly ever make.
 
 SDFs take points (M, 3) and return (M,) distances: negative inside. Compositions are
 not exact distances, but their sign is exact and their magnitude is close near the
@@ -18,6 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 SDF = Callable[[np.ndarray], np.ndarray]
+WALLED_SEED0 = 20_000_000  # generated seeds from here on are thin-walled parts (random_walled_shape)
 
 
 def sphere(r: float) -> SDF:
@@ -159,4 +163,48 @@ def random_shape(rng: np.random.Generator) -> ShapeSpec:
         body = difference(body, *cuts)
     domain = box(np.full(3, 0.95))
     sdf = difference(body, lambda p: -domain(p))  # intersect with the domain, so every shape is closed
+    return ShapeSpec(sdf=sdf, description="+".join(names))
+
+
+def random_walled_shape(rng: np.random.Generator) -> ShapeSpec:
+    """One random thin-walled part inside roughly [-0.9, 0.9]^3: the shell (wall 0.03-0.12 of
+    this frame) of a rounded box, a cylinder or a sphere, opened by a half-space with
+    probability 0.75, with up to two ribs across the inside."""
+    kind = str(rng.choice(["box", "cylinder", "sphere"], p=[0.55, 0.3, 0.15]))
+    s = rng.uniform(0.45, 0.75)
+    if kind == "box":
+        half = s * rng.uniform(0.35, 1.0, 3)
+        outer = box(half, rounding=rng.uniform(0, 0.3) * half.min())
+        extent = half
+    elif kind == "cylinder":
+        r, h = s * rng.uniform(0.35, 1.0), s * rng.uniform(0.3, 1.0)
+        outer, extent = cylinder(r, h), np.array([r, r, h])
+    else:
+        outer, extent = sphere(s), np.full(3, s)
+    t = rng.uniform(0.03, 0.12)
+    t = min(t, 0.45 * float(extent.min()))
+
+    def shell(p, outer=outer, t=t):
+        d = outer(p)
+        return np.maximum(d, -(d + t))
+
+    parts, names = [shell], [f"{kind}-shell"]
+    for _ in range(int(rng.choice([0, 1, 2], p=[0.6, 0.25, 0.15]))):  # ribs: plates across the inside
+        axis = int(rng.integers(2))
+        half = extent.copy()
+        half[axis] = rng.uniform(0.5, 1.0) * t / 2
+        offset = np.zeros(3)
+        offset[axis] = rng.uniform(-0.6, 0.6) * extent[axis]
+        rib = transformed(box(half), np.eye(3), offset)
+        parts.append(lambda p, rib=rib, outer=outer: np.maximum(rib(p), outer(p)))
+        names.append("rib")
+    body = union(*parts) if len(parts) > 1 else shell
+    if rng.random() < 0.75:  # open one side: cut away z above a height inside the top wall
+        cut = extent[2] - t - rng.uniform(0, 0.5) * extent[2]
+        body = (lambda p, body=body, cut=cut: np.maximum(body(p), p[:, 2] - cut))
+        names.append("open")
+    rot = Rotation.random(random_state=rng).as_matrix()
+    body = transformed(body, rot, rng.uniform(-0.1, 0.1, 3))
+    domain = box(np.full(3, 0.95))
+    sdf = difference(body, lambda p: -domain(p))
     return ShapeSpec(sdf=sdf, description="+".join(names))

@@ -27,6 +27,7 @@ from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .occupancy import narrow_thin
 from .sampling import corrupt
+from .shapes import WALLED_SEED0
 from .weights import atomic_save_file, load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
@@ -39,6 +40,7 @@ class TrainConfig:
     out: str = "runs/default"
     cache: str = "cache"
     shapes: int = 320            # generated training shapes (seeds 0 .. shapes-1)
+    walled: int = 0              # thin-walled training parts besides them (seeds shapes.WALLED_SEED0 ..)
     val_shapes: int = 8          # held-back generated shapes (seeds VAL_SEED0 ..)
     seed: int = 0
     steps: int = 300
@@ -66,7 +68,7 @@ class TrainConfig:
     model: FNOConfig = field(default_factory=FNOConfig)
     init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
 
-    SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
+    SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "walled": ("int", 0, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
             "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
             "resolution": ("int", 8, 4096), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
@@ -387,7 +389,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
             for stale in out.glob(temp_name_glob(name)):
                 stale.unlink(missing_ok=True)
     res = cache_resolutions(cfg)
-    train_recs = load_records(prepare_generated(cfg.cache, range(cfg.shapes), res, cfg.workers, cfg.surface_points,
+    seeds = [*range(cfg.shapes), *range(WALLED_SEED0, WALLED_SEED0 + cfg.walled)]
+    train_recs = load_records(prepare_generated(cfg.cache, seeds, res, cfg.workers, cfg.surface_points,
                                                 cfg.target_width))
     val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers,
                                               cfg.surface_points, cfg.target_width))

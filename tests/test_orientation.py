@@ -160,7 +160,7 @@ def test_api_takes_trimesh_and_open3d_objects():
     assert np.allclose(b.vertices, rec.reconstruct(p, n, 32).vertices)
 
 
-def test_viewpoint_inside_an_object_falls_back_to_propagation(tmp_path, capsys):
+def test_viewpoint_inside_an_object_falls_back_to_orient(tmp_path, capsys):
     p = _sphere() * 0.4
     np.savetxt(tmp_path / "c.xyz", p)
     out = tmp_path / "o.ply"
@@ -188,3 +188,76 @@ def test_an_open_terrain_sheet_is_not_flipped_by_the_border_check():
     up = np.tile([0.0, 0.0, 1.0], (len(g), 1))
     assert not border_reads_inside(sheet, up) and not border_reads_inside(sheet, -up)
     assert np.array_equal(fix_inverted(sheet, up)[0], up) and np.array_equal(fix_inverted(sheet, -up)[0], -up)
+
+
+def _tray():
+    """An open box with walls 0.03 thick (marching cubes of its SDF): the case that defeats
+    propagation, since both sides of a wall share neighbourhoods."""
+    from npsr.grid import centers
+    from npsr.occupancy import mesh_from_field
+    from npsr.shapes import box, difference, transformed
+    inner = transformed(box(np.array([0.37, 0.27, 0.3])), np.eye(3), np.array([0.0, 0.0, 0.13]))
+    tray = difference(box(np.array([0.4, 0.3, 0.2])), inner)
+    r = 96
+    return mesh_from_field(-tray(centers(r)).reshape(r, r, r), 0.0)
+
+
+def _wrong_share(p, n, orient):
+    from npsr.orientation import oriented_normals
+    est = fix_inverted(p, oriented_normals(p, 16, orient=orient))[0]
+    return float((np.einsum("ni,ni->n", est, n) < 0).mean())
+
+
+def test_views_orient_a_thin_walled_tray():
+    tray = _tray()
+    assert tray.is_watertight and tray.volume > 0
+    p, n = _samples(tray, 4000)
+    assert _wrong_share(p, n, "views") < 0.02
+    assert _wrong_share(trimesh.creation.icosphere(3).vertices, trimesh.creation.icosphere(3).vertex_normals,
+                        "views") == 0.0
+
+
+def test_views_against_a_slow_reference_of_the_hidden_test():
+    """view_votes against a plain loop over points and views on a small cloud."""
+    from npsr.normals import HIDE_OFFSET, HIDE_RADIUS, MIN_COS, estimate_normals, view_directions, view_votes
+    p, _ = _samples(_tray(), 400, seed=1)
+    n = estimate_normals(p, 16)
+    h = 0.05
+    fast = view_votes(p, n, h, views=8)
+    slow = np.zeros(len(p))
+    for d in view_directions(8):
+        a = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(d, a)
+        uv = np.c_[p @ a, p @ b]
+        cell = np.floor(uv / h).astype(int)
+        front = {}
+        for i in range(len(p)):  # the nearest point to the viewer in each pixel
+            key = tuple(cell[i])
+            if key not in front or p[i] @ d < p[front[key]] @ d:
+                front[key] = i
+        for i in range(len(p)):
+            c = n[i] @ d
+            facing = -np.sign(c) * n[i]
+            hidden = False
+            for du in (-1, 0, 1):
+                for dv in (-1, 0, 1):
+                    f = front.get((cell[i, 0] + du, cell[i, 1] + dv))
+                    if f is not None and np.sum((uv[f] - uv[i]) ** 2) <= (HIDE_RADIUS * h) ** 2 \
+                            and (p[f] - p[i]) @ facing > HIDE_OFFSET * h:
+                        hidden = True
+            if not hidden and abs(c) > MIN_COS:
+                slow[i] -= c
+    assert np.allclose(fast, slow)
+
+
+def test_orient_flag(tmp_path, capsys):
+    p, _ = _samples(_tray(), 3000)
+    np.savetxt(tmp_path / "t.xyz", p)
+    for orient in ("views", "propagation"):
+        out = tmp_path / f"{orient}.ply"
+        assert main(["reconstruct", str(tmp_path / "t.xyz"), "-o", str(out), "--estimate-normals", "--orient", orient,
+                     "--method", "dpsr", "--resolution", "32"]) == 0
+    assert main(["reconstruct", str(tmp_path / "t.xyz"), "-o", str(tmp_path / "x.ply"), "--estimate-normals",
+                 "--orient", "sideways"]) == 2
+    assert "--orient" in capsys.readouterr().err and not (tmp_path / "x.ply").exists()
