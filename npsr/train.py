@@ -68,7 +68,8 @@ class TrainConfig:
     model: FNOConfig = field(default_factory=FNOConfig)
     init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
 
-    SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "walled": ("int", 0, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
+    SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
+            "walled": ("int", 0, 10 ** 7),
             "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
             "resolution": ("int", 8, 4096), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
