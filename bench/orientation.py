@@ -4,10 +4,11 @@
 
 For each of the first ``--limit`` watertight meshes (as ``npsr bench`` picks them) and each
 condition (3 000 clean, 3 000 with noise 0.005, 10 000 clean points), the true normals are dropped,
-normals are estimated and oriented by ``orientation.oriented_normals`` (kNN PCA, propagation), and the
-share of points whose normal points away from the true one is reported (with the cloud's overall
-sign taken as given, since the inverted-part check runs after). The time of the orientation is
-measured at 10 000 and 200 000 points on a generated shape.
+normals are estimated and oriented by ``orientation.oriented_normals`` with each ``orient`` method
+(virtual views, propagation), then checked for inverted parts (``fix_inverted``, as reconstruct
+does), and the share of points whose normal points away from the true one is reported. The time
+of the orientation is measured at 10 000 and 200 000 points on a generated shape.
+``--names FILE`` takes the meshes listed in FILE instead (e.g. docs/tuning_split.txt).
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import numpy as np
 from npsr.data import generated_mesh
 from npsr.evaluate import Condition, case_seed, find_meshes, load_shape, make_input
 from npsr.io import write_atomic
+from npsr.defaults import ORIENT_METHODS
 from npsr.orientation import fix_inverted, oriented_normals
 from npsr.sampling import uniform_sample
 
@@ -28,8 +30,8 @@ CONDITIONS = (Condition("3000_clean", 3000, 0.0, 0.0), Condition("3000_noise0.00
               Condition("10000_clean", 10000, 0.0, 0.0))
 
 
-def wrong_share(points: np.ndarray, true_normals: np.ndarray) -> float:
-    n = fix_inverted(points, oriented_normals(points, 16))[0]
+def wrong_share(points: np.ndarray, true_normals: np.ndarray, orient: str) -> float:
+    n = fix_inverted(points, oriented_normals(points, 16, orient=orient))[0]
     return float((np.einsum("ni,ni->n", n, true_normals) < 0).mean())
 
 
@@ -37,13 +39,15 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("folder")
     ap.add_argument("--limit", type=int, default=40)
+    ap.add_argument("--names", help="a file listing the meshes to use (paths under the folder), one a line")
     ap.add_argument("--out", default="docs/orientation.md")
     a = ap.parse_args()
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     folder = Path(a.folder)
-    shares: dict[str, list[tuple[str, float]]] = {c.name: [] for c in CONDITIONS}
+    paths = [folder / line for line in Path(a.names).read_text().split()] if a.names else find_meshes(folder)
+    shares = {(o, c.name): [] for o in ORIENT_METHODS for c in CONDITIONS}
     used = 0
-    for path in find_meshes(folder):
+    for path in paths:
         if used >= a.limit:
             break
         gt = load_shape(path)
@@ -53,27 +57,34 @@ def main() -> None:
         name = str(path.relative_to(folder))
         for c in CONDITIONS:
             p, n = make_input(gt, c, case_seed(name, c))
-            shares[c.name].append((name, wrong_share(p, n)))
-    lines = [f"Share of estimated normals that point the wrong way after orientation by propagation and the "
-             f"inverted-part check, {used} meshes (`python bench/orientation.py {a.folder} --limit {a.limit}`).\n",
-             "| condition | median | mean | worst (mesh) | meshes over 10 % |", "|---|---|---|---|---|"]
-    for c, rows in shares.items():
+            for o in ORIENT_METHODS:
+                shares[o, c.name].append((name, wrong_share(p, n, o)))
+    picked = f"--names {a.names}" if a.names else f"--limit {a.limit}"
+    lines = [f"Share of estimated normals that point the wrong way after orientation and the inverted-part check, "
+             f"{used} meshes (`python bench/orientation.py {a.folder} {picked}`).\n",
+             "| orient | condition | median | mean | worst (mesh) | meshes over 10 % |", "|---|---|---|---|---|---|"]
+    for (o, c), rows in shares.items():
         s = np.array([v for _, v in rows])
         worst = rows[int(np.argmax(s))]
-        lines.append(f"| {c} | {np.median(s):.4f} | {s.mean():.4f} | {worst[1]:.3f} ({worst[0]}) | {(s > 0.1).sum()} |")
+        lines.append(f"| {o} | {c} | {np.median(s):.4f} | {s.mean():.4f} | {worst[1]:.3f} ({worst[0]}) | "
+                     f"{(s > 0.1).sum()} |")
     lines += ["", "Meshes over 10 %:", ""]
-    lines += [f"- {c}: " + ", ".join(f"{name} {v:.2f}" for name, v in rows if v > 0.1) for c, rows in shares.items()]
+    lines += [f"- {o}, {c}: " + ", ".join(f"{name} {v:.2f}" for name, v in rows if v > 0.1)
+              for (o, c), rows in shares.items()]
     mesh, _, _ = generated_mesh(7)
-    lines += ["", "Time of `oriented_normals` (estimation and propagation, k = 16) on generated shape 7, median of 3:", "",
-              "| points | seconds |", "|---|---|"]
+    lines += ["", "Time of `oriented_normals` (estimation and orientation, k = 16) on generated shape 7, median of 3:", "",
+              "| points | " + " | ".join(f"{o} (s)" for o in ORIENT_METHODS) + " |", "|---|" + "---|" * len(ORIENT_METHODS)]
     for count in (10_000, 200_000):
         p, _ = uniform_sample(mesh, count, np.random.default_rng(0))
-        ts = []
-        for _ in range(3):
-            t = time.perf_counter()
-            oriented_normals(p, 16)
-            ts.append(time.perf_counter() - t)
-        lines.append(f"| {count} | {np.median(ts):.2f} |")
+        cells = []
+        for o in ORIENT_METHODS:
+            ts = []
+            for _ in range(3):
+                t = time.perf_counter()
+                oriented_normals(p, 16, orient=o)
+                ts.append(time.perf_counter() - t)
+            cells.append(f"{np.median(ts):.2f}")
+        lines.append(f"| {count} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
     write_atomic(a.out, text.encode())
     print(text)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import time
@@ -57,6 +58,8 @@ def _check_options(a: argparse.Namespace) -> None:
     _viewpoint(a.viewpoint)
     if a.trim is not None:
         check_number("--trim", a.trim, 0.0, low_open=True)
+    if a.voxel_size is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise NpsrError("torchrun shares the windows of a scene among its processes: add --voxel-size")
     if a.voxel_size is None:
         check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--resolution")
         return
@@ -104,6 +107,8 @@ def _reconstruct(a: argparse.Namespace) -> int:
             if show:
                 print(f"npsr: {plan.describe()}", file=sys.stderr)
         mesh, points, dt, grid = _run(a, method or _method(a), cloud, out, stage, show, plan)
+        if mesh is None:  # a rank other than 0 under torchrun: rank 0 merges the windows and writes
+            return 0
         stage("write")
         write_mesh(mesh, out)
     print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
@@ -126,6 +131,7 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
     (mesh, the points used, seconds of the reconstruction, a description of the grid)."""
     import numpy as np
     from .io import check_float32_room
+    from .ranks import rank_and_world
     if a.voxel_size is None:
         method.check_grid(a.resolution, points=len(cloud.points))
     points, normals = cloud.points, cloud.normals
@@ -142,6 +148,10 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
         mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show,
                                  plan=plan)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
+        world = rank_and_world()[1]
+        grid += f", shared by {world} processes" if world > 1 else ""
+        if mesh is None:
+            return None, points, 0.0, grid
     else:
         mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold, progress=stage, trim=a.trim)
         grid = f"resolution {a.resolution}"

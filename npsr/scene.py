@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import itertools
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +33,7 @@ from .extract import threshold
 from .grid import cell_centres
 from .knn import within
 from .methods import FieldMethod
+from .ranks import barrier, rank_and_world, share
 from .threads import limited_threads
 from .trim import point_distance, trim_faces
 from .windows import WINDOW_POINTS, WindowPlan, plan_windows
@@ -47,6 +50,17 @@ def _save_window(path: Path, field: np.ndarray, count: int) -> None:
                         "to a folder with more") from None
 
 
+@contextmanager
+def _scratch(rank: int) -> Iterator[str]:
+    """The temporary folder of the windows: made (and removed) by rank 0, named to the other ranks,
+    which must share its file system (one machine, or TMPDIR on a shared disk)."""
+    if rank > 0:
+        yield str(share(None))
+        return
+    with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
+        yield str(share(tmp))
+
+
 def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
     """Blend weight along one axis at window-local voxel index u (0 outside the window)."""
     w = np.minimum(u + 0.5, window - u - 0.5) / (2 * half)
@@ -56,8 +70,12 @@ def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
 def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
                       sigma_voxels: float | None = None, level: float | None = None,
                       trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None
-                      ) -> trimesh.Trimesh:
+                      ) -> trimesh.Trimesh | None:
     """Mesh of a large oriented cloud from overlapping windows of one model.
+
+    Under ``torchrun`` the ranks share the windows (each makes every world-th one, on its own
+    ``LOCAL_RANK`` GPU where there are GPUs), and rank 0 meshes them: the mesh is the same, byte
+    for byte, as one process's. Rank 0 returns it and the other ranks return None.
 
     Args:
         method: a ``methods.FieldMethod`` (npsr's ``Reconstructor``, or ``DPSR``).
@@ -72,7 +90,8 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
         plan: ``windows.plan_windows`` of these same points and settings, if already made (its
             checks are then not run again).
     Returns:
-        A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given.
+        A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given; None
+        on the ranks other than 0 under torchrun.
     """
     raw, n = check_cloud(points, normals)
     if plan is None:  # the CLI has made it before loading the model
@@ -97,9 +116,10 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     # one smoothing for every window (seams need the same field on both sides): the model's rule
     # applied to the whole cloud, in window box units
     sig = method.cloud_sigma(g / window, window) if sigma_voxels is None else sigma_voxels / window
-    with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp, limited_threads(method.threads):
-        pooled = []
-        with tqdm(window_list, desc="windows", unit="window", disable=not progress) as bar:
+    rank, world = rank_and_world()
+    with _scratch(rank) as tmp, limited_threads(method.threads):
+        # under torchrun each rank makes every world-th window; rank 0 then meshes them all
+        with tqdm(window_list[rank::world], desc="windows", unit="window", disable=not progress or rank > 0) as bar:
             for b in bar:
                 lo = np.array(b) * stride - half           # the window's first global voxel
                 box = (g - lo) / window - 0.5              # window box units
@@ -112,10 +132,12 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
                     with torch.inference_mode():
                         field = method.field(pt, nt, window, sig)[0].float().cpu().numpy()
                 _save_window(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field, len(window_list))
-                core = field[half:-half:4, half:-half:4, half:-half:4]
-                pooled.append(core.ravel())
+        barrier()
+        if rank > 0:
+            return None
         if level is None:
-            pooled = np.concatenate(pooled)
+            pooled = np.concatenate([np.load(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", mmap_mode="r")
+                                     [half:-half:4, half:-half:4, half:-half:4].ravel() for b in window_list])
             level = method.level(pooled, "otsu")
             level = threshold(pooled) if level is None else level
         # One global field: blended in meshed blocks, "outside" in every other block. Meshing the

@@ -26,6 +26,7 @@ from .io import temp_name_glob, write_atomic
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .occupancy import narrow_thin
+from .ranks import rank_and_world
 from .sampling import corrupt
 from .shapes import WALLED_SEED0
 from .weights import atomic_save_file, load_model, save_model
@@ -198,18 +199,6 @@ class _Batches(torch.utils.data.IterableDataset):
             yield step, x, occ
 
 
-def _distributed() -> tuple[int, int]:
-    """(rank, world) under torchrun (gloo on CPU, NCCL on CUDA), else (0, 1)."""
-    import os
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world == 1:
-        return 0, 1
-    import torch.distributed as dist
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return dist.get_rank(), world
-
-
 def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int):
     """(index, record, (n, n, n) occupancy, (N, 3) input points, (N, 3) their normals) of each held-back
     shape, from 3 000 points with noise 0.005 (box units)."""
@@ -367,7 +356,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
         raise NpsrError(f"out {out} is a file, not a folder")
-    rank, world = _distributed()
+    rank, world = rank_and_world()
     if cfg.batch % world:
         raise NpsrError(f"batch {cfg.batch} must be a multiple of the {world} processes")
     torch.set_num_threads(max(1, cfg.threads // world))

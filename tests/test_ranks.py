@@ -1,0 +1,40 @@
+"""Windows shared by processes under torchrun: the same mesh, byte for byte, as one process."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+
+def _sphere_file(tmp_path):
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(8000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    path = tmp_path / "sphere.xyz"
+    np.savetxt(path, np.c_[p, p])
+    return path
+
+
+def _run(args, env_extra=None):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **(env_extra or {})}
+    return subprocess.run(args, capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_two_processes_give_the_mesh_of_one(tmp_path):
+    cloud = _sphere_file(tmp_path)
+    scene = ["reconstruct", str(cloud), "--voxel-size", "0.05", "--window", "32", "--overlap", "8"]
+    one = _run([sys.executable, "-m", "npsr", *scene, "-o", str(tmp_path / "one.ply")])
+    assert one.returncode == 0, one.stderr
+    two = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
+                "-m", "npsr", *scene, "-o", str(tmp_path / "two.ply")])
+    assert two.returncode == 0, two.stderr
+    assert "shared by 2 processes" in two.stdout and two.stdout.count("->") == 2  # one summary line, rank 0's
+    assert (tmp_path / "one.ply").read_bytes() == (tmp_path / "two.ply").read_bytes()
+
+
+def test_a_single_grid_under_torchrun_is_refused(tmp_path):
+    cloud = _sphere_file(tmp_path)
+    r = _run([sys.executable, "-m", "npsr", "reconstruct", str(cloud), "-o", str(tmp_path / "m.ply")],
+             {"WORLD_SIZE": "2", "RANK": "0"})
+    assert r.returncode == 2 and "add --voxel-size" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "m.ply").exists()
