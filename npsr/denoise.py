@@ -25,6 +25,7 @@ from .knn import neighbours as knn_neighbours
 DENOISE_K = 16          # neighbours per point, the point itself included
 DENOISE_ITERATIONS = 3  # passes in the shipped default
 DENOISE_SHARPNESS = 32.0  # exponent of the normal term: cos 15 deg -> 0.33, cos 30 deg -> 0.01
+CHUNK = 1 << 17           # points a pass moves at once when no gradient is wanted
 
 
 def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOISE_ITERATIONS,
@@ -43,17 +44,26 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
     # found once: the points move by about the noise; (N, k), column 0 is the point itself
     if neighbours is None:
         neighbours = knn_neighbours(points.detach().cpu().double().numpy(), k)
-    idx = torch.as_tensor(np.ascontiguousarray(neighbours[:, :k]), device=points.device)
-    nj = normals[idx]                                     # (N, k, 3)
-    wn = (normals[:, None] * nj).sum(-1).clamp_min(0) ** sharpness
+    idx = torch.as_tensor(np.ascontiguousarray(neighbours[:, :k]), device=points.device).long()
+    grad = torch.is_grad_enabled() and (points.requires_grad or normals.requires_grad)
+    step = len(points) if grad else CHUNK  # without autograd, rows in chunks: (chunk, k, 3) at a time
     p = points
     for _ in range(iterations):
-        diff = p[idx] - p[:, None]                                       # (N, k, 3)
-        d2 = (diff * diff).sum(-1)                                       # (N, k)
-        h = d2.detach()[:, 1:].sqrt().mean(1, keepdim=True).clamp_min(1e-12)
-        offset = (diff * (normals[:, None] + nj)).sum(-1) / 2
-        p = p + normals * _weighted_median(offset, torch.exp(-0.5 * d2 / h ** 2) * wn)[:, None]
+        p = torch.cat([p[rows] + normals[rows] * _move(p, normals, idx[rows], rows, sharpness)[:, None]
+                       for rows in (slice(s, s + step) for s in range(0, len(p), step))])
     return p
+
+
+def _move(p: torch.Tensor, normals: torch.Tensor, idx: torch.Tensor, rows: slice, sharpness: float) -> torch.Tensor:
+    """(M,) moves along the normals of the points ``rows``, whose (M, k) neighbours are ``idx``."""
+    nj = normals[idx]                                                    # (M, k, 3)
+    ni = normals[rows, None]
+    wn = (ni * nj).sum(-1).clamp_min(0) ** sharpness
+    diff = p[idx] - p[rows, None]                                        # (M, k, 3)
+    d2 = (diff * diff).sum(-1)                                           # (M, k)
+    h = d2.detach()[:, 1:].sqrt().mean(1, keepdim=True).clamp_min(1e-12)
+    offset = (diff * (ni + nj)).sum(-1) / 2
+    return _weighted_median(offset, torch.exp(-0.5 * d2 / h ** 2) * wn)
 
 
 def _weighted_median(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

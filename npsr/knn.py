@@ -20,9 +20,24 @@ def knn(points: np.ndarray, queries: np.ndarray | None = None, k: int = 1,
 
 
 def neighbours(points: np.ndarray, k: int) -> np.ndarray:
-    """(N, k) indices of each point's k nearest neighbours (itself included; k is capped at N)."""
+    """(N, k) indices of each point's k nearest neighbours (itself included; k is capped at N),
+    int32 when N allows (half the memory of a large cloud's answers)."""
     k = min(k, len(points))
-    return knn(points, k=k)[1].reshape(len(points), k)
+    dtype = np.int32 if len(points) < 2 ** 31 else np.int64
+    out = np.empty((len(points), k), dtype=dtype)
+    for rows, idx in neighbour_chunks(points, k):
+        out[rows] = idx
+    return out
+
+
+def neighbour_chunks(points: np.ndarray, k: int, chunk: int = 1 << 18):
+    """(rows, (len(rows), k) indices) for consecutive row ranges of ``neighbours(points, k)``: one
+    tree, queried ``chunk`` points at a time, so that memory holds one chunk's answers."""
+    k = min(k, len(points))
+    tree = cKDTree(points)
+    for start in range(0, len(points), chunk):
+        rows = slice(start, min(start + chunk, len(points)))
+        yield rows, tree.query(points[rows], k=k, workers=WORKERS)[1].reshape(-1, k)
 
 
 def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:

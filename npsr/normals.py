@@ -26,6 +26,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
 from .errors import NpsrError
+from .knn import neighbour_chunks
 from .knn import neighbours as knn_neighbours
 
 DEFAULT_K = 16
@@ -56,9 +57,11 @@ def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndar
         raise NpsrError(f"normal estimation needs an (N, 3) cloud with N >= 3, got {p.shape}")
     if k < 3:
         raise NpsrError(f"normal estimation needs k >= 3 neighbours, got {k}")
-    idx = knn_neighbours(p, k) if neighbours is None else neighbours
-    _, vec = np.linalg.eigh(_covariances(_centred(p, idx)))        # ascending eigenvalues
-    n = vec[:, :, 0]
+    chunks = neighbour_chunks(p, k) if neighbours is None else [(slice(None), neighbours)]
+    n = np.empty_like(p)
+    for rows, idx in chunks:  # a chunk of rows at a time: a large cloud's (M, k, 3) neighbourhoods stay small
+        _, vec = np.linalg.eigh(_covariances(_centred(p, idx)))    # ascending eigenvalues
+        n[rows] = vec[:, :, 0]
     length = np.linalg.norm(n, axis=1, keepdims=True)
     return n / np.where(length > 0, length, 1.0)
 

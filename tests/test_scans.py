@@ -177,3 +177,21 @@ def test_a_millimetre_cloud_with_a_metre_voxel_is_refused_before_the_model_loads
     suggested = float(r.stderr.split("use --voxel-size ")[1].split()[0])
     assert 0.5 < suggested / spacing(p) < 2.0
     assert not (tmp_path / "o.ply").exists()
+
+
+def test_las_sensor_positions_orient_estimated_normals(tmp_path):
+    """write_las stores the sensor of each point, and --estimate-normals orients towards it: a
+    sheet scanned from below gets normals that point down (views from all round could not tell)."""
+    pytest.importorskip("laspy")
+    from npsr.cli import _estimate
+    from npsr.io import write_las
+    rng = np.random.default_rng(3)
+    g = rng.uniform(-1, 1, (4000, 2))
+    p = np.c_[g, 0.05 * np.sin(3 * g[:, 0])]
+    sensors = np.c_[rng.uniform(-1, 1, (4000, 2)), np.full(4000, -2.0)]
+    path = tmp_path / "scan.las"
+    write_las(path, p, sensors)
+    c = read_cloud_file(path)
+    assert np.abs(c.points - p).max() < 1e-3 and np.abs(c.viewpoint - sensors).max() < 1e-5
+    _, normals = _estimate(c, None, 16, scene=False)
+    assert (normals[:, 2] < 0).all()

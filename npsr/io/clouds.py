@@ -15,6 +15,7 @@ import numpy as np
 import trimesh
 
 from ..errors import NpsrError
+from .atomic import write_atomic
 from ..orientation import fix_inverted_bodies
 from ..defaults import MESH_SAMPLES
 from ..sampling import sample_mesh_input
@@ -324,8 +325,14 @@ def _read_kitti(path: Path) -> CloudFile:
     return CloudFile(p[np.isfinite(p).all(axis=1)], None, np.zeros(3))
 
 
+LAS_NORMALS = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"), ("NormalX", "NormalY", "NormalZ"))
+LAS_SENSOR = ("sensor_x", "sensor_y", "sensor_z")  # extra dimensions: the position of the sensor of each point
+
+
 def _read_las(path: Path, claim=lambda count: None) -> CloudFile:
-    """A LAS / LAZ file; the point count of its header is checked (``claim``) before the points are read."""
+    """A LAS / LAZ file; the point count of its header is checked (``claim``) before the points are read.
+    Extra dimensions named as in ``LAS_NORMALS`` are read as normals, and ``LAS_SENSOR`` as the
+    sensor position of each point (what ``write_las`` writes)."""
     try:
         import laspy
     except ImportError:
@@ -339,6 +346,35 @@ def _read_las(path: Path, claim=lambda count: None) -> CloudFile:
     try:
         las = laspy.read(str(path))
         p = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1).astype(np.float64)
+        names = set(las.point_format.extra_dimension_names)
+        grab = lambda dims: (np.stack([np.asarray(las[d], dtype=np.float64) for d in dims], axis=1)
+                             if set(dims) <= names else None)
+        normals = next((n for n in map(grab, LAS_NORMALS) if n is not None), None)
+        sensor = grab(LAS_SENSOR)
     except Exception as e:  # laspy raises its own and lazrs errors
         raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed'}") from None
-    return CloudFile(p)
+    return CloudFile(p, normals, sensor)
+
+
+def write_las(path: str | Path, points: np.ndarray, sensors: np.ndarray | None = None, scale: float = 0.001) -> None:
+    """(N, 3) points (and the (N, 3) sensor position of each, as the ``LAS_SENSOR`` extra
+    dimensions) as LAS 1.4 point format 6, coordinates stored to ``scale``; written atomically."""
+    import io as _io
+    try:
+        import laspy
+    except ImportError:
+        raise NpsrError("writing .las needs laspy: pip install 'npsr[las]'") from None
+    p = np.asarray(points, dtype=np.float64)
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.offsets = p.min(axis=0) if len(p) else np.zeros(3)
+    header.scales = np.full(3, scale)
+    if sensors is not None:
+        header.add_extra_dims([laspy.ExtraBytesParams(name=d, type=np.float32) for d in LAS_SENSOR])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = p[:, 0], p[:, 1], p[:, 2]
+    if sensors is not None:
+        for i, d in enumerate(LAS_SENSOR):
+            las[d] = np.asarray(sensors[:, i], dtype=np.float32)
+    buf = _io.BytesIO()
+    las.write(buf)
+    write_atomic(path, buf.getvalue())
