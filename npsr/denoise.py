@@ -44,7 +44,7 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
     # found once: the points move by about the noise; (N, k), column 0 is the point itself
     if neighbours is None:
         neighbours = knn_neighbours(points.detach().cpu().double().numpy(), k)
-    idx = torch.as_tensor(np.ascontiguousarray(neighbours[:, :k]), device=points.device).long()
+    idx = torch.as_tensor(np.ascontiguousarray(neighbours[:, :k]), device=points.device)  # int32 for large clouds
     grad = torch.is_grad_enabled() and (points.requires_grad or normals.requires_grad)
     step = len(points) if grad else CHUNK  # without autograd, rows in chunks: (chunk, k, 3) at a time
     p = points
@@ -56,6 +56,7 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
 
 def _move(p: torch.Tensor, normals: torch.Tensor, idx: torch.Tensor, rows: slice, sharpness: float) -> torch.Tensor:
     """(M,) moves along the normals of the points ``rows``, whose (M, k) neighbours are ``idx``."""
+    idx = idx.long()
     nj = normals[idx]                                                    # (M, k, 3)
     ni = normals[rows, None]
     wn = (ni * nj).sum(-1).clamp_min(0) ** sharpness

@@ -209,9 +209,12 @@ def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np
 
 
 def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Drop the vertices no face uses, renumbering the faces."""
-    used, f = np.unique(f, return_inverse=True)
-    return v[used], f.reshape(-1, 3)
+    """Drop the vertices no face uses, renumbering the faces in vertex order (a mask and a running
+    count: no sort, so memory stays a few bytes a vertex)."""
+    used = np.zeros(len(v), dtype=bool)
+    used[f.ravel()] = True
+    number = np.cumsum(used, dtype=np.int64) - 1
+    return v[used], number.astype(f.dtype if len(v) < 2 ** 31 else np.int64)[f]
 
 
 def _merge_block_faces(v: np.ndarray, f: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
@@ -219,7 +222,7 @@ def _merge_block_faces(v: np.ndarray, f: np.ndarray, stride: int) -> tuple[np.nd
     on_face = (np.mod(v, stride) == 0).any(axis=1)
     idx = np.flatnonzero(on_face)
     _, first, inverse = np.unique(v[idx], axis=0, return_index=True, return_inverse=True)
-    remap = np.arange(len(v))
+    remap = np.arange(len(v), dtype=f.dtype if len(v) < 2 ** 31 else np.int64)
     remap[idx] = idx[first][inverse.ravel()]
     f = remap[f]
     return _compact(v, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])])
