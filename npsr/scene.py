@@ -35,7 +35,7 @@ from .knn import within
 from .methods import FieldMethod
 from .ranks import barrier, rank_and_world, share
 from .threads import limited_threads
-from .trim import point_distance, trim_faces
+from .trim import compact, point_distance, trim_faces
 from .windows import WINDOW_POINTS, WindowPlan, plan_windows
 
 
@@ -200,21 +200,12 @@ def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-    _, label = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(len(v), len(v))),
-                                    directed=False)
+    _, label = connected_components(coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])),
+                                               shape=(len(v), len(v))), directed=False)
     near = within(pts, v, REACH + 1.0)
     keep_label = np.zeros(label.max() + 1, bool)
     keep_label[label[near]] = True
-    return _compact(v, f[keep_label[label[f[:, 0]]]])
-
-
-def _compact(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Drop the vertices no face uses, renumbering the faces in vertex order (a mask and a running
-    count: no sort, so memory stays a few bytes a vertex)."""
-    used = np.zeros(len(v), dtype=bool)
-    used[f.ravel()] = True
-    number = np.cumsum(used, dtype=np.int64) - 1
-    return v[used], number.astype(f.dtype if len(v) < 2 ** 31 else np.int64)[f]
+    return compact(v, f[keep_label[label[f[:, 0]]]])[:2]
 
 
 def _merge_block_faces(v: np.ndarray, f: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
@@ -225,4 +216,4 @@ def _merge_block_faces(v: np.ndarray, f: np.ndarray, stride: int) -> tuple[np.nd
     remap = np.arange(len(v), dtype=f.dtype if len(v) < 2 ** 31 else np.int64)
     remap[idx] = idx[first][inverse.ravel()]
     f = remap[f]
-    return _compact(v, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])])
+    return compact(v, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])])[:2]

@@ -14,6 +14,8 @@ import trimesh
 from .checks import check_number
 from .knn import knn, within
 
+CHUNK = 1 << 20  # faces whose centroids are tested at once
+
 
 def point_distance(vertices: np.ndarray, points: np.ndarray, voxel: float) -> np.ndarray:
     """(V,) distance from each of the (V, 3) vertices to the nearest of the (N, 3) points, in voxels of
@@ -26,9 +28,19 @@ def trim_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, voxe
     """Keep the faces whose centroid lies within ``trim`` voxels of some point; (vertices, faces, the
     indices of the kept vertices in the input), unused vertices dropped."""
     check_number("trim", trim, 0.0, low_open=True)
-    keep = within(points, vertices[faces].mean(axis=1), trim * voxel)
-    used, f = np.unique(faces[keep], return_inverse=True)
-    return vertices[used], f.reshape(-1, 3), used
+    keep = np.concatenate([within(points, vertices[faces[s:s + CHUNK]].mean(axis=1), trim * voxel)
+                           for s in range(0, len(faces), CHUNK)]) if len(faces) else np.zeros(0, dtype=bool)
+    return compact(vertices, faces[keep])
+
+
+def compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Drop the vertices no face uses: (vertices, faces renumbered in vertex order, the indices of the
+    kept vertices). A mask and a running count, not a sort, so memory stays a few bytes a vertex."""
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.ravel()] = True
+    number = np.cumsum(used, dtype=np.int64) - 1
+    kept = np.flatnonzero(used)
+    return vertices[kept], number.astype(faces.dtype if len(vertices) < 2 ** 31 else np.int64)[faces], kept
 
 
 def open_mesh(mesh: trimesh.Trimesh, points: np.ndarray, voxel: float, trim: float | None) -> trimesh.Trimesh:
