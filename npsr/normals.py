@@ -195,15 +195,16 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
         first[1:] = pixel[order][1:] != pixel[order][:-1]
         front = np.full((int(iu.max()) + 2) * width, -1, dtype=np.int64)
         front[pixel[order][first]] = order[first]
-        c = n @ d
-        facing = -np.sign(c)[:, None] * n                    # each normal turned towards the viewer
+        c, nu, nv = n @ d, n @ a, n @ b
+        toward = -np.sign(c)                                 # turns each normal towards the viewer
         hidden = np.zeros(len(p), dtype=bool)
         for du in (-1, 0, 1):
             for dv in (-1, 0, 1):
                 f = front[pixel + du * width + dv]
                 f = np.where(f >= 0, f, np.arange(len(p)))   # an empty pixel hides nothing
-                near = (u[f] - u) ** 2 + (v[f] - v) ** 2 <= reach
-                ahead = np.einsum("ni,ni->n", p[f] - p, facing) > HIDE_OFFSET * spacing
+                gu, gv = u[f] - u, v[f] - v
+                near = gu * gu + gv * gv <= reach
+                ahead = toward * (gu * nu + gv * nv + (depth[f] - depth) * c) > HIDE_OFFSET * spacing
                 hidden |= near & ahead
         seen = ~hidden & (np.abs(c) > MIN_COS)
         votes[seen] -= c[seen]
