@@ -30,7 +30,7 @@ def main() -> None:
     world = city_block(a.seed, a.size)
     rng = np.random.default_rng(a.seed)
     probe, _ = spin_lidar(world, street_path(world, 9)[4:5], rng)      # returns of one turn, mid-street
-    steps = max(2, int(np.ceil(a.points / max(len(probe), 1))))
+    steps = max(2, int(np.ceil(1.25 * a.points / max(len(probe), 1))))  # turns near the ends see less
     chunks, sensors, total = [], [], 0
     for pos in street_path(world, steps):
         p, s = spin_lidar(world, pos[None], rng)
