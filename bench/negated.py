@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from npsr.evaluate import Condition, case_seed, find_meshes, load_shape, make_input
+from npsr.evaluate import Condition, case_seed, make_input, usable_shapes
 from npsr.io import write_atomic
 from npsr.reconstruct import DPSR, Reconstructor
 
@@ -32,15 +32,8 @@ def main() -> None:
     folder = Path(a.folder)
     cond = Condition("3000_clean", 3000, 0.0, 0.0)
     methods = {"npsr": Reconstructor.load(), "dpsr": DPSR()}
-    rows, used = [], 0
-    for path in find_meshes(folder):
-        if used >= a.limit:
-            break
-        gt = load_shape(path)
-        if gt is None:
-            continue
-        used += 1
-        name = str(path.relative_to(folder))
+    rows = []
+    for name, gt in usable_shapes(folder, a.limit):
         p, n = make_input(gt, cond, case_seed(name, cond))
         cells = []
         for m in methods.values():
@@ -50,6 +43,7 @@ def main() -> None:
                 bad = m.reconstruct(p, -n, a.resolution)
             cells.append(bool(np.array_equal(good.vertices, bad.vertices) and np.array_equal(good.faces, bad.faces)))
         rows.append((name, *cells))
+    used = len(rows)
     same = [sum(r[i + 1] for r in rows) for i in range(len(methods))]
     lines = [f"Meshes reconstructed from 3 000 points with the true normals and with every normal negated, "
              f"{used} meshes at {a.resolution}³ (`python bench/negated.py {a.folder} --limit {a.limit}`): identical "

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from npsr.data import generated_mesh
-from npsr.evaluate import Condition, case_seed, find_meshes, load_shape, make_input
+from npsr.evaluate import Condition, case_seed, make_input, usable_shapes
 from npsr.io import write_atomic
 from npsr.defaults import ORIENT_METHODS
 from npsr.orientation import fix_inverted, oriented_normals
@@ -44,17 +44,11 @@ def main() -> None:
     a = ap.parse_args()
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     folder = Path(a.folder)
-    paths = [folder / line for line in Path(a.names).read_text().split()] if a.names else find_meshes(folder)
+    paths = [folder / line for line in Path(a.names).read_text().split()] if a.names else None
     shares = {(o, c.name): [] for o in ORIENT_METHODS for c in CONDITIONS}
     used = 0
-    for path in paths:
-        if used >= a.limit:
-            break
-        gt = load_shape(path)
-        if gt is None:
-            continue
+    for name, gt in usable_shapes(folder, a.limit, paths):
         used += 1
-        name = str(path.relative_to(folder))
         for c in CONDITIONS:
             p, n = make_input(gt, c, case_seed(name, c))
             for o in ORIENT_METHODS:

@@ -98,6 +98,20 @@ def load_watertight(path: Path) -> trimesh.Trimesh | None:
     return m
 
 
+def usable_shapes(folder: str | Path, limit: int | None = None, paths: list[Path] | None = None):
+    """(name under ``folder``, ``load_shape`` mesh) of the first ``limit`` usable shapes of ``paths``
+    (default: ``find_meshes(folder)``), the shapes ``npsr bench --limit`` scores."""
+    folder = Path(folder)
+    used = 0
+    for path in find_meshes(folder) if paths is None else paths:
+        if limit is not None and used >= limit:
+            return
+        gt = load_shape(path)
+        if gt is not None:
+            used += 1
+            yield str(path.relative_to(folder)), gt
+
+
 def case_seed(name: str, cond: Condition) -> int:
     """The input seed of a shape (its path under the folder) in a condition: the same in every run."""
     return zlib.crc32(f"{name}/{cond.name}".encode())
