@@ -30,6 +30,7 @@ from .knn import neighbour_chunks
 from .knn import neighbours as knn_neighbours
 
 DEFAULT_K = 16
+ESTIMATE_CHUNK = 1 << 18  # points whose neighbourhoods are fitted at once
 VIEWS = 96          # directions of the virtual views (a Fibonacci sphere)
 HIDE_RADIUS = 1.5   # a point is hidden by a front point within this many spacings across the view ...
 HIDE_OFFSET = 0.3   # ... that lies this many spacings in front of the point's tangent plane
@@ -57,7 +58,8 @@ def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndar
         raise NpsrError(f"normal estimation needs an (N, 3) cloud with N >= 3, got {p.shape}")
     if k < 3:
         raise NpsrError(f"normal estimation needs k >= 3 neighbours, got {k}")
-    chunks = neighbour_chunks(p, k) if neighbours is None else [(slice(None), neighbours)]
+    chunks = neighbour_chunks(p, k) if neighbours is None else (
+        (slice(s, s + ESTIMATE_CHUNK), neighbours[s:s + ESTIMATE_CHUNK]) for s in range(0, len(p), ESTIMATE_CHUNK))
     n = np.empty_like(p)
     for rows, idx in chunks:  # a chunk of rows at a time: a large cloud's (M, k, 3) neighbourhoods stay small
         _, vec = np.linalg.eigh(_covariances(_centred(p, idx)))    # ascending eigenvalues
@@ -178,6 +180,7 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64)
     votes = np.zeros(len(p))
+    itself = np.arange(len(p))
     reach = (HIDE_RADIUS * spacing) ** 2
     for d in view_directions(views):
         a = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -201,7 +204,7 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
         for du in (-1, 0, 1):
             for dv in (-1, 0, 1):
                 f = front[pixel + du * width + dv]
-                f = np.where(f >= 0, f, np.arange(len(p)))   # an empty pixel hides nothing
+                f = np.where(f >= 0, f, itself)              # an empty pixel hides nothing
                 gu, gv = u[f] - u, v[f] - v
                 near = gu * gu + gv * gv <= reach
                 ahead = toward * (gu * nu + gv * nv + (depth[f] - depth) * c) > HIDE_OFFSET * spacing
@@ -218,7 +221,7 @@ def orient_by_views(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K,
     the neighbours that lie within ``SHEET_OFFSET`` spacings of each other's tangent planes,
     signed by the agreement of their normals (the other side of a thin wall is not a neighbour).
     ``neighbours``: (N, k) kNN indices, each point first. Returns new (N, 3) normals."""
-    from scipy.sparse import coo_matrix, diags
+    from scipy.sparse import diags
     p = np.asarray(points, dtype=np.float64)
     n = np.array(normals, dtype=np.float64)
     if len(p) < 4:

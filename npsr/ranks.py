@@ -8,11 +8,9 @@ from __future__ import annotations
 import os
 
 
-def rank_and_world(backend: str | None = None) -> tuple[int, int]:
-    """(rank, world) under torchrun, joining its process group on first use, else (0, 1).
-
-    ``backend``: default NCCL when CUDA is available, else gloo. Each rank's CUDA device is its
-    ``LOCAL_RANK``."""
+def rank_and_world() -> tuple[int, int]:
+    """(rank, world) under torchrun, joining its process group on first use (NCCL where CUDA is
+    available, else gloo), else (0, 1). Each rank's CUDA device is its ``LOCAL_RANK``."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world == 1:
         return 0, 1
@@ -21,7 +19,7 @@ def rank_and_world(backend: str | None = None) -> tuple[int, int]:
     if not dist.is_initialized():
         if torch.cuda.is_available():
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        dist.init_process_group(backend or ("nccl" if torch.cuda.is_available() else "gloo"))
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     return dist.get_rank(), world
 
 
