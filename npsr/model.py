@@ -41,6 +41,8 @@ class FNOConfig:
     block: str = "fourier"          # "fourier" (paper) or "conv3d" (3x3x3 periodic convolutions, Table 6)
     extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
     residual: bool = False          # output 0.5 + a * (DPSR channel) + network: the network learns a correction
+    high_modes: int = 0             # frequencies up to +-high_modes also mixed, by a rank-``rank`` weight (0: none)
+    rank: int = 0                   # rank of that low-rank (CP) weight
 
     # the bounds of every field (checks.check_fields): a value outside them is an NpsrError naming it
     SPEC = {"width": ("int", 1, 1024), "modes": ("int", 1, 64), "blocks": ("int", 1, 32),
@@ -48,7 +50,8 @@ class FNOConfig:
             "input_kind": ("str", ("divergence", "normals", "indicator")), "dpsr_channel": ("bool",),
             "coords": ("bool",), "sigma": ("float", 0.0, 0.25), "sigma_voxels": ("float", 0.0, 64.0),
             "sigma_noise": ("float", 0.0, 100.0), "block": ("str", ("fourier", "conv3d")),
-            "extent": ("float", 0.0, 1.0, True), "residual": ("bool",)}
+            "extent": ("float", 0.0, 1.0, True), "residual": ("bool",), "high_modes": ("int", 0, 64),
+            "rank": ("int", 0, 4096)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -56,6 +59,9 @@ class FNOConfig:
             raise NpsrError("one of sigma, sigma_voxels and sigma_noise must be positive (the rasteriser's smoothing)")
         if self.residual and not self.has_dpsr:
             raise NpsrError("residual needs the DPSR channel (dpsr_channel or input_kind 'indicator')")
+        if self.high_modes and (self.high_modes <= self.modes or self.rank < 1 or self.block != "fourier"):
+            raise NpsrError(f"high_modes ({self.high_modes}) must exceed modes ({self.modes}), with rank >= 1 and "
+                            "block 'fourier'")
 
     @property
     def in_channels(self) -> int:
@@ -114,7 +120,8 @@ class FNO3d(nn.Module):
         w = cfg.width
         self.lift = nn.Linear(cfg.in_channels, w)
         if cfg.block == "fourier":
-            self.spectral = nn.ModuleList(SpectralConv3d(w, w, cfg.modes) for _ in range(cfg.blocks))
+            self.spectral = nn.ModuleList(SpectralConv3d(w, w, cfg.modes, cfg.high_modes, cfg.rank)
+                                          for _ in range(cfg.blocks))
         elif cfg.block == "conv3d":  # the ablation: local instead of global operators
             self.spectral = nn.ModuleList(nn.Conv3d(w, w, 3, padding=1, padding_mode="circular", bias=False)
                                           for _ in range(cfg.blocks))

@@ -335,17 +335,24 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
     return sorted({32, 64, cfg.resolution})
 
 
-ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual")
+ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
+                "high_modes", "rank")
+GROWABLE = ("high_modes", "rank")  # a model without high modes can start one with them (they start at zero)
 
 
 def _init_from(model: FNO3d, path: str) -> None:
-    """Start from trained weights: the architecture must match; smoothing, dropout and extent may differ."""
+    """Start from trained weights: the architecture must match; smoothing, dropout and extent may differ,
+    and weights without high modes may start a model with them (``GROWABLE``: the low-rank term starts
+    at zero, so the new model starts as the old one)."""
     src = load_model(path if path != "default" else None)
-    diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k)]
+    grows = src.cfg.high_modes == 0
+    diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and not (grows and k in GROWABLE)]
     if diff:
         raise NpsrError(f"init weights {path} differ from the model config in " + ", ".join(
             f"{k} ({getattr(src.cfg, k)} vs {getattr(model.cfg, k)})" for k in diff))
-    model.load_state_dict(src.state_dict())
+    missing, unexpected = model.load_state_dict({k: v.float() for k, v in src.state_dict().items()}, strict=False)
+    if unexpected or any(".factor_" not in k for k in missing):
+        raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
 
 
 def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> Path:

@@ -116,3 +116,71 @@ def test_inference_caches_are_safe_with_autograd_and_follow_weight_updates():
     with torch.no_grad():
         layer.weight.mul_(2)
         assert torch.allclose(layer(x), 2 * b, atol=1e-5)
+
+
+def _high_layer(seed: int) -> SpectralConv3d:
+    torch.manual_seed(seed)
+    layer = SpectralConv3d(4, 5, 3, high_modes=5, rank=6).double()
+    with torch.no_grad():
+        layer.factor_out.normal_()  # nonzero, so that the low-rank term is exercised
+    return layer
+
+
+@pytest.mark.parametrize("shape", [(2, 12, 10, 8), (1, 16, 16, 16), (1, 8, 12, 9), (1, 6, 6, 6)])
+def test_high_modes_match_the_reference_on_the_whole_weight(shape):
+    """Full m box plus a low-rank M box: the fast path equals the plain spectral product of the
+    summed weight, built here by a loop over the rank."""
+    layer = _high_layer(7)
+    x = torch.randn(shape[0], 4, *shape[1:], dtype=torch.float64)
+    a, b, fx, fy, fz = (torch.view_as_complex(p) for p in (layer.factor_in, layer.factor_out, layer.factor_x,
+                                                             layer.factor_y, layer.factor_z))
+    low = sum(torch.einsum("i,o,x,y,z->ioxyz", a[:, r], b[:, r], fx[:, r], fy[:, r], fz[:, r]) for r in range(6))
+    full = torch.zeros_like(low)
+    w = torch.view_as_complex(layer.weight)
+    for xs, wx in ((slice(0, 3), slice(0, 3)), (slice(7, 10), slice(3, 6))):
+        for ys, wy in ((slice(0, 3), slice(0, 3)), (slice(7, 10), slice(3, 6))):
+            full[:, :, xs, ys, :3] = w[:, :, wx, wy]
+    assert torch.allclose(layer.complex_weight(), full + low, atol=1e-12)
+    ref = spectral_conv_reference(x, full + low, 5)
+    assert torch.allclose(layer(x), ref, atol=1e-9 * ref.abs().max().item())
+
+
+def test_high_modes_gradients_match_the_reference():
+    layer = _high_layer(8)
+    x = torch.randn(1, 4, 12, 12, 12, dtype=torch.float64, requires_grad=True)
+    params = (x, layer.weight, layer.factor_in, layer.factor_z)
+    g1 = torch.autograd.grad(layer(x).pow(2).sum(), params)
+    g2 = torch.autograd.grad(spectral_conv_reference(x, layer.complex_weight(), 5).pow(2).sum(), params)
+    for a, b in zip(g1, g2):
+        assert torch.allclose(a, b, atol=1e-8 * b.abs().max().item())
+
+
+def test_a_new_high_mode_layer_starts_as_the_layer_without():
+    torch.manual_seed(9)
+    plain, high = SpectralConv3d(3, 3, 3), SpectralConv3d(3, 3, 3, high_modes=6, rank=4)
+    high.weight.data.copy_(plain.weight.data)
+    x = torch.randn(1, 3, 16, 16, 16)
+    assert torch.allclose(plain(x), high(x), atol=1e-6)
+    with pytest.raises(ValueError, match="high_modes"):
+        SpectralConv3d(3, 3, 3, high_modes=3, rank=4)
+
+
+def test_high_mode_model_slab_path_and_init_from_plain_weights(tmp_path):
+    """The inference path equals the autograd path with high modes, and plain weights start a
+    high-mode model that computes the same function (train.init)."""
+    from npsr.train import _init_from
+    from npsr.weights import save_model
+    torch.manual_seed(10)
+    plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0)).eval()
+    save_model(plain, tmp_path / "plain.safetensors")
+    cfg = FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, high_modes=5, rank=3)
+    high = FNO3d(cfg).eval()
+    _init_from(high, str(tmp_path / "plain.safetensors"))
+    x = torch.randn(1, cfg.in_channels, 12, 10, 8)
+    with torch.no_grad():
+        assert torch.allclose(high._forward_full(x), plain._forward_full(x), atol=1e-5)
+        for spec in high.spectral:
+            spec.factor_out.normal_()
+        full = high._forward_full(x)
+    with torch.inference_mode():
+        assert torch.allclose(high(x), full, atol=1e-5 * full.abs().max().item())
