@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +61,9 @@ class TrainConfig:
     surface_weight: float = 0.0  # extra loss weight on voxels inside the ramp (0 < target < 1)
     target_gain: float = 1.0     # steepen the cached ramp: clip(0.5 + gain (occ - 0.5)), i.e. width / gain
     thin_walls: bool = False     # narrow the ramp to the local thickness where a body is thinner (occupancy.narrow_thin)
+    scenes: int = 0              # > 0: train on windows of this many scanned streets (npsr.scene_data), not shapes
+    scene_windows: int = 16      # windows cut from each scene
+    voxel_size: float = 0.15     # metres, the voxel of the scene windows
     val_every: int = 100
     ckpt_every: int = 25
     threads: int = 2
@@ -77,7 +80,8 @@ class TrainConfig:
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
             "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
-            "thin_walls": ("bool",),
+            "thin_walls": ("bool",), "scenes": ("int", 0, 10 ** 6), "scene_windows": ("int", 1, 10 ** 4),
+            "voxel_size": ("float", 0.0, 100.0, True),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
             "threads": ("int", 1, 4096), "workers": ("int", 1, 1024), "surface_points": ("int", 100, 10 ** 7),
             "init": ("str", None)}
@@ -179,6 +183,30 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
     return to(ps), to(ns), occ
 
 
+def make_scene_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1)):
+    """This process's share of step ``step``'s batch of scene windows: a list of ((N, 3) points,
+    (N, 3) normals, smoothing) and the (b, n, n, n) occupancy. Symmetries keep z up: x and y swap
+    and flip."""
+    items, occs = [], []
+    for i in range(shard[0], cfg.batch, shard[1]):
+        rng = np.random.default_rng([cfg.seed, step, i])
+        rec = records[rng.integers(len(records))]
+        perm = np.r_[rng.permutation(2), 2]
+        signs = np.r_[rng.choice([-1.0, 1.0], size=2), 1.0]
+        p, n, o = _apply_symmetry(rec["points"], rec["normals"], rec["occ"], perm, signs)
+        items.append((torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32),
+                      float(rec["sigma"])))
+        occs.append(o)
+    return items, torch.as_tensor(np.stack(occs), dtype=torch.float32) / 255.0
+
+
+def scene_inputs(items, cfg: TrainConfig, noise: float, gens) -> torch.Tensor:
+    """(b, C, n, n, n) inputs of scene windows, each with its scene's smoothing (as reconstruct_scene)."""
+    return torch.cat([make_inputs(p[None], n[None], cfg.resolution,
+                                  replace(cfg.model, sigma=sig, sigma_voxels=0.0, sigma_noise=0.0), noise, g)
+                      for (p, n, sig), g in zip(items, gens)])
+
+
 class _Batches(torch.utils.data.IterableDataset):
     """Batches for steps start.. in a background worker, each with its inputs already rasterised."""
 
@@ -190,10 +218,14 @@ class _Batches(torch.utils.data.IterableDataset):
         cfg = self.cfg
         items = range(self.shard[0], cfg.batch, self.shard[1])
         for step in range(self.start, cfg.steps):
+            gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
+            if cfg.scenes:  # windows already denoised, as the whole scene is
+                batch, occ = make_scene_batch(self.records, cfg, step, self.shard)
+                yield step, scene_inputs(batch, cfg, cfg.field_noise, gens), occ
+                continue
             p, n, occ = make_batch(self.records, cfg, step, self.shard)
             if cfg.denoise:
                 p = torch.stack([denoise(p[j], n[j], cfg.denoise) for j in range(len(p))])
-            gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
             x = torch.cat([make_inputs(p[j:j + 1], n[j:j + 1], cfg.resolution, cfg.model, cfg.field_noise, g)
                            for j, g in enumerate(gens)])
             yield step, x, occ
@@ -231,6 +263,22 @@ def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[s
     model.train()
     return {f"val_cd_{resolution}": float(np.mean([c for c, _ in scores])),
             f"val_f_{resolution}": float(np.mean([f for _, f in scores]))}
+
+
+def validate_scenes(model: FNO3d, records, cfg: TrainConfig) -> dict[str, float]:
+    """MSE and IoU (at 0.5) of the held-back scene windows' occupancy."""
+    model.eval()
+    mse, inter, union = [], 0.0, 0.0
+    with torch.inference_mode():
+        for rec in records:
+            items = [(torch.as_tensor(rec["points"]), torch.as_tensor(rec["normals"]), float(rec["sigma"]))]
+            pred = model(scene_inputs(items, cfg, 0.0, [None]))[0]
+            occ = torch.as_tensor(rec["occ"], dtype=torch.float32) / 255.0
+            mse.append(float(((pred - occ) ** 2).mean()))
+            inter += float(((pred > 0.5) & (occ > 0.5)).sum())
+            union += float(((pred > 0.5) | (occ > 0.5)).sum())
+    model.train()
+    return {"val_mse": float(np.mean(mse)), "val_iou": inter / max(union, 1.0)}
 
 
 def _loss(pred: torch.Tensor, target: torch.Tensor, surface_weight: float) -> torch.Tensor:
@@ -355,6 +403,18 @@ def _init_from(model: FNO3d, path: str) -> None:
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
 
 
+def _scene_records(cfg: TrainConfig):
+    """(training windows, held-back windows) of the scanned streets (``scene_data``)."""
+    from .features import cloud_sigma
+    from .scene_data import TRAIN_SCENE_SEED0, VAL_SCENE_SEED0, load_scene_records, prepare_scenes
+    sigma_of = lambda q: cloud_sigma(q, cfg.resolution, cfg.model)
+    make = lambda seeds: load_scene_records(prepare_scenes(cfg.cache, seeds, cfg.voxel_size, cfg.resolution,
+                                                           cfg.scene_windows, sigma_of))
+    val_scenes = max(1, min(cfg.val_shapes, 4))
+    return (make(range(TRAIN_SCENE_SEED0, TRAIN_SCENE_SEED0 + cfg.scenes)),
+            make(range(VAL_SCENE_SEED0, VAL_SCENE_SEED0 + val_scenes)))
+
+
 def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> Path:
     """Run (or resume) a training run; returns the path of the final weights.
 
@@ -385,12 +445,15 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         for name in RUN_FILES:  # temporary files of this run's own writes that a kill interrupted
             for stale in out.glob(temp_name_glob(name)):
                 stale.unlink(missing_ok=True)
-    res = cache_resolutions(cfg)
-    seeds = [*range(cfg.shapes), *range(WALLED_SEED0, WALLED_SEED0 + cfg.walled)]
-    train_recs = load_records(prepare_generated(cfg.cache, seeds, res, cfg.workers, cfg.surface_points,
-                                                cfg.target_width))
-    val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res, cfg.workers,
-                                              cfg.surface_points, cfg.target_width))
+    if cfg.scenes:
+        train_recs, val_recs = _scene_records(cfg)
+    else:
+        res = cache_resolutions(cfg)
+        seeds = [*range(cfg.shapes), *range(WALLED_SEED0, WALLED_SEED0 + cfg.walled)]
+        train_recs = load_records(prepare_generated(cfg.cache, seeds, res, cfg.workers, cfg.surface_points,
+                                                    cfg.target_width))
+        val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
+                                                  cfg.workers, cfg.surface_points, cfg.target_width))
     if writer:
         write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
         _trim_log(out / "log.jsonl", start)
@@ -430,7 +493,10 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
             bar.update(1)
             row = {"step": step + 1, "loss": loss.item(), "lr": _lr(cfg, step), "samples_per_s": rate, "time": time.time(),
                    "processes": world}
-            if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
+            if cfg.scenes and ((step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps):
+                row.update(validate_scenes(model, val_recs, cfg))
+                tqdm.write(json.dumps(row))
+            elif (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
                 row.update(validate(model, val_recs, cfg, cfg.resolution))
                 if cfg.resolution != 64:
                     row.update(validate(model, val_recs[:4], cfg, 64))

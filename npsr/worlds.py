@@ -46,6 +46,18 @@ class World:
             occ |= ((p - (x, y, z)) ** 2).sum(axis=1) < r * r
         return occ
 
+    def crop(self, lo: np.ndarray, hi: np.ndarray) -> "World":
+        """The same world with only the solids that reach into the box ``lo``..``hi`` (3,) each:
+        ``inside`` is unchanged there, and far cheaper for a small box."""
+        lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        b = self.boxes[((self.boxes[:, 1] > lo) & (self.boxes[:, 0] < hi)).all(axis=1)]
+        c = self.cylinders
+        c = c[(c[:, 0] + c[:, 2] > lo[0]) & (c[:, 0] - c[:, 2] < hi[0]) & (c[:, 1] + c[:, 2] > lo[1])
+              & (c[:, 1] - c[:, 2] < hi[1]) & (c[:, 4] > lo[2]) & (c[:, 3] < hi[2])]
+        sp = self.spheres
+        sp = sp[np.linalg.norm(np.maximum(0, np.maximum(lo - sp[:, :3], sp[:, :3] - hi)), axis=1) < sp[:, 3]]
+        return World(b, c, sp, self.slope, self.bounds)
+
     def cast(self, origin: np.ndarray, dirs: np.ndarray, max_range: float) -> tuple[np.ndarray, np.ndarray]:
         """Ray hits from one (3,) origin along (R, 3) unit directions: (R,) distances (inf where
         nothing lies within ``max_range``) and (R, 3) unit normals of the surfaces hit."""
