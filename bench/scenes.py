@@ -2,10 +2,12 @@
 
     python bench/scenes.py --scenes 10 --out docs/scenes.md
 
-Each test scene is ``worlds.city_block(seed)`` for seeds from ``TEST_SEED0`` (never used to train),
-scanned by ``scanner.spin_lidar`` along its street. Normals are estimated and oriented towards the
+Each test scene is ``scene_data.scan_scene(seed)`` (``worlds.city_block`` scanned by
+``scanner.spin_lidar`` along its street) for seeds from ``scene_data.TEST_SCENE_SEED0``, which
+nothing trains on. Normals are estimated and oriented towards the
 sensor of each point, as ``npsr reconstruct --estimate-normals`` does with a sensor. Methods: npsr's
-object model and DPSR in windows (``--voxel-size``, ``--trim 3``), and Open3D's screened Poisson with
+object model, the scene model (``--scene-weights``, if given) and DPSR in windows (``--voxel-size``,
+``--trim 3``), and Open3D's screened Poisson with
 density trimming (the Open3D recipe: vertices below the 5 % density quantile dropped). Scores in
 metres: accuracy (reconstruction to the true surface), completeness (the observed true surface,
 within 0.5 m of a scan point, to the reconstruction), their mean (CD-L1), F-score at ``--tau`` and
@@ -25,19 +27,15 @@ from npsr.knn import knn
 from npsr.metrics import sample_surface
 from npsr.orientation import oriented_normals
 from npsr.reconstruct import DPSR, Reconstructor
-from npsr.scanner import spin_lidar, street_path
 from npsr.scene import reconstruct_scene
-from npsr.worlds import city_block
+from npsr.scene_data import TEST_SCENE_SEED0, scan_scene
 
-TEST_SEED0 = 1_000_000  # scene seeds from here on are never trained on
 DENSITY = 400.0         # surface samples per square metre (5 cm apart) for the scores
 
 
 def scan(seed: int, size: float, positions: int):
-    world = city_block(seed, size)
-    rng = np.random.default_rng([seed, 1])
-    points, sensors = spin_lidar(world, street_path(world, positions), rng)
-    truth = world.surface(int(DENSITY * _area(world)), rng)
+    world, points, sensors = scan_scene(seed, size, positions)
+    truth = world.surface(int(DENSITY * _area(world)), np.random.default_rng([seed, 3]))
     return world, points, sensors, truth
 
 
@@ -72,18 +70,22 @@ def main() -> None:
     ap.add_argument("--positions", type=int, default=10, help="scanner positions along the street")
     ap.add_argument("--voxel-size", type=float, default=0.15)
     ap.add_argument("--tau", type=float, default=0.15, help="F-score distance, metres")
+    ap.add_argument("--scene-weights", help="a scene model's weights: one more row")
     ap.add_argument("--out", default="docs/scenes.md")
     a = ap.parse_args()
     depth = int(math.ceil(math.log2(a.size * 1.1 / a.voxel_size)))
     methods = {"npsr (object model, windows)": lambda p, n: reconstruct_scene(Reconstructor.load(), p, n, a.voxel_size,
                                                                                trim=3.0, progress=False),
+               **({"npsr (scene model, windows)": lambda p, n: reconstruct_scene(
+                   Reconstructor.load(a.scene_weights), p, n, a.voxel_size, trim=3.0, progress=False)}
+                  if a.scene_weights else {}),
                "dpsr (windows)": lambda p, n: reconstruct_scene(DPSR(), p, n, a.voxel_size, trim=3.0, progress=False),
                f"spsr, density trim 0.05 (depth {depth})": lambda p, n: ScreenedPoisson(trim=0.05).reconstruct(
                    p, n, 2 ** depth)}
     table = {m: [] for m in methods}
     counts = []
     for s in range(a.scenes):
-        seed = TEST_SEED0 + s
+        seed = TEST_SCENE_SEED0 + s
         _, points, sensors, truth = scan(seed, a.size, a.positions)
         normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
         counts.append(len(points))
@@ -94,7 +96,7 @@ def main() -> None:
             sc["seconds"] = time.perf_counter() - t
             table[name].append(sc)
             print(seed, name, {k: round(v, 4) for k, v in sc.items()}, flush=True)
-    lines = [f"Generated street scenes (`worlds.city_block`, seeds {TEST_SEED0}..{TEST_SEED0 + a.scenes - 1}, "
+    lines = [f"Generated street scenes (`worlds.city_block`, seeds {TEST_SCENE_SEED0}..{TEST_SCENE_SEED0 + a.scenes - 1}, "
              f"{a.size:g} m blocks) scanned by a 32-beam LiDAR from {a.positions} positions along the street "
              f"({int(np.mean(counts))} points on average), voxel size {a.voxel_size:g} m; `python bench/scenes.py "
              f"--scenes {a.scenes} --size {a.size:g} --positions {a.positions} --voxel-size {a.voxel_size:g}`. "

@@ -82,7 +82,7 @@ class BallPivoting:
 
 class Unoriented:
     """A method given x y z only: the normals passed in are dropped and estimated by npsr
-    (``orientation.oriented_normals``: kNN PCA, propagation, inverted parts flipped)."""
+    (``orientation.oriented_normals``: kNN PCA, orientation by virtual views)."""
 
     def __init__(self, method, name: str, k: int = 16):
         self.method, self.name, self.k = method, name, k

@@ -66,7 +66,7 @@ METHODS = {
     "spsr": "Open3D screened Poisson, depth log2(resolution) (npsr[open3d])",
     "spsr_trim0.05": "spsr with vertices below the 5 % density quantile dropped (open)",
     "bpa": "Open3D ball pivoting (open)",
-    "npsr_unoriented": "npsr on normals estimated and oriented by npsr (propagation), the given normals dropped",
+    "npsr_unoriented": "npsr on normals estimated and oriented by npsr (virtual views), the given normals dropped",
     "dpsr_unoriented": "dpsr_denoise on the same estimated normals",
     "o3d_recipe": "Open3D's recipe for x y z only: estimate_normals, orient_normals_consistent_tangent_plane, spsr",
 }
