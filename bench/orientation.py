@@ -22,6 +22,7 @@ import numpy as np
 from npsr.data import generated_mesh
 from npsr.evaluate import Condition, case_seed, make_input, usable_shapes
 from npsr.io import write_atomic
+from npsr.knn import knn
 from npsr.defaults import ORIENT_METHODS
 from npsr.orientation import fix_inverted, oriented_normals
 from npsr.sampling import uniform_sample
@@ -30,9 +31,24 @@ CONDITIONS = (Condition("3000_clean", 3000, 0.0, 0.0), Condition("3000_noise0.00
               Condition("10000_clean", 10000, 0.0, 0.0))
 
 
-def wrong_share(points: np.ndarray, true_normals: np.ndarray, orient: str) -> float:
+def coincident(points: np.ndarray, true_normals: np.ndarray, k: int = 16, offset: float = 0.05) -> np.ndarray:
+    """(N,) mask of the points on coincident sheets of opposite true normals (touching faces of two
+    bodies): a neighbour among the ``k`` nearest has the opposite normal (dot < -0.9) and lies within
+    ``offset`` spacings of the point's tangent plane. x y z alone cannot tell such sheets' signs apart."""
+    d, idx = knn(points, k=k + 1)
+    spacing = np.median(d[:, 1])
+    rel = points[idx[:, 1:]] - points[:, None]
+    off = np.abs(np.einsum("nkj,nj->nk", rel, true_normals))
+    opposite = np.einsum("nkj,nj->nk", true_normals[idx[:, 1:]], true_normals) < -0.9
+    return (opposite & (off < offset * spacing)).any(axis=1)
+
+
+def wrong_share(points: np.ndarray, true_normals: np.ndarray, orient: str) -> tuple[float, float]:
+    """(share of all points, share of the points off coincident sheets) whose normal points the wrong way."""
     n = fix_inverted(points, oriented_normals(points, 16, orient=orient))[0]
-    return float((np.einsum("ni,ni->n", n, true_normals) < 0).mean())
+    wrong = np.einsum("ni,ni->n", n, true_normals) < 0
+    keep = ~coincident(points, true_normals)
+    return float(wrong.mean()), float(wrong[keep].mean()) if keep.any() else 0.0
 
 
 def main() -> None:
@@ -46,13 +62,17 @@ def main() -> None:
     folder = Path(a.folder)
     paths = [folder / line for line in Path(a.names).read_text().split()] if a.names else None
     shares = {(o, c.name): [] for o in ORIENT_METHODS for c in CONDITIONS}
-    used = 0
+    clear = {(o, c.name): [] for o in ORIENT_METHODS for c in CONDITIONS}
+    used, sheets = 0, {}
     for name, gt in usable_shapes(folder, a.limit, paths):
         used += 1
         for c in CONDITIONS:
             p, n = make_input(gt, c, case_seed(name, c))
+            sheets.setdefault(c.name, []).append(float(coincident(p, n).mean()))
             for o in ORIENT_METHODS:
-                shares[o, c.name].append((name, wrong_share(p, n, o)))
+                both, off_sheets = wrong_share(p, n, o)
+                shares[o, c.name].append((name, both))
+                clear[o, c.name].append((name, off_sheets))
     picked = f"--names {a.names}" if a.names else f"--limit {a.limit}"
     lines = [f"Share of estimated normals that point the wrong way after orientation and the inverted-part check, "
              f"{used} meshes (`python bench/orientation.py {a.folder} {picked}`).\n",
@@ -65,6 +85,15 @@ def main() -> None:
     lines += ["", "Meshes over 10 %:", ""]
     lines += [f"- {o}, {c}: " + ", ".join(f"{name} {v:.2f}" for name, v in rows if v > 0.1)
               for (o, c), rows in shares.items()]
+    lines += ["", "The same share without the points on coincident sheets of opposite true normals (touching faces of "
+              "two bodies, whose signs x y z cannot tell apart; `coincident`):", "",
+              "| orient | condition | points on such sheets (mean share) | median | worst (mesh) | meshes over 10 % |",
+              "|---|---|---|---|---|---|"]
+    for (o, c), rows in clear.items():
+        s = np.array([v for _, v in rows])
+        worst = rows[int(np.argmax(s))]
+        lines.append(f"| {o} | {c} | {np.mean(sheets[c]):.4f} | {np.median(s):.4f} | {worst[1]:.3f} ({worst[0]}) | "
+                     f"{(s > 0.1).sum()} |")
     mesh, _, _ = generated_mesh(7)
     lines += ["", "Time of `oriented_normals` (estimation and orientation, k = 16) on generated shape 7, median of 3:", "",
               "| points | " + " | ".join(f"{o} (s)" for o in ORIENT_METHODS) + " |", "|---|" + "---|" * len(ORIENT_METHODS)]
