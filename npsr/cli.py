@@ -58,6 +58,8 @@ def _check_options(a: argparse.Namespace) -> None:
     _viewpoint(a.viewpoint)
     if a.trim is not None:
         check_number("--trim", a.trim, 0.0, low_open=True)
+    if a.model and (a.weights or a.method != "npsr"):
+        raise NpsrError("--model chooses npsr's shipped weights: drop it with " + ("--weights" if a.weights else "--method dpsr"))
     if a.voxel_size is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
         raise NpsrError("torchrun shares the windows of a scene among its processes: add --voxel-size")
     if a.voxel_size is None:
@@ -116,10 +118,15 @@ def _reconstruct(a: argparse.Namespace) -> int:
     return 0
 
 
+def _model(a: argparse.Namespace) -> str:
+    """The shipped model the options ask for: --model, else the scene model for --voxel-size."""
+    return a.model or ("scene" if a.voxel_size is not None else "object")
+
+
 def _method(a: argparse.Namespace):
     """The method the options ask for, set up as they say."""
     from .methods import make_method
-    method = make_method(a.method, a.weights, a.device, a.denoise)
+    method = make_method(a.method, a.weights, a.device, a.denoise, model=_model(a))
     method.threads = a.threads
     method.max_memory = a.max_memory
     method.fix_orientation = not a.keep_orientation
@@ -156,6 +163,8 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
         mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold, progress=stage, trim=a.trim)
         grid = f"resolution {a.resolution}"
     dt = time.perf_counter() - t
+    if a.method == "npsr":
+        grid += f", weights {a.weights}" if a.weights else f", the {_model(a)} model"
     if cloud.colors is not None:
         from .io import transfer_colors
         mesh = transfer_colors(mesh, points, cloud.colors)
@@ -287,7 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("input")
     r.add_argument("-o", "--output", required=True)
     r.add_argument("--resolution", type=int, default=128, help="grid size, a positive multiple of 8 (default 128)")
-    r.add_argument("--weights", help="safetensors weights (default: the shipped model)")
+    r.add_argument("--weights", help="safetensors weights (default: the shipped model that --model names)")
+    r.add_argument("--model", choices=["object", "scene"],
+                   help="the shipped model: object (closed objects; the default without --voxel-size) or scene "
+                        "(trained on windows of LiDAR scans; the default with --voxel-size)")
     r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
     r.add_argument("--method", choices=GRID_METHODS, default="npsr", help="dpsr: the classical spectral Poisson solver")
     r.add_argument("--threshold", choices=["points", "otsu", "iso", "mean"], default="points",

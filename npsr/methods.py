@@ -89,9 +89,10 @@ def check_method(name: str) -> None:
             raise NpsrError(f"method {name} needs Open3D: pip install 'npsr[open3d]' ({why})") from None
 
 
-def make_method(name: str, weights=None, device=None, denoise: int | None = None) -> Method:
-    """The method object called ``name`` (a key of ``METHODS``); ``weights`` and ``device`` for the npsr
-    ones; ``denoise`` passes for npsr and dpsr (default: each method's own).
+def make_method(name: str, weights=None, device=None, denoise: int | None = None, model: str = "object") -> Method:
+    """The method object called ``name`` (a key of ``METHODS``); ``weights`` (default: the shipped
+    ``model``, "object" or "scene") and ``device`` for the npsr ones; ``denoise`` passes for npsr and
+    dpsr (default: each method's own).
 
     Checked first by ``check_method``: an unknown name or a missing Open3D fails here, not on the first shape.
     """
@@ -101,7 +102,7 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
     from .reconstruct import DPSR, Reconstructor
     passes = DENOISE_ITERATIONS if denoise is None else denoise
     factories = {
-        "npsr": lambda: Reconstructor.load(weights, device, passes),
+        "npsr": lambda: Reconstructor.load(weights, device, passes, model),
         "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0),
         "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS),
         "spsr": lambda: ScreenedPoisson(),

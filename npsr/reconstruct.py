@@ -187,12 +187,14 @@ class Reconstructor(GridMethod):
 
     @classmethod
     def load(cls, weights: str | Path | None = None, device: str | torch.device | None = None,
-             denoise: int = DENOISE_ITERATIONS) -> "Reconstructor":
-        """Load weights (default: the model shipped in the package) onto a device (default: CUDA if
-        present). ``denoise``: passes of ``denoise.denoise`` (points moved along their normals) before
-        the field; 0 feeds the cloud as it is."""
+             denoise: int = DENOISE_ITERATIONS, model: str = "object") -> "Reconstructor":
+        """Load weights (default: the shipped ``model``, "object" or "scene", the latter for
+        ``scene.reconstruct_scene``) onto a device (default: CUDA if present). ``denoise``: passes
+        of ``denoise.denoise`` (points moved along their normals) before the field; 0 feeds the
+        cloud as it is."""
+        from .weights import shipped_weights_path
         d = _device(device)
-        return cls(load_model(weights, d), d, denoise)
+        return cls(load_model(weights if weights is not None else shipped_weights_path(model), d), d, denoise)
 
     def _check_resolution(self, resolution, autograd: bool = False, points: int = 0, name: str = "resolution") -> int:
         return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels,

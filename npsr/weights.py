@@ -21,9 +21,20 @@ from .model import FNO3d, FNOConfig
 FORMAT = "1"
 
 
+SHIPPED = {"object": "default.safetensors", "scene": "scene.safetensors"}  # the models inside the package
+
+
+def shipped_weights_path(model: str = "object") -> Path:
+    """A model shipped inside the package: "object" (closed objects, the default) or "scene"
+    (windows of scans, for ``--voxel-size``; docs/model_card_scene.md)."""
+    if model not in SHIPPED:
+        raise NpsrError(f"unknown model {model!r}; expected one of {', '.join(SHIPPED)}")
+    return Path(str(resources.files("npsr") / "weights" / SHIPPED[model]))
+
+
 def default_weights_path() -> Path:
-    """The model shipped inside the package."""
-    return Path(str(resources.files("npsr") / "weights" / "default.safetensors"))
+    """The object model shipped inside the package."""
+    return shipped_weights_path("object")
 
 
 def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> None:

@@ -2,6 +2,7 @@
 
     python scripts/ship_default.py runs/finetune64 --init-note "..."
     python scripts/ship_default.py --recard configs/finetune64.json   # the shipped tensors, card refreshed
+    python scripts/ship_default.py runs/scene64 --scene --init-note "..."   # the scene model (scene.safetensors)
 
 The card's ``recipe`` is the run's ``TrainConfig.recipe()``; tests/test_default_model.py checks that
 the ``TrainConfig`` defaults equal it. ``--recard`` rewrites the card of the shipped weights (tensors
@@ -16,11 +17,12 @@ from pathlib import Path
 
 import torch
 
+from npsr.denoise import DENOISE_ITERATIONS
 from npsr.train import TrainConfig
-from npsr.weights import default_weights_path, load_model, read_metadata, save_model
+from npsr.weights import default_weights_path, load_model, read_metadata, save_model, shipped_weights_path
 
 
-def write_card_md(card: dict, path: Path) -> None:
+def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", card_json: str = "MODEL_CARD.json") -> None:
     """The model card as a Markdown page (docs/model_card.md), from the same dictionary."""
     def rows(d: dict, prefix: str = "") -> list[str]:
         out = []
@@ -30,8 +32,8 @@ def write_card_md(card: dict, path: Path) -> None:
             else:
                 out.append(f"| {prefix}{k} | {v} |")
         return out
-    text = (f"# Model card: {card['name']}\n\nThe weights ship inside the package as `npsr/weights/default.safetensors` "
-            "(float16, safetensors); the same card is in the file's metadata and in `npsr/weights/MODEL_CARD.json`. "
+    text = (f"# Model card: {card['name']}\n\nThe weights ship inside the package as `npsr/weights/{weights}` "
+            f"(float16, safetensors); the same card is in the file's metadata and in `npsr/weights/{card_json}`. "
             "Written by `scripts/ship_default.py`.\n\n| field | value |\n|---|---|\n" + "\n".join(rows(card)) + "\n")
     old = path.read_text() if path.exists() else ""
     if "\n## " in old:  # the hand-written sections after the table are kept
@@ -47,11 +49,13 @@ def recard(config: Path) -> None:
     _write(load_model(out), card, out)
 
 
-def _write(model, card: dict, out: Path) -> None:
+def _write(model, card: dict, out: Path, scene: bool = False) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     save_model(model, out, half=True, extra={"npsr_card": json.dumps(card)})
-    (out.parent / "MODEL_CARD.json").write_text(json.dumps(card, indent=1) + "\n")
-    write_card_md(card, Path(__file__).resolve().parent.parent / "docs" / "model_card.md")
+    card_json = "SCENE_CARD.json" if scene else "MODEL_CARD.json"
+    (out.parent / card_json).write_text(json.dumps(card, indent=1) + "\n")
+    write_card_md(card, Path(__file__).resolve().parent.parent / "docs" / ("model_card_scene.md" if scene else "model_card.md"),
+                  out.name, card_json)
     print(json.dumps(card, indent=1))
     print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB)")
 
@@ -61,6 +65,7 @@ def main() -> None:
     ap.add_argument("run", nargs="?")
     ap.add_argument("--recard", type=Path, help="a config: refresh the shipped card's recipe from it, tensors unchanged")
     ap.add_argument("--init-note", default="", help="how the init weights of a fine-tuning run were trained")
+    ap.add_argument("--scene", action="store_true", help="the run trained on scene windows: ship it as the scene model")
     ap.add_argument("--machine", default=f"{platform.machine()} CPU, {torch.get_num_threads()} threads, no GPU")
     a = ap.parse_args()
     if a.recard:
@@ -68,40 +73,51 @@ def main() -> None:
     run = Path(a.run)
     cfg = json.loads((run / "config.json").read_text())
     rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
-    val = [r for r in rows if any(k.startswith("val_cd_") for k in r)][-1]
+    val = [r for r in rows if any(k.startswith("val_cd_") or k == "val_iou" for k in r)][-1]
     t0 = rows[0]["time"]
     wall = sum(max(0.0, b["time"] - a_["time"]) for a_, b in zip(rows, rows[1:]) if b["time"] - a_["time"] < 600)
+    data = (f"procedurally generated shapes only (npsr.shapes, seeds 0..{cfg['shapes'] - 1}): unions and differences of "
+            "spheres, ellipsoids, rounded boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs; "
+            "random rotations, scales and the 48 symmetries of the cube; no third-party meshes")
+    if a.scene:
+        data = (f"windows of virtual LiDAR scans of generated streets only (npsr.scene_data: worlds.city_block seeds "
+                f"0..{cfg['scenes'] - 1} scanned by scanner.spin_lidar, {cfg['scene_windows']} windows of "
+                f"{cfg['resolution']}^3 voxels of {cfg['voxel_size']} m each; targets: the occupancy of the solids); "
+                "symmetries that keep z up; no third-party data")
     card = {
-        "name": "npsr-default",
+        "name": "npsr-scene" if a.scene else "npsr-default",
         "licence": "MIT (weights and the code that generated all of their training data)",
         "training": {
-            "data": f"procedurally generated shapes only (npsr.shapes, seeds 0..{cfg['shapes'] - 1}): unions and differences of "
-                    "spheres, ellipsoids, rounded boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs; "
-                    "random rotations, scales and the 48 symmetries of the cube; no third-party meshes",
-            "points_per_sample": f"{cfg['min_points']}..{cfg['max_points']} (log-uniform)",
-            "position_noise": f"0..{cfg['noise_max']} of the box edge, {1 - cfg['clean_prob']:.0%} of samples",
+            "data": data,
+            **({} if a.scene else {
+                "points_per_sample": f"{cfg['min_points']}..{cfg['max_points']} (log-uniform)",
+                "position_noise": f"0..{cfg['noise_max']} of the box edge, {1 - cfg['clean_prob']:.0%} of samples"}),
             "resolution": cfg["resolution"],
             "steps": rows[-1]["step"],
             "batch": cfg["batch"],
             "optimiser": f"Adam lr {cfg['lr']} (cosine to {cfg['lr_final']}x), weight decay {cfg['weight_decay']}, MSE loss"
                          + (f" weighted 1 + {cfg['surface_weight']:g} on the target's ramp" if cfg.get("surface_weight") else ""),
-            "target": (f"occupancy ramp clip(0.5 - sdf / w, 0, 1), w = {cfg['target_width']:g} box units"
+            "target": ("the occupancy of the solids, averaged over 2 x 2 x 2 samples a voxel" if a.scene else
+                       f"occupancy ramp clip(0.5 - sdf / w, 0, 1), w = {cfg['target_width']:g} box units"
                        if cfg.get("target_width") else "occupancy ramp one voxel wide at the training grid"),
-            "denoise_passes": cfg.get("denoise", 0),
+            "denoise_passes": (f"{DENOISE_ITERATIONS}, on the whole scan before the windows are cut (as "
+                               "reconstruct_scene does)" if a.scene else cfg.get("denoise", 0)),
             "wall_time_minutes": round(wall / 60, 1),
             "machine": a.machine,
             **({"started_from": a.init_note or cfg["init"]} if cfg.get("init") else {}),
             "started_unix": t0,
         },
         "validation": {k: round(v, 5) for k, v in val.items() if k.startswith("val_")},
-        "validation_protocol": "8 held-out generated shapes (seeds 10000000..), 3000 points, noise 0.005, "
-                               "Chamfer-L1 and F-score@1% in the unit box",
+        "validation_protocol": ("the windows of 2 held-out scanned streets (seeds 500000..): MSE and IoU at 0.5 of "
+                                "the occupancy" if a.scene else
+                                "8 held-out generated shapes (seeds 10000000..), 3000 points, noise 0.005, "
+                                "Chamfer-L1 and F-score@1% in the unit box"),
         "model": cfg["model"],
         "recipe": TrainConfig.from_dict(cfg).recipe(),
         "smoothing": "sigma = max({sigma}, {sigma_voxels} voxel, {sigma_noise} x estimated noise) in box units "
                      "(npsr.features.smoothing)".format(**{k: cfg["model"].get(k, 0) for k in ("sigma", "sigma_voxels", "sigma_noise")}),
     }
-    _write(load_model(run / "model.safetensors"), card, default_weights_path())
+    _write(load_model(run / "model.safetensors"), card, shipped_weights_path("scene" if a.scene else "object"), a.scene)
 
 
 if __name__ == "__main__":

@@ -195,3 +195,44 @@ def test_las_sensor_positions_orient_estimated_normals(tmp_path):
     assert np.abs(c.points - p).max() < 1e-3 and np.abs(c.viewpoint - sensors).max() < 1e-5
     _, normals = _estimate(c, None, 16, scene=False)
     assert (normals[:, 2] < 0).all()
+
+
+def test_scenes_use_the_scene_model_unless_told_otherwise(tmp_path, capsys):
+    p, _ = _three_shapes(6000)
+    np.hstack([p, np.zeros((len(p), 1))]).astype("<f4").tofile(tmp_path / "scan.bin")
+    args = ["reconstruct", str(tmp_path / "scan.bin"), "--estimate-normals", "--voxel-size", "0.05", "--window", "32",
+            "--overlap", "8"]
+    assert main([*args, "-o", str(tmp_path / "scene.ply")]) == 0
+    assert "the scene model" in capsys.readouterr().out
+    assert main([*args, "-o", str(tmp_path / "object.ply"), "--model", "object"]) == 0
+    assert "the object model" in capsys.readouterr().out
+    assert (tmp_path / "scene.ply").read_bytes() != (tmp_path / "object.ply").read_bytes()
+    assert main([*args, "-o", str(tmp_path / "x.ply"), "--model", "scene", "--weights", "w.safetensors"]) == 2
+    assert main([*args, "-o", str(tmp_path / "y.ply"), "--model", "object", "--method", "dpsr"]) == 2
+    assert not (tmp_path / "x.ply").exists() and not (tmp_path / "y.ply").exists()
+
+
+def test_the_scene_model_beats_the_object_model_on_a_scanned_street():
+    """A small street that no model trained on (a test seed), scanned by the virtual LiDAR:
+    the scene model's surface is nearer the truth, both ways, than the object model's."""
+    import torch
+    from npsr.knn import knn
+    from npsr.orientation import oriented_normals
+    from npsr.reconstruct import Reconstructor
+    from npsr.scanner import spin_lidar, street_path
+    from npsr.scene import reconstruct_scene
+    from npsr.scene_data import TEST_SCENE_SEED0
+    from npsr.worlds import city_block
+    torch.set_num_threads(2)
+    world = city_block(TEST_SCENE_SEED0 + 50, 16.0)
+    rng = np.random.default_rng(0)
+    points, sensors = spin_lidar(world, street_path(world, 3), rng, azimuths=600)
+    normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
+    truth = world.surface(40000, rng)[0]
+    truth = truth[knn(points, truth, max_distance=0.5)[0] < np.inf]      # the part a scan can see
+    cd = {}
+    for model in ("object", "scene"):
+        mesh = reconstruct_scene(Reconstructor.load(model=model), points, normals, 0.2, trim=3.0, progress=False)
+        pred = trimesh.sample.sample_surface(mesh, 40000, seed=0)[0]
+        cd[model] = 0.5 * (knn(truth, pred)[0].mean() + knn(pred, truth)[0].mean())
+    assert cd["scene"] < 0.9 * cd["object"], cd
