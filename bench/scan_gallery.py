@@ -1,10 +1,11 @@
 """Pictures of the scans: the points, then the mesh of each set of weights, one PNG per scan.
 
-    python bench/scan_gallery.py ../shared/data/scans/pcl --out docs/scans [--weights A B ...]
+    python bench/scan_gallery.py ../shared/data/scans/pcl --out docs/scans [--weights object scene dpsr W ...]
 
 Every mesh is made by the command a user runs (``npsr reconstruct SCAN -o OUT --estimate-normals
 --voxel-size S --trim 3``, plus the scan's options and ``--weights W``), the same settings as
-``bench/scans.sh``; ``default`` names the shipped model, ``dpsr`` the classical solver. Each PNG
+``bench/scans.sh``; ``object`` and ``scene`` name the shipped models (``--model``), ``dpsr`` the
+classical solver, anything else a weights file. Each PNG
 shows the points and one mesh per entry, from one view: z up (30 degrees round, 35 above the
 horizon), or the camera's own for the table scene. Scans missing from the folder are skipped.
 """
@@ -41,7 +42,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("folder")
     ap.add_argument("--out", default="docs/scans")
-    ap.add_argument("--weights", nargs="+", default=["default"], help="default, dpsr, or weights files")
+    ap.add_argument("--weights", nargs="+", default=["object", "scene"], help="object, scene, dpsr, or weights files")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -60,10 +61,12 @@ def main() -> None:
                 mesh_path = Path(tmp) / f"{len(panels)}.ply"
                 cmd = [sys.executable, "-m", "npsr", "reconstruct", str(src), "-o", str(mesh_path), "--estimate-normals",
                        "--voxel-size", str(voxel), "--trim", "3", *extra, "--progress", "never"]
-                cmd += ["--method", "dpsr"] if w == "dpsr" else [] if w == "default" else ["--weights", w]
+                cmd += (["--method", "dpsr"] if w == "dpsr" else ["--model", w] if w in ("object", "scene")
+                        else ["--weights", w])
                 subprocess.run(cmd, check=True, capture_output=True)
                 mesh = trimesh.load(mesh_path, process=False)
-                label = {"default": "npsr, shipped model", "dpsr": "DPSR"}.get(w, Path(w).parent.name or w)
+                label = {"object": "npsr, object model (before)", "scene": "npsr, scene model (after)",
+                         "dpsr": "DPSR"}.get(w, Path(w).parent.name or w)
                 panels.append((f"{label}: {len(mesh.faces)} faces", render_mesh(mesh, centre, scale, SIZE, view)))
         img = Image.new("RGB", (SIZE * len(panels), SIZE), "white")
         for i, (text, panel) in enumerate(panels):
