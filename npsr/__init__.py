@@ -7,7 +7,8 @@ Pipeline, one module per stage:
     io (formats) -> orientation / normals (signs, estimation) -> grid -> denoise
     -> rasterize (divergence field) -> poisson (DPSR) / model (FNO, layers)
     -> extract (level + marching cubes); reconstruct is the API, methods the registry,
-    scene the sliding windows; data, shapes, sampling, occupancy and train for training;
+    scene the sliding windows; data, shapes, sampling, occupancy and train for training,
+    worlds, scanner and scene_data for the scene model's scans;
     metrics, evaluate and bench for evaluation; cli for the commands.
 
 The public names load torch on first use, so ``import npsr`` and ``npsr --help`` are quick.
