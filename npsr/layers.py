@@ -169,13 +169,9 @@ class SpectralConv3d(nn.Module):
         io = (a[:, None, :] * b[None, :, :]).reshape(-1, self.rank)                        # (Ci Co, r)
         xyz = (fx[:, None, None, :] * fy[None, :, None, :] * fz[None, None, :, :]).reshape(-1, self.rank)
         w_low = (io @ xyz.T).reshape(w.shape[0], w.shape[1], 2 * big, 2 * big, big)
-        pad = w.new_zeros(w.shape[0], w.shape[1], 2 * big, 2 * big, big)
-        for sx in (slice(0, m), slice(2 * big - m, 2 * big)):
-            for sy in (slice(0, m), slice(2 * big - m, 2 * big)):
-                wx = slice(0, m) if sx.start == 0 else slice(m, 2 * m)
-                wy = slice(0, m) if sy.start == 0 else slice(m, 2 * m)
-                pad[:, :, sx, sy, :m] = w[:, :, wx, wy]
-        return pad + w_low
+        full = _scatter_axis(_scatter_axis(w, 2, 2 * big), 3, 2 * big)               # the m box inside the M box
+        full = torch.cat([full, full.new_zeros(*full.shape[:4], big - m)], dim=4)
+        return full + w_low
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         nz = x.shape[-1]
