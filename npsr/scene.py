@@ -67,6 +67,20 @@ def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
     return np.clip(w, 0.0, 1.0) * ((u >= 0) & (u < window))
 
 
+def scene_voxels(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """The scene's voxel frame: ((3,) origin, (N, 3) points in global voxel units). Global voxel g
+    has its centre at origin + (g + 0.5) S, with a margin of 2 voxels below the lowest point."""
+    origin = points.min(axis=0) - 2 * voxel_size
+    return origin, (points - origin) / voxel_size
+
+
+def window_points(g: np.ndarray, lo: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (N, 3) global-voxel points ``g`` in the box units of the window of ``window`` voxels whose
+    first global voxel is ``lo`` (its centre at 0, its edge 1), and the (N,) mask of those inside it."""
+    box = (g - lo) / window - 0.5
+    return box, (np.abs(box) < 0.5).all(axis=1)
+
+
 def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
                       sigma_voxels: float | None = None, level: float | None = None,
                       trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None
@@ -102,8 +116,7 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     method.check_grid(window, points=len(raw), name="`window`")
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
-    origin = p.min(axis=0) - 2 * voxel_size            # global voxel g has its centre at origin + (g + 0.5) S
-    g = (p - origin) / voxel_size                      # points in global voxel units
+    origin, g = scene_voxels(p, voxel_size)
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close
     active: set[tuple[int, int, int]] = set()
     for d in itertools.product((-1, 0, 1), repeat=3):
@@ -122,8 +135,7 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
         with tqdm(window_list[rank::world], desc="windows", unit="window", disable=not progress or rank > 0) as bar:
             for b in bar:
                 lo = np.array(b) * stride - half           # the window's first global voxel
-                box = (g - lo) / window - 0.5              # window box units
-                inside = (np.abs(box) < 0.5).all(axis=1)
+                box, inside = window_points(g, lo, window)
                 if inside.sum() < WINDOW_POINTS:
                     field = np.zeros((window,) * 3, np.float32)
                 else:

@@ -49,11 +49,11 @@ def scene_windows(seed: int, voxel_size: float, window: int, count: int, sigma_o
 
     from .denoise import DENOISE_ITERATIONS, denoise
     from .orientation import oriented_normals
+    from .scene import scene_voxels, window_points
     world, raw, sensors = scan_scene(seed)
     n = oriented_normals(raw, 16, viewpoint=sensors, scene=True)
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), DENOISE_ITERATIONS).numpy()
-    origin = p.min(axis=0) - 2 * voxel_size
-    g = (p - origin) / voxel_size                                  # global voxel units
+    origin, g = scene_voxels(p, voxel_size)
     sigma = float(sigma_of(g / window))
     rng = np.random.default_rng([seed, 2, window])
     sub = (np.stack(np.meshgrid(*[np.arange(2 * window)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / 2
@@ -62,8 +62,7 @@ def scene_windows(seed: int, voxel_size: float, window: int, count: int, sigma_o
         if len(out) == count:
             break
         lo = np.floor(g[rng.integers(len(g))] - window / 2 + rng.uniform(-window / 4, window / 4, 3))
-        box = (g - lo) / window - 0.5
-        inside = (np.abs(box) < 0.5).all(axis=1)
+        box, inside = window_points(g, lo, window)
         if inside.sum() < MIN_WINDOW_POINTS:
             continue
         lo_m = origin + lo * voxel_size
