@@ -398,7 +398,7 @@ def _init_from(model: FNO3d, path: str) -> None:
     if diff:
         raise NpsrError(f"init weights {path} differ from the model config in " + ", ".join(
             f"{k} ({getattr(src.cfg, k)} vs {getattr(model.cfg, k)})" for k in diff))
-    missing, unexpected = model.load_state_dict({k: v.float() for k, v in src.state_dict().items()}, strict=False)
+    missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
     if unexpected or any(".factor_" not in k for k in missing):
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
 
@@ -493,13 +493,13 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
             bar.update(1)
             row = {"step": step + 1, "loss": loss.item(), "lr": _lr(cfg, step), "samples_per_s": rate, "time": time.time(),
                    "processes": world}
-            if cfg.scenes and ((step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps):
-                row.update(validate_scenes(model, val_recs, cfg))
-                tqdm.write(json.dumps(row))
-            elif (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
-                row.update(validate(model, val_recs, cfg, cfg.resolution))
-                if cfg.resolution != 64:
-                    row.update(validate(model, val_recs[:4], cfg, 64))
+            if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
+                if cfg.scenes:
+                    row.update(validate_scenes(model, val_recs, cfg))
+                else:
+                    row.update(validate(model, val_recs, cfg, cfg.resolution))
+                    if cfg.resolution != 64:
+                        row.update(validate(model, val_recs[:4], cfg, 64))
                 tqdm.write(json.dumps(row))
             log.write(json.dumps(row) + "\n")
             log.flush()
