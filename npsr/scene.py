@@ -36,7 +36,7 @@ from .methods import FieldMethod
 from .ranks import barrier, rank_and_world, share
 from .threads import limited_threads
 from .trim import compact, point_distance, trim_faces
-from .windows import WINDOW_POINTS, WindowPlan, plan_windows
+from .windows import WINDOW_POINTS, WindowPlan, plan_windows, unique_cells
 
 
 REACH = 2  # voxels
@@ -118,13 +118,16 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
     origin, g = scene_voxels(p, voxel_size)
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close
+    # (the reach and the stride are whole voxels, so the occupied voxels decide it: floor((g + r) / s)
+    # = floor((floor(g) + r) / s) for integers r and s > 0)
+    cells = unique_cells(np.floor(g).astype(np.int64))
     active: set[tuple[int, int, int]] = set()
     for d in itertools.product((-1, 0, 1), repeat=3):
-        near = np.floor((g + np.array(d) * min(REACH, half)) / stride).astype(np.int64)
-        active.update(map(tuple, np.unique(near, axis=0)))
+        active.update(map(tuple, unique_cells((cells + np.array(d) * min(REACH, half)) // stride)))
     # windows only for blocks that hold points: a window with points only in its margin would guess
     # at the scene beyond them; the other meshed blocks take their field from neighbours' margins
-    windows = set(map(tuple, np.unique(np.floor(g / stride).astype(np.int64), axis=0)))
+    windows = set(map(tuple, unique_cells(cells // stride)))
+    del cells
     window_list = sorted(windows)
     # one smoothing for every window (seams need the same field on both sides): the model's rule
     # applied to the whole cloud, in window box units

@@ -62,8 +62,10 @@ class TrainConfig:
     target_gain: float = 1.0     # steepen the cached ramp: clip(0.5 + gain (occ - 0.5)), i.e. width / gain
     thin_walls: bool = False     # narrow the ramp to the local thickness where a body is thinner (occupancy.narrow_thin)
     scenes: int = 0              # > 0: train on windows of this many scanned streets (npsr.scene_data), not shapes
+    rooms: int = 0               # > 0: and on windows of this many rooms scanned from inside (scene_data.scan_room)
     scene_windows: int = 16      # windows cut from each scene
-    voxel_size: float = 0.15     # metres, the voxel of the scene windows
+    voxel_size: float = 0.15     # metres, the voxel of the street windows
+    room_voxel_size: float = 0.05  # metres, the voxel of the room windows
     val_every: int = 100
     ckpt_every: int = 25
     threads: int = 2
@@ -80,8 +82,9 @@ class TrainConfig:
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
             "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
-            "thin_walls": ("bool",), "scenes": ("int", 0, 10 ** 6), "scene_windows": ("int", 1, 10 ** 4),
-            "voxel_size": ("float", 0.0, 100.0, True),
+            "thin_walls": ("bool",), "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
+            "scene_windows": ("int", 1, 10 ** 4), "voxel_size": ("float", 0.0, 100.0, True),
+            "room_voxel_size": ("float", 0.0, 100.0, True),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
             "threads": ("int", 1, 4096), "workers": ("int", 1, 1024), "surface_points": ("int", 100, 10 ** 7),
             "init": ("str", None)}
@@ -96,6 +99,11 @@ class TrainConfig:
             raise NpsrError(f"resolution must be a positive multiple of 8, got {self.resolution}")
         if not self.out:
             raise NpsrError("out must name a folder")
+
+    @property
+    def on_scenes(self) -> bool:
+        """Whether this run trains on scanned scene windows (streets, rooms) rather than shapes."""
+        return self.scenes > 0 or self.rooms > 0
 
     def recipe(self) -> dict:
         """The fields that decide the trained weights (all but ``RUN_FIELDS``), the model's included:
@@ -219,7 +227,7 @@ class _Batches(torch.utils.data.IterableDataset):
         items = range(self.shard[0], cfg.batch, self.shard[1])
         for step in range(self.start, cfg.steps):
             gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
-            if cfg.scenes:  # windows already denoised, as the whole scene is
+            if cfg.on_scenes:  # windows already denoised, as the whole scene is
                 batch, occ = make_scene_batch(self.records, cfg, step, self.shard)
                 yield step, scene_inputs(batch, cfg, cfg.field_noise, gens), occ
                 continue
@@ -404,15 +412,19 @@ def _init_from(model: FNO3d, path: str) -> None:
 
 
 def _scene_records(cfg: TrainConfig):
-    """(training windows, held-back windows) of the scanned streets (``scene_data``)."""
+    """(training windows, {kind: held-back windows}) of the scanned streets and rooms (``scene_data``)."""
     from .features import cloud_sigma
     from .scene_data import TRAIN_SCENE_SEED0, VAL_SCENE_SEED0, load_scene_records, prepare_scenes
     sigma_of = lambda q: cloud_sigma(q, cfg.resolution, cfg.model)
-    make = lambda seeds: load_scene_records(prepare_scenes(cfg.cache, seeds, cfg.voxel_size, cfg.resolution,
-                                                           cfg.scene_windows, sigma_of))
     val_scenes = max(1, min(cfg.val_shapes, 4))
-    return (make(range(TRAIN_SCENE_SEED0, TRAIN_SCENE_SEED0 + cfg.scenes)),
-            make(range(VAL_SCENE_SEED0, VAL_SCENE_SEED0 + val_scenes)))
+    train_recs, val_recs = [], {}
+    for kind, count, voxel in (("street", cfg.scenes, cfg.voxel_size), ("room", cfg.rooms, cfg.room_voxel_size)):
+        if count:
+            make = lambda seeds: load_scene_records(prepare_scenes(cfg.cache, seeds, voxel, cfg.resolution,
+                                                                   cfg.scene_windows, sigma_of, kind))
+            train_recs += make(range(TRAIN_SCENE_SEED0, TRAIN_SCENE_SEED0 + count))
+            val_recs[kind] = make(range(VAL_SCENE_SEED0, VAL_SCENE_SEED0 + val_scenes))
+    return train_recs, val_recs
 
 
 def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> Path:
@@ -445,7 +457,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         for name in RUN_FILES:  # temporary files of this run's own writes that a kill interrupted
             for stale in out.glob(temp_name_glob(name)):
                 stale.unlink(missing_ok=True)
-    if cfg.scenes:
+    if cfg.on_scenes:
         train_recs, val_recs = _scene_records(cfg)
     else:
         res = cache_resolutions(cfg)
@@ -494,8 +506,11 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
             row = {"step": step + 1, "loss": loss.item(), "lr": _lr(cfg, step), "samples_per_s": rate, "time": time.time(),
                    "processes": world}
             if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
-                if cfg.scenes:
-                    row.update(validate_scenes(model, val_recs, cfg))
+                if cfg.on_scenes:
+                    row.update(validate_scenes(model, [r for recs in val_recs.values() for r in recs], cfg))
+                    if len(val_recs) > 1:  # each kind's own score too
+                        for kind, recs in val_recs.items():
+                            row.update({f"{k}_{kind}": v for k, v in validate_scenes(model, recs, cfg).items()})
                 else:
                     row.update(validate(model, val_recs, cfg, cfg.resolution))
                     if cfg.resolution != 64:

@@ -9,6 +9,7 @@ and a voxel size that fits the cloud.
 from __future__ import annotations
 
 import itertools
+import math
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -42,17 +43,73 @@ class WindowPlan:
                 f"{self.temp_bytes / 2**30:.2f} GiB of temporary files")
 
 
+HISTOGRAM_CELLS = 1 << 24  # the most cells counted by a histogram (unique_cells, densest_window)
+DENSEST_CHUNK = 1 << 21  # points a pass of densest_window without one
+
+
+def unique_cells(cells: np.ndarray, return_counts: bool = False):
+    """The distinct rows of (N, 3) integer cell indices in lexicographic order, as ``np.unique(cells,
+    axis=0)`` (and, with ``return_counts``, how many rows each has). By one sorted int64 key a row
+    where the cells' span allows: numpy's row-wise and plain 1D ``unique`` are many times slower."""
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
+    if not len(cells):
+        return (cells, np.zeros(0, np.int64)) if return_counts else cells
+    lo = cells.min(axis=0)
+    span = cells.max(axis=0) - lo + 1
+    size = float(np.prod(span.astype(np.float64)))
+    if size >= 2.0 ** 62:   # no room for a key: numpy's own way
+        return np.unique(cells, axis=0, return_counts=return_counts)
+    key = ((cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])) * span[2] + (cells[:, 2] - lo[2])
+    if size <= HISTOGRAM_CELLS:  # a few cells (e.g. windows): count them all
+        counts = np.bincount(key, minlength=int(size))
+        key = np.flatnonzero(counts)
+        counts = counts[key]
+    else:
+        key, counts = np.unique(key, return_counts=True)  # the sorting path (plain unique hashes, slowly)
+    rows = np.stack([key // (span[1] * span[2]), key // span[2] % span[1], key % span[2]], axis=1) + lo
+    return (rows, counts) if return_counts else rows
+
+
 def densest_window(g: np.ndarray, stride: int, half: int, window: int) -> int:
-    """The most points that one window holds, for (N, 3) points in global voxel units: a point lies in
-    the windows of at most two blocks along each axis (window b spans [b stride - half, + window))."""
-    base = np.floor((g + half) / stride).astype(np.int64)
-    found = []
-    for d in itertools.product((0, -1), repeat=3):
-        b = base + np.array(d)
-        u = g - (b * stride - half)
-        found.append(b[((u >= 0) & (u < window)).all(axis=1)])
-    _, counts = np.unique(np.concatenate(found), axis=0, return_counts=True)
-    return int(counts.max()) if len(counts) else 0
+    """The most points that one window holds, for (N, 3) points in global voxel units (window b spans
+    [b stride - half, + window) along each axis; every window that holds a point counts).
+
+    Window edges fall on multiples of c = gcd(stride, half), so a histogram of cells of c voxels
+    and its running sums give every window's count exactly; where that histogram would be too large,
+    a point is counted in each window it lies in, a chunk of points at a time.
+    """
+    if not len(g):
+        return 0
+    c = math.gcd(stride, half)
+    cells = np.floor(g / c).astype(np.int64)
+    shape = cells.max(axis=0) + 1
+    if float(np.prod(shape.astype(np.float64))) <= HISTOGRAM_CELLS:
+        hist = np.bincount(np.ravel_multi_index(cells.T, shape), minlength=int(np.prod(shape))).reshape(shape)
+        del cells
+        s = np.zeros(shape + 1, np.int64)
+        s[1:, 1:, 1:] = hist.cumsum(0).cumsum(1).cumsum(2)
+        # window b covers cells [(b stride - half) / c, + window / c), clipped to the histogram
+        ranges = []
+        for a in range(3):
+            b = np.arange(-1, int(shape[a] * c // stride) + 2)
+            ranges.append((np.clip((b * stride - half) // c, 0, shape[a]), np.clip((b * stride - half + window) // c, 0, shape[a])))
+        (x0, x1), (y0, y1), (z0, z1) = [(r0[ix], r1[ix]) for (r0, r1), ix in zip(ranges, np.ix_(*[np.arange(len(r[0])) for r in ranges]))]
+        box = s[x1, y1, z1] - s[x0, y1, z1] - s[x1, y0, z1] - s[x1, y1, z0] + s[x0, y0, z1] + s[x0, y1, z0] + s[x1, y0, z0] - s[x0, y0, z0]
+        return int(box.max())
+    del cells
+    counts: dict[tuple[int, ...], int] = {}
+    for start in range(0, len(g), DENSEST_CHUNK):
+        part = g[start:start + DENSEST_CHUNK]
+        base = np.floor((part + half) / stride).astype(np.int64)
+        found = []
+        for d in itertools.product((0, -1), repeat=3):
+            b = base + np.array(d)
+            u = part - (b * stride - half)
+            found.append(b[((u >= 0) & (u < window)).all(axis=1)])
+        rows, count = unique_cells(np.concatenate(found), return_counts=True)
+        for r, n in zip(map(tuple, rows.tolist()), count.tolist()):
+            counts[r] = counts.get(r, 0) + n
+    return max(counts.values(), default=0)
 
 
 def spacing(points: np.ndarray, sample: int = SPACING_SAMPLE) -> float:
@@ -88,7 +145,7 @@ def plan_windows(points: np.ndarray, voxel_size: float, window: int, overlap: in
                         f"use `voxel_size` {_round(max(spacing(points), edge / 4096))} (about the points' spacing)")
     gap = spacing(points)
     g = (points - points.min(axis=0)) / voxel_size + 2
-    windows = len(np.unique(np.floor(g / stride).astype(np.int64), axis=0))
+    windows = len(unique_cells(np.floor(g / stride)))
     densest = densest_window(g, stride, half, window)
     from .progress import expected_seconds
     plan = WindowPlan(windows, window, densest, windows * (window ** 3 * 4 + 128),

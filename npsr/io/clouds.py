@@ -327,6 +327,7 @@ def _read_kitti(path: Path) -> CloudFile:
 
 LAS_NORMALS = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"), ("NormalX", "NormalY", "NormalZ"))
 LAS_SENSOR = ("sensor_x", "sensor_y", "sensor_z")  # extra dimensions: the position of the sensor of each point
+LAS_CHUNK = 1 << 20  # points read at a time
 
 
 def _read_las(path: Path, claim=lambda count: None) -> CloudFile:
@@ -343,14 +344,28 @@ def _read_las(path: Path, claim=lambda count: None) -> CloudFile:
     except Exception as e:  # laspy raises its own and lazrs errors
         raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed'}") from None
     claim(count)
-    try:
-        las = laspy.read(str(path))
-        p = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1).astype(np.float64)
-        names = set(las.point_format.extra_dimension_names)
-        grab = lambda dims: (np.stack([np.asarray(las[d], dtype=np.float64) for d in dims], axis=1)
-                             if set(dims) <= names else None)
-        normals = next((n for n in map(grab, LAS_NORMALS) if n is not None), None)
-        sensor = grab(LAS_SENSOR)
+    try:  # chunk by chunk into the final arrays: memory holds the (N, 3) arrays and one chunk
+        with laspy.open(str(path)) as f:
+            names = set(f.header.point_format.extra_dimension_names)
+            found = [dims for dims in (next((d for d in LAS_NORMALS if set(d) <= names), None), LAS_SENSOR)
+                     if dims is not None and set(dims) <= names]
+            p = np.empty((count, 3))
+            extra = {dims: np.empty((count, 3)) for dims in found}
+            done = 0
+            for chunk in f.chunk_iterator(LAS_CHUNK):
+                rows = slice(done, done + len(chunk))
+                if rows.stop > count:
+                    raise ValueError(f"more points than the header's {count}")
+                for i, axis in enumerate("xyz"):
+                    p[rows, i] = chunk[axis]
+                for dims, out in extra.items():
+                    for i, d in enumerate(dims):
+                        out[rows, i] = chunk[d]
+                done = rows.stop
+            if done != count:
+                raise ValueError(f"{done} points where the header says {count}")
+        normals = next((extra[d] for d in LAS_NORMALS if d in extra), None)
+        sensor = extra.get(LAS_SENSOR)
     except Exception as e:  # laspy raises its own and lazrs errors
         raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed'}") from None
     return CloudFile(p, normals, sensor)
