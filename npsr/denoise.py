@@ -45,12 +45,17 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
     if neighbours is None:
         neighbours = knn_neighbours(points.detach().cpu().double().numpy(), k)
     idx = torch.as_tensor(np.ascontiguousarray(neighbours[:, :k]), device=points.device)  # int32 for large clouds
-    grad = torch.is_grad_enabled() and (points.requires_grad or normals.requires_grad)
-    step = len(points) if grad else CHUNK  # without autograd, rows in chunks: (chunk, k, 3) at a time
     p = points
-    for _ in range(iterations):
-        p = torch.cat([p[rows] + normals[rows] * _move(p, normals, idx[rows], rows, sharpness)[:, None]
-                       for rows in (slice(s, s + step) for s in range(0, len(p), step))])
+    if torch.is_grad_enabled() and (points.requires_grad or normals.requires_grad):
+        every = slice(0, len(p))
+        for _ in range(iterations):
+            p = p + normals * _move(p, normals, idx, every, sharpness)[:, None]
+        return p
+    for _ in range(iterations):  # without autograd, rows in chunks: (chunk, k, 3) at a time, into one new tensor
+        out = torch.empty_like(p)
+        for rows in (slice(s, s + CHUNK) for s in range(0, len(p), CHUNK)):
+            out[rows] = p[rows] + normals[rows] * _move(p, normals, idx[rows], rows, sharpness)[:, None]
+        p = out
     return p
 
 

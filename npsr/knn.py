@@ -1,6 +1,7 @@
 """Nearest-neighbour queries: the one KD-tree helper of every stage (scipy's cKDTree, all threads).
 
-Units are those of the points given; nothing is normalised here.
+Units are those of the points given; nothing is normalised here. ``knn`` and ``within`` take
+the points or a ``tree`` of them, so that several queries of a large cloud build one tree.
 """
 from __future__ import annotations
 
@@ -10,13 +11,23 @@ from scipy.spatial import cKDTree
 WORKERS = -1  # query threads: all
 
 
-def knn(points: np.ndarray, queries: np.ndarray | None = None, k: int = 1,
+def tree(points: np.ndarray) -> cKDTree:
+    """A KD-tree of the (N, D) points, to pass to ``knn`` or ``within`` in their place."""
+    return cKDTree(points)
+
+
+def _tree(points: np.ndarray | cKDTree) -> cKDTree:
+    return points if isinstance(points, cKDTree) else cKDTree(points)
+
+
+def knn(points: np.ndarray | cKDTree, queries: np.ndarray | None = None, k: int = 1,
         max_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
-    """(distances, indices) of the ``k`` nearest of the (N, D) ``points`` to each (Q, D) query
-    (the points themselves by default, each its own first neighbour): (Q,) each for k = 1, else
-    (Q, k). A neighbour farther than ``max_distance`` reads distance inf and index N."""
-    q = points if queries is None else queries
-    return cKDTree(points).query(q, k=k, distance_upper_bound=max_distance, workers=WORKERS)
+    """(distances, indices) of the ``k`` nearest of the (N, D) ``points`` (or their ``tree``) to
+    each (Q, D) query (the points themselves by default, each its own first neighbour): (Q,) each
+    for k = 1, else (Q, k). A neighbour farther than ``max_distance`` reads distance inf and index N."""
+    t = _tree(points)
+    q = t.data if queries is None else queries
+    return t.query(q, k=k, distance_upper_bound=max_distance, workers=WORKERS)
 
 
 def neighbours(points: np.ndarray, k: int) -> np.ndarray:
@@ -45,8 +56,8 @@ def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
     return knn(points, queries)[1]
 
 
-def within(points: np.ndarray, queries: np.ndarray, radius: float) -> np.ndarray:
-    """(M,) mask: whether some point lies within ``radius`` of each query."""
+def within(points: np.ndarray | cKDTree, queries: np.ndarray, radius: float) -> np.ndarray:
+    """(M,) mask: whether some of the points (or their ``tree``) lies within ``radius`` of each query."""
     return np.isfinite(knn(points, queries, max_distance=radius)[0])
 
 

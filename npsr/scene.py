@@ -31,7 +31,7 @@ from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
 from .grid import cell_centres
-from .knn import within
+from .knn import tree, within
 from .methods import FieldMethod
 from .ranks import barrier, rank_and_world, share
 from .threads import limited_threads
@@ -117,6 +117,7 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
     origin, g = scene_voxels(p, voxel_size)
+    del p  # the windows read g
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close
     # (the reach and the stride are whole voxels, so the occupied voxels decide it: floor((g + r) / s)
     # = floor((floor(g) + r) / s) for integers r and s > 0)
@@ -195,8 +196,10 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
         raise NpsrError("no surface found in any window")
     v, f = np.concatenate(verts), np.concatenate(faces)
     v, f = _merge_block_faces(v, f, stride)
-    v, f = _drop_unsupported(v, f, g - 0.5)
-    support = (raw - origin) / voxel_size - 0.5                # the raw points, in global voxel units
+    g -= 0.5                                                   # the denoised points in vertex units
+    v, f = _drop_unsupported(v, f, g)
+    del g
+    support = tree((raw - origin) / voxel_size - 0.5)          # the raw points, in global voxel units
     if trim is not None:
         v, f, _ = trim_faces(v, f, support, 1.0, trim)
     if not len(f):

@@ -12,22 +12,24 @@ import numpy as np
 import trimesh
 
 from .checks import check_number
-from .knn import knn, within
+from .knn import knn, tree, within
 
 CHUNK = 1 << 20  # faces whose centroids are tested at once
 
 
-def point_distance(vertices: np.ndarray, points: np.ndarray, voxel: float) -> np.ndarray:
-    """(V,) distance from each of the (V, 3) vertices to the nearest of the (N, 3) points, in voxels of
-    edge ``voxel`` (the units of both)."""
+def point_distance(vertices: np.ndarray, points, voxel: float) -> np.ndarray:
+    """(V,) distance from each of the (V, 3) vertices to the nearest of the (N, 3) points (or their
+    ``knn.tree``), in voxels of edge ``voxel`` (the units of both)."""
     return knn(points, vertices)[0] / voxel
 
 
-def trim_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, voxel: float, trim: float
+def trim_faces(vertices: np.ndarray, faces: np.ndarray, points, voxel: float, trim: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Keep the faces whose centroid lies within ``trim`` voxels of some point; (vertices, faces, the
-    indices of the kept vertices in the input), unused vertices dropped."""
+    """Keep the faces whose centroid lies within ``trim`` voxels of some point (of the (N, 3) points
+    or their ``knn.tree``); (vertices, faces, the indices of the kept vertices in the input), unused
+    vertices dropped."""
     check_number("trim", trim, 0.0, low_open=True)
+    points = tree(points) if isinstance(points, np.ndarray) else points  # one tree for every chunk
     keep = np.concatenate([within(points, vertices[faces[s:s + CHUNK]].mean(axis=1), trim * voxel)
                            for s in range(0, len(faces), CHUNK)]) if len(faces) else np.zeros(0, dtype=bool)
     return compact(vertices, faces[keep])
@@ -47,6 +49,7 @@ def open_mesh(mesh: trimesh.Trimesh, points: np.ndarray, voxel: float, trim: flo
     """``mesh`` trimmed to ``trim`` voxels of ``points`` (None: kept closed), with the vertex attribute
     ``point_distance`` (voxels). Mesh, points and voxel share their units."""
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    points = tree(np.asarray(points))
     if trim is not None:
         v, f, _ = trim_faces(v, f, points, voxel, trim)
     out = trimesh.Trimesh(vertices=v, faces=f, process=False)
