@@ -80,9 +80,13 @@ def main() -> None:
             "spheres, ellipsoids, rounded boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs; "
             "random rotations, scales and the 48 symmetries of the cube; no third-party meshes")
     if a.scene:
-        data = (f"windows of virtual LiDAR scans of generated streets only (npsr.scene_data: worlds.city_block seeds "
-                f"0..{cfg['scenes'] - 1} scanned by scanner.spin_lidar, {cfg['scene_windows']} windows of "
-                f"{cfg['resolution']}^3 voxels of {cfg['voxel_size']} m each; targets: the occupancy of the solids); "
+        kinds = [f"generated streets (worlds.city_block seeds 0..{cfg['scenes'] - 1} scanned by scanner.spin_lidar "
+                 f"along the road, voxels of {cfg['voxel_size']} m)"] if cfg.get("scenes") else []
+        kinds += [f"generated furnished rooms (worlds.room seeds 0..{cfg['rooms'] - 1} scanned from inside by a "
+                  f"tripod LiDAR and depth-camera views, scene_data.scan_room, voxels of {cfg['room_voxel_size']} m)"
+                  ] if cfg.get("rooms") else []
+        data = (f"windows of virtual scans only (npsr.scene_data): {' and '.join(kinds)}, {cfg['scene_windows']} "
+                f"windows of {cfg['resolution']}^3 voxels from each; targets: the occupancy of the solids; "
                 "symmetries that keep z up; no third-party data")
     card = {
         "name": "npsr-scene" if a.scene else "npsr-default",
@@ -108,8 +112,8 @@ def main() -> None:
             "started_unix": t0,
         },
         "validation": {k: round(v, 5) for k, v in val.items() if k.startswith("val_")},
-        "validation_protocol": ("the windows of 2 held-out scanned streets (seeds 500000..): MSE and IoU at 0.5 of "
-                                "the occupancy" if a.scene else
+        "validation_protocol": ("the windows of 2 held-out scanned scenes of each kind (seeds 500000..): MSE and IoU "
+                                "at 0.5 of the occupancy" if a.scene else
                                 "8 held-out generated shapes (seeds 10000000..), 3000 points, noise 0.005, "
                                 "Chamfer-L1 and F-score@1% in the unit box"),
         "model": cfg["model"],

@@ -4,7 +4,7 @@ import torch
 
 from npsr.grid import (UnitBox, box_to_index, cell_centres, centers, fit_bounds, grid_centers, index_to_box,
                        normalize_torch, to_unit_cube)
-from npsr.knn import knn, nearest, neighbours, pairs_within, within
+from npsr.knn import knn, nearest, neighbours, pairs_within, tree, within
 
 
 def test_centres_agree_and_invert():
@@ -44,6 +44,9 @@ def test_knn_against_brute_force():
     assert neighbours(p[:3], 5).shape == (3, 3)
     r = 0.05
     assert np.array_equal(within(p, q, r), d_all.min(axis=1) <= r)
+    t = tree(p)                                                   # a tree answers as its points do
+    assert np.array_equal(within(t, q, r), within(p, q, r)) and np.array_equal(knn(t, q, k=4)[1], i)
+    assert np.array_equal(knn(t)[1], knn(p)[1]) and np.array_equal(knn(p)[1], np.arange(300))
     pairs = pairs_within(p, r)
     dp = np.linalg.norm(p[:, None] - p[None], axis=-1)
     iu = np.argwhere(np.triu(dp <= r, 1))

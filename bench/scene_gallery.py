@@ -1,0 +1,84 @@
+"""Pictures of generated test scenes: the scan, npsr's scene model, its classical twin, screened
+Poisson and the truth, one PNG per scene.
+
+    python bench/scene_gallery.py --out docs/scenes [--scene-weights W] [--count 2]
+
+The scenes are the first test streets and rooms of ``bench/scenes.py`` (seeds from
+``scene_data.TEST_SCENE_SEED0``, never trained on), made with that bench's methods and settings
+(windows of its voxel size, ``trim`` 3; screened Poisson with density trimming). Rooms are drawn
+without their ceiling (what lies within 0.3 m of the highest point is left out) so that the
+inside shows; streets from above at 50 degrees. The truth is the true surface sampled densely
+near the scan (within the bench's observed radius).
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from scenes import KINDS, scan
+
+from npsr.baselines import ScreenedPoisson
+from npsr.denoise import DENOISE_ITERATIONS
+from npsr.io import write_atomic
+from npsr.knn import knn
+from npsr.orientation import oriented_normals
+from npsr.reconstruct import DPSR, Reconstructor
+from npsr.render import render_mesh, render_points, z_up_view
+from npsr.scene import reconstruct_scene
+from npsr.scene_data import TEST_SCENE_SEED0
+
+SIZE = 480
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="docs/scenes")
+    ap.add_argument("--count", type=int, default=1, help="scenes of each kind")
+    ap.add_argument("--scene-weights", help="a candidate scene model's weights, drawn in place of the shipped one")
+    a = ap.parse_args()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scene_model = Reconstructor.load(a.scene_weights) if a.scene_weights else Reconstructor.load(model="scene")
+    for kind, k in KINDS.items():
+        for s in range(a.count):
+            seed = TEST_SCENE_SEED0 + s
+            _, points, sensors, (gt, _) = scan(kind, seed, 40.0, 10, k["density"])
+            normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
+            voxel = k["voxel_size"]
+            depth = int(math.ceil(math.log2(float(np.ptp(points, axis=0).max()) * 1.1 / voxel)))
+            meshes = {"npsr, scene model": reconstruct_scene(scene_model, points, normals, voxel, trim=3.0, progress=False),
+                      "dpsr + npsr's denoising": reconstruct_scene(DPSR(denoise=DENOISE_ITERATIONS), points, normals,
+                                                                   voxel, trim=3.0, progress=False),
+                      f"spsr, density trim 0.05 (depth {depth})": ScreenedPoisson(trim=0.05).reconstruct(
+                          points, normals, 2 ** depth)}
+            truth = gt[np.isfinite(knn(points, gt, max_distance=k["observed"])[0])]
+            top = points[:, 2].max() - 0.3 if kind == "room" else np.inf
+            view = z_up_view(30.0, 60.0 if kind == "room" else 50.0)
+            lo, hi = points.min(axis=0), points.max(axis=0)
+            centre, scale = (lo + hi) / 2, 0.9 * SIZE / float(np.linalg.norm(hi - lo))
+            below = lambda q: q[q[:, 2] < top]
+            panels = [(f"scan: {len(points)} points", render_points(below(points)[::max(1, len(points) // 80000)],
+                                                                    centre, scale, SIZE, view))]
+            for name, mesh in meshes.items():
+                shown = mesh.copy()
+                shown.update_faces(shown.triangles_center[:, 2] < top)
+                panels.append((f"{name}: {len(mesh.faces)} faces", render_mesh(shown, centre, scale, SIZE, view)))
+            panels.append(("truth (observed surface)", render_points(below(truth)[::max(1, len(truth) // 150000)],
+                                                                     centre, scale, SIZE, view)))
+            img = Image.new("RGB", (SIZE * len(panels), SIZE), "white")
+            for i, (text, panel) in enumerate(panels):
+                img.paste(panel, (i * SIZE, 0))
+                ImageDraw.Draw(img).text((i * SIZE + 6, 6), text, fill="black")
+            buf = io.BytesIO()
+            img.save(buf, format="PNG")
+            write_atomic(out / f"{kind}_{seed}.png", buf.getvalue())
+            print(kind, seed, flush=True)
+
+
+if __name__ == "__main__":
+    main()
