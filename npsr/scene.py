@@ -15,6 +15,7 @@ Shapes: points and normals (N, 3) in input units; window fields (W, W, W) float3
 from __future__ import annotations
 
 import itertools
+import math
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -40,6 +41,7 @@ from .windows import WINDOW_POINTS, WindowPlan, plan_windows, unique_cells
 
 
 REACH = 2  # voxels
+TRIM_MARGIN = 2  # voxels
 def _save_window(path: Path, field: np.ndarray, count: int) -> None:
     """One window's field into the temporary folder; a full disk is an NpsrError."""
     try:
@@ -118,13 +120,16 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
     origin, g = scene_voxels(p, voxel_size)
     del p  # the windows read g
-    # a block is meshed when a point lies within REACH voxels of it: the surface stays that close
+    # a block is meshed when a point lies within REACH voxels of it: the surface stays that close;
+    # trimmed, farther (TRIM_MARGIN voxels past the trim), so that the caps where the meshed blocks
+    # end lie beyond the trim and go with it
+    reach = min(REACH if trim is None else max(REACH, math.ceil(trim) + TRIM_MARGIN), half)
     # (the reach and the stride are whole voxels, so the occupied voxels decide it: floor((g + r) / s)
     # = floor((floor(g) + r) / s) for integers r and s > 0)
     cells = unique_cells(np.floor(g).astype(np.int64))
     active: set[tuple[int, int, int]] = set()
     for d in itertools.product((-1, 0, 1), repeat=3):
-        active.update(map(tuple, unique_cells((cells + np.array(d) * min(REACH, half)) // stride)))
+        active.update(map(tuple, unique_cells((cells + np.array(d) * reach) // stride)))
     # windows only for blocks that hold points: a window with points only in its margin would guess
     # at the scene beyond them; the other meshed blocks take their field from neighbours' margins
     windows = set(map(tuple, unique_cells(cells // stride)))

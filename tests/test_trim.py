@@ -50,3 +50,20 @@ def test_trim_from_the_command_line_writes_point_distance(tmp_path):
     mesh = trimesh.load(out, process=False)
     assert b"property float point_distance" in out.read_bytes()[:400]
     assert len(mesh.faces) > 1000 and not mesh.is_watertight
+
+
+def test_trimmed_windows_leave_no_cap_under_a_scanned_floor():
+    """Where the meshed blocks end, a closed mesh is capped; trimmed, the cap lies beyond the trim
+    and goes with it: nothing is left under the floor of a room scanned from inside."""
+    from npsr.orientation import oriented_normals
+    from npsr.reconstruct import DPSR
+    from npsr.scene import reconstruct_scene
+    from npsr.scene_data import scan_room
+    _, p, s = scan_room(0)
+    p, s = p[::4], s[::4]
+    n = oriented_normals(p, 16, viewpoint=s, scene=True)
+    voxel = 0.1
+    mesh = reconstruct_scene(DPSR(), p, n, voxel, window=32, overlap=8, trim=3.0, progress=False)
+    z = mesh.triangles_center[:, 2]
+    assert (np.abs(z) < voxel).mean() > 0.1                         # the floor is there
+    assert (z < -1.5 * voxel).mean() < 0.05                         # and no sheet below it (a cap: 0.13)
