@@ -3,7 +3,7 @@ Poisson and the truth, one PNG per scene.
 
     python bench/scene_gallery.py --out docs/scenes [--scene-weights W] [--count 2]
 
-The scenes are the first test streets and rooms of ``bench/scenes.py`` (seeds from
+The scenes are the first test streets and rooms of ``npsr.scene_bench`` (seeds from
 ``scene_data.TEST_SCENE_SEED0``, never trained on), made with that bench's methods and settings
 (windows of its voxel size, ``trim`` 3; screened Poisson with density trimming). Rooms are drawn
 without their ceiling (what lies within 0.3 m of the highest point is left out) so that the
@@ -20,8 +20,6 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from scenes import KINDS, scan
-
 from npsr.baselines import ScreenedPoisson
 from npsr.denoise import DENOISE_ITERATIONS
 from npsr.io import write_atomic
@@ -30,6 +28,7 @@ from npsr.orientation import oriented_normals
 from npsr.reconstruct import DPSR, Reconstructor
 from npsr.render import render_mesh, render_points, z_up_view
 from npsr.scene import reconstruct_scene
+from npsr.scene_bench import SCENE_KINDS, make_test_scene
 from npsr.scene_data import TEST_SCENE_SEED0
 
 SIZE = 480
@@ -44,19 +43,19 @@ def main() -> None:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     scene_model = Reconstructor.load(a.scene_weights) if a.scene_weights else Reconstructor.load(model="scene")
-    for kind, k in KINDS.items():
+    for kind, k in SCENE_KINDS.items():
         for s in range(a.count):
             seed = TEST_SCENE_SEED0 + s
-            _, points, sensors, (gt, _) = scan(kind, seed, 40.0, 10, k["density"])
+            _, points, sensors, (gt, _) = make_test_scene(kind, seed)
             normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
-            voxel = k["voxel_size"]
+            voxel = k.voxel_size
             depth = int(math.ceil(math.log2(float(np.ptp(points, axis=0).max()) * 1.1 / voxel)))
             meshes = {"npsr, scene model": reconstruct_scene(scene_model, points, normals, voxel, trim=3.0, progress=False),
                       "dpsr + npsr's denoising": reconstruct_scene(DPSR(denoise=DENOISE_ITERATIONS), points, normals,
                                                                    voxel, trim=3.0, progress=False),
                       f"spsr, density trim 0.05 (depth {depth})": ScreenedPoisson(trim=0.05).reconstruct(
                           points, normals, 2 ** depth)}
-            truth = gt[np.isfinite(knn(points, gt, max_distance=k["observed"])[0])]
+            truth = gt[np.isfinite(knn(points, gt, max_distance=k.observed)[0])]
             top = points[:, 2].max() - 0.3 if kind == "room" else np.inf
             view = z_up_view(30.0, 60.0 if kind == "room" else 50.0)
             lo, hi = points.min(axis=0), points.max(axis=0)

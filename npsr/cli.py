@@ -255,6 +255,19 @@ def _evaluate(a: argparse.Namespace) -> int:
 def _bench(a: argparse.Namespace) -> int:
     from .bench import run_bench
     from .checks import check_count, check_resolution
+    if (a.folder is None) == (a.scenes is None):
+        raise NpsrError("give a FOLDER of meshes, or --scenes street|room for generated scenes (not both)")
+    if a.scenes is not None:
+        from .methods import GRID_METHODS, check_method
+        for m in a.method:
+            check_method(m)
+            if m not in (*GRID_METHODS, "dpsr_denoise", "spsr", "spsr_trim0.05"):
+                raise NpsrError(f"--method {m} does not run on scenes; use npsr, dpsr, dpsr_denoise, spsr or spsr_trim0.05")
+        check_count("--limit", a.limit if a.limit is not None else 10, 1)
+        from .scene_bench import run_scene_bench, scene_table
+        rows = run_scene_bench(a.scenes, a.limit if a.limit is not None else 10, a.out, a.method, a.weights)
+        print(scene_table(rows, a.scenes))
+        return 0
     if any(p < 10 for p in a.points) or any(not 0 <= x < 1 for x in a.noise + a.outliers):
         raise NpsrError("--points must be >= 10; --noise and --outliers must be in [0, 1)")
     for r in a.resolution:
@@ -366,7 +379,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Every watertight mesh (OBJ/OFF/STL/PLY/GLB) and voxel file (binvox/.mat/.npz/.npy) "
                                    "under FOLDER, sampled at each --points with each --noise and --outliers. "
                                    "Resumable: rows already in OUT/results.csv are skipped.")
-    b.add_argument("folder")
+    b.add_argument("folder", nargs="?")
+    b.add_argument("--scenes", choices=["street", "room"],
+                   help="instead of a folder: generated test scenes with ground truth (--limit of them, default "
+                        "10), scored in metres; npsr is the scene model, the others run in windows or at the depth "
+                        "of the voxel size (--points, --noise, --outliers and --resolution do not apply)")
     b.add_argument("--out", default="bench_results")
     b.add_argument("--points", type=int, nargs="+", default=[1000, 3000, 10000])
     b.add_argument("--noise", type=float, nargs="+", default=[0.0], help="Gaussian noise std, unit-box units")

@@ -147,3 +147,19 @@ def test_summary_and_tables_agree(limited_run):
     t2 = (out / "table2.md").read_text()
     for (c, m, res), (n, cd, f, nc, wt) in summary.items():
         assert f"### {res}³" in t2 and f"| {cd} | {f} | {nc} |" in t2
+
+
+def test_bench_on_generated_scenes_scores_in_metres(tmp_path, capsys):
+    """`npsr bench --scenes room` scans a test room, reconstructs it in windows and scores the mesh
+    in metres against the true surface; a folder and --scenes together, or neither, are refused."""
+    out = tmp_path / "scenes"
+    assert main(["bench", "--scenes", "room", "--limit", "1", "--method", "dpsr", "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "scenes.csv")))
+    assert [(r["kind"], r["method"]) for r in rows] == [("room", "dpsr")]
+    assert 0.005 < float(rows[0]["cd_l1"]) < 0.2 and 0.3 < float(rows[0]["fscore"]) <= 1.0
+    assert "| dpsr |" in (out / "scenes.md").read_text()
+    capsys.readouterr()
+    assert main(["bench", str(tmp_path), "--scenes", "room", "--out", str(out)]) == 2
+    assert main(["bench", "--out", str(out)]) == 2
+    assert main(["bench", "--scenes", "room", "--method", "bpa", "--out", str(out)]) == 2
+    assert "does not run on scenes" in capsys.readouterr().err
