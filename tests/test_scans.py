@@ -236,3 +236,22 @@ def test_the_scene_model_beats_the_object_model_on_a_scanned_street():
         pred = trimesh.sample.sample_surface(mesh, 40000, seed=0)[0]
         cd[model] = 0.5 * (knn(truth, pred)[0].mean() + knn(pred, truth)[0].mean())
     assert cd["scene"] < 0.9 * cd["object"], cd
+
+
+def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
+    """A room that no model trained on, scanned from inside: the scene model's trimmed mesh is
+    nearer the truth, both ways, than the object model's."""
+    import torch
+    from npsr.orientation import oriented_normals
+    from npsr.reconstruct import Reconstructor
+    from npsr.scene import reconstruct_scene
+    from npsr.scene_bench import SCENE_KINDS, make_test_scene, scene_scores
+    torch.set_num_threads(2)
+    _, points, sensors, (truth, _) = make_test_scene("room", 1_000_050)
+    points, sensors = points[::2], sensors[::2]
+    normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
+    kind = SCENE_KINDS["room"]
+    cd = {model: scene_scores(reconstruct_scene(Reconstructor.load(model=model), points, normals, 0.08, trim=3.0,
+                                                progress=False), truth, points, kind)["cd_l1"]
+          for model in ("object", "scene")}
+    assert cd["scene"] < 0.9 * cd["object"], cd
