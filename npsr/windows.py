@@ -57,8 +57,13 @@ def unique_cells(cells: np.ndarray, return_counts: bool = False):
     lo = cells.min(axis=0)
     span = cells.max(axis=0) - lo + 1
     size = float(np.prod(span.astype(np.float64)))
-    if size >= 2.0 ** 62:   # no room for a key: numpy's own way
-        return np.unique(cells, axis=0, return_counts=return_counts)
+    if size >= 2.0 ** 62:   # sparse and far apart: rank each axis's values (order kept), then key the ranks
+        axes = [np.unique(cells[:, a], return_inverse=True) for a in range(3)]
+        if float(np.prod([len(v) for v, _ in axes], dtype=np.float64)) >= 2.0 ** 62:
+            return np.unique(cells, axis=0, return_counts=return_counts)   # no room for a key: numpy's own way
+        rows, counts = unique_cells(np.stack([r.ravel() for _, r in axes], axis=1), return_counts=True)
+        rows = np.stack([axes[a][0][rows[:, a]] for a in range(3)], axis=1)
+        return (rows, counts) if return_counts else rows
     key = ((cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])) * span[2] + (cells[:, 2] - lo[2])
     if size <= HISTOGRAM_CELLS:  # a few cells (e.g. windows): count them all
         counts = np.bincount(key, minlength=int(size))
@@ -97,7 +102,7 @@ def densest_window(g: np.ndarray, stride: int, half: int, window: int) -> int:
         box = s[x1, y1, z1] - s[x0, y1, z1] - s[x1, y0, z1] - s[x1, y1, z0] + s[x0, y0, z1] + s[x0, y1, z0] + s[x1, y0, z0] - s[x0, y0, z0]
         return int(box.max())
     del cells
-    counts: dict[tuple[int, ...], int] = {}
+    parts, tallies = [], []
     for start in range(0, len(g), DENSEST_CHUNK):
         part = g[start:start + DENSEST_CHUNK]
         base = np.floor((part + half) / stride).astype(np.int64)
@@ -107,9 +112,15 @@ def densest_window(g: np.ndarray, stride: int, half: int, window: int) -> int:
             u = part - (b * stride - half)
             found.append(b[((u >= 0) & (u < window)).all(axis=1)])
         rows, count = unique_cells(np.concatenate(found), return_counts=True)
-        for r, n in zip(map(tuple, rows.tolist()), count.tolist()):
-            counts[r] = counts.get(r, 0) + n
-    return max(counts.values(), default=0)
+        parts.append(rows)
+        tallies.append(count)
+    if len(parts) == 1:
+        return int(tallies[0].max(initial=0))
+    rows, count = np.concatenate(parts), np.concatenate(tallies)   # a window's rows from several chunks: summed
+    order = np.lexsort(rows.T[::-1])
+    rows, count = rows[order], count[order]
+    starts = np.flatnonzero(np.r_[True, (rows[1:] != rows[:-1]).any(axis=1)])
+    return int(np.add.reduceat(count, starts).max()) if len(rows) else 0
 
 
 def spacing(points: np.ndarray, sample: int = SPACING_SAMPLE) -> float:
