@@ -12,7 +12,6 @@ horizon), or the camera's own for the table scene. Scans missing from the folder
 from __future__ import annotations
 
 import argparse
-import io
 import subprocess
 import sys
 import tempfile
@@ -20,10 +19,9 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from PIL import Image, ImageDraw
 
 from npsr.io import read_cloud_file, write_atomic
-from npsr.render import render_mesh, render_points, z_up_view
+from npsr.render import render_mesh, render_points, strip_png, z_up_view
 
 SCANS = [  # name, voxel size, extra options, view (None: z up)
     ("room_scan1", 0.05, ["--viewpoint", "0,0,0"], None),
@@ -68,13 +66,7 @@ def main() -> None:
                 label = {"object": "npsr, object model (before)", "scene": "npsr, scene model (after)",
                          "dpsr": "DPSR"}.get(w, Path(w).parent.name or w)
                 panels.append((f"{label}: {len(mesh.faces)} faces", render_mesh(mesh, centre, scale, SIZE, view)))
-        img = Image.new("RGB", (SIZE * len(panels), SIZE), "white")
-        for i, (text, panel) in enumerate(panels):
-            img.paste(panel, (i * SIZE, 0))
-            ImageDraw.Draw(img).text((i * SIZE + 6, 6), text, fill="black")
-        buf = io.BytesIO()
-        img.save(buf, format="PNG")
-        write_atomic(out / f"{name}.png", buf.getvalue())
+        write_atomic(out / f"{name}.png", strip_png(panels))
         print(name, flush=True)
 
 

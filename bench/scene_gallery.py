@@ -13,12 +13,10 @@ near the scan (within the bench's observed radius).
 from __future__ import annotations
 
 import argparse
-import io
 import math
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, ImageDraw
 
 from npsr.baselines import ScreenedPoisson
 from npsr.denoise import DENOISE_ITERATIONS
@@ -26,7 +24,7 @@ from npsr.io import write_atomic
 from npsr.knn import knn
 from npsr.orientation import oriented_normals
 from npsr.reconstruct import DPSR, Reconstructor
-from npsr.render import render_mesh, render_points, z_up_view
+from npsr.render import render_mesh, render_points, strip_png, z_up_view
 from npsr.scene import reconstruct_scene
 from npsr.scene_bench import SCENE_KINDS, make_test_scene
 from npsr.scene_data import TEST_SCENE_SEED0
@@ -69,13 +67,7 @@ def main() -> None:
                 panels.append((f"{name}: {len(mesh.faces)} faces", render_mesh(shown, centre, scale, SIZE, view)))
             panels.append(("truth (observed surface)", render_points(below(truth)[::max(1, len(truth) // 150000)],
                                                                      centre, scale, SIZE, view)))
-            img = Image.new("RGB", (SIZE * len(panels), SIZE), "white")
-            for i, (text, panel) in enumerate(panels):
-                img.paste(panel, (i * SIZE, 0))
-                ImageDraw.Draw(img).text((i * SIZE + 6, 6), text, fill="black")
-            buf = io.BytesIO()
-            img.save(buf, format="PNG")
-            write_atomic(out / f"{kind}_{seed}.png", buf.getvalue())
+            write_atomic(out / f"{kind}_{seed}.png", strip_png(panels))
             print(kind, seed, flush=True)
 
 

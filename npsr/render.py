@@ -65,16 +65,22 @@ def render_mesh(mesh: trimesh.Trimesh, center, scale, size: int, view: np.ndarra
     return img
 
 
+def strip_png(panels: list[tuple[str, Image.Image]]) -> bytes:
+    """PNG bytes of equal square panels side by side, each labelled at its top left."""
+    size = panels[0][1].size[1]
+    img = Image.new("RGB", (size * len(panels), size), "white")
+    for i, (text, panel) in enumerate(panels):
+        img.paste(panel, (i * size, 0))
+        ImageDraw.Draw(img).text((i * size + 6, 6), text, fill="black")
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return buf.getvalue()
+
+
 def side_by_side(points: np.ndarray, mesh: trimesh.Trimesh, size: int = 512) -> bytes:
     """PNG bytes: the points (left) and the mesh (right), same view and scale."""
     lo, hi = points.min(axis=0), points.max(axis=0)
     center = (lo + hi) / 2
     scale = 0.8 * size / max(float(np.linalg.norm(hi - lo)), 1e-9)
-    img = Image.new("RGB", (2 * size, size), "white")
-    img.paste(render_points(points, center, scale, size), (0, 0))
-    img.paste(render_mesh(mesh, center, scale, size), (size, 0))
-    ImageDraw.Draw(img).text((8, 8), f"input: {len(points)} points", fill="black")
-    ImageDraw.Draw(img).text((size + 8, 8), f"npsr mesh: {len(mesh.faces)} triangles", fill="black")
-    buf = io.BytesIO()
-    img.save(buf, format="PNG")
-    return buf.getvalue()
+    return strip_png([(f"input: {len(points)} points", render_points(points, center, scale, size)),
+                      (f"npsr mesh: {len(mesh.faces)} triangles", render_mesh(mesh, center, scale, size))])
