@@ -124,11 +124,13 @@ def densest_window(g: np.ndarray, stride: int, half: int, window: int) -> int:
 
 
 def spacing(points: np.ndarray, sample: int = SPACING_SAMPLE) -> float:
-    """Median distance from a point to its nearest neighbour, on an evenly strided subset (input units)."""
+    """Median distance from a point to its nearest other position, on an evenly strided subset (input
+    units); exact duplicates (scans often repeat points) are looked past, up to 7 of them."""
     from .knn import knn
     sub = points[:: max(1, len(points) // sample)]
-    d = knn(points, sub, k=2)[0][:, 1]
-    d = d[np.isfinite(d) & (d > 0)]
+    d = knn(points, sub, k=min(8, len(points)))[0].reshape(len(sub), -1)[:, 1:]
+    d = np.where(d > 0, d, np.inf).min(axis=1, initial=np.inf)
+    d = d[np.isfinite(d)]
     return float(np.median(d)) if len(d) else 0.0
 
 

@@ -43,3 +43,12 @@ def test_unique_cells_is_numpys_unique_of_rows(cells):
     want, want_counts = np.unique(cells, axis=0, return_counts=True)
     assert np.array_equal(rows, want) and np.array_equal(counts, want_counts)
     assert np.array_equal(unique_cells(cells), want)
+
+
+def test_spacing_looks_past_repeated_points():
+    """A scan that lists every point twice has the spacing of its distinct points, not 0."""
+    from npsr.windows import spacing
+    g = np.stack(np.meshgrid(*[np.arange(20.0)] * 2, [0.0], indexing="ij"), -1).reshape(-1, 3) * 0.5
+    assert spacing(g) == pytest.approx(0.5)
+    assert spacing(np.concatenate([g, g, g])) == pytest.approx(0.5)
+    assert spacing(g[:1]) == 0.0 and spacing(np.zeros((4, 3))) == 0.0
