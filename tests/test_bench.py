@@ -161,5 +161,5 @@ def test_bench_on_generated_scenes_scores_in_metres(tmp_path, capsys):
     capsys.readouterr()
     assert main(["bench", str(tmp_path), "--scenes", "room", "--out", str(out)]) == 2
     assert main(["bench", "--out", str(out)]) == 2
-    assert main(["bench", "--scenes", "room", "--method", "bpa", "--out", str(out)]) == 2
+    assert main(["bench", "--scenes", "room", "--method", "npsr_unoriented", "--out", str(out)]) == 2
     assert "does not run on scenes" in capsys.readouterr().err
