@@ -13,7 +13,6 @@ near the scan (within the bench's observed radius).
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import numpy as np
@@ -21,12 +20,10 @@ import numpy as np
 from npsr.baselines import ScreenedPoisson
 from npsr.denoise import DENOISE_ITERATIONS
 from npsr.io import write_atomic
-from npsr.knn import knn
 from npsr.orientation import oriented_normals
 from npsr.reconstruct import DPSR, Reconstructor
 from npsr.render import render_mesh, render_points, strip_png, z_up_view
-from npsr.scene import reconstruct_scene
-from npsr.scene_bench import SCENE_KINDS, make_test_scene
+from npsr.scene_bench import SCENE_KINDS, make_test_scene, observed_surface, scene_runner
 from npsr.scene_data import TEST_SCENE_SEED0
 
 SIZE = 480
@@ -46,14 +43,11 @@ def main() -> None:
             seed = TEST_SCENE_SEED0 + s
             _, points, sensors, (gt, _) = make_test_scene(kind, seed)
             normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
-            voxel = k.voxel_size
-            depth = int(math.ceil(math.log2(float(np.ptp(points, axis=0).max()) * 1.1 / voxel)))
-            meshes = {"npsr, scene model": reconstruct_scene(scene_model, points, normals, voxel, trim=3.0, progress=False),
-                      "dpsr + npsr's denoising": reconstruct_scene(DPSR(denoise=DENOISE_ITERATIONS), points, normals,
-                                                                   voxel, trim=3.0, progress=False),
-                      f"spsr, density trim 0.05 (depth {depth})": ScreenedPoisson(trim=0.05).reconstruct(
-                          points, normals, 2 ** depth)}
-            truth = gt[np.isfinite(knn(points, gt, max_distance=k.observed)[0])]
+            extent = float(np.ptp(points, axis=0).max())
+            meshes = {name: scene_runner(method, k.voxel_size, extent)(points, normals) for name, method in
+                      (("npsr, scene model", scene_model), ("dpsr + npsr's denoising", DPSR(denoise=DENOISE_ITERATIONS)),
+                       ("spsr, density trim 0.05", ScreenedPoisson(trim=0.05)))}
+            truth = observed_surface(gt, points, k)
             top = points[:, 2].max() - 0.3 if kind == "room" else np.inf
             view = z_up_view(30.0, 60.0 if kind == "room" else 50.0)
             lo, hi = points.min(axis=0), points.max(axis=0)

@@ -258,15 +258,14 @@ def _bench(a: argparse.Namespace) -> int:
     if (a.folder is None) == (a.scenes is None):
         raise NpsrError("give a FOLDER of meshes, or --scenes street|room for generated scenes (not both)")
     if a.scenes is not None:
-        from .methods import GRID_METHODS, check_method
+        from .methods import SCENE_METHODS, check_method
         for m in a.method:
             check_method(m)
-            if m not in (*GRID_METHODS, "dpsr_denoise", "spsr", "spsr_trim0.05"):
-                raise NpsrError(f"--method {m} does not run on scenes; use npsr, dpsr, dpsr_denoise, spsr or spsr_trim0.05")
-        check_count("--limit", a.limit if a.limit is not None else 10, 1)
+            if m not in SCENE_METHODS:
+                raise NpsrError(f"--method {m} does not run on scenes; use {', '.join(SCENE_METHODS)}")
+        count = check_count("--limit", 10 if a.limit is None else a.limit, 1)
         from .scene_bench import run_scene_bench, scene_table
-        rows = run_scene_bench(a.scenes, a.limit if a.limit is not None else 10, a.out, a.method, a.weights)
-        print(scene_table(rows, a.scenes))
+        print(scene_table(run_scene_bench(a.scenes, count, a.out, a.method, a.weights), a.scenes))
         return 0
     if any(p < 10 for p in a.points) or any(not 0 <= x < 1 for x in a.noise + a.outliers):
         raise NpsrError("--points must be >= 10; --noise and --outliers must be in [0, 1)")

@@ -11,13 +11,10 @@ from scipy.spatial import cKDTree
 WORKERS = -1  # query threads: all
 
 
-def tree(points: np.ndarray) -> cKDTree:
-    """A KD-tree of the (N, D) points, to pass to ``knn`` or ``within`` in their place."""
-    return cKDTree(points)
-
-
-def _tree(points: np.ndarray | cKDTree) -> cKDTree:
-    return points if isinstance(points, cKDTree) else cKDTree(points)
+def tree(points: np.ndarray | cKDTree) -> cKDTree:
+    """A KD-tree of the (N, D) points, to pass to ``knn`` or ``within`` in their place (a tree is
+    returned as it is)."""
+    return points if isinstance(points, cKDTree) else cKDTree(np.asarray(points))
 
 
 def knn(points: np.ndarray | cKDTree, queries: np.ndarray | None = None, k: int = 1,
@@ -25,7 +22,7 @@ def knn(points: np.ndarray | cKDTree, queries: np.ndarray | None = None, k: int 
     """(distances, indices) of the ``k`` nearest of the (N, D) ``points`` (or their ``tree``) to
     each (Q, D) query (the points themselves by default, each its own first neighbour): (Q,) each
     for k = 1, else (Q, k). A neighbour farther than ``max_distance`` reads distance inf and index N."""
-    t = _tree(points)
+    t = tree(points)
     q = t.data if queries is None else queries
     return t.query(q, k=k, distance_upper_bound=max_distance, workers=WORKERS)
 

@@ -73,6 +73,7 @@ METHODS = {
 
 
 GRID_METHODS = ("npsr", "dpsr")  # FieldMethods: what ``npsr reconstruct`` (single grids and scenes) offers
+SCENE_METHODS = (*GRID_METHODS, "dpsr_denoise", "spsr", "spsr_trim0.05")  # what ``npsr bench --scenes`` runs
 OPEN3D_METHODS = frozenset({"spsr", "spsr_trim0.05", "bpa", "o3d_recipe"})  # need the extra npsr[open3d]
 
 

@@ -54,12 +54,18 @@ def _area(world) -> float:
                  + span.prod())
 
 
-def scene_scores(mesh, truth_points: np.ndarray, points: np.ndarray, kind: SceneKind) -> dict[str, float]:
+def observed_surface(truth_points: np.ndarray, points: np.ndarray, kind: SceneKind) -> np.ndarray:
+    """The (T', 3) true surface points within ``kind.observed`` of some of the (M, 3) scan points."""
+    from .knn import within
+    return truth_points[within(points, truth_points, kind.observed)]
+
+
+def scene_scores(mesh, truth_points: np.ndarray, observed: np.ndarray, kind: SceneKind) -> dict[str, float]:
     """CD-L1, F-score and completeness (metres, ``kind``'s tau) of a mesh (None: nothing made)
-    against the (T, 3) true surface points, seen from the (M, 3) scan ``points``."""
+    against the (T, 3) true surface points and the (T', 3) part of them the scan sees
+    (``observed_surface``)."""
     from .knn import knn
     from .metrics import sample_surface
-    observed = truth_points[np.isfinite(knn(points, truth_points, max_distance=kind.observed)[0])]
     if mesh is None or not len(mesh.faces):
         return {"cd_l1": math.inf, "fscore": 0.0, "complete": 0.0}
     pred, _ = sample_surface(mesh, int(kind.density * mesh.area), seed=0)
@@ -89,20 +95,21 @@ def run_scene_bench(kind: str, count: int, out, methods=("npsr", "dpsr_denoise",
     from .evaluate import write_report
     from .methods import make_method
     from .orientation import oriented_normals
+    from .scene_data import TEST_SCENE_SEED0
     k = SCENE_KINDS[kind]
     made = {name: make_method(name, weights, model="scene") for name in methods}
     made.update(extra or {})
     rows = []
-    from .scene_data import TEST_SCENE_SEED0
     for s in range(count):
         seed = TEST_SCENE_SEED0 + s
         _, points, sensors, (truth, _) = make_test_scene(kind, seed)
         normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
+        observed = observed_surface(truth, points, k)       # the same for every method
         extent = float(np.ptp(points, axis=0).max())
         for name, method in made.items():
             t = time.perf_counter()
             mesh = scene_runner(method, k.voxel_size, extent)(points, normals)
-            row = {"scene": seed, "kind": kind, "method": name, **scene_scores(mesh, truth, points, k),
+            row = {"scene": seed, "kind": kind, "method": name, **scene_scores(mesh, truth, observed, k),
                    "seconds": time.perf_counter() - t, "points": len(points)}
             rows.append(row)
             print(" ".join(f"{key}={v:.4f}" if isinstance(v, float) else f"{key}={v}" for key, v in row.items()), flush=True)

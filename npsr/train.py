@@ -417,13 +417,13 @@ def _scene_records(cfg: TrainConfig):
     from .scene_data import TRAIN_SCENE_SEED0, VAL_SCENE_SEED0, load_scene_records, prepare_scenes
     sigma_of = lambda q: cloud_sigma(q, cfg.resolution, cfg.model)
     val_scenes = max(1, min(cfg.val_shapes, 4))
+    windows = lambda kind, voxel, seed0, count: load_scene_records(prepare_scenes(
+        cfg.cache, range(seed0, seed0 + count), voxel, cfg.resolution, cfg.scene_windows, sigma_of, kind))
     train_recs, val_recs = [], {}
     for kind, count, voxel in (("street", cfg.scenes, cfg.voxel_size), ("room", cfg.rooms, cfg.room_voxel_size)):
         if count:
-            make = lambda seeds: load_scene_records(prepare_scenes(cfg.cache, seeds, voxel, cfg.resolution,
-                                                                   cfg.scene_windows, sigma_of, kind))
-            train_recs += make(range(TRAIN_SCENE_SEED0, TRAIN_SCENE_SEED0 + count))
-            val_recs[kind] = make(range(VAL_SCENE_SEED0, VAL_SCENE_SEED0 + val_scenes))
+            train_recs += windows(kind, voxel, TRAIN_SCENE_SEED0, count)
+            val_recs[kind] = windows(kind, voxel, VAL_SCENE_SEED0, val_scenes)
     return train_recs, val_recs
 
 

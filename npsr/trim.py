@@ -29,7 +29,7 @@ def trim_faces(vertices: np.ndarray, faces: np.ndarray, points, voxel: float, tr
     or their ``knn.tree``); (vertices, faces, the indices of the kept vertices in the input), unused
     vertices dropped."""
     check_number("trim", trim, 0.0, low_open=True)
-    points = tree(points) if isinstance(points, np.ndarray) else points  # one tree for every chunk
+    points = tree(points)  # one tree for every chunk
     keep = np.concatenate([within(points, vertices[faces[s:s + CHUNK]].mean(axis=1), trim * voxel)
                            for s in range(0, len(faces), CHUNK)]) if len(faces) else np.zeros(0, dtype=bool)
     return compact(vertices, faces[keep])
@@ -49,7 +49,7 @@ def open_mesh(mesh: trimesh.Trimesh, points: np.ndarray, voxel: float, trim: flo
     """``mesh`` trimmed to ``trim`` voxels of ``points`` (None: kept closed), with the vertex attribute
     ``point_distance`` (voxels). Mesh, points and voxel share their units."""
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    points = tree(np.asarray(points))
+    points = tree(points)
     if trim is not None:
         v, f, _ = trim_faces(v, f, points, voxel, trim)
     out = trimesh.Trimesh(vertices=v, faces=f, process=False)

@@ -245,13 +245,14 @@ def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
     from npsr.orientation import oriented_normals
     from npsr.reconstruct import Reconstructor
     from npsr.scene import reconstruct_scene
-    from npsr.scene_bench import SCENE_KINDS, make_test_scene, scene_scores
+    from npsr.scene_bench import SCENE_KINDS, make_test_scene, observed_surface, scene_scores
     torch.set_num_threads(2)
     _, points, sensors, (truth, _) = make_test_scene("room", 1_000_050)
     points, sensors = points[::2], sensors[::2]
     normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
     kind = SCENE_KINDS["room"]
+    seen = observed_surface(truth, points, kind)
     cd = {model: scene_scores(reconstruct_scene(Reconstructor.load(model=model), points, normals, 0.08, trim=3.0,
-                                                progress=False), truth, points, kind)["cd_l1"]
+                                                progress=False), truth, seen, kind)["cd_l1"]
           for model in ("object", "scene")}
     assert cd["scene"] < 0.9 * cd["object"], cd
