@@ -8,6 +8,14 @@ normals are estimated and oriented by ``orientation.oriented_normals`` with each
 (virtual views, propagation), then checked for inverted parts (``fix_inverted``, as reconstruct
 does), and the share of points whose normal points away from the true one is reported. The time
 of the orientation is measured at 10 000 and 200 000 points on a generated shape.
+
+Two references say which flips no method could avoid. The nearest-surface oracle gives each
+point the true normal of the surface nearest to it (of 400 000 samples of the truth): where noise
+carries a point across the midplane of a thin wall, that is the other side's normal, and its share
+is a floor for any method working from x y z. Points on faces inside another body (overlapping
+bodies: the truth's winding number just outside the face, at the noise-free position, exceeds 1/2)
+lie inside the solid, which no view reaches and no reconstruction of the union keeps. The last table
+reports the share wrong among the points that are neither (``excess``).
 ``--names FILE`` takes the meshes listed in FILE instead (e.g. docs/tuning_split.txt).
 """
 from __future__ import annotations
@@ -22,7 +30,8 @@ import numpy as np
 from npsr.data import generated_mesh
 from npsr.evaluate import Condition, case_seed, make_input, usable_shapes
 from npsr.io import write_atomic
-from npsr.knn import knn
+from npsr.knn import knn, nearest
+from npsr.metrics import winding_numbers
 from npsr.defaults import ORIENT_METHODS
 from npsr.orientation import fix_inverted, oriented_normals
 from npsr.sampling import uniform_sample
@@ -43,12 +52,28 @@ def coincident(points: np.ndarray, true_normals: np.ndarray, k: int = 16, offset
     return (opposite & (off < offset * spacing)).any(axis=1)
 
 
-def wrong_share(points: np.ndarray, true_normals: np.ndarray, orient: str) -> tuple[float, float]:
-    """(share of all points, share of the points off coincident sheets) whose normal points the wrong way."""
+ORACLE_SAMPLES = 400_000
+
+
+def oracle_wrong(samples: tuple[np.ndarray, np.ndarray], points: np.ndarray, true_normals: np.ndarray) -> np.ndarray:
+    """(N,) mask of the points that the nearest-surface oracle signs wrongly: the face normal at the
+    nearest of the truth's (S, 3) ``samples`` (points, normals) points against the point's own true normal."""
+    q, qn = samples
+    return np.einsum("ni,ni->n", qn[nearest(q, points)], true_normals) < 0
+
+
+def interior(gt, clean: np.ndarray, true_normals: np.ndarray, offset: float = 0.002) -> np.ndarray:
+    """(N,) mask of the noise-free points on faces inside another body of ``gt`` (winding number
+    ``offset`` outside them over 1/2). A mesh of one body has none (its faces are its boundary)."""
+    if len(gt.split(only_watertight=False)) <= 1:
+        return np.zeros(len(clean), dtype=bool)
+    return winding_numbers(gt, clean + offset * true_normals) > 0.5
+
+
+def wrong_mask(points: np.ndarray, true_normals: np.ndarray, orient: str) -> np.ndarray:
+    """(N,) mask of the points whose oriented normal (then ``fix_inverted``) points the wrong way."""
     n = fix_inverted(points, oriented_normals(points, 16, orient=orient))[0]
-    wrong = np.einsum("ni,ni->n", n, true_normals) < 0
-    keep = ~coincident(points, true_normals)
-    return float(wrong.mean()), float(wrong[keep].mean()) if keep.any() else 0.0
+    return np.einsum("ni,ni->n", n, true_normals) < 0
 
 
 def main() -> None:
@@ -63,16 +88,23 @@ def main() -> None:
     paths = [folder / line for line in Path(a.names).read_text().split()] if a.names else None
     shares = {(o, c.name): [] for o in ORIENT_METHODS for c in CONDITIONS}
     clear = {(o, c.name): [] for o in ORIENT_METHODS for c in CONDITIONS}
-    used, sheets = 0, {}
+    excess = {(o, c.name): [] for o in ORIENT_METHODS for c in CONDITIONS}
+    used, sheets, floors = 0, {}, {}
     for name, gt in usable_shapes(folder, a.limit, paths):
         used += 1
+        samples = uniform_sample(gt, ORACLE_SAMPLES, np.random.default_rng(1))
         for c in CONDITIONS:
-            p, n = make_input(gt, c, case_seed(name, c))
-            sheets.setdefault(c.name, []).append(float(coincident(p, n).mean()))
+            p, n, clean = make_input(gt, c, case_seed(name, c), with_clean=True)
+            on_sheet = coincident(p, n)
+            flips = oracle_wrong(samples, p, n)
+            unavoidable = flips | interior(gt, clean, n)
+            sheets.setdefault(c.name, []).append(float(on_sheet.mean()))
+            floors.setdefault(c.name, []).append((name, float(flips.mean()), float(unavoidable.mean())))
             for o in ORIENT_METHODS:
-                both, off_sheets = wrong_share(p, n, o)
-                shares[o, c.name].append((name, both))
-                clear[o, c.name].append((name, off_sheets))
+                wrong = wrong_mask(p, n, o)
+                shares[o, c.name].append((name, float(wrong.mean())))
+                clear[o, c.name].append((name, float(wrong[~on_sheet].mean()) if (~on_sheet).any() else 0.0))
+                excess[o, c.name].append((name, float(wrong[~unavoidable].mean()) if (~unavoidable).any() else 0.0))
     picked = f"--names {a.names}" if a.names else f"--limit {a.limit}"
     lines = [f"Share of estimated normals that point the wrong way after orientation and the inverted-part check, "
              f"{used} meshes (`python bench/orientation.py {a.folder} {picked}`).\n",
@@ -94,6 +126,21 @@ def main() -> None:
         worst = rows[int(np.argmax(s))]
         lines.append(f"| {o} | {c} | {np.mean(sheets[c]):.4f} | {np.median(s):.4f} | {worst[1]:.3f} ({worst[0]}) | "
                      f"{(s > 0.1).sum()} |")
+    lines += ["", "The nearest-surface oracle's share (a floor for any method) and the share wrong among the points "
+              "neither it nor a view could sign (off the oracle's flips and off faces inside another body; `excess`):", "",
+              "| condition | oracle: median | oracle: worst (mesh) | oracle or interior: worst (mesh) |", "|---|---|---|---|"]
+    for c, rows in floors.items():
+        o, u = np.array([v[1] for v in rows]), np.array([v[2] for v in rows])
+        lines.append(f"| {c} | {np.median(o):.4f} | {o.max():.3f} ({rows[int(o.argmax())][0]}) | "
+                     f"{u.max():.3f} ({rows[int(u.argmax())][0]}) |")
+    lines += ["", "| orient | condition | excess: median | mean | worst (mesh) | meshes over 10 % |", "|---|---|---|---|---|---|"]
+    for (o, c), rows in excess.items():
+        s = np.array([v for _, v in rows])
+        worst = rows[int(np.argmax(s))]
+        lines.append(f"| {o} | {c} | {np.median(s):.4f} | {s.mean():.4f} | {worst[1]:.3f} ({worst[0]}) | {(s > 0.1).sum()} |")
+    lines += ["", "Meshes whose excess is over 5 %:", ""]
+    lines += [f"- {o}, {c}: " + (", ".join(f"{name} {v:.3f}" for name, v in rows if v > 0.05) or "none")
+              for (o, c), rows in excess.items()]
     mesh, _, _ = generated_mesh(7)
     lines += ["", "Time of `oriented_normals` (estimation and orientation, k = 16) on generated shape 7, median of 3:", "",
               "| points | " + " | ".join(f"{o} (s)" for o in ORIENT_METHODS) + " |", "|---|" + "---|" * len(ORIENT_METHODS)]

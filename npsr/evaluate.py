@@ -117,10 +117,13 @@ def case_seed(name: str, cond: Condition) -> int:
     return zlib.crc32(f"{name}/{cond.name}".encode())
 
 
-def make_input(gt: trimesh.Trimesh, cond: Condition, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def make_input(gt: trimesh.Trimesh, cond: Condition, seed: int, with_clean: bool = False):
+    """The (N, 3) points and (N, 3) true normals of ``cond`` on ``gt``, and with ``with_clean`` also
+    the (N, 3) points before their noise (where the sampler put them)."""
     rng = np.random.default_rng(seed)
     p, n = poisson_disk_sample(gt, cond.points, rng, smooth_normals=False)
-    return corrupt(p, n, rng, noise=cond.noise, outliers=cond.outliers)
+    noisy, n = corrupt(p, n, rng, noise=cond.noise, outliers=cond.outliers)
+    return (noisy, n, p) if with_clean else (noisy, n)
 
 
 def _line(values) -> bytes:

@@ -76,3 +76,21 @@ def volume_iou(pred_occ: np.ndarray, gt_occ: np.ndarray, threshold: float = 0.5)
     a, b = np.asarray(pred_occ) > threshold, np.asarray(gt_occ) > threshold
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def winding_numbers(mesh: trimesh.Trimesh, queries: np.ndarray, chunk: int = 1 << 22) -> np.ndarray:
+    """(Q,) generalised winding numbers of a mesh at (Q, 3) queries: the sum of the signed solid
+    angles of its triangles over 4 pi (Van Oosterom and Strackee's formula), about 1 inside a
+    closed outward-wound body, 0 outside, 2 where two bodies overlap. Exact, O(Q F): for evaluation."""
+    tri = np.asarray(mesh.triangles, dtype=np.float64)                  # (F, 3, 3)
+    q = np.asarray(queries, dtype=np.float64)
+    out = np.empty(len(q))
+    step = max(1, chunk // max(len(tri), 1))                            # queries per pass: chunk (query, face) pairs
+    for s in range(0, len(q), step):
+        a, b, c = (tri[None, :, i] - q[s:s + step, None] for i in range(3))  # (M, F, 3) each
+        la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+        det = np.einsum("mfi,mfi->mf", a, np.cross(b, c))
+        den = (la * lb * lc + np.einsum("mfi,mfi->mf", a, b) * lc + np.einsum("mfi,mfi->mf", b, c) * la
+               + np.einsum("mfi,mfi->mf", c, a) * lb)
+        out[s:s + step] = np.arctan2(det, den).sum(axis=1) / (2 * np.pi)
+    return out

@@ -163,3 +163,17 @@ def test_bench_on_generated_scenes_scores_in_metres(tmp_path, capsys):
     assert main(["bench", "--out", str(out)]) == 2
     assert main(["bench", "--scenes", "room", "--method", "npsr_unoriented", "--out", str(out)]) == 2
     assert "does not run on scenes" in capsys.readouterr().err
+
+
+def test_make_input_returns_the_points_before_their_noise():
+    from npsr.evaluate import Condition, make_input
+    box = trimesh.creation.box((1.0, 0.6, 0.4))
+    cond = Condition("500_noise0.01", 500, 0.01, 0.0)
+    p, n = make_input(box, cond, 3)
+    p2, n2, clean = make_input(box, cond, 3, with_clean=True)
+    np.testing.assert_array_equal(p, p2)
+    np.testing.assert_array_equal(n, n2)
+    half = np.array([0.5, 0.3, 0.2])
+    on_face = np.isclose(np.abs(clean), half, atol=1e-9).any(axis=1) & (np.abs(clean) <= half + 1e-9).all(axis=1)
+    assert on_face.all()
+    assert 0.007 < np.std(p - clean) < 0.013

@@ -1,7 +1,7 @@
 import numpy as np
 import trimesh
 
-from npsr.metrics import WORST_CHAMFER, compare_meshes, compare_points, volume_iou
+from npsr.metrics import WORST_CHAMFER, compare_meshes, compare_points, volume_iou, winding_numbers
 
 
 def test_concentric_spheres_known_distance():
@@ -37,3 +37,15 @@ def test_volume_iou():
     b = np.zeros((4, 4, 4))
     b[1:3] = 1
     assert abs(volume_iou(a, b) - 1 / 3) < 1e-9
+
+
+def test_winding_numbers_of_a_box_and_of_two_overlapping_boxes():
+    box = trimesh.creation.box((1.0, 1.0, 1.0))
+    q = np.array([[0.0, 0.0, 0.0], [0.3, -0.2, 0.4], [0.8, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    np.testing.assert_allclose(winding_numbers(box, q), [1, 1, 0, 0], atol=1e-9)
+    inverted = box.copy()
+    inverted.invert()
+    np.testing.assert_allclose(winding_numbers(inverted, q[:2]), [-1, -1], atol=1e-9)
+    two = trimesh.util.concatenate([box, box.copy().apply_translation([0.5, 0.0, 0.0])])
+    np.testing.assert_allclose(winding_numbers(two, [[0.25, 0, 0], [-0.4, 0, 0], [0.9, 0, 0]], chunk=7), [2, 1, 1],
+                               atol=1e-9)
