@@ -88,9 +88,10 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
-    from .io import check_output, read_cloud_file, write_mesh
+    from .io import check_input, check_output, read_cloud_file, write_mesh
     from .progress import Stages, expected_seconds, show_progress
     _check_options(a)
+    check_input(a.input)  # before the model loads: a missing file is refused at once
     out = check_output(a.output, inputs=(a.input,))
     method = plan = None
     if a.voxel_size is None:  # a scene's model loads after its pre-flight, which needs the points

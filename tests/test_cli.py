@@ -204,3 +204,15 @@ def test_auto_progress_follows_the_expected_time():
     assert not show_progress("auto", expected_seconds(25_000, 64), Tty())
     assert not show_progress("auto", expected_seconds(25_000, 256), io.StringIO())  # not a terminal
     assert show_progress("always", 0.0, io.StringIO()) and not show_progress("never", 99.0, Tty())
+
+
+@pytest.mark.parametrize("args", [["--help"], ["reconstruct", "cloud.ply", "-o", "out.ply", "--resolution", "7"],
+                                  ["reconstruct", "missing.ply", "-o", "out.ply"]])
+def test_help_and_argument_errors_load_no_heavy_library(tmp_path, args):
+    """`npsr --help` and refused arguments answer before torch, scipy or trimesh load (issue 17: < 0.5 s)."""
+    import subprocess
+    code = ("import sys\nfrom npsr.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
+            "heavy = [m for m in ('torch', 'scipy', 'trimesh', 'skimage') if m in sys.modules]\n"
+            "print('HEAVY', heavy)\n")
+    out = subprocess.run([sys.executable, "-c", code, *args], cwd=tmp_path, capture_output=True, text=True)
+    assert "HEAVY []" in out.stdout, out.stdout + out.stderr

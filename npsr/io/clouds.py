@@ -10,18 +10,19 @@ from __future__ import annotations
 import warnings
 import zipfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from ..errors import NpsrError
 from .atomic import write_atomic
-from ..orientation import fix_inverted_bodies
 from ..defaults import MESH_SAMPLES
-from ..sampling import sample_mesh_input
 from .base import CloudFile, _ext
 from .meshes import _check_faces, _load_mesh_like
 from .pcd import _read_pcd
+
+if TYPE_CHECKING:
+    import trimesh
 
 CLOUD_FORMATS = (".ply", ".xyz", ".pts", ".txt", ".npy", ".npz", ".obj", ".off", ".stl", ".glb", ".gltf",
                  ".pcd", ".bin", ".las", ".laz")
@@ -48,6 +49,7 @@ def _ply_normals(geom) -> np.ndarray | None:
 
 def _ply_colors(geom, count: int) -> np.ndarray | None:
     """(count, 3) uint8 vertex colours of a PLY point cloud (red green blue), if it has them."""
+    import trimesh
     if isinstance(geom, trimesh.Trimesh) and len(geom.faces):
         return None  # a mesh is sampled: its vertices are not the points
     data, names = _ply_vertex_data(geom)
@@ -66,6 +68,7 @@ def transfer_colors(mesh: trimesh.Trimesh, points: np.ndarray, colors: np.ndarra
 
     Args: mesh (in the points' units), (N, 3) points, (N, 3) uint8 colours. Returns the mesh.
     """
+    import trimesh
     from ..knn import nearest
     idx = nearest(np.asarray(points, dtype=np.float64), np.asarray(mesh.vertices, dtype=np.float64))
     rgba = np.concatenate([colors[idx], np.full((len(idx), 1), 255, np.uint8)], axis=1)
@@ -90,6 +93,7 @@ def _obj_normals(path: Path, count: int) -> np.ndarray | None:
 def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Points and normals of what trimesh read: a cloud's vertices, or ``samples`` area-weighted
     samples of a mesh's faces with their face normals (inverted closed bodies repaired)."""
+    import trimesh
     if isinstance(geom, trimesh.Scene):
         meshes = [g for g in geom.dump() if isinstance(g, (trimesh.Trimesh, trimesh.PointCloud))]
         if not meshes:
@@ -115,6 +119,8 @@ def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientati
     Closed bodies wound inside-out are inverted first, with a warning, unless
     ``fix_orientation`` is False. Face indices out of range are an NpsrError.
     """
+    from ..orientation import fix_inverted_bodies
+    from ..sampling import sample_mesh_input
     if samples < 1:
         raise NpsrError(f"mesh samples must be at least 1, got {samples}")
     _check_faces(mesh, name)
@@ -138,6 +144,7 @@ def cloud_of(obj, normals=None, samples: int = MESH_SAMPLES, fix_orientation: bo
     area, ``mesh_cloud``), a ``trimesh.PointCloud`` (normals from its PLY properties or from
     ``normals``) or an Open3D ``PointCloud`` (its normals, if it has them).
     """
+    import trimesh
     if isinstance(obj, trimesh.Trimesh) and len(obj.faces):
         if normals is not None:
             raise NpsrError("a mesh brings its own normals: pass normals=None")
@@ -171,7 +178,7 @@ def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientati
     is refused before anything is allocated.
     """
     path = Path(path)
-    _check_input(path)
+    check_input(path)
     ext = _ext(path)
     claim = lambda count: _check_claim(path, count, max_memory)
     if ext == ".pcd":
@@ -239,7 +246,9 @@ def _ply_vertex_count(path: Path) -> int:
     return 0
 
 
-def _check_input(path: Path) -> None:
+def check_input(path: str | Path) -> None:
+    """Refuse (NpsrError) an input that is missing, not a file, of an unknown format or empty."""
+    path = Path(path)
     if not path.exists():
         raise NpsrError(f"input file not found: {path}")
     if not path.is_file():

@@ -9,18 +9,22 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from ..errors import NpsrError
 from .atomic import check_writable, write_atomic
 from .base import _ext
 
+if TYPE_CHECKING:
+    import trimesh
+
 MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".glb")
 
 
 def _load_mesh_like(path: Path):
+    import trimesh
     try:
         return trimesh.load(str(path), process=False, force=None)
     except Exception as e:  # trimesh raises many types for malformed files
@@ -37,6 +41,7 @@ def _check_faces(mesh: trimesh.Trimesh, name: str) -> None:
 
 def read_mesh(path: str | Path) -> trimesh.Trimesh:
     """Read a triangle mesh (any format trimesh reads), as one Trimesh."""
+    import trimesh
     path = Path(path)
     if not path.is_file():
         raise NpsrError(f"mesh file not found: {path}")
@@ -140,6 +145,7 @@ def mesh_bytes(mesh: trimesh.Trimesh, ext: str, path: Path | None = None) -> byt
     PLY float64, OBJ and OFF with enough decimals for the mesh's size, GLB as float32 relative to a
     node translation (float64 in its JSON) at the mesh's centre, STL float32; a mesh that float32
     would distort is refused (``_check_float32``)."""
+    import trimesh
     path = path or Path(f"mesh{ext}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if ext == ".ply":
