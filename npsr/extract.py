@@ -70,11 +70,14 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
         if normals is not None and np.shape(normals) != p.shape:
             raise ValueError(f"normals {np.shape(normals)} do not match points {p.shape}")
         idx = np.arange(0, len(p), max(1, math.ceil(len(p) / LEVEL_POINTS)))  # evenly strided
-        idx = idx[_near_band(occ, lo, hi, p[idx]) & _dense(p[idx])]
+        near = _knn_table(p[idx])
+        keep = _near_band(occ, lo, hi, p[idx]) & _dense(p[idx], near=near)
+        if not keep.all():  # the neighbours among the points kept
+            idx, near = idx[keep], None
         if len(idx) >= 16:
             nrm = None if normals is None else np.asarray(normals, dtype=np.float64)[idx]
             v = sample_grid(torch.as_tensor(occ, dtype=torch.float32)[None],
-                            torch.as_tensor(_midpoints(p[idx], nrm), dtype=torch.float32)[None])[0].numpy()
+                            torch.as_tensor(_midpoints(p[idx], nrm, near=near), dtype=torch.float32)[None])[0].numpy()
             level = float(np.median(v))
     # rounded, so that the round-off of the field (thread counts, devices) does not move the mesh
     return round(level, 5)
@@ -90,21 +93,30 @@ def _near_band(occ: np.ndarray, lo: float, hi: float, points: np.ndarray, voxels
     return within(index_to_box(band, n), points, voxels / n)
 
 
-def _dense(points: np.ndarray, k: int = 8, factor: float = 3.0) -> np.ndarray:
+def _knn_table(points: np.ndarray, k: int = MIDPOINT_NEIGHBOURS) -> tuple[np.ndarray, np.ndarray] | None:
+    """(distances, indices), each (N, k + 1), of the (N, 3) points' ``k`` nearest neighbours and
+    themselves: the one query that ``_dense`` and ``_midpoints`` share; None for N <= k."""
+    return knn(points, k=k + 1) if len(points) > k else None
+
+
+def _dense(points: np.ndarray, k: int = 8, factor: float = 3.0, near=None) -> np.ndarray:
     """(N,) mask of the points whose mean distance to their ``k`` nearest neighbours is at most
-    ``factor`` times the median of that distance (statistical outlier removal)."""
+    ``factor`` times the median of that distance (statistical outlier removal). ``near``: their
+    ``_knn_table`` with this ``k``, if already found."""
     if len(points) <= k:
         return np.ones(len(points), dtype=bool)
-    d, _ = knn(points, k=k + 1)
+    d, _ = knn(points, k=k + 1) if near is None else near
     m = d[:, 1:].mean(axis=1)
     return m <= factor * np.median(m)
 
 
-def _midpoints(points: np.ndarray, normals: np.ndarray | None = None, k: int = MIDPOINT_NEIGHBOURS) -> np.ndarray:
+def _midpoints(points: np.ndarray, normals: np.ndarray | None = None, k: int = MIDPOINT_NEIGHBOURS,
+               near=None) -> np.ndarray:
     """(N * k, 3) midpoints between each of the (N, 3) ``points`` and its ``k`` nearest neighbours;
-    with (N, 3) unit ``normals``, the Hermite midpoints (corrected for the chord's sagitta)."""
+    with (N, 3) unit ``normals``, the Hermite midpoints (corrected for the chord's sagitta).
+    ``near``: their ``_knn_table`` with this ``k``, if already found."""
     k = min(k, len(points) - 1)
-    _, idx = knn(points, k=k + 1)
+    _, idx = knn(points, k=k + 1) if near is None or near[1].shape[1] != k + 1 else near
     pj = points[idx[:, 1:]]                                   # (N, k, 3)
     mid = 0.5 * (points[:, None] + pj)
     if normals is not None:
