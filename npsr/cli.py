@@ -74,13 +74,9 @@ def _check_options(a: argparse.Namespace) -> None:
 
 def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "views"):
     """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by
-    ``--orient`` (``orientation.oriented_normals``): (points, normals, neighbours). For a scene the
-    neighbour query also serves the denoising (``neighbours``: (N, max(k, DENOISE_K)) indices);
-    else ``neighbours`` is None (a single grid queries the points it keeps after merging)."""
+    ``--orient`` (``orientation.oriented_normals``)."""
     import numpy as np
     from .checks import check_cloud
-    from .denoise import DENOISE_K
-    from .knn import neighbours as knn_neighbours
     from .normals import plausible_viewpoint
     from .orientation import oriented_normals
     p = cloud.points
@@ -88,8 +84,7 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "
     view = _viewpoint(viewpoint)
     if view is None and cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
         view = cloud.viewpoint
-    idx = knn_neighbours(p, max(k, DENOISE_K)) if scene else None
-    return p, oriented_normals(p, k, view, scene, orient=orient, neighbours=idx), idx
+    return p, oriented_normals(p, k, view, scene, orient=orient)
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
@@ -147,19 +142,19 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
     from .ranks import rank_and_world
     if a.voxel_size is None:
         method.check_grid(a.resolution, points=len(cloud.points))
-    points, normals, near = cloud.points, cloud.normals, None
+    points, normals = cloud.points, cloud.normals
     if len(points) and np.isfinite(points).all():  # mesh edges are about half a voxel of the grid over the cloud
         span = float((points.max(axis=0) - points.min(axis=0)).max())
         voxel = a.voxel_size if a.voxel_size is not None else span / (method.extent * a.resolution)
         check_float32_room(out, points, 0.5 * voxel)
     if a.estimate_normals:  # the file's own normals, if any, are replaced
         stage("normals")
-        points, normals, near = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None, orient=a.orient)
+        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None, orient=a.orient)
     t = time.perf_counter()
     if a.voxel_size is not None:
         from .scene import reconstruct_scene
         mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show,
-                                 plan=plan, neighbours=near)
+                                 plan=plan)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
         world = rank_and_world()[1]
         grid += f", shared by {world} processes" if world > 1 else ""

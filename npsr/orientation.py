@@ -136,7 +136,7 @@ def fix_inverted_bodies(mesh):
 
 
 def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | None = None,
-                     scene: bool = False, orient: str = "views", neighbours: np.ndarray | None = None) -> np.ndarray:
+                     scene: bool = False, orient: str = "views") -> np.ndarray:
     """Normals for a cloud without them: kNN PCA, oriented towards ``viewpoint`` ((3,) or one
     (N, 3) sensor position per point) if given, else by ``orient``: ``"views"``, virtual views
     around a closed object (``normals.orient_by_views``), or ``"propagation"`` along the kNN
@@ -146,8 +146,7 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
 
     For an object, a single viewpoint inside the cloud's convex hull cannot orient it: a warning
     says so and ``orient`` is used. A room scanned from inside is a scene, where an inside
-    viewpoint is the usual case. ``neighbours``: (N, >= k) nearest-neighbour indices of the points
-    (``knn.neighbours``, each point first), if already found. Returns (N, 3) unit normals.
+    viewpoint is the usual case. Returns (N, 3) unit normals.
     """
     import warnings
     from .errors import NpsrError
@@ -160,10 +159,9 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
                       f"normals: orienting them by {orient} instead (a scene scanned from inside needs "
                       "`voxel_size`)", stacklevel=2)
         viewpoint = None
-    idx = None if neighbours is None else neighbours[:, :k]
     if viewpoint is not None:
-        return orient_normals(p, estimate_normals(p, k, neighbours=idx), viewpoint, k)
-    idx = knn_neighbours(p, k) if idx is None else idx           # each point first
+        return orient_normals(p, estimate_normals(p, k), viewpoint, k)
+    idx = knn_neighbours(p, k)                                   # each point first
     n = estimate_normals(p, k, neighbours=idx)
     if orient == "views" and not scene:
         return orient_by_views(p, n, k, neighbours=idx)

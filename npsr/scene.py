@@ -28,7 +28,7 @@ from skimage import measure
 from tqdm import tqdm
 
 from .checks import check_cloud, check_number
-from .denoise import DENOISE_K, denoise
+from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
 from .grid import cell_centres
@@ -85,8 +85,8 @@ def window_points(g: np.ndarray, lo: np.ndarray, window: int) -> tuple[np.ndarra
 
 def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
                       sigma_voxels: float | None = None, level: float | None = None,
-                      trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None,
-                      neighbours: np.ndarray | None = None) -> trimesh.Trimesh | None:
+                      trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None
+                      ) -> trimesh.Trimesh | None:
     """Mesh of a large oriented cloud from overlapping windows of one model.
 
     Under ``torchrun`` the ranks share the windows (each makes every world-th one, on its own
@@ -105,8 +105,6 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
             caps that close the mesh where the data ends, e.g. behind the walls of a room).
         plan: ``windows.plan_windows`` of these same points and settings, if already made (its
             checks are then not run again).
-        neighbours: (N, >= denoise.DENOISE_K) nearest-neighbour indices of the points (``knn.neighbours``),
-            if already found (e.g. for their normals): the denoising then makes no query of its own.
     Returns:
         A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given; None
         on the ranks other than 0 under torchrun.
@@ -119,9 +117,7 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     half, stride = overlap // 2, window - overlap
     method.check_grid(window, points=len(raw), name="`window`")
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
-    if neighbours is not None and (len(neighbours) != len(raw) or neighbours.shape[1] < min(DENOISE_K, len(raw))):
-        raise NpsrError(f"`neighbours` must be ({len(raw)}, >= {DENOISE_K}) indices, got {neighbours.shape}")
-    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise, neighbours=neighbours).numpy()
+    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
     origin, g = scene_voxels(p, voxel_size)
     del p  # the windows read g
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close;

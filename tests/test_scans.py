@@ -157,28 +157,6 @@ def test_scenes_take_any_field_method_from_the_registry():
     assert np.median(d) < 0.5, np.median(d)
 
 
-def test_a_scene_reuses_the_neighbours_of_its_normals(monkeypatch):
-    """Neighbours found for the normals serve the denoising: the same mesh, byte for byte; a table
-    of the wrong shape is refused."""
-    from npsr.denoise import DENOISE_ITERATIONS
-    from npsr.knn import neighbours
-    from npsr.methods import make_method
-    from npsr.scene import reconstruct_scene
-    p, n = _three_shapes(6000)
-    dpsr = make_method("dpsr")
-    dpsr.denoise = DENOISE_ITERATIONS
-    own = reconstruct_scene(dpsr, p, n, 0.04, window=32, overlap=8, progress=False)
-    table = neighbours(p, 20)
-
-    def no_query(*args, **kwargs):
-        raise AssertionError("the denoising made a neighbour query of its own")
-    monkeypatch.setattr("npsr.denoise.knn_neighbours", no_query)
-    shared = reconstruct_scene(dpsr, p, n, 0.04, window=32, overlap=8, progress=False, neighbours=table)
-    assert np.array_equal(own.vertices, shared.vertices) and np.array_equal(own.faces, shared.faces)
-    with pytest.raises(NpsrError, match="neighbours"):
-        reconstruct_scene(dpsr, p, n, 0.04, window=32, overlap=8, progress=False, neighbours=neighbours(p, 8))
-
-
 def test_a_millimetre_cloud_with_a_metre_voxel_is_refused_before_the_model_loads(tmp_path):
     """The pre-flight needs only the points: the refusal comes before the weights are read (here they
     do not exist), and it gives the window count, the cost and a voxel size near the points' spacing."""
@@ -215,7 +193,7 @@ def test_las_sensor_positions_orient_estimated_normals(tmp_path):
     write_las(path, p, sensors)
     c = read_cloud_file(path)
     assert np.abs(c.points - p).max() < 1e-3 and np.abs(c.viewpoint - sensors).max() < 1e-5
-    _, normals, _ = _estimate(c, None, 16, scene=False)
+    _, normals = _estimate(c, None, 16, scene=False)
     assert (normals[:, 2] < 0).all()
 
 
