@@ -579,7 +579,10 @@ _PEAKS = """
 import sys
 from npsr.cli import main
 peak = lambda: int([l.split()[1] for l in open("/proc/self/status") if l.startswith("VmHWM")][0]) / 1024
-main(["reconstruct", sys.argv[1] + "/none.npy", "-o", sys.argv[1] + "/m.ply"])  # loads all the command loads
+from npsr import Reconstructor
+import npsr.io, trimesh, scipy.spatial  # noqa: E401,F401
+Reconstructor.load()  # what the command loads before it reads a file (a missing file is refused before this)
+main(["reconstruct", sys.argv[1] + "/none.npy", "-o", sys.argv[1] + "/m.ply"])
 print(peak())
 for name, extra in [("ten_million.npy", ["--max-memory", "1"]), ("bomb.npz", ["--max-memory", "1"]), ("inflated.pcd", [])]:
     print(main(["reconstruct", sys.argv[1] + "/" + name, "-o", sys.argv[1] + "/m.ply", *extra]))
