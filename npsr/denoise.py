@@ -48,27 +48,37 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
     p = points
     if torch.is_grad_enabled() and (points.requires_grad or normals.requires_grad):
         every = slice(0, len(p))
+        terms = _normal_terms(normals, idx, every, sharpness)  # the normals do not move: once for all passes
         for _ in range(iterations):
-            p = p + normals * _move(p, normals, idx, every, sharpness)[:, None]
+            p = p + normals * _move(p, every, *terms)[:, None]
         return p
+    chunks = [slice(s, s + CHUNK) for s in range(0, len(p), CHUNK)]
+    # one chunk: its normal terms serve every pass; more: recomputed per chunk, so memory holds one chunk's
+    kept = _normal_terms(normals, idx, chunks[0], sharpness) if len(chunks) == 1 else None
     for _ in range(iterations):  # without autograd, rows in chunks: (chunk, k, 3) at a time, into one new tensor
         out = torch.empty_like(p)
-        for rows in (slice(s, s + CHUNK) for s in range(0, len(p), CHUNK)):
-            out[rows] = p[rows] + normals[rows] * _move(p, normals, idx[rows], rows, sharpness)[:, None]
+        for rows in chunks:
+            terms = kept if kept is not None else _normal_terms(normals, idx[rows], rows, sharpness)
+            out[rows] = p[rows] + normals[rows] * _move(p, rows, *terms)[:, None]
         p = out
     return p
 
 
-def _move(p: torch.Tensor, normals: torch.Tensor, idx: torch.Tensor, rows: slice, sharpness: float) -> torch.Tensor:
-    """(M,) moves along the normals of the points ``rows``, whose (M, k) neighbours are ``idx``."""
+def _normal_terms(normals: torch.Tensor, idx: torch.Tensor, rows: slice, sharpness: float):
+    """What a pass needs of the (unchanging) normals for the points ``rows`` with (M, k) neighbours
+    ``idx``: (the (M, k) int64 indices, (M, k, 3) ``n_i + n_j``, (M, k) normal weights)."""
     idx = idx.long()
     nj = normals[idx]                                                    # (M, k, 3)
     ni = normals[rows, None]
-    wn = (ni * nj).sum(-1).clamp_min(0) ** sharpness
+    return idx, ni + nj, (ni * nj).sum(-1).clamp_min(0) ** sharpness
+
+
+def _move(p: torch.Tensor, rows: slice, idx: torch.Tensor, nsum: torch.Tensor, wn: torch.Tensor) -> torch.Tensor:
+    """(M,) moves along the normals of the points ``rows``, given their ``_normal_terms``."""
     diff = p[idx] - p[rows, None]                                        # (M, k, 3)
     d2 = (diff * diff).sum(-1)                                           # (M, k)
     h = d2.detach()[:, 1:].sqrt().mean(1, keepdim=True).clamp_min(1e-12)
-    offset = (diff * (ni + nj)).sum(-1) / 2
+    offset = (diff * nsum).sum(-1) / 2
     return _weighted_median(offset, torch.exp(-0.5 * d2 / h ** 2) * wn)
 
 
