@@ -62,10 +62,11 @@ def oracle_wrong(samples: tuple[np.ndarray, np.ndarray], points: np.ndarray, tru
     return np.einsum("ni,ni->n", qn[nearest(q, points)], true_normals) < 0
 
 
-def interior(gt, clean: np.ndarray, true_normals: np.ndarray, offset: float = 0.002) -> np.ndarray:
+def interior(gt, clean: np.ndarray, true_normals: np.ndarray, bodies: int, offset: float = 0.002) -> np.ndarray:
     """(N,) mask of the noise-free points on faces inside another body of ``gt`` (winding number
-    ``offset`` outside them over 1/2). A mesh of one body has none (its faces are its boundary)."""
-    if len(gt.split(only_watertight=False)) <= 1:
+    ``offset`` outside them over 1/2). A mesh of one body (``bodies``: how many ``gt`` has) has none:
+    its faces are its boundary."""
+    if bodies <= 1:
         return np.zeros(len(clean), dtype=bool)
     return winding_numbers(gt, clean + offset * true_normals) > 0.5
 
@@ -93,11 +94,12 @@ def main() -> None:
     for name, gt in usable_shapes(folder, a.limit, paths):
         used += 1
         samples = uniform_sample(gt, ORACLE_SAMPLES, np.random.default_rng(1))
+        bodies = len(gt.split(only_watertight=False))
         for c in CONDITIONS:
             p, n, clean = make_input(gt, c, case_seed(name, c), with_clean=True)
             on_sheet = coincident(p, n)
             flips = oracle_wrong(samples, p, n)
-            unavoidable = flips | interior(gt, clean, n)
+            unavoidable = flips | interior(gt, clean, n, bodies)
             sheets.setdefault(c.name, []).append(float(on_sheet.mean()))
             floors.setdefault(c.name, []).append((name, float(flips.mean()), float(unavoidable.mean())))
             for o in ORIENT_METHODS:

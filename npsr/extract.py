@@ -116,7 +116,7 @@ def _midpoints(points: np.ndarray, normals: np.ndarray | None = None, k: int = M
     with (N, 3) unit ``normals``, the Hermite midpoints (corrected for the chord's sagitta).
     ``near``: their ``_knn_table`` with this ``k``, if already found."""
     k = min(k, len(points) - 1)
-    _, idx = knn(points, k=k + 1) if near is None or near[1].shape[1] != k + 1 else near
+    _, idx = knn(points, k=k + 1) if near is None else near
     pj = points[idx[:, 1:]]                                   # (N, k, 3)
     mid = 0.5 * (points[:, None] + pj)
     if normals is not None:

@@ -210,7 +210,6 @@ def test_auto_progress_follows_the_expected_time():
                                   ["reconstruct", "missing.ply", "-o", "out.ply"]])
 def test_help_and_argument_errors_load_no_heavy_library(tmp_path, args):
     """`npsr --help` and refused arguments answer before torch, scipy or trimesh load (issue 17: < 0.5 s)."""
-    import subprocess
     code = ("import sys\nfrom npsr.cli import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit:\n    pass\n"
             "heavy = [m for m in ('torch', 'scipy', 'trimesh', 'skimage') if m in sys.modules]\n"
             "print('HEAVY', heavy)\n")
