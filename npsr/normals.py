@@ -51,21 +51,55 @@ def _covariances(q: np.ndarray) -> np.ndarray:
     return np.einsum("mki,mkj->mij", q, q) / q.shape[1]
 
 
-def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndarray | None = None) -> np.ndarray:
-    """(N, 3) points -> (N, 3) unit normals of the local PCA planes (unoriented)."""
-    p = np.asarray(points, dtype=np.float64)
+def _plane_fits(p: np.ndarray, k: int, neighbours: np.ndarray | None):
+    """The PCA plane of each point's k nearest neighbours: ((N, 3) unit normals, (N, 3) centroids,
+    (N,) RMS distances of the neighbours from the plane). ``neighbours``: (N, >= k) indices, if found."""
     if p.ndim != 2 or p.shape[1] != 3 or len(p) < 3:
         raise NpsrError(f"normal estimation needs an (N, 3) cloud with N >= 3, got {p.shape}")
     if k < 3:
         raise NpsrError(f"normal estimation needs k >= 3 neighbours, got {k}")
     chunks = neighbour_chunks(p, k) if neighbours is None else (
         (slice(s, s + ESTIMATE_CHUNK), neighbours[s:s + ESTIMATE_CHUNK]) for s in range(0, len(p), ESTIMATE_CHUNK))
-    n = np.empty_like(p)
+    n, centre, rms = np.empty_like(p), np.empty_like(p), np.empty(len(p))
     for rows, idx in chunks:  # a chunk of rows at a time: a large cloud's (M, k, 3) neighbourhoods stay small
-        _, vec = np.linalg.eigh(_covariances(_centred(p, idx)))    # ascending eigenvalues
-        n[rows] = vec[:, :, 0]
+        q = p[idx]
+        centre[rows] = q.mean(axis=1)
+        val, vec = np.linalg.eigh(_covariances(q - centre[rows][:, None]))    # ascending eigenvalues
+        n[rows], rms[rows] = vec[:, :, 0], np.sqrt(np.maximum(val[:, 0], 0.0))
     length = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(length > 0, length, 1.0)
+    return n / np.where(length > 0, length, 1.0), centre, rms
+
+
+def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) points -> (N, 3) unit normals of the local PCA planes (unoriented)."""
+    return _plane_fits(np.asarray(points, dtype=np.float64), k, neighbours)[0]
+
+
+SHARP_GATE = 2.0  # a neighbour's plane replaces a point's own when it fits at least this many times better
+
+
+def sharpen_normals(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K,
+                    neighbours: np.ndarray | None = None) -> np.ndarray:
+    """Normals that keep sharp edges: each point takes the PCA plane of the neighbour (among its k
+    nearest, itself included) whose plane fits it best, scored by that plane's own RMS residual plus
+    the point's distance from it, where that score is under 1 / ``SHARP_GATE`` of the point's own
+    residual. A point next to an edge, whose own neighbourhood straddles two faces, so takes the
+    plane of a neighbour inside one face; on smooth or noisy sheets every residual is alike and the
+    point keeps its own. The sign follows the (N, 3) oriented ``normals``. Returns (N, 3) unit normals.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    o = np.asarray(normals, dtype=np.float64)
+    if len(p) < 3:
+        return o.copy()
+    idx = knn_neighbours(p, min(k, len(p))) if neighbours is None else neighbours[:, :k]
+    n, centre, rms = _plane_fits(p, idx.shape[1], idx)
+    off = np.abs(np.einsum("nki,nki->nk", p[:, None] - centre[idx], n[idx]))
+    score = rms[idx] + off                                        # (N, k): each candidate plane's fit to the point
+    best = np.argmin(score, axis=1)
+    rows = np.arange(len(p))
+    pick = np.where(SHARP_GATE * score[rows, best] < rms, idx[rows, best], rows)
+    out = n[pick]
+    return out * np.where(np.einsum("ni,ni->n", out, o) < 0, -1.0, 1.0)[:, None]
 
 
 def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarray | None = None,

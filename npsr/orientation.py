@@ -142,7 +142,8 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     around a closed object (``normals.orient_by_views``), or ``"propagation"`` along the kNN
     graph (``normals.orient_normals``), whose parts are then signed by the indicator they imply.
     A scene (``scene``) is an open surface that views from all round cannot orient, so it is
-    always propagated.
+    always propagated. An object's oriented normals are then sharpened (``normals.sharpen_normals``:
+    a point beside an edge takes the plane of a neighbour inside one face).
 
     For an object, a single viewpoint inside the cloud's convex hull cannot orient it: a warning
     says so and ``orient`` is used. A room scanned from inside is a scene, where an inside
@@ -150,7 +151,7 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     """
     import warnings
     from .errors import NpsrError
-    from .normals import estimate_normals, orient_by_views, orient_normals
+    from .normals import estimate_normals, orient_by_views, orient_normals, sharpen_normals
     if orient not in ORIENT_METHODS:
         raise NpsrError(f"`orient` must be one of {', '.join(ORIENT_METHODS)}, got {orient!r}")
     p = np.asarray(points, dtype=np.float64)
@@ -164,9 +165,10 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     idx = knn_neighbours(p, k)                                   # each point first
     n = estimate_normals(p, k, neighbours=idx)
     if orient == "views" and not scene:
-        return orient_by_views(p, n, k, neighbours=idx)
+        return sharpen_normals(p, orient_by_views(p, n, k, neighbours=idx), k, neighbours=idx)
     n, labels = orient_normals(p, n, None, k, neighbours=idx, max_slope=SHEET_SLOPE, return_parts=True)
-    return orient_parts(p, n, labels)
+    n = orient_parts(p, n, labels)
+    return n if scene else sharpen_normals(p, n, k, neighbours=idx)
 
 
 SHEET_SLOPE = 0.5   # propagation keeps to edges within 30 degrees of both tangent planes

@@ -261,3 +261,30 @@ def test_orient_flag(tmp_path, capsys):
     assert main(["reconstruct", str(tmp_path / "t.xyz"), "-o", str(tmp_path / "x.ply"), "--estimate-normals",
                  "--orient", "sideways"]) == 2
     assert "--orient" in capsys.readouterr().err and not (tmp_path / "x.ply").exists()
+
+
+def _face_angles(normals, truth):
+    return np.degrees(np.arccos(np.clip(np.einsum("ni,ni->n", normals, truth), -1.0, 1.0)))
+
+
+def test_sharpened_normals_keep_a_box_edges_and_leave_a_sphere_alone():
+    """Next to an edge a PCA plane straddles two faces; sharpening takes a neighbour's plane inside
+    one face (70 % of a box's points within 5 degrees of their face before, 95 % after), with the
+    signs of the oriented normals given, and changes nothing on a smooth sphere."""
+    from npsr.normals import estimate_normals, sharpen_normals
+    from npsr.sampling import poisson_disk_sample
+    box = trimesh.creation.box((1.0, 0.6, 0.4))
+    p, truth = poisson_disk_sample(box, 3000, np.random.default_rng(0), smooth_normals=False)
+    pca = estimate_normals(p, 16)
+    pca *= np.sign(np.einsum("ni,ni->n", pca, truth))[:, None]
+    sharp = sharpen_normals(p, pca, 16)
+    assert (_face_angles(pca, truth) < 5).mean() < 0.75
+    assert (_face_angles(sharp, truth) < 5).mean() > 0.93
+    assert (np.einsum("ni,ni->n", sharp, pca) >= 0).all()
+    from npsr.orientation import oriented_normals
+    assert (_face_angles(oriented_normals(p, 16), truth) < 5).mean() > 0.93  # x y z alone: signed and sharp
+    sphere = trimesh.creation.icosphere(4, 0.5)
+    q, qn = poisson_disk_sample(sphere, 3000, np.random.default_rng(1), smooth_normals=False)
+    own = estimate_normals(q, 16)
+    own *= np.sign(np.einsum("ni,ni->n", own, qn))[:, None]
+    assert np.array_equal(sharpen_normals(q, own, 16), own)
