@@ -3,7 +3,7 @@
     python bench/gallery.py --out docs/gallery [--meshes A.stl B.obj ...] [--weights W] [--resolution 128]
 
 Rows: a sphere, a torus and a box (made here), then each mesh given with ``--meshes``; each at
-25 000 clean points and at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
+25 000 clean points (or the counts given with ``--clean``) and at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
 with face normals, as ``npsr bench`` makes them). Columns: npsr, dpsr_denoise, spsr, the truth.
 The renderer is the project's flat-shaded one (``npsr.render``), so terraces and ripples show.
 
@@ -65,7 +65,10 @@ def main() -> None:
     ap.add_argument("--compare", metavar="W", help="also show npsr with these weights, as a column 'npsr W-name'")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--clean", type=int, nargs="+", metavar="N", default=[25000],
+                    help="point counts of the clean rows (default 25000); the noisy row stays 3000, noise 0.005")
     a = ap.parse_args()
+    conditions = [Condition(f"{c}_clean", c, 0.0, 0.0) for c in a.clean] + [CONDITIONS[1]]
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -81,7 +84,7 @@ def main() -> None:
     cols = list(methods)
     rows, table = [], ["| shape | condition | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     for name, gt in shapes.items():
-        for cond in CONDITIONS:
+        for cond in conditions:
             p, n = make_input(gt, cond, case_seed(name, cond))
             tiles, cells = [], []
             for col, method in methods.items():
@@ -104,6 +107,7 @@ def main() -> None:
     text = (f"Median angle (degrees) between output face normals and the true normals, {a.resolution}³ "
             f"(`python bench/gallery.py --out {a.out}" + (f" --meshes {' '.join(a.meshes)}" if a.meshes else "")
             + (f" --weights {a.weights}" if a.weights else "") + (f" --compare {a.compare}" if a.compare else "")
+            + (f" --clean {' '.join(map(str, a.clean))}" if a.clean != [25000] else "")
             + "`).\n\n" + "\n".join(table) + "\n")
     write_atomic(out / "smoothness.md", text.encode())
     print(f"wrote {out / 'gallery.png'} and {out / 'smoothness.md'}")

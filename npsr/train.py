@@ -60,6 +60,9 @@ class TrainConfig:
     target_width: float = 0.0    # occupancy ramp width, box units (0: one voxel of the training grid)
     surface_weight: float = 0.0  # extra loss weight on voxels inside the ramp (0 < target < 1)
     target_gain: float = 1.0     # steepen the cached ramp: clip(0.5 + gain (occ - 0.5)), i.e. width / gain
+    level_weight: float = 0.0    # weight of the mean (f - 0.5)^2 of the prediction at true surface samples
+    normal_weight: float = 0.0   # weight of the mean 1 - cos(-grad f, true normal) at those samples
+    surface_samples: int = 4096  # true surface samples per item for those two terms
     thin_walls: bool = False     # narrow the ramp to the local thickness where a body is thinner (occupancy.narrow_thin)
     scenes: int = 0              # > 0: train on windows of this many scanned streets (npsr.scene_data), not shapes
     rooms: int = 0               # > 0: and on windows of this many rooms scanned from inside (scene_data.scan_room)
@@ -82,7 +85,8 @@ class TrainConfig:
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
             "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
-            "thin_walls": ("bool",), "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
+            "thin_walls": ("bool",), "level_weight": ("float", 0.0, 1e6), "normal_weight": ("float", 0.0, 1e6),
+            "surface_samples": ("int", 1, 10 ** 7), "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
             "scene_windows": ("int", 1, 10 ** 4), "voxel_size": ("float", 0.0, 100.0, True),
             "room_voxel_size": ("float", 0.0, 100.0, True),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
@@ -165,14 +169,15 @@ def _apply_symmetry(points, normals, occ, perm, signs):
 
 
 def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1)
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """This process's share of the batch of step ``step``: ((b, N, 3) points, (b, N, 3) normals,
-    (b, n, n, n) occupancy), box units. ``shard = (rank, world)`` takes items rank, rank + world, ...;
+    (b, n, n, n) occupancy, (b, S, 3) clean true surface samples, (b, S, 3) their outward normals),
+    box units, S = ``cfg.surface_samples``. ``shard = (rank, world)`` takes items rank, rank + world, ...;
     every item has its own generator, so the union over ranks is the one-process batch."""
     rng = np.random.default_rng([cfg.seed, step])
     count = int(round(math.exp(rng.uniform(math.log(cfg.min_points), math.log(cfg.max_points)))))
     extent = cfg.model.extent
-    ps, ns, os_ = [], [], []
+    ps, ns, os_, ss, sns = [], [], [], [], []
     for i in range(shard[0], cfg.batch, shard[1]):
         rng = np.random.default_rng([cfg.seed, step, i])
         rec = records[rng.integers(len(records))]
@@ -180,7 +185,10 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         noise = rng.uniform(0, cfg.noise_max) * extent if noisy else 0.0
         nnoise = rng.uniform(0, cfg.normal_noise_max) if noisy else 0.0
         p, n = corrupt(rec["points"], rec["normals"], rng, count, noise, nnoise)
-        p, n, o = _apply_symmetry(p, n, rec[f"occ{cfg.resolution}"], *_symmetry(rng))
+        perm, signs = _symmetry(rng)
+        p, n, o = _apply_symmetry(p, n, rec[f"occ{cfg.resolution}"], perm, signs)
+        pick = np.random.default_rng([cfg.seed, step, i, 1]).integers(len(rec["points"]), size=cfg.surface_samples)
+        ss.append(rec["points"][pick][:, perm] * signs), sns.append(rec["normals"][pick][:, perm] * signs)
         ps.append(p), ns.append(n), os_.append(o)
     to = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32)
     occ = to(os_) / 255.0
@@ -188,7 +196,7 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         occ = (0.5 + cfg.target_gain * (occ - 0.5)).clamp_(0.0, 1.0)
     if cfg.thin_walls:
         occ = narrow_thin(occ, (cfg.target_width or 1.0 / cfg.resolution) * cfg.resolution / cfg.target_gain)
-    return to(ps), to(ns), occ
+    return to(ps), to(ns), occ, to(ss), to(sns)
 
 
 def make_scene_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1)):
@@ -229,14 +237,14 @@ class _Batches(torch.utils.data.IterableDataset):
             gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
             if cfg.on_scenes:  # windows already denoised, as the whole scene is
                 batch, occ = make_scene_batch(self.records, cfg, step, self.shard)
-                yield step, scene_inputs(batch, cfg, cfg.field_noise, gens), occ
+                yield step, scene_inputs(batch, cfg, cfg.field_noise, gens), occ, None, None
                 continue
-            p, n, occ = make_batch(self.records, cfg, step, self.shard)
+            p, n, occ, sp, sn = make_batch(self.records, cfg, step, self.shard)
             if cfg.denoise:
                 p = torch.stack([denoise(p[j], n[j], cfg.denoise) for j in range(len(p))])
             x = torch.cat([make_inputs(p[j:j + 1], n[j:j + 1], cfg.resolution, cfg.model, cfg.field_noise, g)
                            for j, g in enumerate(gens)])
-            yield step, x, occ
+            yield step, x, occ, sp, sn
 
 
 def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int):
@@ -295,6 +303,20 @@ def _loss(pred: torch.Tensor, target: torch.Tensor, surface_weight: float) -> to
     if surface_weight > 0:
         err = err * (1.0 + surface_weight * ((target > 0) & (target < 1)).to(err.dtype))
     return err.mean()
+
+
+def surface_terms(pred: torch.Tensor, points: torch.Tensor, normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean (f - 0.5)^2, mean 1 - cos(-grad f, normal)) of the (B, n, n, n) prediction f read
+    trilinearly at (B, S, 3) box-unit surface samples with (B, S, 3) outward unit normals; the
+    gradient is the central difference of f (f is 1 inside, so -grad f points outwards)."""
+    n = pred.shape[-1]
+    f = pred[:, None]
+    g = torch.stack([torch.gradient(pred, dim=d)[0] for d in (1, 2, 3)], dim=1)  # (B, 3, n, n, n), per voxel
+    loc = (2.0 * points).flip(-1)[:, :, None, None]  # grid_sample's (W, H, D) = array axes (z, y, x)
+    read = lambda t: torch.nn.functional.grid_sample(t, loc, align_corners=False)[..., 0, 0]  # (B, C, S)
+    level = ((read(f)[:, 0] - 0.5) ** 2).mean()
+    cos = torch.nn.functional.cosine_similarity(-read(g), normals.transpose(1, 2), dim=1, eps=1e-3 / n)
+    return level, (1.0 - cos).mean()
 
 
 def _lr(cfg: TrainConfig, step: int) -> float:
@@ -479,11 +501,15 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", dynamic_ncols=True, disable=not writer)
     t0, seen = time.time(), 0
     try:
-        for step, x, occ in loader:
+        for step, x, occ, sp, sn in loader:
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, step)
             torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
-            loss = _loss(net(x), occ, cfg.surface_weight)
+            pred = net(x)
+            loss = _loss(pred, occ, cfg.surface_weight)
+            if sp is not None and (cfg.level_weight or cfg.normal_weight):
+                level, normal = surface_terms(pred, sp, sn)
+                loss = loss + cfg.level_weight * level + cfg.normal_weight * normal
             if not torch.isfinite(loss):
                 raise NpsrError(f"training diverged at step {step + 1}: the loss is {loss.item()}; nothing of this step "
                                 "was saved (the last checkpoint is intact): lower lr and resume")

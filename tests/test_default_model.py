@@ -72,4 +72,8 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     from npsr.weights import default_weights_path, read_metadata
     card = json.loads(read_metadata(default_weights_path())["npsr_card"])
     assert TrainConfig().recipe() == card["recipe"]
-    assert card["recipe"]["model"] == card["model"] | {"residual": False}
+    # the shipped model runs with the smoothing it was trained with, except where the card sets another
+    changed = card.get("inference_smoothing", {}).get("set", {})
+    assert set(changed) <= {"sigma", "sigma_voxels", "sigma_noise"}
+    assert card["recipe"]["model"] | changed == card["model"] | {"residual": False}
+    assert all(card["inference_smoothing"]["trained_with"][k] == card["recipe"]["model"][k] for k in changed)

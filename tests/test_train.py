@@ -61,3 +61,43 @@ def test_fine_tuning_starts_from_the_init_weights(runs, train_cache):
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     with pytest.raises(NpsrError, match="width"):
         train(tiny_cfg(runs, "bad", train_cache).override([f"init={src}", "model.width=6"]))
+
+
+def test_surface_terms_read_the_level_and_the_gradient_at_true_samples():
+    """On the ramp of a sphere (0.5 at radius 0.3) read at points of that sphere, the level term is
+    near 0 and the normal term near 0 with outward normals and near 2 with inward ones; a field
+    shifted by 0.1 reads level 0.01. Gradients reach the prediction."""
+    import numpy as np
+    import torch
+    from npsr.grid import grid_centers
+    from npsr.train import surface_terms
+    n = 32
+    r = grid_centers(n).norm(dim=-1)
+    occ = (0.5 - (r - 0.3) * n / 2).clamp(0, 1)[None].requires_grad_(True)  # a ramp 2 voxels wide
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(500, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts, nrm = torch.as_tensor(0.3 * d, dtype=torch.float32)[None], torch.as_tensor(d, dtype=torch.float32)[None]
+    level, normal = surface_terms(occ, pts, nrm)
+    assert level.item() < 1e-4 and normal.item() < 0.01
+    assert surface_terms(occ.detach(), pts, -nrm)[1].item() > 1.98
+    # the level term against a plain trilinear read at each point (voxel i's centre at (i + 0.5) / n - 0.5)
+    f = (occ.detach() + 0.1)[0].numpy()
+    def read(p):
+        u = (p + 0.5) * n - 0.5
+        i = np.floor(u).astype(int)
+        t = u - i
+        return sum(f[i[0] + a, i[1] + b, i[2] + c] * (t[0] if a else 1 - t[0]) * (t[1] if b else 1 - t[1])
+                   * (t[2] if c else 1 - t[2]) for a in (0, 1) for b in (0, 1) for c in (0, 1))
+    slow = np.mean([(read(p) - 0.5) ** 2 for p in pts[0].numpy().astype(np.float64)])
+    assert surface_terms(occ.detach() + 0.1, pts, nrm)[0].item() == pytest.approx(slow, rel=1e-4)
+    (level + normal).backward()
+    assert occ.grad is not None and occ.grad.abs().sum() > 0
+
+
+def test_surface_loss_trains(tmp_path, train_cache):
+    """A run with the two surface terms trains and logs a finite loss that includes them."""
+    cfg = tiny_cfg(tmp_path, "surf", train_cache).override(["level_weight=0.1", "normal_weight=0.1", "steps=2",
+                                                            "val_every=1000", "surface_samples=256"])
+    train(cfg)
+    assert len(losses(tmp_path / "surf")) == 2 and all(v > 0 for v in losses(tmp_path / "surf"))
