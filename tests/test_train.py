@@ -101,3 +101,12 @@ def test_surface_loss_trains(tmp_path, train_cache):
                                                             "val_every=1000", "surface_samples=256"])
     train(cfg)
     assert len(losses(tmp_path / "surf")) == 2 and all(v > 0 for v in losses(tmp_path / "surf"))
+
+
+def test_every_shipped_config_is_a_valid_recipe():
+    """Each file in configs/ parses into a TrainConfig (unknown keys and out-of-range values are refused)."""
+    from pathlib import Path
+    files = sorted((Path(__file__).resolve().parent.parent / "configs").glob("*.json"))
+    assert files
+    for f in files:
+        TrainConfig.from_dict(json.loads(f.read_text()))
