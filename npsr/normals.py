@@ -78,21 +78,28 @@ def estimate_normals(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndar
 SHARP_GATE = 2.0  # a neighbour's plane replaces a point's own when it fits at least this many times better
 
 
+def plane_fits(points: np.ndarray, k: int = DEFAULT_K, neighbours: np.ndarray | None = None):
+    """((N, 3) unit PCA normals (unoriented), (N, 3) neighbourhood centroids, (N,) RMS plane residuals)
+    of (N, 3) points: what ``estimate_normals`` and ``sharpen_normals`` share, found once."""
+    return _plane_fits(np.asarray(points, dtype=np.float64), k, neighbours)
+
+
 def sharpen_normals(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K,
-                    neighbours: np.ndarray | None = None) -> np.ndarray:
+                    neighbours: np.ndarray | None = None, fits=None) -> np.ndarray:
     """Normals that keep sharp edges: each point takes the PCA plane of the neighbour (among its k
     nearest, itself included) whose plane fits it best, scored by that plane's own RMS residual plus
     the point's distance from it, where that score is under 1 / ``SHARP_GATE`` of the point's own
     residual. A point next to an edge, whose own neighbourhood straddles two faces, so takes the
     plane of a neighbour inside one face; on smooth or noisy sheets every residual is alike and the
-    point keeps its own. The sign follows the (N, 3) oriented ``normals``. Returns (N, 3) unit normals.
+    point keeps its own. The sign follows the (N, 3) oriented ``normals``. ``fits``: ``plane_fits`` of
+    the same points and ``neighbours``, if already found. Returns (N, 3) unit normals.
     """
     p = np.asarray(points, dtype=np.float64)
     o = np.asarray(normals, dtype=np.float64)
     if len(p) < 3:
         return o.copy()
     idx = knn_neighbours(p, min(k, len(p))) if neighbours is None else neighbours[:, :k]
-    n, centre, rms = _plane_fits(p, idx.shape[1], idx)
+    n, centre, rms = _plane_fits(p, idx.shape[1], idx) if fits is None else fits
     off = np.abs(np.einsum("nki,nki->nk", p[:, None] - centre[idx], n[idx]))
     score = rms[idx] + off                                        # (N, k): each candidate plane's fit to the point
     best = np.argmin(score, axis=1)

@@ -151,7 +151,7 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     """
     import warnings
     from .errors import NpsrError
-    from .normals import estimate_normals, orient_by_views, orient_normals, sharpen_normals
+    from .normals import estimate_normals, orient_by_views, orient_normals, plane_fits, sharpen_normals
     if orient not in ORIENT_METHODS:
         raise NpsrError(f"`orient` must be one of {', '.join(ORIENT_METHODS)}, got {orient!r}")
     p = np.asarray(points, dtype=np.float64)
@@ -163,12 +163,13 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     if viewpoint is not None:
         return orient_normals(p, estimate_normals(p, k), viewpoint, k)
     idx = knn_neighbours(p, k)                                   # each point first
-    n = estimate_normals(p, k, neighbours=idx)
+    fits = plane_fits(p, k, neighbours=idx)                      # PCA normals, and what sharpening reads
+    n = fits[0]
     if orient == "views" and not scene:
-        return sharpen_normals(p, orient_by_views(p, n, k, neighbours=idx), k, neighbours=idx)
+        return sharpen_normals(p, orient_by_views(p, n, k, neighbours=idx), k, neighbours=idx, fits=fits)
     n, labels = orient_normals(p, n, None, k, neighbours=idx, max_slope=SHEET_SLOPE, return_parts=True)
     n = orient_parts(p, n, labels)
-    return n if scene else sharpen_normals(p, n, k, neighbours=idx)
+    return n if scene else sharpen_normals(p, n, k, neighbours=idx, fits=fits)
 
 
 SHEET_SLOPE = 0.5   # propagation keeps to edges within 30 degrees of both tangent planes

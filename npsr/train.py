@@ -169,10 +169,11 @@ def _apply_symmetry(points, normals, occ, perm, signs):
 
 
 def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1)
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
     """This process's share of the batch of step ``step``: ((b, N, 3) points, (b, N, 3) normals,
     (b, n, n, n) occupancy, (b, S, 3) clean true surface samples, (b, S, 3) their outward normals),
-    box units, S = ``cfg.surface_samples``. ``shard = (rank, world)`` takes items rank, rank + world, ...;
+    box units, S = ``cfg.surface_samples``; the last two are None when no surface term is weighted.
+    ``shard = (rank, world)`` takes items rank, rank + world, ...;
     every item has its own generator, so the union over ranks is the one-process batch."""
     rng = np.random.default_rng([cfg.seed, step])
     count = int(round(math.exp(rng.uniform(math.log(cfg.min_points), math.log(cfg.max_points)))))
@@ -187,8 +188,9 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         p, n = corrupt(rec["points"], rec["normals"], rng, count, noise, nnoise)
         perm, signs = _symmetry(rng)
         p, n, o = _apply_symmetry(p, n, rec[f"occ{cfg.resolution}"], perm, signs)
-        pick = np.random.default_rng([cfg.seed, step, i, 1]).integers(len(rec["points"]), size=cfg.surface_samples)
-        ss.append(rec["points"][pick][:, perm] * signs), sns.append(rec["normals"][pick][:, perm] * signs)
+        if cfg.level_weight or cfg.normal_weight:  # samples only for a loss that reads them
+            pick = np.random.default_rng([cfg.seed, step, i, 1]).integers(len(rec["points"]), size=cfg.surface_samples)
+            ss.append(rec["points"][pick][:, perm] * signs), sns.append(rec["normals"][pick][:, perm] * signs)
         ps.append(p), ns.append(n), os_.append(o)
     to = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32)
     occ = to(os_) / 255.0
@@ -196,7 +198,7 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         occ = (0.5 + cfg.target_gain * (occ - 0.5)).clamp_(0.0, 1.0)
     if cfg.thin_walls:
         occ = narrow_thin(occ, (cfg.target_width or 1.0 / cfg.resolution) * cfg.resolution / cfg.target_gain)
-    return to(ps), to(ns), occ, to(ss), to(sns)
+    return to(ps), to(ns), occ, (to(ss) if ss else None), (to(sns) if sns else None)
 
 
 def make_scene_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1)):
@@ -507,7 +509,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
             torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
             pred = net(x)
             loss = _loss(pred, occ, cfg.surface_weight)
-            if sp is not None and (cfg.level_weight or cfg.normal_weight):
+            if sp is not None:
                 level, normal = surface_terms(pred, sp, sn)
                 loss = loss + cfg.level_weight * level + cfg.normal_weight * normal
             if not torch.isfinite(loss):
