@@ -37,7 +37,7 @@ class FNOConfig:
     coords: bool = True             # three grid-coordinate channels
     sigma: float = 0.0              # rasteriser smoothing, box units (a floor when the two below are set)
     sigma_voxels: float = 0.5       # ... at least this many voxels of the grid being built
-    sigma_noise: float = 0.75       # ... at least this multiple of the cloud's estimated noise (box units)
+    sigma_noise: float = 0.0        # ... at least this multiple of the cloud's estimated noise (box units)
     block: str = "fourier"          # "fourier" (paper) or "conv3d" (3x3x3 periodic convolutions, Table 6)
     extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
     residual: bool = False          # output 0.5 + a * (DPSR channel) + network: the network learns a correction

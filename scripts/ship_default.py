@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from npsr.denoise import DENOISE_ITERATIONS
+from npsr.shapes import WALLED_SEED0
 from npsr.train import TrainConfig
 from npsr.weights import default_weights_path, load_model, read_metadata, save_model, shipped_weights_path
 
@@ -107,7 +108,11 @@ def main() -> None:
     wall = sum(max(0.0, b["time"] - a_["time"]) for a_, b in zip(rows, rows[1:]) if b["time"] - a_["time"] < 600)
     data = (f"procedurally generated shapes only (npsr.shapes, seeds 0..{cfg['shapes'] - 1}): unions and differences of "
             "spheres, ellipsoids, rounded boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs; "
-            "random rotations, scales and the 48 symmetries of the cube; no third-party meshes")
+            "random rotations, scales and the 48 symmetries of the cube"
+            + (f"; and {cfg['walled']} thin-walled parts (npsr.shapes.random_walled_shape, seeds {WALLED_SEED0}.."
+               f"{WALLED_SEED0 + cfg['walled'] - 1}): shells of boxes, cylinders and spheres, mostly open on one side, "
+               "some ribbed" if cfg.get("walled") else "")
+            + "; no third-party meshes")
     if a.scene:
         kinds = [f"generated streets (worlds.city_block seeds 0..{cfg['scenes'] - 1} scanned by scanner.spin_lidar "
                  f"along the road, voxels of {cfg['voxel_size']} m)"] if cfg.get("scenes") else []
@@ -129,7 +134,10 @@ def main() -> None:
             "steps": rows[-1]["step"],
             "batch": cfg["batch"],
             "optimiser": f"Adam lr {cfg['lr']} (cosine to {cfg['lr_final']}x), weight decay {cfg['weight_decay']}, MSE loss"
-                         + (f" weighted 1 + {cfg['surface_weight']:g} on the target's ramp" if cfg.get("surface_weight") else ""),
+                         + (f" weighted 1 + {cfg['surface_weight']:g} on the target's ramp" if cfg.get("surface_weight") else "")
+                         + (f", plus {cfg['level_weight']:g} x (f - 0.5)^2 and {cfg['normal_weight']:g} x (1 - cos(-grad f, "
+                            f"normal)) at {cfg['surface_samples']} true surface samples (train.surface_terms)"
+                            if cfg.get("level_weight") or cfg.get("normal_weight") else ""),
             "target": ("the occupancy of the solids, averaged over 2 x 2 x 2 samples a voxel" if a.scene else
                        f"occupancy ramp clip(0.5 - sdf / w, 0, 1), w = {cfg['target_width']:g} box units"
                        if cfg.get("target_width") else "occupancy ramp one voxel wide at the training grid"),

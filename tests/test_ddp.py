@@ -12,7 +12,7 @@ from npsr.train import TrainConfig, train
 
 
 def _cfg(tmp_path, out, cache):
-    return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, val_shapes=1, steps=6, batch=4, resolution=32,
+    return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, walled=0, val_shapes=1, steps=6, batch=4, resolution=32,
                        val_every=100, ckpt_every=3, max_points=3000, workers=1, threads=2, surface_points=4000).override(
         ["model.width=4", "model.modes=3", "model.proj_hidden=4", "model.dropout=0.0"])
 

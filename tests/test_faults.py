@@ -41,7 +41,7 @@ def test_same_mesh_bytes_run_after_run_and_with_1_or_2_threads(tmp_path):
 
 
 def _cfg(tmp_path, out, cache, steps=10) -> TrainConfig:
-    return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, val_shapes=1, steps=steps, batch=2, resolution=32,
+    return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, walled=0, val_shapes=1, steps=steps, batch=2, resolution=32,
                        val_every=5, ckpt_every=1, max_points=3000, workers=1, threads=1, surface_points=4000).override(
         ["model.width=4", "model.modes=3", "model.proj_hidden=4"])
 

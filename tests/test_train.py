@@ -7,7 +7,7 @@ from npsr.weights import load_model
 
 
 def tiny_cfg(tmp_path, out, cache):
-    return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, val_shapes=1, steps=4, batch=2, resolution=32,
+    return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, walled=0, val_shapes=1, steps=4, batch=2, resolution=32,
                        val_every=2, ckpt_every=1, max_points=3000, workers=1, threads=1, surface_points=4000).override(
         ["model.width=4", "model.modes=3", "model.proj_hidden=4"])
 
