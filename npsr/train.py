@@ -47,6 +47,10 @@ class TrainConfig:
     steps: int = 900
     batch: int = 4
     resolution: int = 64
+    fine_resolution: int = 0     # > 0: every fine_every-th step trains at this grid instead (the grid of inference)
+    fine_every: int = 2
+    fine_batch: int = 1          # the batch of those steps
+    fine_shapes: int = 96        # training shapes with a target at that grid (evenly among generated and walled)
     lr: float = 0.0005
     weight_decay: float = 1e-4
     lr_final: float = 0.1        # cosine decay to lr * lr_final
@@ -80,7 +84,8 @@ class TrainConfig:
     SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
             "walled": ("int", 0, 10 ** 7),
             "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
-            "resolution": ("int", 8, 4096), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
+            "resolution": ("int", 8, 4096), "fine_resolution": ("int", 0, 4096), "fine_every": ("int", 1, 10 ** 6),
+            "fine_batch": ("int", 1, 4096), "fine_shapes": ("int", 1, 10 ** 7), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
@@ -99,10 +104,20 @@ class TrainConfig:
             raise NpsrError(f"model must be a model config, got {self.model!r}")
         if self.max_points < self.min_points:
             raise NpsrError(f"max_points ({self.max_points}) must be at least min_points ({self.min_points})")
-        if self.resolution % 8:
-            raise NpsrError(f"resolution must be a positive multiple of 8, got {self.resolution}")
+        if self.resolution % 8 or self.fine_resolution % 8:
+            raise NpsrError(f"resolution and fine_resolution must be multiples of 8, got {self.resolution} and "
+                            f"{self.fine_resolution}")
+        if self.fine_resolution and self.on_scenes:
+            raise NpsrError("fine_resolution trains on generated shapes only, not on scenes")
         if not self.out:
             raise NpsrError("out must name a folder")
+
+    def grid(self, step: int) -> tuple[int, int]:
+        """(grid size, batch) of training step ``step`` (0-based): ``fine_resolution`` and ``fine_batch``
+        on every ``fine_every``-th step when set, else ``resolution`` and ``batch``."""
+        if self.fine_resolution and step % self.fine_every == self.fine_every - 1:
+            return self.fine_resolution, self.fine_batch
+        return self.resolution, self.batch
 
     @property
     def on_scenes(self) -> bool:
@@ -173,13 +188,15 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
     """This process's share of the batch of step ``step``: ((b, N, 3) points, (b, N, 3) normals,
     (b, n, n, n) occupancy, (b, S, 3) clean true surface samples, (b, S, 3) their outward normals),
     box units, S = ``cfg.surface_samples``; the last two are None when no surface term is weighted.
+    n and b are ``cfg.grid(step)``; ``records`` must hold that grid's occupancy (``occ{n}``).
     ``shard = (rank, world)`` takes items rank, rank + world, ...;
     every item has its own generator, so the union over ranks is the one-process batch."""
     rng = np.random.default_rng([cfg.seed, step])
     count = int(round(math.exp(rng.uniform(math.log(cfg.min_points), math.log(cfg.max_points)))))
     extent = cfg.model.extent
+    res, batch = cfg.grid(step)
     ps, ns, os_, ss, sns = [], [], [], [], []
-    for i in range(shard[0], cfg.batch, shard[1]):
+    for i in range(shard[0], batch, shard[1]):
         rng = np.random.default_rng([cfg.seed, step, i])
         rec = records[rng.integers(len(records))]
         noisy = rng.random() > cfg.clean_prob
@@ -187,7 +204,7 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         nnoise = rng.uniform(0, cfg.normal_noise_max) if noisy else 0.0
         p, n = corrupt(rec["points"], rec["normals"], rng, count, noise, nnoise)
         perm, signs = _symmetry(rng)
-        p, n, o = _apply_symmetry(p, n, rec[f"occ{cfg.resolution}"], perm, signs)
+        p, n, o = _apply_symmetry(p, n, rec[f"occ{res}"], perm, signs)
         if cfg.level_weight or cfg.normal_weight:  # samples only for a loss that reads them
             pick = np.random.default_rng([cfg.seed, step, i, 1]).integers(len(rec["points"]), size=cfg.surface_samples)
             ss.append(rec["points"][pick][:, perm] * signs), sns.append(rec["normals"][pick][:, perm] * signs)
@@ -197,7 +214,7 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
     if cfg.target_gain != 1.0:
         occ = (0.5 + cfg.target_gain * (occ - 0.5)).clamp_(0.0, 1.0)
     if cfg.thin_walls:
-        occ = narrow_thin(occ, (cfg.target_width or 1.0 / cfg.resolution) * cfg.resolution / cfg.target_gain)
+        occ = narrow_thin(occ, (cfg.target_width or 1.0 / res) * res / cfg.target_gain)
     return to(ps), to(ns), occ, (to(ss) if ss else None), (to(sns) if sns else None)
 
 
@@ -228,23 +245,26 @@ def scene_inputs(items, cfg: TrainConfig, noise: float, gens) -> torch.Tensor:
 class _Batches(torch.utils.data.IterableDataset):
     """Batches for steps start.. in a background worker, each with its inputs already rasterised."""
 
-    def __init__(self, records, cfg: TrainConfig, start: int, shard: tuple[int, int] = (0, 1)):
+    def __init__(self, records, cfg: TrainConfig, start: int, shard: tuple[int, int] = (0, 1), fine_records=None):
         self.records, self.cfg, self.start, self.shard = records, cfg, start, shard
+        self.fine_records = fine_records  # the records with a target at cfg.fine_resolution
 
     def __iter__(self):
         torch.set_num_threads(1)
         cfg = self.cfg
-        items = range(self.shard[0], cfg.batch, self.shard[1])
         for step in range(self.start, cfg.steps):
+            res, batch = cfg.grid(step)
+            items = range(self.shard[0], batch, self.shard[1])
             gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
             if cfg.on_scenes:  # windows already denoised, as the whole scene is
                 batch, occ = make_scene_batch(self.records, cfg, step, self.shard)
                 yield step, scene_inputs(batch, cfg, cfg.field_noise, gens), occ, None, None
                 continue
-            p, n, occ, sp, sn = make_batch(self.records, cfg, step, self.shard)
+            recs = self.records if res == cfg.resolution else self.fine_records
+            p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard)
             if cfg.denoise:
                 p = torch.stack([denoise(p[j], n[j], cfg.denoise) for j in range(len(p))])
-            x = torch.cat([make_inputs(p[j:j + 1], n[j:j + 1], cfg.resolution, cfg.model, cfg.field_noise, g)
+            x = torch.cat([make_inputs(p[j:j + 1], n[j:j + 1], res, cfg.model, cfg.field_noise, g)
                            for j, g in enumerate(gens)])
             yield step, x, occ, sp, sn
 
@@ -410,6 +430,14 @@ def _trim_log(path: Path, step: int) -> None:
     write_atomic(path, "".join(rows).encode())
 
 
+def fine_seeds(cfg: TrainConfig) -> list[int]:
+    """The ``fine_shapes`` training seeds that also get a target at ``fine_resolution``: the first
+    generated and thin-walled seeds, in the proportion of ``shapes`` to ``walled``."""
+    k = min(cfg.fine_shapes, cfg.shapes + cfg.walled)
+    walled = round(k * cfg.walled / (cfg.shapes + cfg.walled))
+    return [*range(k - walled), *range(WALLED_SEED0, WALLED_SEED0 + walled)]
+
+
 def cache_resolutions(cfg: TrainConfig) -> list[int]:
     """Occupancy grids cached per shape: the usual training grids (one cache for both) and this run's."""
     return sorted({32, 64, cfg.resolution})
@@ -460,13 +488,17 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     if out.exists() and not out.is_dir():
         raise NpsrError(f"out {out} is a file, not a folder")
     rank, world = rank_and_world()
-    if cfg.batch % world:
-        raise NpsrError(f"batch {cfg.batch} must be a multiple of the {world} processes")
+    if cfg.batch % world or (cfg.fine_resolution and cfg.fine_batch % world):
+        raise NpsrError(f"batch {cfg.batch} (and fine_batch {cfg.fine_batch} with a fine_resolution) must be a "
+                        f"multiple of the {world} processes")
     torch.set_num_threads(max(1, cfg.threads // world))
     torch.manual_seed(cfg.seed)
     m = cfg.model
     check_resolution(cfg.resolution, m.width, m.proj_hidden, m.in_channels, autograd=True, batch=cfg.batch,
                      parameters=m.parameter_count(), name="resolution")
+    if cfg.fine_resolution:
+        check_resolution(cfg.fine_resolution, m.width, m.proj_hidden, m.in_channels, autograd=True,
+                         batch=cfg.fine_batch, parameters=m.parameter_count(), name="fine_resolution")
     model = FNO3d(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
@@ -481,6 +513,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         for name in RUN_FILES:  # temporary files of this run's own writes that a kill interrupted
             for stale in out.glob(temp_name_glob(name)):
                 stale.unlink(missing_ok=True)
+    fine_recs = None
     if cfg.on_scenes:
         train_recs, val_recs = _scene_records(cfg)
     else:
@@ -490,11 +523,14 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                                                     cfg.target_width))
         val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
                                                   cfg.workers, cfg.surface_points, cfg.target_width))
+        if cfg.fine_resolution:
+            fine_recs = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), sorted({*res, cfg.fine_resolution}),
+                                                       cfg.workers, cfg.surface_points, cfg.target_width))
     if writer:
         write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
         _trim_log(out / "log.jsonl", start)
     log = open(out / "log.jsonl", "a") if writer else None
-    loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start, (rank, world)), batch_size=None,
+    loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start, (rank, world), fine_recs), batch_size=None,
                                          num_workers=1, prefetch_factor=4)
     net = model
     if world > 1:
@@ -543,6 +579,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                     row.update(validate(model, val_recs, cfg, cfg.resolution))
                     if cfg.resolution != 64:
                         row.update(validate(model, val_recs[:4], cfg, 64))
+                    if cfg.fine_resolution:
+                        row.update(validate(model, val_recs[:4], cfg, cfg.fine_resolution))
                 tqdm.write(json.dumps(row))
             log.write(json.dumps(row) + "\n")
             log.flush()

@@ -110,3 +110,24 @@ def test_every_shipped_config_is_a_valid_recipe():
     assert files
     for f in files:
         TrainConfig.from_dict(json.loads(f.read_text()))
+
+
+def test_fine_grid_steps_train_at_the_inference_grid(tmp_path, train_cache):
+    """With ``fine_resolution``, every ``fine_every``-th step is a batch of ``fine_batch`` at that grid, drawn
+    from the ``fine_shapes`` shapes that have a target there; validation reports both grids."""
+    from npsr.train import fine_seeds, make_batch
+    from npsr.data import load_records, prepare_generated
+    from npsr.shapes import WALLED_SEED0
+    cfg = tiny_cfg(tmp_path, "fine", train_cache).override(
+        ["fine_resolution=40", "fine_every=2", "fine_batch=1", "fine_shapes=2", "steps=4", "val_every=4"])
+    assert [cfg.grid(s) for s in range(4)] == [(32, 2), (40, 1), (32, 2), (40, 1)]
+    assert fine_seeds(cfg) == [0, 1]
+    assert fine_seeds(cfg.override(["walled=3", "fine_shapes=4"])) == [0, 1, WALLED_SEED0, WALLED_SEED0 + 1]
+    recs = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), [32, 40, 64], 1, cfg.surface_points))
+    _, _, occ, _, _ = make_batch(recs, cfg, 1)
+    assert occ.shape == (1, 40, 40, 40)
+    train(cfg)
+    rows = [json.loads(l) for l in (tmp_path / "fine" / "log.jsonl").read_text().splitlines()]
+    assert len(rows) == 4 and "val_cd_32" in rows[-1] and "val_cd_40" in rows[-1]
+    with pytest.raises(ValueError, match="fine_resolution"):
+        TrainConfig(fine_resolution=44)
