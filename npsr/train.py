@@ -51,6 +51,7 @@ class TrainConfig:
     fine_every: int = 2
     fine_batch: int = 1          # the batch of those steps
     fine_shapes: int = 96        # training shapes with a target at that grid (evenly among generated and walled)
+    fine_target_width: float = 0.0  # the ramp width of that grid's target, box units (0: one voxel of it)
     lr: float = 0.0005
     weight_decay: float = 1e-4
     lr_final: float = 0.1        # cosine decay to lr * lr_final
@@ -85,7 +86,8 @@ class TrainConfig:
             "walled": ("int", 0, 10 ** 7),
             "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
             "resolution": ("int", 8, 4096), "fine_resolution": ("int", 0, 4096), "fine_every": ("int", 1, 10 ** 6),
-            "fine_batch": ("int", 1, 4096), "fine_shapes": ("int", 1, 10 ** 7), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
+            "fine_batch": ("int", 1, 4096), "fine_shapes": ("int", 1, 10 ** 7),
+            "fine_target_width": ("float", 0.0, 0.5), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
@@ -214,7 +216,8 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
     if cfg.target_gain != 1.0:
         occ = (0.5 + cfg.target_gain * (occ - 0.5)).clamp_(0.0, 1.0)
     if cfg.thin_walls:
-        occ = narrow_thin(occ, (cfg.target_width or 1.0 / res) * res / cfg.target_gain)
+        width = cfg.target_width if res == cfg.resolution else cfg.fine_target_width
+        occ = narrow_thin(occ, (width or 1.0 / res) * res / cfg.target_gain)
     return to(ps), to(ns), occ, (to(ss) if ss else None), (to(sns) if sns else None)
 
 
@@ -525,7 +528,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                                                   cfg.workers, cfg.surface_points, cfg.target_width))
         if cfg.fine_resolution:
             fine_recs = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), sorted({*res, cfg.fine_resolution}),
-                                                       cfg.workers, cfg.surface_points, cfg.target_width))
+                                                       cfg.workers, cfg.surface_points, cfg.fine_target_width))
     if writer:
         write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
         _trim_log(out / "log.jsonl", start)

@@ -131,3 +131,18 @@ def test_fine_grid_steps_train_at_the_inference_grid(tmp_path, train_cache):
     assert len(rows) == 4 and "val_cd_32" in rows[-1] and "val_cd_40" in rows[-1]
     with pytest.raises(ValueError, match="fine_resolution"):
         TrainConfig(fine_resolution=44)
+
+
+def test_the_fine_grid_has_its_own_ramp_width(tmp_path, train_cache):
+    """``fine_target_width`` sets the ramp of the fine grid's targets only: its shapes are cached with
+    that width, and a fine batch's ramp is wider than the one-voxel ramp of the same shape."""
+    from npsr.data import load_records, prepare_generated
+    from npsr.train import fine_seeds, make_batch
+    cfg = tiny_cfg(tmp_path, "wide", train_cache).override(
+        ["fine_resolution=40", "fine_shapes=1", "steps=2", "val_every=100", "fine_target_width=0.1"])
+    train(cfg)
+    assert list(train_cache.glob("gen_32-40-64*_w0.1_*.npz"))
+    wide = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), [32, 40, 64], 1, cfg.surface_points, 0.1))
+    sharp = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), [32, 40, 64], 1, cfg.surface_points))
+    ramp = lambda occ: int(((occ > 0.05) & (occ < 0.95)).sum())
+    assert ramp(make_batch(wide, cfg, 1)[2]) > 2 * ramp(make_batch(sharp, cfg, 1)[2])
