@@ -114,12 +114,14 @@ class TrainConfig:
         if not self.out:
             raise NpsrError("out must name a folder")
 
+    def is_fine(self, step: int) -> bool:
+        """Whether training step ``step`` (0-based) is one at ``fine_resolution`` (every ``fine_every``-th)."""
+        return bool(self.fine_resolution) and step % self.fine_every == self.fine_every - 1
+
     def grid(self, step: int) -> tuple[int, int]:
-        """(grid size, batch) of training step ``step`` (0-based): ``fine_resolution`` and ``fine_batch``
-        on every ``fine_every``-th step when set, else ``resolution`` and ``batch``."""
-        if self.fine_resolution and step % self.fine_every == self.fine_every - 1:
-            return self.fine_resolution, self.fine_batch
-        return self.resolution, self.batch
+        """(grid size, batch) of training step ``step``: ``fine_resolution`` and ``fine_batch`` on a fine
+        step (``is_fine``), else ``resolution`` and ``batch``."""
+        return (self.fine_resolution, self.fine_batch) if self.is_fine(step) else (self.resolution, self.batch)
 
     @property
     def on_scenes(self) -> bool:
@@ -216,7 +218,7 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
     if cfg.target_gain != 1.0:
         occ = (0.5 + cfg.target_gain * (occ - 0.5)).clamp_(0.0, 1.0)
     if cfg.thin_walls:
-        width = cfg.target_width if res == cfg.resolution else cfg.fine_target_width
+        width = cfg.fine_target_width if cfg.is_fine(step) else cfg.target_width
         occ = narrow_thin(occ, (width or 1.0 / res) * res / cfg.target_gain)
     return to(ps), to(ns), occ, (to(ss) if ss else None), (to(sns) if sns else None)
 
@@ -256,14 +258,14 @@ class _Batches(torch.utils.data.IterableDataset):
         torch.set_num_threads(1)
         cfg = self.cfg
         for step in range(self.start, cfg.steps):
-            res, batch = cfg.grid(step)
-            items = range(self.shard[0], batch, self.shard[1])
+            res, size = cfg.grid(step)
+            items = range(self.shard[0], size, self.shard[1])
             gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
             if cfg.on_scenes:  # windows already denoised, as the whole scene is
                 batch, occ = make_scene_batch(self.records, cfg, step, self.shard)
                 yield step, scene_inputs(batch, cfg, cfg.field_noise, gens), occ, None, None
                 continue
-            recs = self.records if res == cfg.resolution else self.fine_records
+            recs = self.fine_records if cfg.is_fine(step) else self.records
             p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard)
             if cfg.denoise:
                 p = torch.stack([denoise(p[j], n[j], cfg.denoise) for j in range(len(p))])
