@@ -63,6 +63,7 @@ METHODS = {
     "npsr": "the shipped FNO (or --weights), 3 passes of denoising",
     "dpsr": "the classical spectral Poisson solver at Shape As Points' smoothing",
     "dpsr_denoise": "dpsr given npsr's denoising",
+    "dpsr_twin": "dpsr given npsr's denoising and the smoothing rule of npsr's weights (--weights)",
     "spsr": "Open3D screened Poisson, depth log2(resolution) (npsr[open3d])",
     "spsr_trim0.05": "spsr with vertices below the 5 % density quantile dropped (open)",
     "bpa": "Open3D ball pivoting (open)",
@@ -90,6 +91,16 @@ def check_method(name: str) -> None:
             raise NpsrError(f"method {name} needs Open3D: pip install 'npsr[open3d]' ({why})") from None
 
 
+def _twin(weights, device) -> Method:
+    """DPSR on exactly the field npsr's weights read: their smoothing rule and extent, npsr's denoising."""
+    from .denoise import DENOISE_ITERATIONS
+    from .reconstruct import DPSR
+    from .weights import load_model
+    twin = DPSR.like(load_model(weights).cfg, device or "cpu")
+    twin.denoise = DENOISE_ITERATIONS
+    return twin
+
+
 def make_method(name: str, weights=None, device=None, denoise: int | None = None, model: str = "object") -> Method:
     """The method object called ``name`` (a key of ``METHODS``); ``weights`` (default: the shipped
     ``model``, "object" or "scene") and ``device`` for the npsr ones; ``denoise`` passes for npsr and
@@ -106,6 +117,7 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
         "npsr": lambda: Reconstructor.load(weights, device, passes, model),
         "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0),
         "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS),
+        "dpsr_twin": lambda: _twin(weights, device),
         "spsr": lambda: ScreenedPoisson(),
         "spsr_trim0.05": lambda: ScreenedPoisson(trim=0.05),
         "bpa": lambda: BallPivoting(),

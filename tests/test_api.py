@@ -85,7 +85,26 @@ def test_every_registered_method_is_a_method():
             continue  # built only where Open3D is installed (tests/test_baselines.py)
         m = make_method(name)
         assert isinstance(m, Method) and m.name == name, name
-        assert isinstance(m, FieldMethod) == (name in GRID_METHODS or name == "dpsr_denoise"), name
+        assert isinstance(m, FieldMethod) == (name in GRID_METHODS or name in ("dpsr_denoise", "dpsr_twin")), name
+
+
+def test_dpsr_twin_reads_the_field_of_the_weights_it_is_given(tmp_path):
+    """dpsr_twin takes the smoothing rule and extent of the npsr weights named, and npsr's denoising:
+    its mesh is DPSR's at that smoothing, and other weights give another smoothing."""
+    from npsr.denoise import DENOISE_ITERATIONS
+    from npsr.methods import make_method
+    from npsr.weights import save_model
+    w = tmp_path / "w.safetensors"
+    save_model(FNO3d(FNOConfig(width=4, modes=2, proj_hidden=4, sigma=0.01, sigma_voxels=0.5)), w)
+    twin = make_method("dpsr_twin", weights=w)
+    assert twin.denoise == DENOISE_ITERATIONS
+    p, n = sphere_cloud(1500)
+    assert twin.cloud_sigma(p, 32) == 0.5 / 32 and twin.cloud_sigma(p, 128) == 0.01
+    got = twin.reconstruct(p, n, 32)
+    want = DPSR(sigma=0.01, sigma_voxels=0.5, denoise=DENOISE_ITERATIONS).reconstruct(p, n, 32)
+    assert np.array_equal(got.vertices, want.vertices) and np.array_equal(got.faces, want.faces)
+    shipped = make_method("dpsr_twin")  # the shipped weights' rule differs from this one
+    assert shipped.cloud_sigma(p, 128) != 0.01
 
 
 def test_library_errors_name_parameters_and_the_cli_names_flags():
