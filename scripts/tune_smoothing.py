@@ -25,7 +25,7 @@ from npsr.grid import UnitBox
 from npsr.normals import estimate_noise
 from npsr.reconstruct import Reconstructor
 
-CONDITIONS = [Condition("1000_clean", 1000), Condition("25000_clean", 25000),
+CONDITIONS = [Condition("500_clean", 500), Condition("1000_clean", 1000), Condition("25000_clean", 25000),
               Condition("3000_noise0.005", 3000, 0.005), Condition("3000_noise0.025", 3000, 0.025)]
 
 
@@ -50,37 +50,39 @@ def sweep(root: Path, names: list[str], weights: str | None, sigmas: list[float]
                         continue
                     rec.cfg = dataclasses.replace(base, sigma=s / 64, sigma_voxels=0.0, sigma_noise=0.0)
                     sc = compare_meshes(rec.reconstruct(p, n, resolution, threshold), gt)
-                    w.writerow([name, c.name, s, f"{noise:.5f}", f"{sc.chamfer_l1:.6f}", f"{sc.fscore[0.01]:.5f}"])
+                    w.writerow([name, c.name, s, f"{noise:.5f}", f"{sc.chamfer_l1:.6f}", f"{sc.fscore[0.01]:.5f}",
+                                f"{sc.normal_consistency:.5f}"])
                     f.flush()
                 print(name, c.name, flush=True)
 
 
 def fit(out: Path, resolution: int) -> None:
-    cases: dict[tuple[str, str], dict[float, tuple[float, float]]] = collections.defaultdict(dict)
+    cases: dict[tuple[str, str], dict[float, tuple[float, ...]]] = collections.defaultdict(dict)
     noise = {}
-    for name, cond, s, nz, cd, fs in csv.reader(open(out)):
-        cases[(name, cond)][float(s)] = (float(cd), float(fs))
+    for name, cond, s, nz, *scores in csv.reader(open(out)):  # CD-L1, F@1% and, in newer files, NC
+        cases[(name, cond)][float(s)] = tuple(float(x) for x in scores)
         noise[(name, cond)] = float(nz)
     keys = [k for k, v in cases.items() if len(v) >= 3 and min(x[0] for x in v.values()) < 0.05]  # failures say nothing
+    metrics = min(len(x) for k in keys for x in cases[k].values())
 
     def at(sig, table):
         ss = sorted(table)
         x = np.clip(np.log(sig), np.log(ss[0]), np.log(ss[-1]))
-        return tuple(float(np.interp(x, np.log(ss), [table[s][i] for s in ss])) for i in (0, 1))
+        return tuple(float(np.interp(x, np.log(ss), [table[s][i] for s in ss])) for i in range(metrics))
 
     conds = sorted({k[1] for k in keys})
     rules = []
     for a in (0.4, 0.5, 0.6, 0.7, 0.8, 1.0, 1.2):
         for b in (0.0, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0):
             per = {c: [at(max(a / resolution, b * noise[k]) * 64, cases[k]) for k in keys if k[1] == c] for c in conds}
-            rules.append((a, b, {c: np.mean([x[0] for x in v]) for c, v in per.items()},
-                          {c: np.mean([x[1] for x in v]) for c, v in per.items()}))
+            rules.append((a, b, *({c: np.mean([x[i] for x in v]) for c, v in per.items()} for i in range(metrics))))
     best = {c: min(r[2][c] for r in rules) for c in conds}
     rules.sort(key=lambda r: np.mean([r[2][c] / best[c] for c in conds]))
-    print(f"{len(keys)} cases; rules ranked (a voxels, b x noise), mean CD-L1 / F@1% per condition:")
-    for a, b, cd, fs in rules[:10]:
-        print(f"a {a:.1f} b {b:.2f} regret {np.mean([cd[c] / best[c] for c in conds]):.3f} "
-              + " ".join(f"{c} {cd[c]:.4f}/{fs[c]:.3f}" for c in conds))
+    label = "CD-L1 / F@1%" + (" / NC" if metrics > 2 else "")
+    print(f"{len(keys)} cases; rules ranked (a voxels, b x noise), mean {label} per condition:")
+    for a, b, *ms in rules[:10]:
+        print(f"a {a:.1f} b {b:.2f} regret {np.mean([ms[0][c] / best[c] for c in conds]):.3f} "
+              + " ".join(f"{c} " + "/".join(f"{m[c]:.4f}" for m in ms) for c in conds))
 
 
 def main() -> None:
@@ -90,7 +92,7 @@ def main() -> None:
     ap.add_argument("--weights")
     ap.add_argument("--sigmas", default="0.25,0.35,0.5,0.75,1.0")
     ap.add_argument("--resolution", type=int, default=128)
-    ap.add_argument("--threshold", default="otsu", help="otsu: as when the default rule was chosen")
+    ap.add_argument("--threshold", default="points", help="the level (reconstruct's default; the first rule was chosen with otsu)")
     ap.add_argument("--out", default="tune_smoothing.csv")
     a = ap.parse_args()
     logging.getLogger("trimesh").setLevel(logging.ERROR)
