@@ -14,6 +14,7 @@ Shapes: points and normals (N, 3) in input units; window fields (W, W, W) float3
 """
 from __future__ import annotations
 
+import io
 import itertools
 import math
 import tempfile
@@ -43,9 +44,15 @@ from .windows import WINDOW_POINTS, WindowPlan, plan_windows, unique_cells
 REACH = 2  # voxels
 TRIM_MARGIN = 2  # voxels
 def _save_window(path: Path, field: np.ndarray, count: int) -> None:
-    """One window's field into the temporary folder; a full disk is an NpsrError."""
+    """One window's field into the temporary folder; a full disk is an NpsrError.
+
+    The array is serialised in memory and written with a plain ``write``: numpy writes a real file
+    through ``ndarray.tofile``, whose C code turns an exception raised by a signal handler during
+    the write (the CLI's SIGTERM) into an unrelated TypeError."""
+    buf = io.BytesIO()
     try:
-        np.save(path, field)
+        np.save(buf, field)
+        path.write_bytes(buf.getbuffer())
     except OSError as e:
         raise NpsrError(f"cannot write the windows to the temporary folder {path.parent.parent} ({e.strerror or e}; "
                         f"{count} windows of {field.nbytes / 2**20:.1f} MiB): free some space there, or set TMPDIR "
