@@ -91,16 +91,6 @@ def check_method(name: str) -> None:
             raise NpsrError(f"method {name} needs Open3D: pip install 'npsr[open3d]' ({why})") from None
 
 
-def _twin(weights, device) -> Method:
-    """DPSR on exactly the field npsr's weights read: their smoothing rule and extent, npsr's denoising."""
-    from .denoise import DENOISE_ITERATIONS
-    from .reconstruct import DPSR
-    from .weights import load_model
-    twin = DPSR.like(load_model(weights).cfg, device or "cpu")
-    twin.denoise = DENOISE_ITERATIONS
-    return twin
-
-
 def make_method(name: str, weights=None, device=None, denoise: int | None = None, model: str = "object") -> Method:
     """The method object called ``name`` (a key of ``METHODS``); ``weights`` (default: the shipped
     ``model``, "object" or "scene") and ``device`` for the npsr ones; ``denoise`` passes for npsr and
@@ -112,12 +102,14 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
     from .baselines import BallPivoting, Open3DRecipe, ScreenedPoisson, Unoriented
     from .denoise import DENOISE_ITERATIONS
     from .reconstruct import DPSR, Reconstructor
+    from .weights import load_model
     passes = DENOISE_ITERATIONS if denoise is None else denoise
     factories = {
         "npsr": lambda: Reconstructor.load(weights, device, passes, model),
         "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0),
         "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS),
-        "dpsr_twin": lambda: _twin(weights, device),
+        # DPSR on exactly the field npsr's weights read: their smoothing rule and extent, npsr's denoising
+        "dpsr_twin": lambda: DPSR.like(load_model(weights).cfg, device or "cpu", DENOISE_ITERATIONS),
         "spsr": lambda: ScreenedPoisson(),
         "spsr_trim0.05": lambda: ScreenedPoisson(trim=0.05),
         "bpa": lambda: BallPivoting(),

@@ -231,9 +231,10 @@ class DPSR(GridMethod):
         self.device = torch.device(device)
 
     @classmethod
-    def like(cls, cfg, device: str | torch.device = "cpu") -> "DPSR":
-        """The solver on exactly the field a model with config ``cfg`` reads (same smoothing rule)."""
-        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise)
+    def like(cls, cfg, device: str | torch.device = "cpu", denoise: int = 0) -> "DPSR":
+        """The solver on exactly the field a model with config ``cfg`` reads (same smoothing rule),
+        after ``denoise`` passes of denoising."""
+        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise, denoise)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
         return dpsr(p, n, resolution, self.cloud_sigma(p, resolution) if sigma is None else sigma)
