@@ -9,6 +9,7 @@ training resolution. Records are made in parallel worker processes and cached as
 from __future__ import annotations
 
 import io
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from collections.abc import Sequence
@@ -20,7 +21,7 @@ from tqdm import tqdm
 
 from .grid import DEFAULT_EXTENT, centers, fit_bounds
 from .io import write_atomic
-from .occupancy import mesh_from_field, occupancy_from_mesh, occupancy_from_sdf
+from .occupancy import mesh_from_field, mesh_sdf_grid, occupancy_from_mesh, occupancy_from_sdf, ramp
 from .sampling import poisson_disk_sample, uniform_sample
 from .shapes import WALLED_SEED0, random_shape, random_walled_shape
 
@@ -78,13 +79,18 @@ def generated_record(seed: int, resolutions=(32, 64), points: int = SURFACE_POIN
 
 
 def mesh_record(mesh: trimesh.Trimesh, seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS,
-                extent: float = DEFAULT_EXTENT) -> dict[str, np.ndarray]:
-    """A mesh file's shape (open meshes too, via winding numbers)."""
+                extent: float = DEFAULT_EXTENT, width: float = 0.0) -> dict[str, np.ndarray]:
+    """A mesh file's shape, with face normals. A closed mesh gets the ramp target of a generated
+    shape (``width`` box units, 0: one voxel; ``mesh_sdf_grid``); an open one the inside of its
+    winding numbers, 0 or 1."""
     rng = np.random.default_rng(seed)
     mesh = mesh.copy()
     _into_box(mesh, extent)
-    pts, nrm = uniform_sample(mesh, points, rng) if not mesh.is_watertight else poisson_disk_sample(mesh, points, rng, False)
-    return _record(pts, nrm, lambda n: occupancy_from_mesh(mesh, n), resolutions)
+    if not mesh.is_watertight:
+        pts, nrm = uniform_sample(mesh, points, rng)
+        return _record(pts, nrm, lambda n: occupancy_from_mesh(mesh, n), resolutions)
+    pts, nrm = poisson_disk_sample(mesh, points, rng, False)
+    return _record(pts, nrm, lambda n: ramp(mesh_sdf_grid(mesh, n), n, width), resolutions)
 
 
 def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS,
@@ -115,23 +121,81 @@ def _write_generated(args) -> str:
     return path
 
 
+def _cache_tag(resolutions, points: int, width: float) -> str:
+    """The part of a cached record's name that says how it was made: grids, samples, ramp width."""
+    tag = "-".join(str(r) for r in resolutions) + ("" if points == SURFACE_POINTS else f"_p{points}")
+    return tag + (f"_w{width:g}" if width > 0 else "")
+
+
+def _make_missing(write, jobs: list[tuple], workers: int, desc: str, unit: str) -> list[Path]:
+    """Run ``write`` on every job whose file (its first field) is missing, in ``workers`` processes;
+    returns the files of all jobs."""
+    todo = [j for j in jobs if not os.path.exists(j[0])]
+    if todo and workers <= 1:
+        for j in tqdm(todo, desc=desc, unit=unit):
+            write(j)
+    elif todo:
+        # fresh interpreters: a fork of a process whose torch thread pool has run hangs in torch's ops
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+            list(tqdm(ex.map(write, todo), total=len(todo), desc=desc, unit=unit))
+    return [Path(j[0]) for j in jobs]
+
+
 def prepare_generated(cache: str | Path, seeds: Sequence[int], resolutions=(32, 64), workers: int = 2,
                       points: int = SURFACE_POINTS, width: float = 0.0) -> list[Path]:
     """Make (or reuse) the cached records of generated shapes with the given seeds (occupancy ramp
     ``width`` box units wide, 0: one voxel)."""
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
-    tag = "-".join(str(r) for r in resolutions) + ("" if points == SURFACE_POINTS else f"_p{points}")
-    tag += f"_w{width:g}" if width > 0 else ""
+    tag = _cache_tag(resolutions, points, width)
     jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points, width) for s in seeds]
-    todo = [j for j in jobs if not os.path.exists(j[0])]
-    if todo and workers <= 1:
-        for j in tqdm(todo, desc="preparing shapes", unit="shape"):
-            _write_generated(j)
-    elif todo:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            list(tqdm(ex.map(_write_generated, todo, chunksize=4), total=len(todo), desc="preparing shapes", unit="shape"))
-    return [Path(j[0]) for j in jobs]
+    return _make_missing(_write_generated, jobs, workers, "preparing shapes", "shape")
+
+
+def read_mesh_list(path: str | Path) -> list[tuple[str, str]]:
+    """(mesh path, licence) of each line ``path licence`` of a training mesh list; ``#`` starts a comment."""
+    out = []
+    for i, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if line:
+            parts = line.split()
+            if len(parts) != 2:
+                raise ValueError(f"{path}:{i}: expected 'path licence', got {line!r}")
+            out.append((parts[0], parts[1]))
+    return out
+
+
+def _write_mesh(args) -> str:
+    path, source, seed, resolutions, points, width = args
+    if not os.path.exists(path):
+        from .evaluate import load_watertight  # the bench's reading: merged, outward, closed
+        mesh = load_watertight(Path(source))
+        if mesh is None:
+            raise ValueError(f"training mesh {source} is not a closed triangle mesh")
+        buf = io.BytesIO()
+        np.savez(buf, **mesh_record(mesh, seed, resolutions, points, width=width))
+        write_atomic(path, buf.getvalue())
+    return path
+
+
+def prepare_meshes(cache: str | Path, root: str | Path, names: Sequence[str], resolutions=(32, 64), workers: int = 2,
+                   points: int = SURFACE_POINTS, width: float = 0.0) -> list[Path]:
+    """Make (or reuse) the cached records of the closed meshes ``root / name`` (``mesh_record``).
+    A record is keyed, and its samples seeded, by the file's content, not by its name or place in
+    the list."""
+    import hashlib
+    cache, root = Path(cache), Path(root)
+    cache.mkdir(parents=True, exist_ok=True)
+    tag = _cache_tag(resolutions, points, width)
+    jobs = []
+    for name in names:
+        src = root / name
+        if not src.is_file():
+            raise FileNotFoundError(f"training mesh {src} does not exist")
+        digest = hashlib.sha1(src.read_bytes()).hexdigest()[:16]
+        jobs.append((str(cache / f"mesh_{tag}_{digest}.npz"), str(src), int(digest[:8], 16), tuple(resolutions),
+                     points, width))
+    return _make_missing(_write_mesh, jobs, workers, "preparing meshes", "mesh")
 
 
 def load_records(paths: list[Path]) -> list[dict[str, np.ndarray]]:

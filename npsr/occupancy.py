@@ -15,12 +15,46 @@ from .grid import cell_centres, centers
 from .shapes import SDF
 
 
-def occupancy_from_sdf(sdf: SDF, n: int, width: float = 0.0) -> np.ndarray:
-    """Soft occupancy clip(0.5 - sdf / w, 0, 1): a linear ramp of width ``w`` box units whose 0.5 level
-    is the surface; ``width`` 0 means one voxel (w = 1/n). (n, n, n) float32."""
-    d = sdf(centers(n)).reshape(n, n, n)
+def ramp(d: np.ndarray, n: int, width: float = 0.0) -> np.ndarray:
+    """Soft occupancy clip(0.5 - d / w, 0, 1) of signed distances ``d`` (box units, negative inside):
+    a linear ramp of width ``w`` box units whose 0.5 level is the surface; ``width`` 0 means one
+    voxel of the n^3 grid (w = 1/n). float32, the shape of ``d``."""
     w = width if width > 0 else 1.0 / n
     return np.clip(0.5 - d / w, 0.0, 1.0).astype(np.float32)
+
+
+def occupancy_from_sdf(sdf: SDF, n: int, width: float = 0.0) -> np.ndarray:
+    """The ``ramp`` of an SDF on the n^3 grid: (n, n, n) float32."""
+    return ramp(sdf(centers(n)).reshape(n, n, n), n, width)
+
+
+def mesh_sdf_grid(mesh: trimesh.Trimesh, n: int, band: float = 2.0) -> np.ndarray:
+    """Signed distance (box units, negative inside) of a closed mesh in box units at the n^3 voxel
+    centres: (n, n, n) float32.
+
+    Within ``band`` voxels of the surface the distance is exact (``triangle_distances``) and the sign
+    is the generalised winding number's. Farther out the distance is that to dense surface samples
+    (a ramp of a voxel or two never reads it), and each connected region of such voxels, which
+    cannot cross the surface, takes the sign of one of its voxels.
+    """
+    from scipy import ndimage
+    from .knn import knn
+    q = centers(n)
+    samples = trimesh.sample.sample_surface_even(mesh, 100_000, seed=0)[0]
+    dist, _ = knn(samples, q)
+    near = dist < band / n
+    regions, count = ndimage.label(~near.reshape(n, n, n))
+    regions = regions.ravel()
+    first = np.unique(regions, return_index=True)[1][1:]  # one voxel of each far region 1..count
+    ask = np.concatenate([np.flatnonzero(near), first])
+    w = winding_numbers(mesh.vertices, mesh.faces, q[ask], chunk=max(16, (1 << 18) // len(mesh.faces)))
+    inside = np.zeros(len(q), dtype=bool)
+    inside[ask[:near.sum()]] = np.abs(w[:near.sum()]) > 0.5
+    region_inside = np.r_[False, np.abs(w[near.sum():]) > 0.5]  # label 0 is the near band
+    inside |= region_inside[regions] & ~near
+    if near.any():
+        dist[near] = triangle_distances(mesh.vertices, mesh.faces, q[near])
+    return np.where(inside, -dist, dist).astype(np.float32).reshape(n, n, n)
 
 
 def narrow_thin(occ: torch.Tensor, width_voxels: float) -> torch.Tensor:
@@ -54,6 +88,36 @@ def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray
         det = (a * torch.cross(b, c, dim=-1)).sum(-1)
         den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
         out[s:s + chunk] = torch.atan2(det, den).sum(-1) / (2 * torch.pi)
+    return out.numpy()
+
+
+def _segment_distances(q: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distances (C, F) from (C, 1, 3) points to the (1, F, 3) -> (1, F, 3) segments."""
+    ab = b - a
+    t = (((q - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-30)).clamp(0.0, 1.0)
+    return (q - (a + t[..., None] * ab)).norm(dim=-1)
+
+
+def triangle_distances(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray, chunk: int = 1 << 21) -> np.ndarray:
+    """Unsigned distance from each query to the nearest triangle: the plane's where the foot of the
+    perpendicular falls inside the triangle, else the nearest edge's. Args: vertices (V, 3), faces
+    (F, 3) int, queries (Q, 3). Returns (Q,) float64, in the units of the vertices."""
+    tri = torch.as_tensor(vertices[faces], dtype=torch.float64)  # (F, 3, 3)
+    a, b, c = tri[None, :, 0], tri[None, :, 1], tri[None, :, 2]
+    nrm = torch.cross(b - a, c - a, dim=-1)
+    nrm = nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    q_all = torch.as_tensor(queries, dtype=torch.float64)
+    out = torch.empty(len(q_all), dtype=torch.float64)
+    step = max(1, chunk // len(faces))
+    for s in range(0, len(q_all), step):
+        q = q_all[s:s + step, None]  # (C, 1, 3)
+        h = ((q - a) * nrm).sum(-1)  # signed height over each plane
+        foot = q - h[..., None] * nrm
+        side = lambda u, v: (torch.cross(v - u, foot - u, dim=-1) * nrm).sum(-1) >= 0
+        inside = side(a, b) & side(b, c) & side(c, a)
+        edge = torch.minimum(torch.minimum(_segment_distances(q, a, b), _segment_distances(q, b, c)),
+                             _segment_distances(q, c, a))
+        out[s:s + step] = torch.where(inside, h.abs(), edge).min(dim=1).values
     return out.numpy()
 
 

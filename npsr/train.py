@@ -17,7 +17,7 @@ import torch
 from tqdm import tqdm
 
 from .checks import check_fields, check_resolution
-from .data import load_records, prepare_generated
+from .data import load_records, prepare_generated, prepare_meshes, read_mesh_list
 from .denoise import denoise
 from .errors import NpsrError
 from .extract import extract_mesh
@@ -32,7 +32,7 @@ from .shapes import WALLED_SEED0
 from .weights import atomic_save_file, load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
-RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "init")  # how a run executes
+RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "init", "mesh_root")  # how a run executes
 RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "config.json", "log.jsonl")  # what a run writes in out
 
 
@@ -69,6 +69,9 @@ class TrainConfig:
     normal_weight: float = 0.1   # weight of the mean 1 - cos(-grad f, true normal) at those samples
     surface_samples: int = 4096  # true surface samples per item for those two terms
     thin_walls: bool = False     # narrow the ramp to the local thickness where a body is thinner (occupancy.narrow_thin)
+    meshes: str = ""             # a list of closed training meshes, lines "path licence" (data.read_mesh_list)
+    mesh_root: str = "../shared/data/meshes"  # the folder those paths are relative to
+    mesh_share: float = 0.0      # share of batch items drawn from those meshes rather than generated shapes
     scenes: int = 0              # > 0: train on windows of this many scanned streets (npsr.scene_data), not shapes
     rooms: int = 0               # > 0: and on windows of this many rooms scanned from inside (scene_data.scan_room)
     scene_windows: int = 16      # windows cut from each scene
@@ -93,7 +96,8 @@ class TrainConfig:
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
             "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
             "thin_walls": ("bool",), "level_weight": ("float", 0.0, 1e6), "normal_weight": ("float", 0.0, 1e6),
-            "surface_samples": ("int", 1, 10 ** 7), "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
+            "surface_samples": ("int", 1, 10 ** 7), "meshes": ("str", None), "mesh_root": ("str", None),
+            "mesh_share": ("float", 0.0, 1.0), "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
             "scene_windows": ("int", 1, 10 ** 4), "voxel_size": ("float", 0.0, 100.0, True),
             "room_voxel_size": ("float", 0.0, 100.0, True),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
@@ -113,6 +117,11 @@ class TrainConfig:
             raise NpsrError("fine_resolution trains on generated shapes only, not on scenes")
         if not self.out:
             raise NpsrError("out must name a folder")
+        if bool(self.meshes) != (self.mesh_share > 0):
+            raise NpsrError(f"meshes ({self.meshes!r}) and mesh_share ({self.mesh_share}) go together: "
+                            "a list of training meshes needs a share above 0, and a share needs the list")
+        if self.meshes and (self.on_scenes or self.fine_resolution):
+            raise NpsrError("meshes train at resolution only, not with scenes or a fine_resolution")
 
     def is_fine(self, step: int) -> bool:
         """Whether training step ``step`` (0-based) is one at ``fine_resolution`` (every ``fine_every``-th)."""
@@ -187,14 +196,15 @@ def _apply_symmetry(points, normals, occ, perm, signs):
     return points, normals, np.ascontiguousarray(occ)
 
 
-def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1)
+def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1), mesh_records=None
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
     """This process's share of the batch of step ``step``: ((b, N, 3) points, (b, N, 3) normals,
     (b, n, n, n) occupancy, (b, S, 3) clean true surface samples, (b, S, 3) their outward normals),
     box units, S = ``cfg.surface_samples``; the last two are None when no surface term is weighted.
     n and b are ``cfg.grid(step)``; ``records`` must hold that grid's occupancy (``occ{n}``).
     ``shard = (rank, world)`` takes items rank, rank + world, ...;
-    every item has its own generator, so the union over ranks is the one-process batch."""
+    every item has its own generator, so the union over ranks is the one-process batch.
+    With ``mesh_records``, an item is drawn from them with probability ``cfg.mesh_share``."""
     rng = np.random.default_rng([cfg.seed, step])
     count = int(round(math.exp(rng.uniform(math.log(cfg.min_points), math.log(cfg.max_points)))))
     extent = cfg.model.extent
@@ -202,7 +212,10 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
     ps, ns, os_, ss, sns = [], [], [], [], []
     for i in range(shard[0], batch, shard[1]):
         rng = np.random.default_rng([cfg.seed, step, i])
-        rec = records[rng.integers(len(records))]
+        pool = records
+        if mesh_records and np.random.default_rng([cfg.seed, step, i, 2]).random() < cfg.mesh_share:
+            pool = mesh_records
+        rec = pool[rng.integers(len(pool))]
         noisy = rng.random() > cfg.clean_prob
         noise = rng.uniform(0, cfg.noise_max) * extent if noisy else 0.0
         nnoise = rng.uniform(0, cfg.normal_noise_max) if noisy else 0.0
@@ -250,9 +263,11 @@ def scene_inputs(items, cfg: TrainConfig, noise: float, gens) -> torch.Tensor:
 class _Batches(torch.utils.data.IterableDataset):
     """Batches for steps start.. in a background worker, each with its inputs already rasterised."""
 
-    def __init__(self, records, cfg: TrainConfig, start: int, shard: tuple[int, int] = (0, 1), fine_records=None):
+    def __init__(self, records, cfg: TrainConfig, start: int, shard: tuple[int, int] = (0, 1), fine_records=None,
+                 mesh_records=None):
         self.records, self.cfg, self.start, self.shard = records, cfg, start, shard
         self.fine_records = fine_records  # the records with a target at cfg.fine_resolution
+        self.mesh_records = mesh_records  # the records of cfg.meshes
 
     def __iter__(self):
         torch.set_num_threads(1)
@@ -266,7 +281,7 @@ class _Batches(torch.utils.data.IterableDataset):
                 yield step, scene_inputs(batch, cfg, cfg.field_noise, gens), occ, None, None
                 continue
             recs = self.fine_records if cfg.is_fine(step) else self.records
-            p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard)
+            p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard, self.mesh_records)
             if cfg.denoise:
                 p = torch.stack([denoise(p[j], n[j], cfg.denoise) for j in range(len(p))])
             x = torch.cat([make_inputs(p[j:j + 1], n[j:j + 1], res, cfg.model, cfg.field_noise, g)
@@ -518,7 +533,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         for name in RUN_FILES:  # temporary files of this run's own writes that a kill interrupted
             for stale in out.glob(temp_name_glob(name)):
                 stale.unlink(missing_ok=True)
-    fine_recs = None
+    fine_recs = mesh_recs = None
     if cfg.on_scenes:
         train_recs, val_recs = _scene_records(cfg)
     else:
@@ -528,6 +543,10 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                                                     cfg.target_width))
         val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
                                                   cfg.workers, cfg.surface_points, cfg.target_width))
+        if cfg.meshes:
+            names = [name for name, _ in read_mesh_list(cfg.meshes)]
+            mesh_recs = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, names, res, cfg.workers,
+                                                    cfg.surface_points, cfg.target_width))
         if cfg.fine_resolution:
             fine_recs = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), sorted({*res, cfg.fine_resolution}),
                                                        cfg.workers, cfg.surface_points, cfg.fine_target_width))
@@ -535,7 +554,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
         _trim_log(out / "log.jsonl", start)
     log = open(out / "log.jsonl", "a") if writer else None
-    loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start, (rank, world), fine_recs), batch_size=None,
+    loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start, (rank, world), fine_recs, mesh_recs), batch_size=None,
                                          num_workers=1, prefetch_factor=4)
     net = model
     if world > 1:

@@ -111,6 +111,44 @@ def test_mesh_file_record(sphere_mesh):
     assert abs(occ.mean() - 4 / 3 * np.pi * 0.4 ** 3) < 0.04
 
 
+def _box_sdf(q, half):
+    e = np.abs(q) - half
+    return np.linalg.norm(np.maximum(e, 0), axis=1) + np.minimum(e.max(axis=1), 0)
+
+
+def test_triangle_distances_match_a_box_sdf():
+    from npsr.occupancy import triangle_distances
+    half = np.array([0.25, 0.2, 0.15])
+    box = trimesh.creation.box(2 * half)
+    q = np.random.default_rng(0).uniform(-0.5, 0.5, (3000, 3))
+    assert np.allclose(triangle_distances(box.vertices, box.faces, q, chunk=256), np.abs(_box_sdf(q, half)), atol=1e-12)
+
+
+def test_a_closed_mesh_record_has_the_ramp_of_its_sdf():
+    """A mesh file's target is the same one-voxel ramp as a generated shape's, from its exact signed
+    distance, and its samples carry face normals."""
+    from npsr.data import mesh_record
+    from npsr.occupancy import ramp
+    box = trimesh.creation.box((1.0, 0.8, 0.5))  # into the box frame: longest edge 0.8
+    rec = mesh_record(box, seed=0, resolutions=(16, 32), points=2000)
+    half = np.array([0.4, 0.32, 0.2])
+    for n in (16, 32):
+        want = ramp(_box_sdf(centers(n), half).reshape(n, n, n), n)
+        assert np.abs(rec[f"occ{n}"] / 255.0 - want).max() <= 0.5 / 255 + 1e-6
+    on_face = np.isclose(np.abs(rec["normals"]).max(axis=1), 1.0)
+    assert on_face.all()  # face normals of a box are axis-aligned
+
+
+def test_mesh_sdf_signs_a_cavity_as_outside():
+    """Far from the surface each region takes one winding number: a closed cavity reads outside."""
+    from npsr.occupancy import mesh_sdf_grid
+    outer, inner = trimesh.creation.icosphere(3, radius=0.4), trimesh.creation.icosphere(3, radius=0.2)
+    inner.invert()
+    d = mesh_sdf_grid(trimesh.util.concatenate([outer, inner]), 32)
+    r = np.linalg.norm(centers(32), axis=1).reshape(32, 32, 32)
+    assert (d[r < 0.15] > 0).all() and (d[(r > 0.25) & (r < 0.35)] < 0).all() and (d[r > 0.45] > 0).all()
+
+
 def test_occupancy_ramp_width_is_in_box_units():
     from npsr.grid import centers
     from npsr.occupancy import occupancy_from_sdf

@@ -146,3 +146,32 @@ def test_the_fine_grid_has_its_own_ramp_width(tmp_path, train_cache):
     sharp = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), [32, 40, 64], 1, cfg.surface_points))
     ramp = lambda occ: int(((occ > 0.05) & (occ < 0.95)).sum())
     assert ramp(make_batch(wide, cfg, 1)[2]) > 2 * ramp(make_batch(sharp, cfg, 1)[2])
+
+
+def test_training_meshes_are_drawn_at_their_share(tmp_path, train_cache):
+    """``meshes`` lists closed mesh files that batch items are drawn from at ``mesh_share``; the two
+    come together, and a run trains on them."""
+    import numpy as np
+    import trimesh
+    from npsr.data import load_records, prepare_meshes, read_mesh_list
+    from npsr.errors import NpsrError
+    from npsr.train import make_batch
+    trimesh.creation.box((1.0, 0.6, 0.4)).export(tmp_path / "slab.stl")
+    (tmp_path / "list.txt").write_text("# a comment\nslab.stl MIT\n")
+    assert read_mesh_list(tmp_path / "list.txt") == [("slab.stl", "MIT")]
+    cfg = tiny_cfg(tmp_path, "meshes", train_cache).override(
+        [f"meshes={tmp_path / 'list.txt'}", f"mesh_root={tmp_path}", "mesh_share=1.0", "steps=2", "val_every=100"])
+    meshes = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, ["slab.stl"], [32, 64], 1, cfg.surface_points))
+    shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
+    occ = make_batch(shapes, cfg, 0, mesh_records=meshes)[2]
+    full = 0.8 * 0.48 * 0.32  # the slab's volume in the box frame
+    assert np.allclose(occ.mean(dim=(1, 2, 3)).numpy(), full, rtol=0.05)
+    none = make_batch(shapes, cfg.override(["meshes=", "mesh_share=0"]), 0, mesh_records=meshes)[2]
+    assert not np.allclose(none.mean(dim=(1, 2, 3)).numpy(), full, rtol=0.05)
+    train(cfg)
+    assert len(losses(tmp_path / "meshes")) == 2
+    with pytest.raises(NpsrError, match="go together"):
+        cfg.override(["mesh_share=0"])
+    with pytest.raises(ValueError, match="expected 'path licence'"):
+        (tmp_path / "bad.txt").write_text("slab.stl\n")
+        read_mesh_list(tmp_path / "bad.txt")
