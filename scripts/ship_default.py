@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from npsr.data import read_mesh_list
 from npsr.denoise import DENOISE_ITERATIONS
 from npsr.shapes import WALLED_SEED0
 from npsr.train import TrainConfig
@@ -106,13 +107,15 @@ def main() -> None:
     val = [r for r in rows if any(k.startswith("val_cd_") or k == "val_iou" for k in r)][-1]
     t0 = rows[0]["time"]
     wall = sum(max(0.0, b["time"] - a_["time"]) for a_, b in zip(rows, rows[1:]) if b["time"] - a_["time"] < 600)
-    data = (f"procedurally generated shapes only (npsr.shapes, seeds 0..{cfg['shapes'] - 1}): unions and differences of "
+    meshes = read_mesh_list(cfg["meshes"]) if cfg.get("meshes") else []
+    data = (f"procedurally generated shapes{'' if meshes else ' only'} (npsr.shapes, seeds 0..{cfg['shapes'] - 1}): unions and differences of "
             "spheres, ellipsoids, rounded boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs; "
             "random rotations, scales and the 48 symmetries of the cube"
             + (f"; and {cfg['walled']} thin-walled parts (npsr.shapes.random_walled_shape, seeds {WALLED_SEED0}.."
                f"{WALLED_SEED0 + cfg['walled'] - 1}): shells of boxes, cylinders and spheres, mostly open on one side, "
                "some ribbed" if cfg.get("walled") else "")
-            + "; no third-party meshes")
+            + (f"; and, for {cfg['mesh_share']:.0%} of the samples, the {len(meshes)} closed third-party meshes of "
+               f"{cfg['meshes']} (training.meshes, each with its licence)" if meshes else "; no third-party meshes"))
     if a.scene:
         kinds = [f"generated streets (worlds.city_block seeds 0..{cfg['scenes'] - 1} scanned by scanner.spin_lidar "
                  f"along the road, voxels of {cfg['voxel_size']} m)"] if cfg.get("scenes") else []
@@ -124,12 +127,16 @@ def main() -> None:
                 "symmetries that keep z up; no third-party data")
     card = {
         "name": "npsr-scene" if a.scene else "npsr-default",
-        "licence": "MIT (weights and the code that generated all of their training data)",
+        "licence": ("MIT (the weights; their third-party training meshes are MIT, CC-BY-4.0 or CC0-1.0, listed in "
+                    "training.meshes; the CC-BY ones are Thingiverse models by their authors, "
+                    "https://www.thingiverse.com/download:<id>)" if meshes else
+                    "MIT (weights and the code that generated all of their training data)"),
         "training": {
             "data": data,
             **({} if a.scene else {
                 "points_per_sample": f"{cfg['min_points']}..{cfg['max_points']} (log-uniform)",
                 "position_noise": f"0..{cfg['noise_max']} of the box edge, {1 - cfg['clean_prob']:.0%} of samples"}),
+            **({"meshes": ", ".join(f"{name} ({licence})" for name, licence in meshes)} if meshes else {}),
             "resolution": cfg["resolution"],
             "steps": rows[-1]["step"],
             "batch": cfg["batch"],

@@ -170,3 +170,15 @@ def test_surface_weight_weights_the_ramp():
     pred = torch.tensor([0.1, 0.6, 0.9])
     assert torch.isclose(_loss(pred, target, 0.0), torch.tensor(0.01))
     assert torch.isclose(_loss(pred, target, 4.0), torch.tensor((0.01 + 5 * 0.01 + 0.01) / 3))
+
+
+def test_the_training_mesh_list_never_holds_a_tuning_mesh():
+    """configs/train_meshes.txt and docs/tuning_split.txt share no file, and every line names a
+    licence that lets the trained weights be redistributed."""
+    from pathlib import Path
+    from npsr.data import read_mesh_list
+    root = Path(__file__).resolve().parent.parent
+    listed = read_mesh_list(root / "configs" / "train_meshes.txt")
+    tuning = {line.strip() for line in (root / "docs" / "tuning_split.txt").read_text().splitlines()}
+    assert listed and not {name for name, _ in listed} & tuning
+    assert {licence for _, licence in listed} <= {"MIT", "CC-BY-4.0", "CC0-1.0"}
