@@ -19,6 +19,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
+from .errors import NpsrError
 from .grid import DEFAULT_EXTENT, centers, fit_bounds
 from .io import write_atomic
 from .occupancy import mesh_from_field, mesh_sdf_grid, occupancy_from_mesh, occupancy_from_sdf, ramp
@@ -152,16 +153,26 @@ def prepare_generated(cache: str | Path, seeds: Sequence[int], resolutions=(32, 
     return _make_missing(_write_generated, jobs, workers, "preparing shapes", "shape")
 
 
-def read_mesh_list(path: str | Path) -> list[tuple[str, str]]:
-    """(mesh path, licence) of each line ``path licence`` of a training mesh list; ``#`` starts a comment."""
+def read_mesh_list(path: str | Path, root: str | Path | None = None) -> list[tuple[str, str]]:
+    """(mesh path, licence) of each line ``path licence`` of a training mesh list; ``#`` starts a
+    comment. With ``root``, every path must name a file under it. An unreadable list, a malformed
+    line, an empty list or a missing file is an NpsrError naming it."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise NpsrError(f"cannot read the training mesh list {path}: {e}") from None
     out = []
-    for i, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for i, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if line:
             parts = line.split()
             if len(parts) != 2:
-                raise ValueError(f"{path}:{i}: expected 'path licence', got {line!r}")
+                raise NpsrError(f"{path}:{i}: expected 'path licence', got {line!r}")
+            if root is not None and not (Path(root) / parts[0]).is_file():
+                raise NpsrError(f"{path}:{i}: training mesh {Path(root) / parts[0]} does not exist")
             out.append((parts[0], parts[1]))
+    if not out:
+        raise NpsrError(f"the training mesh list {path} names no mesh")
     return out
 
 
@@ -171,7 +182,7 @@ def _write_mesh(args) -> str:
         from .evaluate import load_watertight  # the bench's reading: merged, outward, closed
         mesh = load_watertight(Path(source))
         if mesh is None:
-            raise ValueError(f"training mesh {source} is not a closed triangle mesh")
+            raise NpsrError(f"training mesh {source} is not a closed triangle mesh")
         buf = io.BytesIO()
         np.savez(buf, **mesh_record(mesh, seed, resolutions, points, width=width))
         write_atomic(path, buf.getvalue())
@@ -191,7 +202,7 @@ def prepare_meshes(cache: str | Path, root: str | Path, names: Sequence[str], re
     for name in names:
         src = root / name
         if not src.is_file():
-            raise FileNotFoundError(f"training mesh {src} does not exist")
+            raise NpsrError(f"training mesh {src} does not exist")
         digest = hashlib.sha1(src.read_bytes()).hexdigest()[:16]
         jobs.append((str(cache / f"mesh_{tag}_{digest}.npz"), str(src), int(digest[:8], 16), tuple(resolutions),
                      points, width))

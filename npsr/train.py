@@ -519,6 +519,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     if cfg.fine_resolution:
         check_resolution(cfg.fine_resolution, m.width, m.proj_hidden, m.in_channels, autograd=True,
                          batch=cfg.fine_batch, parameters=m.parameter_count(), name="fine_resolution")
+    mesh_names = [name for name, _ in read_mesh_list(cfg.meshes, cfg.mesh_root)] if cfg.meshes else []
     model = FNO3d(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
@@ -543,9 +544,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                                                     cfg.target_width))
         val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
                                                   cfg.workers, cfg.surface_points, cfg.target_width))
-        if cfg.meshes:
-            names = [name for name, _ in read_mesh_list(cfg.meshes)]
-            mesh_recs = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, names, res, cfg.workers,
+        if mesh_names:
+            mesh_recs = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, mesh_names, res, cfg.workers,
                                                     cfg.surface_points, cfg.target_width))
         if cfg.fine_resolution:
             fine_recs = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), sorted({*res, cfg.fine_resolution}),

@@ -172,6 +172,14 @@ def test_training_meshes_are_drawn_at_their_share(tmp_path, train_cache):
     assert len(losses(tmp_path / "meshes")) == 2
     with pytest.raises(NpsrError, match="go together"):
         cfg.override(["mesh_share=0"])
-    with pytest.raises(ValueError, match="expected 'path licence'"):
-        (tmp_path / "bad.txt").write_text("slab.stl\n")
-        read_mesh_list(tmp_path / "bad.txt")
+    for text, message in (("slab.stl\n", "expected 'path licence'"), ("# none\n", "names no mesh"),
+                          ("gone.stl MIT\n", "gone.stl does not exist")):
+        (tmp_path / "bad.txt").write_text(text)
+        with pytest.raises(NpsrError, match=message):
+            read_mesh_list(tmp_path / "bad.txt", tmp_path)
+    with pytest.raises(NpsrError, match="cannot read the training mesh list"):
+        read_mesh_list(tmp_path / "missing.txt")
+    bad = cfg.override([f"meshes={tmp_path / 'bad.txt'}", "out=" + str(tmp_path / "never")])
+    with pytest.raises(NpsrError, match="does not exist"):  # before any shape is prepared or folder made
+        train(bad)
+    assert not (tmp_path / "never").exists()
