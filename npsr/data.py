@@ -20,6 +20,7 @@ import trimesh
 from tqdm import tqdm
 
 from .errors import NpsrError
+from .evaluate import load_watertight
 from .grid import DEFAULT_EXTENT, centers, fit_bounds
 from .io import write_atomic
 from .occupancy import mesh_from_field, mesh_sdf_grid, occupancy_from_mesh, occupancy_from_sdf, ramp
@@ -179,8 +180,7 @@ def read_mesh_list(path: str | Path, root: str | Path | None = None) -> list[tup
 def _write_mesh(args) -> str:
     path, source, seed, resolutions, points, width = args
     if not os.path.exists(path):
-        from .evaluate import load_watertight  # the bench's reading: merged, outward, closed
-        mesh = load_watertight(Path(source))
+        mesh = load_watertight(Path(source))  # the bench's reading: merged, outward, closed
         if mesh is None:
             raise NpsrError(f"training mesh {source} is not a closed triangle mesh")
         buf = io.BytesIO()

@@ -43,15 +43,14 @@ def mesh_sdf_grid(mesh: trimesh.Trimesh, n: int, band: float = 2.0) -> np.ndarra
     samples = trimesh.sample.sample_surface_even(mesh, 100_000, seed=0)[0]
     dist, _ = knn(samples, q)
     near = dist < band / n
-    regions, count = ndimage.label(~near.reshape(n, n, n))
+    regions, count = ndimage.label(~near.reshape(n, n, n))  # far regions 1..count; 0 is the band
     regions = regions.ravel()
-    first = np.unique(regions, return_index=True)[1][1:]  # one voxel of each far region 1..count
-    ask = np.concatenate([np.flatnonzero(near), first])
-    w = winding_numbers(mesh.vertices, mesh.faces, q[ask], chunk=max(16, (1 << 18) // len(mesh.faces)))
-    inside = np.zeros(len(q), dtype=bool)
-    inside[ask[:near.sum()]] = np.abs(w[:near.sum()]) > 0.5
-    region_inside = np.r_[False, np.abs(w[near.sum():]) > 0.5]  # label 0 is the near band
-    inside |= region_inside[regions] & ~near
+    first = np.unique(regions, return_index=True)[1][-count:] if count else np.zeros(0, dtype=int)
+    band_idx = np.flatnonzero(near)
+    w = winding_numbers(mesh.vertices, mesh.faces, q[np.concatenate([band_idx, first])],
+                        chunk=max(16, (1 << 18) // len(mesh.faces)))
+    inside = np.r_[False, np.abs(w[len(band_idx):]) > 0.5][regions]  # each far region's one reading
+    inside[band_idx] = np.abs(w[:len(band_idx)]) > 0.5
     if near.any():
         dist[near] = triangle_distances(mesh.vertices, mesh.faces, q[near])
     return np.where(inside, -dist, dist).astype(np.float32).reshape(n, n, n)
