@@ -16,6 +16,7 @@ from pathlib import Path
 
 CHILD = r"""
 import json, resource, sys, time
+import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
 import numpy as np, torch
 from npsr import Reconstructor
 from npsr.checks import estimate_bytes

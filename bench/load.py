@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
 import numpy as np
 import torch
 from timing import median_seconds

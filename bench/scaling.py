@@ -17,6 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
 import numpy as np
 import torch
 from timing import median_seconds
@@ -33,7 +34,9 @@ def _cloud(count: int):
 
 
 PEAK = """
-import resource, sys, numpy as np
+import resource, sys
+import npsr
+import numpy as np
 sys.path.insert(0, {root!r})
 from scaling import _cloud
 from npsr import Reconstructor

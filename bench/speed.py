@@ -14,6 +14,7 @@ import argparse
 import math
 from pathlib import Path
 
+import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
 import numpy as np
 import torch
 from timing import median_seconds

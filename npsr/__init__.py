@@ -15,9 +15,15 @@ The public names load torch on first use, so ``import npsr`` and ``npsr --help``
 """
 from __future__ import annotations
 
+import os
 from typing import TYPE_CHECKING
 
 from .errors import NpsrError
+
+# Large torch tensors on transparent huge pages: each fresh grid buffer otherwise costs one page
+# fault per 4 KiB (docs/design.md, "Huge pages"). Torch reads this once, at its first allocation,
+# so it takes effect when npsr is imported before torch; THP_MEM_ALLOC_ENABLE=0 keeps it off.
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 if TYPE_CHECKING:
     from .model import FNO3d, FNOConfig

@@ -29,7 +29,7 @@ import torch
 import trimesh
 from skimage.filters import threshold_otsu
 
-from .grid import index_to_box
+from .grid import box_to_index, index_to_box
 from .knn import knn, within
 from .occupancy import mesh_from_field
 from .rasterize import sample_grid
@@ -85,12 +85,80 @@ def threshold(occ: np.ndarray, method: str = "otsu", points: np.ndarray | None =
 
 def _near_band(occ: np.ndarray, lo: float, hi: float, points: np.ndarray, voxels: float = BAND_VOXELS) -> np.ndarray:
     """(N,) mask of the (N, 3) box-unit ``points`` within ``voxels`` voxels of a voxel of ``occ``
-    (n, n, n) whose value lies strictly between ``lo`` and ``hi``."""
+    (n, n, n) whose value lies strictly between ``lo`` and ``hi``.
+
+    That is ``within`` over all the band's voxel centres, without a tree of them: a point whose
+    nearest voxel has a band voxel among its 27 is near (almost every point on the surface); a
+    point with no band voxel in the blocks around it is not; the few left look up every voxel
+    within reach.
+    """
     n = occ.shape[0]
-    band = np.argwhere((occ > lo) & (occ < hi))
-    if len(band) == 0:
-        return np.zeros(len(points), dtype=bool)
-    return within(index_to_box(band, n), points, voxels / n)
+    band = (occ > lo) & (occ < hi)
+    p = np.asarray(points, dtype=np.float64)
+    found = np.zeros(len(p), dtype=bool)
+    if not band.any() or not len(p):
+        return found
+    u = box_to_index(p, n)
+    centre = np.clip(np.rint(u), 0, n - 1).astype(np.int64)                   # (N, 3) nearest voxel
+    if voxels >= 1.5 * math.sqrt(3.0):  # a band voxel among the 27 around the nearest centre is near enough
+        ring = _dilate(band, 1)
+        found = ((u >= -0.5) & (u <= n - 0.5)).all(axis=1) & ring[centre[:, 0], centre[:, 1], centre[:, 2]]
+    r = int(math.ceil(voxels)) + 1
+    grid = np.arange(-r, r + 1)
+    ball = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), axis=-1).reshape(-1, 3)
+    # a band voxel within ``voxels`` of a point lies within voxels + sqrt(3) / 2 of its nearest centre
+    ball = ball[(ball ** 2).sum(axis=1) <= (voxels + 0.5 * math.sqrt(3.0)) ** 2]
+    left = np.flatnonzero(~found)
+    if len(left):  # drop the points with no band voxel in the blocks around them, then look around the rest
+        b = _BAND_BLOCK
+        m = -(-n // b) * b  # the grid padded to whole blocks
+        blocks = np.pad(band, [(0, m - n)] * 3).reshape(m // b, b, m // b, b, m // b, b).any(axis=(1, 3, 5))
+        coarse = _dilate(blocks, r // b + 1)
+        cb = centre[left] // b
+        left = left[coarse[cb[:, 0], cb[:, 1], cb[:, 2]]]
+        if len(left) * len(ball) > _TREE_FACTOR * band.sum():  # many points far out: a tree of the band is cheaper
+            found[left] = within(index_to_box(np.argwhere(band), n), p[left], voxels / n)
+        else:
+            _look(found, left, p, centre, ball, band, voxels)
+    return found
+
+
+def _dilate(mask: np.ndarray, reach: int) -> np.ndarray:
+    """(n, n, n) boolean ``mask`` dilated by a cube of ``reach`` voxels each way (one axis at a time)."""
+    out = mask.copy()
+    for axis in range(3):
+        grown = out.copy()
+        for step in range(1, reach + 1):
+            if step >= out.shape[axis]:
+                break
+            lo = [slice(None)] * 3
+            hi = [slice(None)] * 3
+            lo[axis], hi[axis] = slice(0, -step), slice(step, None)
+            grown[tuple(lo)] |= out[tuple(hi)]
+            grown[tuple(hi)] |= out[tuple(lo)]
+        out = grown
+    return out
+
+
+def _look(found: np.ndarray, rows: np.ndarray, p: np.ndarray, centre: np.ndarray, offsets: np.ndarray,
+          band: np.ndarray, voxels: float) -> None:
+    """Set ``found[rows]`` where a ``band`` voxel at one of the (K, 3) ``offsets`` from the point's
+    ``centre`` voxel lies within ``voxels`` voxels of the point (box units compared, as ``within`` does)."""
+    n = band.shape[0]
+    chunk = max(1, _BAND_CHUNK // len(offsets))
+    for start in range(0, len(rows), chunk):
+        sub = rows[start:start + chunk]
+        cand = centre[sub, None, :] + offsets[None]                          # (M, K, 3) voxel indices
+        inside = ((cand >= 0) & (cand < n)).all(axis=-1)
+        cand = np.clip(cand, 0, n - 1)
+        hit = inside & band[cand[..., 0], cand[..., 1], cand[..., 2]]
+        d2 = ((index_to_box(cand, n) - p[sub, None, :]) ** 2).sum(axis=-1)
+        found[sub] |= (hit & (d2 <= (voxels / n) ** 2)).any(axis=1)
+
+
+_BAND_BLOCK = 4  # voxels per block edge of the coarse test
+_TREE_FACTOR = 12  # lookups per band voxel above which a KD-tree of the band is used (cost ratio)
+_BAND_CHUNK = 1 << 18  # voxel lookups at once
 
 
 def _knn_table(points: np.ndarray, k: int = MIDPOINT_NEIGHBOURS) -> tuple[np.ndarray, np.ndarray] | None:

@@ -48,3 +48,24 @@ def test_constant_and_non_finite_fields_are_refused():
     bad[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         extract_mesh(bad)
+
+
+@pytest.mark.parametrize("voxels", [4.0, 2.0, 0.7])
+def test_the_band_test_is_a_radius_query_over_the_band_voxels(voxels):
+    """``_near_band`` (lookups around each point) against the slow reference: a KD-tree of every band
+    voxel centre, on a thin shell, with points on it, off it, far out and outside the grid."""
+    from npsr.extract import _near_band
+    from npsr.grid import index_to_box
+    from npsr.knn import within
+    rng = np.random.default_rng(3)
+    n = 32
+    r = np.linalg.norm(centers(n), axis=-1).reshape(n, n, n)
+    occ = np.clip(0.5 - (r - 0.3) * n, 0.0, 1.0).astype(np.float32)        # a one-voxel ramp at radius 0.3
+    d = rng.normal(size=(4000, 3))
+    shell = 0.3 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    pts = np.concatenate([shell, shell * rng.uniform(0.5, 1.5, (4000, 1)), rng.uniform(-0.7, 0.7, (2000, 3))])
+    for lo, hi in ((0.0, 1.0), (0.2, 0.4)):
+        slow = within(index_to_box(np.argwhere((occ > lo) & (occ < hi)), n), pts, voxels / n)
+        assert 0.05 < slow.mean() < 0.95                                      # both answers occur
+        assert np.array_equal(_near_band(occ, lo, hi, pts, voxels), slow)
+    assert not _near_band(occ, 2.0, 3.0, pts, voxels).any()                  # no band at all
