@@ -146,7 +146,9 @@ def mesh_from_field(field: np.ndarray, level: float, lo: float = -0.5, hi: float
     verts = cell_centres(verts - 1, lo, h)
     # no vertex merging: marching cubes already shares vertices, and merging two that lie
     # within round-off of each other (a crossing next to a grid point) breaks the manifold
-    mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=False)
-    if mesh.volume < 0:
+    faces = faces[:, ::-1]
+    mesh = trimesh.Trimesh(vertices=verts, faces=faces, process=False)
+    tri = verts[faces]  # the signed volume's sign, without trimesh's full mass properties
+    if np.einsum("ij,ij->", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) < 0:
         mesh.invert()
     return mesh
