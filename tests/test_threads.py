@@ -1,4 +1,5 @@
 """Thread counts under load (npsr.threads)."""
+import os
 import subprocess
 import sys
 import time
@@ -44,3 +45,13 @@ def test_limited_threads_restores_and_checks(monkeypatch):
         with threads.limited_threads(0):
             pass
     assert torch.get_num_threads() == before
+
+
+def test_import_npsr_asks_torch_for_huge_pages_unless_told_otherwise():
+    """``import npsr`` sets THP_MEM_ALLOC_ENABLE=1 for torch's allocator, and keeps a value the user set."""
+    code = "import os, npsr; print(os.environ.get('THP_MEM_ALLOC_ENABLE'))"
+    env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+    for given, expected in ((None, "1"), ("0", "0")):
+        e = env if given is None else env | {"THP_MEM_ALLOC_ENABLE": given}
+        out = subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == expected

@@ -1,0 +1,120 @@
+"""Three ways to combine the network with a second grid or with the classical field at inference.
+
+    npsr bench ../shared/data/meshes --limit 40 --points 500 1000 25000 --noise 0 --resolution 128 --method npsr dpsr_denoise --out runs/combine_clean
+    python bench/combine.py ../shared/data/meshes --points 500 1000 25000 --out runs/combine_clean
+
+Each variant is the shipped model and pipeline (denoising, points threshold, marching cubes) with
+one change in the field it cuts, at the grid n (128 above):
+
+- ``npsr_twogrid``: the network runs at n/2 only. Its output, trilinearly upsampled, gets the
+  classical detail that the coarse grid misses: ``up(N_c) + s (chi_n - up(chi_c))``, chi the DPSR
+  input channel, s the slope of N_c against chi_c over the voxels near the surface. A seventh of
+  the network's cost at n.
+- ``npsr_lowblend``: the network at n, with its lowest frequencies (those of the n/2 grid) taken
+  from the network run at n/2, where it was trained: ``N_n - up(down(N_n)) + up(N_c)``.
+- ``npsr_hybrid``: which voxels are inside comes from the network (cut at its own points level);
+  where the surface crosses each voxel edge comes from the DPSR channel: marching cubes at 0 on
+  ``sign(N_n - level) * |chi_n|``. Applied to DPSR itself, this is DPSR unchanged.
+
+Rows go to ``OUT/results.csv`` in ``npsr bench``'s format (shapes and seeds as it picks them), so
+``npsr bench`` rows for npsr and dpsr_denoise in the same folder give the comparison; the means are
+written to ``OUT/summary.md``. docs/results.md ("Combining grids at inference") has the figures.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
+import torch
+import torch.nn.functional as F
+
+from npsr.bench import conditions
+from npsr.evaluate import append_row, case_seed, make_input, open_results, summarise, usable_shapes, write_report
+from npsr.extract import threshold
+from npsr.features import make_inputs
+from npsr.metrics import compare_meshes
+from npsr.reconstruct import Reconstructor
+
+VARIANTS = ("npsr_twogrid", "npsr_lowblend", "npsr_hybrid")
+NEAR = 1.0  # voxels near the surface for the slope: |chi_c| under this multiple of its median
+
+
+def _up(t: torch.Tensor, n: int) -> torch.Tensor:
+    """(B, c, c, c) -> (B, n, n, n), trilinear on the cell-centred grid."""
+    return F.interpolate(t[:, None], size=(n, n, n), mode="trilinear", align_corners=False)[:, 0]
+
+
+class Combined(Reconstructor):
+    """The shipped reconstructor with the field of one ``variant``."""
+
+    variant = "npsr_twogrid"
+
+    def level(self, field, threshold_name):
+        return 0.0 if self.variant == "npsr_hybrid" else None
+
+    def _solve(self, p, n, r, progress):
+        k = self.cfg.dpsr_index
+        x = make_inputs(p, n, r, self.cfg)
+        if self.variant == "npsr_hybrid":
+            f = self.model(x)
+            lv = threshold(f[0].numpy(), "points", p.numpy(), n.numpy())
+            mag = x[:, k].abs() + 1e-6  # strictly signed: the network's inside is exactly the mesh's inside
+            return torch.where(f > lv, mag, -mag)
+        xc = make_inputs(p, n, r // 2, self.cfg)
+        nc = self.model(xc)
+        if self.variant == "npsr_lowblend":
+            f = self.model(x)
+            return f + _up(nc, r) - _up(F.avg_pool3d(f[:, None], 2)[:, 0], r)
+        chic = xc[:, k]
+        near = chic.abs() < NEAR * chic.abs().median()
+        a, b = chic[near], nc[near]
+        slope = float(((a - a.mean()) * (b - b.mean())).sum() / ((a - a.mean()) ** 2).sum())
+        return _up(nc, r) + slope * (x[:, k] - _up(chic, r))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("folder")
+    ap.add_argument("--limit", type=int, default=40)
+    ap.add_argument("--points", type=int, nargs="+", default=[500, 1000, 25000])
+    ap.add_argument("--noise", type=float, nargs="+", default=[0.0])
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    logging.getLogger("trimesh").setLevel(logging.ERROR)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    recs = {}
+    for v in a.variants:
+        recs[v] = Combined.load(device="cpu")
+        recs[v].variant = v
+    done, f = open_results(out / "results.csv")
+    with f:
+        for name, gt in usable_shapes(a.folder, a.limit):
+            for cond in conditions(a.points, a.noise):
+                pts = nrm = None
+                for v, rec in recs.items():
+                    if (name, cond.name, v, str(a.resolution)) in done:
+                        continue
+                    if pts is None:
+                        pts, nrm = make_input(gt, cond, case_seed(name, cond))
+                    t = time.perf_counter()
+                    mesh = rec.reconstruct(pts, nrm, a.resolution)
+                    dt = time.perf_counter() - t
+                    s = compare_meshes(mesh, gt)
+                    append_row(f, {"shape": name, "condition": cond.name, "method": v, "resolution": a.resolution,
+                                   "chamfer_l1": f"{s.chamfer_l1:.6f}", "fscore@0.01": f"{s.fscore[0.01]:.5f}",
+                                   "fscore@0.015": f"{s.fscore[0.015]:.5f}", "fscore@0.02": f"{s.fscore[0.02]:.5f}",
+                                   "normal_consistency": f"{s.normal_consistency:.5f}",
+                                   "watertight": bool(mesh.is_watertight), "seconds": f"{dt:.3f}"})
+    summary = summarise(out / "results.csv")
+    write_report(out, "summary.md", summary)
+    print(summary)
+
+
+if __name__ == "__main__":
+    main()
