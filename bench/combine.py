@@ -19,6 +19,12 @@ one change in the field it cuts, at the grid n (128 above):
 Rows go to ``OUT/results.csv`` in ``npsr bench``'s format (shapes and seeds as it picks them), so
 ``npsr bench`` rows for npsr and dpsr_denoise in the same folder give the comparison; the means are
 written to ``OUT/summary.md``. docs/results.md ("Combining grids at inference") has the figures.
+
+    python bench/combine.py --gallery docs/combine --meshes ../shared/data/meshes/cad/fuze.obj ...
+
+draws the sphere, torus and box of ``bench/gallery.py`` and the given meshes at 25 000 clean points
+and 3 000 with noise 0.005 and 0.025, as npsr / the variants / dpsr_denoise / the truth, into
+``OUT/gallery.png``, with the median face-normal angles in ``OUT/smoothness.md``.
 """
 from __future__ import annotations
 
@@ -75,17 +81,74 @@ class Combined(Reconstructor):
         return _up(nc, r) + slope * (x[:, k] - _up(chic, r))
 
 
+def gallery(out: Path, meshes: list[str], variants: list[str], resolution: int, size: int = 224) -> None:
+    """The picture grid and the smoothness table described in the module docstring."""
+    import io
+
+    from PIL import Image
+
+    from gallery import _tile, face_angles, made_shapes
+    from npsr.evaluate import Condition, load_shape
+    from npsr.io import write_atomic
+    from npsr.reconstruct import DPSR
+    conds = (Condition("25000_clean", 25000, 0.0, 0.0), Condition("3000_noise0.005", 3000, 0.005, 0.0),
+             Condition("3000_noise0.025", 3000, 0.025, 0.0))
+    shapes = made_shapes()
+    for m in meshes:
+        gt = load_shape(Path(m))
+        if gt is None:
+            raise SystemExit(f"{m} is not a watertight mesh")
+        shapes[Path(m).stem] = gt
+    methods = {"npsr": Reconstructor.load(device="cpu")}
+    for v in variants:
+        methods[v] = Combined.load(device="cpu")
+        methods[v].variant = v
+    methods["dpsr_denoise"] = DPSR(denoise=3)
+    rows, table = [], ["| shape | condition | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
+    for name, gt in shapes.items():
+        for cond in conds:
+            p, n = make_input(gt, cond, case_seed(name, cond))
+            tiles, cells = [], []
+            for col, method in methods.items():
+                mesh = method.reconstruct(p, n, resolution)
+                cells.append(f"{face_angles(mesh, gt):.2f}")
+                tiles.append(_tile(mesh, f"{col}  {name} {cond.name}", size))
+            tiles.append(_tile(gt, f"truth  {name}", size))
+            row = Image.new("RGB", (size * len(tiles), size), "white")
+            for i, t in enumerate(tiles):
+                row.paste(t, (i * size, 0))
+            rows.append(row)
+            table.append(f"| {name} | {cond.name} | " + " | ".join(cells) + " |")
+            print(table[-1], flush=True)
+    grid = Image.new("RGB", (rows[0].width, size * len(rows)), "white")
+    for i, r in enumerate(rows):
+        grid.paste(r, (0, i * size))
+    buf = io.BytesIO()
+    grid.save(buf, format="PNG", optimize=True)
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "gallery.png", buf.getvalue())
+    write_atomic(out / "smoothness.md", (f"Median angle (degrees) between output face normals and the true normals, "
+                                         f"{resolution}³ (`python bench/combine.py --gallery {out} --meshes "
+                                         f"{' '.join(meshes)}`).\n\n" + "\n".join(table) + "\n").encode())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("folder")
+    ap.add_argument("folder", nargs="?")
+    ap.add_argument("--gallery", metavar="OUT", help="draw the picture grid into OUT instead of scoring")
+    ap.add_argument("--meshes", nargs="*", default=[])
     ap.add_argument("--limit", type=int, default=40)
     ap.add_argument("--points", type=int, nargs="+", default=[500, 1000, 25000])
     ap.add_argument("--noise", type=float, nargs="+", default=[0.0])
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
-    ap.add_argument("--out", required=True)
+    ap.add_argument("--out")
     a = ap.parse_args()
     logging.getLogger("trimesh").setLevel(logging.ERROR)
+    if a.gallery:
+        return gallery(Path(a.gallery), a.meshes, a.variants, a.resolution)
+    if not (a.folder and a.out):
+        ap.error("scoring needs a folder and --out")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     recs = {}
