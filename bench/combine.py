@@ -83,50 +83,21 @@ class Combined(Reconstructor):
 
 def gallery(out: Path, meshes: list[str], variants: list[str], resolution: int, size: int = 224) -> None:
     """The picture grid and the smoothness table described in the module docstring."""
-    import io
-
-    from PIL import Image
-
-    from gallery import _tile, face_angles, made_shapes
-    from npsr.evaluate import Condition, load_shape
+    from gallery import draw_grid, made_shapes
+    from npsr.evaluate import Condition
     from npsr.io import write_atomic
     from npsr.reconstruct import DPSR
     conds = (Condition("25000_clean", 25000, 0.0, 0.0), Condition("3000_noise0.005", 3000, 0.005, 0.0),
              Condition("3000_noise0.025", 3000, 0.025, 0.0))
-    shapes = made_shapes()
-    for m in meshes:
-        gt = load_shape(Path(m))
-        if gt is None:
-            raise SystemExit(f"{m} is not a watertight mesh")
-        shapes[Path(m).stem] = gt
+    shapes = made_shapes(meshes)
     methods = {"npsr": Reconstructor.load(device="cpu")}
     for v in variants:
         methods[v] = Combined.load(device="cpu")
         methods[v].variant = v
     methods["dpsr_denoise"] = DPSR(denoise=3)
-    rows, table = [], ["| shape | condition | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
-    for name, gt in shapes.items():
-        for cond in conds:
-            p, n = make_input(gt, cond, case_seed(name, cond))
-            tiles, cells = [], []
-            for col, method in methods.items():
-                mesh = method.reconstruct(p, n, resolution)
-                cells.append(f"{face_angles(mesh, gt):.2f}")
-                tiles.append(_tile(mesh, f"{col}  {name} {cond.name}", size))
-            tiles.append(_tile(gt, f"truth  {name}", size))
-            row = Image.new("RGB", (size * len(tiles), size), "white")
-            for i, t in enumerate(tiles):
-                row.paste(t, (i * size, 0))
-            rows.append(row)
-            table.append(f"| {name} | {cond.name} | " + " | ".join(cells) + " |")
-            print(table[-1], flush=True)
-    grid = Image.new("RGB", (rows[0].width, size * len(rows)), "white")
-    for i, r in enumerate(rows):
-        grid.paste(r, (0, i * size))
-    buf = io.BytesIO()
-    grid.save(buf, format="PNG", optimize=True)
+    png, table = draw_grid(shapes, conds, methods, resolution, size)
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "gallery.png", buf.getvalue())
+    write_atomic(out / "gallery.png", png)
     write_atomic(out / "smoothness.md", (f"Median angle (degrees) between output face normals and the true normals, "
                                          f"{resolution}³ (`python bench/combine.py --gallery {out} --meshes "
                                          f"{' '.join(meshes)}`).\n\n" + "\n".join(table) + "\n").encode())

@@ -32,12 +32,18 @@ CONDITIONS = (Condition("25000_clean", 25000, 0.0, 0.0), Condition("3000_noise0.
 COLUMNS = ("npsr", "dpsr_denoise", "spsr")
 
 
-def made_shapes() -> dict[str, trimesh.Trimesh]:
-    """The three analytic test shapes, in the unit box."""
+def made_shapes(meshes: list[str] = ()) -> dict[str, trimesh.Trimesh]:
+    """The three analytic test shapes, in the unit box, then each of the watertight mesh files
+    ``meshes`` by its file stem (a file that is not one ends the run with a message)."""
     shapes = {"sphere": trimesh.creation.icosphere(6, radius=0.5), "torus": trimesh.creation.torus(0.35, 0.15, 128, 64),
               "box": trimesh.creation.box((1.0, 0.7, 0.5))}
     for m in shapes.values():
         m.vertices, _, _ = to_unit_cube(m.vertices)
+    for m in meshes:
+        gt = load_shape(Path(m))
+        if gt is None:
+            raise SystemExit(f"{m} is not a watertight mesh")
+        shapes[Path(m).stem] = gt
     return shapes
 
 
@@ -57,6 +63,34 @@ def _tile(mesh, label: str, size: int) -> Image.Image:
     return img
 
 
+def draw_grid(shapes: dict[str, trimesh.Trimesh], conditions, methods: dict, resolution: int,
+              size: int) -> tuple[bytes, list[str]]:
+    """One row of tiles per shape and condition (each method's mesh, then the truth) as PNG bytes, and
+    the markdown table of their median face-normal angles (``face_angles``), printed row by row."""
+    rows, table = [], ["| shape | condition | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
+    for name, gt in shapes.items():
+        for cond in conditions:
+            p, n = make_input(gt, cond, case_seed(name, cond))
+            tiles, cells = [], []
+            for col, method in methods.items():
+                mesh = method.reconstruct(p, n, resolution)
+                cells.append(f"{face_angles(mesh, gt):.2f}")
+                tiles.append(_tile(mesh, f"{col}  {name} {cond.name}", size))
+            tiles.append(_tile(gt, f"truth  {name}", size))
+            row = Image.new("RGB", (size * len(tiles), size), "white")
+            for i, t in enumerate(tiles):
+                row.paste(t, (i * size, 0))
+            rows.append(row)
+            table.append(f"| {name} | {cond.name} | " + " | ".join(cells) + " |")
+            print(table[-1], flush=True)
+    grid = Image.new("RGB", (rows[0].width, size * len(rows)), "white")
+    for i, r in enumerate(rows):
+        grid.paste(r, (0, i * size))
+    buf = io.BytesIO()
+    grid.save(buf, format="PNG", optimize=True)
+    return buf.getvalue(), table
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="docs/gallery")
@@ -72,38 +106,12 @@ def main() -> None:
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    shapes = made_shapes()
-    for m in a.meshes:
-        gt = load_shape(Path(m))
-        if gt is None:
-            raise SystemExit(f"{m} is not a watertight mesh")
-        shapes[Path(m).stem] = gt
+    shapes = made_shapes(a.meshes)
     methods = {name: make_method(name, a.weights) for name in COLUMNS}
     if a.compare:
         methods = {"npsr": methods.pop("npsr"), f"npsr {Path(a.compare).parent.name}": make_method("npsr", a.compare), **methods}
-    cols = list(methods)
-    rows, table = [], ["| shape | condition | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
-    for name, gt in shapes.items():
-        for cond in conditions:
-            p, n = make_input(gt, cond, case_seed(name, cond))
-            tiles, cells = [], []
-            for col, method in methods.items():
-                mesh = method.reconstruct(p, n, a.resolution)
-                cells.append(f"{face_angles(mesh, gt):.2f}")
-                tiles.append(_tile(mesh, f"{col}  {name} {cond.name}", a.size))
-            tiles.append(_tile(gt, f"truth  {name}", a.size))
-            row = Image.new("RGB", (a.size * len(tiles), a.size), "white")
-            for i, t in enumerate(tiles):
-                row.paste(t, (i * a.size, 0))
-            rows.append(row)
-            table.append(f"| {name} | {cond.name} | " + " | ".join(cells) + " |")
-            print(table[-1], flush=True)
-    grid = Image.new("RGB", (rows[0].width, a.size * len(rows)), "white")
-    for i, r in enumerate(rows):
-        grid.paste(r, (0, i * a.size))
-    buf = io.BytesIO()
-    grid.save(buf, format="PNG", optimize=True)
-    write_atomic(out / "gallery.png", buf.getvalue())
+    png, table = draw_grid(shapes, conditions, methods, a.resolution, a.size)
+    write_atomic(out / "gallery.png", png)
     text = (f"Median angle (degrees) between output face normals and the true normals, {a.resolution}³ "
             f"(`python bench/gallery.py --out {a.out}" + (f" --meshes {' '.join(a.meshes)}" if a.meshes else "")
             + (f" --weights {a.weights}" if a.weights else "") + (f" --compare {a.compare}" if a.compare else "")

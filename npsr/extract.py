@@ -103,13 +103,13 @@ def _near_band(occ: np.ndarray, lo: float, hi: float, points: np.ndarray, voxels
     if voxels >= 1.5 * math.sqrt(3.0):  # a band voxel among the 27 around the nearest centre is near enough
         ring = _dilate(band, 1)
         found = ((u >= -0.5) & (u <= n - 0.5)).all(axis=1) & ring[centre[:, 0], centre[:, 1], centre[:, 2]]
-    r = int(math.ceil(voxels)) + 1
-    grid = np.arange(-r, r + 1)
-    ball = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), axis=-1).reshape(-1, 3)
-    # a band voxel within ``voxels`` of a point lies within voxels + sqrt(3) / 2 of its nearest centre
-    ball = ball[(ball ** 2).sum(axis=1) <= (voxels + 0.5 * math.sqrt(3.0)) ** 2]
     left = np.flatnonzero(~found)
     if len(left):  # drop the points with no band voxel in the blocks around them, then look around the rest
+        r = int(math.ceil(voxels)) + 1
+        grid = np.arange(-r, r + 1)
+        ball = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), axis=-1).reshape(-1, 3)
+        # a band voxel within ``voxels`` of a point lies within voxels + sqrt(3) / 2 of its nearest centre
+        ball = ball[(ball ** 2).sum(axis=1) <= (voxels + 0.5 * math.sqrt(3.0)) ** 2]
         b = _BAND_BLOCK
         m = -(-n // b) * b  # the grid padded to whole blocks
         blocks = np.pad(band, [(0, m - n)] * 3).reshape(m // b, b, m // b, b, m // b, b).any(axis=(1, 3, 5))
