@@ -144,7 +144,8 @@ def main() -> None:
     lines += [f"- {o}, {c}: " + (", ".join(f"{name} {v:.3f}" for name, v in rows if v > 0.05) or "none")
               for (o, c), rows in excess.items()]
     mesh, _, _ = generated_mesh(7)
-    lines += ["", "Time of `oriented_normals` (estimation and orientation, k = 16) on generated shape 7, median of 3:", "",
+    lines += ["", "Time of `oriented_normals` (estimation, orientation and sharpening, k = 16) on generated shape 7, "
+              "median of 3:", "",
               "| points | " + " | ".join(f"{o} (s)" for o in ORIENT_METHODS) + " |", "|---|" + "---|" * len(ORIENT_METHODS)]
     for count in (10_000, 200_000):
         p, _ = uniform_sample(mesh, count, np.random.default_rng(0))
@@ -157,6 +158,8 @@ def main() -> None:
                 ts.append(time.perf_counter() - t)
             cells.append(f"{np.median(ts):.2f}")
         lines.append(f"| {count} | " + " | ".join(cells) + " |")
+    lines += ["", "What these shares leave out, the cases no method can sign, and the ideas measured and not adopted "
+              "are in docs/orientation_notes.md (written by hand; this file is rewritten by the bench)."]
     text = "\n".join(lines) + "\n"
     write_atomic(a.out, text.encode())
     print(text)

@@ -15,7 +15,8 @@ KD-tree) and returns the eigenvector of the smallest eigenvalue of their covaria
 from ``VIEWS`` directions around it each see the points nearest to them, and a point seen
 from a direction must face it. The views vote, and the votes are then spread along each
 smooth sheet of the cloud to the points no view saw (docs/design.md says why this beats
-propagation on thin walls).
+propagation on thin walls). Faces no view reaches at all (the inner walls of a closed cavity)
+are signed by the winding number they imply (``unseen_wall_votes``).
 
 Units are those of the points; nothing is normalised here.
 """
@@ -38,6 +39,12 @@ MIN_COS = 0.1       # views more grazing than this (|n . d|) do not vote
 SHEET_OFFSET = 0.5  # spacings off each other's tangent planes within which neighbours share a sheet
 SPREAD = 0.5        # weight of the neighbours' evidence against a point's own votes
 SPREAD_STEPS = 30
+FACE_OFFSET = 0.2   # the face patches of the unseen-wall check: neighbours this many spacings ...
+FACE_COS = 0.98     # ... off each other's tangent planes, with normals at most 11 degrees apart
+UNSEEN = 0.25       # a patch is unseen when its view votes per point are under this share of the median
+UNSEEN_MIN = 10     # ... and it has at least this many points
+WIND_MARGIN = 0.05  # an unseen group keeps its spread sign unless one sign strays this much less
+WIND_RESOLUTION = 64
 
 
 def _centred(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -261,7 +268,9 @@ def orient_by_views(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K,
     the evidence spread along smooth sheets: ``e = votes + SPREAD * A e`` iterated, where A averages
     the neighbours that lie within ``SHEET_OFFSET`` spacings of each other's tangent planes,
     signed by the agreement of their normals (the other side of a thin wall is not a neighbour).
-    ``neighbours``: (N, k) kNN indices, each point first. Returns new (N, 3) normals."""
+    Faces that no view saw are then signed by the winding number they imply
+    (``unseen_wall_votes``) and spread again. ``neighbours``: (N, k) kNN indices, each point
+    first. Returns new (N, 3) normals."""
     from scipy.sparse import diags
     p = np.asarray(points, dtype=np.float64)
     n = np.array(normals, dtype=np.float64)
@@ -280,8 +289,149 @@ def orient_by_views(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K,
     a = coo_matrix((weight, (rows, cols)), shape=(len(p), len(p))).tocsr()
     a = (a + a.T) * 0.5
     a = diags(1.0 / np.maximum(np.asarray(abs(a).sum(axis=1)).ravel(), 1e-12)) @ a
+    e = _spread(a, votes)
+    decided = unseen_wall_votes(p, n * np.sign(e + (e == 0))[:, None], n, idx, spacing, votes)
+    if decided is not None:
+        e = _spread(a, decided)
+    n[e < 0] *= -1
+    return n
+
+
+def _spread(a, votes: np.ndarray) -> np.ndarray:
+    """(N,) evidence ``e = votes + SPREAD * a e``, iterated ``SPREAD_STEPS`` times (a: (N, N) sparse)."""
     e = votes.copy()
     for _ in range(SPREAD_STEPS):
         e = votes + SPREAD * (a @ e)
-    n[e < 0] *= -1
-    return n
+    return e
+
+
+def _tree_signs(graph) -> tuple[np.ndarray, np.ndarray]:
+    """Consistent signs over a symmetric (M, M) sparse graph of +-1 entries (+1: the same sign).
+
+    Returns ((M,) component labels, (M,) signs +-1): each node's sign is the product of the
+    entries along a breadth-first tree from its component's first node, by pointer doubling.
+    """
+    m = graph.shape[0]
+    count, label = connected_components(graph, directed=False)
+    first = np.unique(label, return_index=True)[1]
+    g = graph.tocoo()
+    rows = np.concatenate([g.row, np.full(count, m), first])
+    cols = np.concatenate([g.col, first, np.full(count, m)])
+    vals = np.concatenate([g.data, np.ones(2 * count)])
+    tree = coo_matrix((vals, (rows, cols)), shape=(m + 1, m + 1)).tocsr()
+    _, pred = breadth_first_order(tree, m, directed=False, return_predecessors=True)
+    pred[m] = m
+    sign = np.ones(m + 1)
+    sign[:m] = np.sign(np.asarray(tree[np.arange(m), pred[:m]]).ravel())
+    up = pred.copy()
+    while (up != m).any():
+        sign *= np.where(up != m, sign[up], 1.0)
+        up = up[up]
+    return label, sign[:m]
+
+
+def unseen_wall_votes(points: np.ndarray, oriented: np.ndarray, normals: np.ndarray, neighbours: np.ndarray,
+                      spacing: float, votes: np.ndarray) -> np.ndarray | None:
+    """Votes for the faces that no view saw, signed by the winding number they imply.
+
+    Inside a closed cavity (a hollow box of thin plates) no view reaches the inner walls, and
+    views that glimpse them through the gaps of a sparse front sheet vote both ways. Such faces
+    are found as patches (neighbours within ``FACE_OFFSET`` spacings of each other's planes,
+    normals within ``FACE_COS``) whose view votes are a small share of the cloud's. Patches that
+    meet at an edge are linked, since both normals must point to the same side of the edge,
+    so a cavity's walls are signed together. Each linked group takes the sign whose winding
+    field (area-weighted normals through DPSR: 0 outside, 1 inside a closed outward surface)
+    strays less from [0, 1]: walls that face into the cavity leave it at 0, walls that face
+    out of it raise it to 2. A group whose two signs differ by less than ``WIND_MARGIN`` keeps
+    its spread sign.
+
+    Args:
+        points: (N, 3); oriented: (N, 3) normals signed by the spread views; normals: (N, 3) PCA
+        normals; neighbours: (N, k) kNN indices, each point first; votes: (N,) ``view_votes``.
+    Returns:
+        (N,) votes, the decided groups' points replaced by +-median |vote| along ``normals``,
+        or None when nothing was decided.
+    """
+    n = len(points)
+    k = neighbours.shape[1]
+    rows, cols = np.repeat(np.arange(n), k - 1), neighbours[:, 1:].ravel()
+    d = points[cols] - points[rows]
+    dot = np.einsum("ni,ni->n", normals[rows], normals[cols])
+    off = np.maximum(np.abs(np.einsum("ni,ni->n", d, normals[rows])), np.abs(np.einsum("ni,ni->n", d, normals[cols])))
+    face = (off <= FACE_OFFSET * spacing) & (np.abs(dot) >= FACE_COS)
+    g = coo_matrix((np.sign(dot[face]), (rows[face], cols[face])), shape=(n, n)).tocsr()
+    label, t = _tree_signs(((g + g.T) / 2).sign())       # t: one consistent sign per patch
+    size = np.bincount(label)
+    ref = float(np.median(np.abs(votes)))
+    unseen = np.flatnonzero((size >= UNSEEN_MIN) & (np.bincount(label, np.abs(votes)) < UNSEEN * ref * size))
+    if len(unseen) == 0 or ref <= 0:
+        return None
+    slot = np.full(len(size), -1)
+    slot[unseen] = np.arange(len(unseen))
+    # patches meeting at an edge: each normal points to the same side of the other's point
+    m = (slot[label[rows]] >= 0) & (slot[label[cols]] >= 0) & (label[rows] != label[cols])
+    ni, nj = t[rows[m], None] * normals[rows[m]], t[cols[m], None] * normals[cols[m]]
+    length = np.linalg.norm(d[m], axis=1)
+    a, b = np.einsum("ni,ni->n", d[m], ni), -np.einsum("ni,ni->n", d[m], nj)
+    edge = (np.abs(a) > 0.2 * length) & (np.abs(b) > 0.2 * length)
+    pa, pb = slot[label[rows[m][edge]]], slot[label[cols[m][edge]]]
+    u = len(unseen)
+    agree = coo_matrix((np.sign(a * b)[edge], (pa, pb)), shape=(u, u)).tocsr()
+    pairs = coo_matrix((np.ones(edge.sum()), (pa, pb)), shape=(u, u)).tocsr()
+    agree, pairs = (agree + agree.T).tocoo(), pairs + pairs.T
+    both = np.asarray(pairs[agree.row, agree.col]).ravel()
+    strong = (np.abs(agree.data) >= 3) & (np.abs(agree.data) >= 0.5 * both)
+    link = coo_matrix((np.sign(agree.data[strong]), (agree.row[strong], agree.col[strong])), shape=(u, u)).tocsr()
+    group, rel = _tree_signs(link)
+    along = np.zeros(n)                                   # each unseen point's sign within its group
+    inside = slot[label] >= 0
+    along[inside] = t[inside] * rel[slot[label[inside]]]
+    field = _winding_fields(points, normals, neighbours, spacing)
+    rest = field(np.flatnonzero(~inside), oriented[~inside])
+    out = votes.copy()
+    decided = False
+    for gi in range(group.max() + 1):
+        members = inside & (group[np.maximum(slot[label], 0)] == gi)
+        own = field(np.flatnonzero(members), along[members, None] * normals[members])
+        stray = [_stray(rest + s * own) for s in (1.0, -1.0)]
+        if abs(stray[0] - stray[1]) < WIND_MARGIN * max(stray):
+            continue
+        out[members] = (1.0 if stray[0] < stray[1] else -1.0) * along[members] * ref
+        decided = True
+    return out if decided else None
+
+
+def _winding_fields(points: np.ndarray, normals: np.ndarray, neighbours: np.ndarray, spacing: float):
+    """A function of (M,) point indices and their (M, 3) signed normals -> the (r, r, r) winding
+    field those points imply at ``WIND_RESOLUTION``.
+
+    Each normal is weighted by its point's share of the surface (the area of the disc to its k-th
+    neighbour over the neighbours on its own sheet), so a closed outward surface reads 1 inside.
+    The field is linear in the normals, up to a constant (``_stray`` takes the border as 0).
+    """
+    import torch
+    from .grid import UnitBox
+    from .poisson import solve_spectrum
+    from .rasterize import divergence_spectrum
+    box = UnitBox.fit(points)
+    rel = points[neighbours[:, 1:]] - points[:, None]
+    sheet = (np.abs(np.einsum("nkj,nj->nk", rel, normals)) <= SHEET_OFFSET * spacing).sum(axis=1)
+    area = np.pi * (rel ** 2).sum(axis=2).max(axis=1) / (1 + sheet) * box.scale ** 2
+    p = torch.as_tensor(box.forward(points), dtype=torch.float32)
+    r = WIND_RESOLUTION
+
+    def field(which: np.ndarray, signed: np.ndarray):
+        v = torch.as_tensor(signed * area[which, None], dtype=torch.float32)
+        with torch.inference_mode():
+            return -solve_spectrum(divergence_spectrum(p[which], v, r, 1.0 / r), r)[0]
+    return field
+
+
+def _stray(w) -> float:
+    """How far an (r, r, r) winding field strays from [0, 1] once its border level is taken as 0:
+    the mean of its excess either side."""
+    import torch
+    border = torch.cat([w[0].ravel(), w[-1].ravel(), w[:, 0].ravel(), w[:, -1].ravel(),
+                        w[:, :, 0].ravel(), w[:, :, -1].ravel()])
+    w = w - border.median()
+    return float((torch.relu(w - 1) + torch.relu(-w)).mean())

@@ -251,6 +251,67 @@ def test_views_against_a_slow_reference_of_the_hidden_test():
     assert np.allclose(fast, slow)
 
 
+def _hollow_box(wall=0.016):
+    """A closed box of plates ``wall`` thick around a closed cavity: no view sees the inner walls."""
+    ext = np.array([1.0, 0.62, 0.52])
+    inner = trimesh.creation.box(ext - 2 * wall)
+    inner.invert()
+    return trimesh.util.concatenate([trimesh.creation.box(ext), inner])
+
+
+def test_unseen_cavity_walls_are_signed_by_their_winding(monkeypatch):
+    """At 3 000 points the plates are under a point spacing thick: views glimpse the inner walls
+    through the gaps of the outer sheet and vote both ways, and the spread points them all out
+    (a cavity of winding number 2). The unseen-wall check turns them into the cavity."""
+    import npsr.normals as nm
+    from npsr.sampling import poisson_disk_sample
+    p, n = poisson_disk_sample(_hollow_box(), 3000, np.random.default_rng(0), smooth_normals=False)
+    idx = nm.knn_neighbours(p, 16)
+    pca = nm.estimate_normals(p, 16, neighbours=idx)
+
+    def wrong() -> float:
+        return float((np.einsum("ni,ni->n", nm.orient_by_views(p, pca, 16, neighbours=idx), n) < 0).mean())
+    assert wrong() < 0.08
+    monkeypatch.setattr(nm, "UNSEEN", 0.0)  # no patch counts as unseen: the views and the spread alone
+    assert wrong() > 0.3
+
+
+def test_tree_signs_against_a_slow_walk():
+    """_tree_signs' pointer doubling against a plain breadth-first walk that multiplies the signs."""
+    from collections import deque
+    from scipy.sparse import coo_matrix
+    from npsr.normals import _tree_signs
+    rng = np.random.default_rng(3)
+    m = 300
+    truth = rng.choice([-1.0, 1.0], m)
+    rows = rng.integers(0, m, 400)
+    cols = rng.integers(0, m, 400)
+    keep = rows != cols
+    rows, cols = rows[keep], cols[keep]
+    g = coo_matrix((truth[rows] * truth[cols], (rows, cols)), shape=(m, m)).tocsr()
+    g = g.maximum(g.T) + g.minimum(g.T)  # symmetric: each edge +-1 both ways
+    label, sign = _tree_signs(g)
+    slow = np.zeros(m)
+    adj = [[] for _ in range(m)]
+    for r, c, v in zip(*g.nonzero(), np.asarray(g[g.nonzero()]).ravel()):
+        adj[r].append((c, v))
+    for root in range(m):
+        if slow[root]:
+            continue
+        slow[root] = 1.0
+        todo = deque([root])
+        while todo:
+            u = todo.popleft()
+            for v, s in adj[u]:
+                if not slow[v]:
+                    slow[v] = slow[u] * s
+                    todo.append(v)
+    assert np.array_equal(sign, slow)
+    for c in np.unique(label):  # a consistent graph: each component is the truth up to one sign
+        part = label == c
+        assert abs((sign[part] * truth[part]).sum()) == part.sum()
+
+
 def test_orient_flag(tmp_path, capsys):
     p, _ = _samples(_tray(), 3000)
     np.savetxt(tmp_path / "t.xyz", p)
