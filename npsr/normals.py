@@ -228,7 +228,6 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64)
     votes = np.zeros(len(p))
-    itself = np.arange(len(p))
     reach = (HIDE_RADIUS * spacing) ** 2
     for d in view_directions(views):
         a = np.cross(d, [1.0, 0.0, 0.0] if abs(d[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -241,21 +240,24 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
         iv -= iv.min() - 1
         width = int(iv.max()) + 2
         pixel = iu * width + iv
-        order = np.lexsort((depth, pixel))
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = pixel[order][1:] != pixel[order][:-1]
-        front = np.full((int(iu.max()) + 2) * width, -1, dtype=np.int64)
-        front[pixel[order][first]] = order[first]
+        size = (int(iu.max()) + 2) * width
+        nearest = np.full(size, np.inf)
+        np.minimum.at(nearest, pixel, depth)
+        tie = np.flatnonzero(depth == nearest[pixel])
+        front = np.full(size, len(p))
+        np.minimum.at(front, pixel[tie], tie)                # the lowest index among equal depths
+        filled = front < len(p)
+        fu, fv, fd = (np.full(size, np.nan) for _ in range(3))  # NaN: an empty pixel hides nothing
+        fu[filled], fv[filled], fd[filled] = u[front[filled]], v[front[filled]], depth[front[filled]]
         c, nu, nv = n @ d, n @ a, n @ b
         toward = -np.sign(c)                                 # turns each normal towards the viewer
         hidden = np.zeros(len(p), dtype=bool)
         for du in (-1, 0, 1):
             for dv in (-1, 0, 1):
-                f = front[pixel + du * width + dv]
-                f = np.where(f >= 0, f, itself)              # an empty pixel hides nothing
-                gu, gv = u[f] - u, v[f] - v
+                q = pixel + du * width + dv
+                gu, gv = fu[q] - u, fv[q] - v
                 near = gu * gu + gv * gv <= reach
-                ahead = toward * (gu * nu + gv * nv + (depth[f] - depth) * c) > HIDE_OFFSET * spacing
+                ahead = toward * (gu * nu + gv * nv + (fd[q] - depth) * c) > HIDE_OFFSET * spacing
                 hidden |= near & ahead
         seen = ~hidden & (np.abs(c) > MIN_COS)
         votes[seen] -= c[seen]
