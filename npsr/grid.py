@@ -105,3 +105,10 @@ def grid_centers(n: int, device=None, dtype=torch.float32) -> torch.Tensor:
     """Voxel centres of the n^3 grid, box units: (n, n, n, 3) in ``dtype``."""
     c = index_to_box(torch.arange(n, device=device, dtype=dtype), n)
     return torch.stack(torch.meshgrid(c, c, c, indexing="ij"), dim=-1)
+
+
+def border_layer(field: torch.Tensor) -> torch.Tensor:
+    """The voxels of the outer layer of an (n, n, n) grid, as one 1-D tensor (edges and corners
+    repeated): the level far outside every surface in the padded box."""
+    return torch.cat([field[0].ravel(), field[-1].ravel(), field[:, 0].ravel(), field[:, -1].ravel(),
+                      field[:, :, 0].ravel(), field[:, :, -1].ravel()])

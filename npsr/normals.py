@@ -388,12 +388,13 @@ def unseen_wall_votes(points: np.ndarray, oriented: np.ndarray, normals: np.ndar
     along = np.zeros(n)                                   # each unseen point's sign within its group
     inside = slot[label] >= 0
     along[inside] = t[inside] * rel[slot[label[inside]]]
+    group_of = np.where(inside, group[np.maximum(slot[label], 0)], -1)   # (N,) -1 off the unseen patches
     field = _winding_fields(points, normals, neighbours, spacing)
     rest = field(np.flatnonzero(~inside), oriented[~inside])
     out = votes.copy()
     decided = False
     for gi in range(group.max() + 1):
-        members = inside & (group[np.maximum(slot[label], 0)] == gi)
+        members = group_of == gi
         own = field(np.flatnonzero(members), along[members, None] * normals[members])
         stray = [_stray(rest + s * own) for s in (1.0, -1.0)]
         if abs(stray[0] - stray[1]) < WIND_MARGIN * max(stray):
@@ -433,7 +434,6 @@ def _stray(w) -> float:
     """How far an (r, r, r) winding field strays from [0, 1] once its border level is taken as 0:
     the mean of its excess either side."""
     import torch
-    border = torch.cat([w[0].ravel(), w[-1].ravel(), w[:, 0].ravel(), w[:, -1].ravel(),
-                        w[:, :, 0].ravel(), w[:, :, -1].ravel()])
-    w = w - border.median()
+    from .grid import border_layer
+    w = w - border_layer(w).median()
     return float((torch.relu(w - 1) + torch.relu(-w)).mean())

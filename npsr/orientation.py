@@ -90,14 +90,13 @@ def border_reads_inside(points: np.ndarray, normals: np.ndarray, extent: float =
     normals, any units.
     """
     import torch
-    from .grid import UnitBox
+    from .grid import UnitBox, border_layer
     from .poisson import dpsr
     r = BORDER_RESOLUTION
     p = torch.as_tensor(UnitBox.fit(points, extent).forward(points), dtype=torch.float32)
     with torch.inference_mode():
         chi = dpsr(p, torch.as_tensor(normals, dtype=torch.float32), r, 1.0 / r)[0]
-    border = torch.cat([chi[0].ravel(), chi[-1].ravel(), chi[:, 0].ravel(), chi[:, -1].ravel(),
-                        chi[:, :, 0].ravel(), chi[:, :, -1].ravel()])
+    border = border_layer(chi)
     return bool((border > 0).double().mean() > BORDER_SHARE)
 
 
