@@ -1,6 +1,9 @@
 """The Fourier Neural Operator of nPSR (paper 3.2), in one file.
 
 lifting (Linear) -> 4 Fourier blocks -> projection (Linear, GELU, Linear).
+With ``local`` the lifting also reads each field channel's slope |grad f| and curvature
+(the 7-point Laplacian), in voxel units: what the pointwise layers need to place a ramp a
+fixed number of voxels wide, and what 8 global modes cannot resolve.
 A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the last.
 With ``residual`` the projection is a correction to the classical solution: the output is
 ``0.5 + a * chi + projection``, where chi is the DPSR input channel (unit RMS, 0 at the
@@ -43,6 +46,7 @@ class FNOConfig:
     residual: bool = False          # output 0.5 + a * (DPSR channel) + network: the network learns a correction
     high_modes: int = 0             # frequencies up to +-high_modes also mixed, by a rank-``rank`` weight (0: none)
     rank: int = 0                   # rank of that low-rank (CP) weight
+    local: bool = False             # the lifting also reads the field channels' slope and curvature
 
     # the bounds of every field (checks.check_fields): a value outside them is an NpsrError naming it
     SPEC = {"width": ("int", 1, 1024), "modes": ("int", 1, 64), "blocks": ("int", 1, 32),
@@ -51,7 +55,7 @@ class FNOConfig:
             "coords": ("bool",), "sigma": ("float", 0.0, 0.25), "sigma_voxels": ("float", 0.0, 64.0),
             "sigma_noise": ("float", 0.0, 100.0), "block": ("str", ("fourier", "conv3d")),
             "extent": ("float", 0.0, 1.0, True), "residual": ("bool",), "high_modes": ("int", 0, 64),
-            "rank": ("int", 0, 4096)}
+            "rank": ("int", 0, 4096), "local": ("bool",)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -67,6 +71,11 @@ class FNOConfig:
     def in_channels(self) -> int:
         field = {"normals": 3, "indicator": 0}.get(self.input_kind, 1)
         return field + int(self.has_dpsr) + 3 * int(self.coords)
+
+    @property
+    def field_channels(self) -> int:
+        """Input channels before the coordinates (those whose slope and curvature ``local`` reads)."""
+        return self.in_channels - 3 * int(self.coords)
 
     @property
     def has_dpsr(self) -> bool:
@@ -119,6 +128,8 @@ class FNO3d(nn.Module):
         self.cfg = cfg
         w = cfg.width
         self.lift = nn.Linear(cfg.in_channels, w)
+        if cfg.local:
+            self.local = nn.Linear(2 * cfg.field_channels, w, bias=False)
         if cfg.block == "fourier":
             self.spectral = nn.ModuleList(SpectralConv3d(w, w, cfg.modes, cfg.high_modes, cfg.rank)
                                           for _ in range(cfg.blocks))
@@ -137,6 +148,28 @@ class FNO3d(nn.Module):
                 raise ValueError("residual needs the DPSR channel (dpsr_channel or input_kind 'indicator')")
             self.res_scale = nn.Parameter(torch.tensor(0.5))
 
+    @staticmethod
+    def _slope_and_curvature(fp: torch.Tensor) -> torch.Tensor:
+        """(B, F, X+2, Y+2, Z+2) fields with a one-voxel border -> (B, 2F, X, Y, Z): |grad f| by
+        central differences, then the 7-point Laplacian, per voxel."""
+        c = fp[:, :, 1:-1, 1:-1, 1:-1]
+        ends = [(fp[:, :, 2:, 1:-1, 1:-1], fp[:, :, :-2, 1:-1, 1:-1]), (fp[:, :, 1:-1, 2:, 1:-1], fp[:, :, 1:-1, :-2, 1:-1]),
+                (fp[:, :, 1:-1, 1:-1, 2:], fp[:, :, 1:-1, 1:-1, :-2])]
+        slope = torch.sqrt(sum(((hi - lo) * 0.5) ** 2 for hi, lo in ends))
+        curvature = sum(hi + lo for hi, lo in ends) - 6.0 * c
+        return torch.cat([slope, curvature], dim=1)
+
+    def _local(self, fields: torch.Tensor, add: torch.Tensor) -> torch.Tensor:
+        """``add`` (B, width, X, Y, Z) plus the ``local`` layer of the padded fields' slope and curvature."""
+        f = self._slope_and_curvature(fields)
+        b = f.shape[0]
+        return add.reshape(b, add.shape[1], -1).baddbmm(self.local.weight.expand(b, -1, -1),
+                                                        f.reshape(b, f.shape[1], -1)).view(add.shape)
+
+    def _padded_fields(self, x: torch.Tensor) -> torch.Tensor:
+        """The field channels of (B, C, X, Y, Z) ``x`` with their border voxels repeated once."""
+        return torch.nn.functional.pad(x[:, :self.cfg.field_channels], (1,) * 6, mode="replicate")
+
     def _add_residual(self, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """(B, X, Y, Z) projection + 0.5 + a * (B, X, Y, Z) DPSR channel of ``x`` (the same slab)."""
         return out + (0.5 + self.res_scale * x[:, self.cfg.dpsr_index])
@@ -149,6 +182,8 @@ class FNO3d(nn.Module):
     def _forward_full(self, x: torch.Tensor) -> torch.Tensor:
         """The plain forward pass, with autograd (training, gradients of the occupancy)."""
         v = pointwise(self.lift, x)
+        if self.cfg.local:
+            v = self._local(self._padded_fields(x), v)
         for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
             v = self.act(pointwise(skip, v, add=spec(v)))
             if i < len(self.spectral) - 1:
@@ -174,6 +209,13 @@ class FNO3d(nn.Module):
             flat = x[:, :, s * step:(s + 1) * step].reshape(b, x.shape[1], -1)
             torch.bmm(self.lift.weight.expand(b, -1, -1), flat, out=v[s].view(b, w, -1))
             v[s].view(b, w, -1).add_(self.lift.bias[None, :, None])
+        if self.cfg.local:
+            xp = self._padded_fields(x)
+            wl = self.local.weight.expand(b, -1, -1)
+            for s in range(s_count):
+                f = self._slope_and_curvature(xp[:, :, s * step:(s + 1) * step + 2])
+                v[s].view(b, w, -1).baddbmm_(wl, f.reshape(b, f.shape[1], -1))
+            del xp
         tmp = x.new_empty(b, w, step, ny, nz)
         for spec, skip in zip(self.spectral, self.skip):
             fwd, inv = spec.z_matrices(nz, x.dtype, x.device)

@@ -464,23 +464,26 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
 
 
 ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
-                "high_modes", "rank")
-GROWABLE = ("high_modes", "rank")  # a model without high modes can start one with them (they start at zero)
+                "high_modes", "rank", "local")
+GROWABLE = ("high_modes", "rank", "local")  # weights without these may start a model with them (they start at zero)
 
 
 def _init_from(model: FNO3d, path: str) -> None:
-    """Start from trained weights: the architecture must match; smoothing, dropout and extent may differ,
-    and weights without high modes may start a model with them (``GROWABLE``: the low-rank term starts
-    at zero, so the new model starts as the old one)."""
+    """Start from trained weights: the architecture must match; smoothing, dropout and extent may differ.
+    Weights without high modes may start a model with them, and weights without ``local`` a model
+    with it (``GROWABLE``: the new terms start at zero, so the new model starts as the old one)."""
     src = load_model(path if path != "default" else None)
-    grows = src.cfg.high_modes == 0
-    diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and not (grows and k in GROWABLE)]
+    grows = {"high_modes": src.cfg.high_modes == 0, "rank": src.cfg.high_modes == 0, "local": not src.cfg.local}
+    diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and not grows.get(k, False)]
     if diff:
         raise NpsrError(f"init weights {path} differ from the model config in " + ", ".join(
             f"{k} ({getattr(src.cfg, k)} vs {getattr(model.cfg, k)})" for k in diff))
     missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
-    if unexpected or any(".factor_" not in k for k in missing):
+    if unexpected or any(".factor_" not in k and k != "local.weight" for k in missing):
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
+    if "local.weight" in missing:
+        with torch.no_grad():
+            model.local.weight.zero_()
 
 
 def _scene_records(cfg: TrainConfig):

@@ -83,13 +83,15 @@ def test_channels_first_model_matches_a_channels_last_reference():
     assert torch.allclose(net(x), ref, atol=1e-5)
 
 
-@pytest.mark.parametrize("shape,slab,residual", [((2, 10, 12, 8), 96, False), ((1, 16, 16, 16), 1 << 15, False),
-                                                 ((1, 12, 8, 6), 1, False), ((2, 10, 12, 8), 96, True)])
-def test_slab_inference_path_matches_the_autograd_path(shape, slab, residual, monkeypatch):
+@pytest.mark.parametrize("shape,slab,residual,local", [((2, 10, 12, 8), 96, False, False),
+                                                       ((1, 16, 16, 16), 1 << 15, False, False),
+                                                       ((1, 12, 8, 6), 1, False, False), ((2, 10, 12, 8), 96, True, False),
+                                                       ((2, 10, 12, 8), 96, False, True), ((1, 12, 8, 6), 1, False, True)])
+def test_slab_inference_path_matches_the_autograd_path(shape, slab, residual, local, monkeypatch):
     """The in-place, slab-by-slab inference pass is the same function as the plain pass."""
     import npsr.model
     torch.manual_seed(4)
-    cfg = FNOConfig(width=6, modes=3, proj_hidden=5, dropout=0.0, residual=residual)
+    cfg = FNOConfig(width=6, modes=3, proj_hidden=5, dropout=0.0, residual=residual, local=local)
     net = FNO3d(cfg).eval()
     x = torch.randn(shape[0], cfg.in_channels, *shape[1:])
     with torch.no_grad():
@@ -184,3 +186,45 @@ def test_high_mode_model_slab_path_and_init_from_plain_weights(tmp_path):
         full = high._forward_full(x)
     with torch.inference_mode():
         assert torch.allclose(high(x), full, atol=1e-5 * full.abs().max().item())
+
+
+def test_local_lifting_reads_each_field_channels_slope_and_curvature():
+    """``local`` adds a linear map of |grad f| (central differences) and the 7-point Laplacian of
+    each field channel, per voxel, a border voxel reading itself past the edge; not the coordinates."""
+    torch.manual_seed(11)
+    cfg = FNOConfig(width=3, modes=2, proj_hidden=3, dropout=0.0, local=True)
+    net = FNO3d(cfg).double()
+    x = torch.randn(1, cfg.in_channels, 5, 4, 3, dtype=torch.float64)
+    got = net._local(net._padded_fields(x), torch.zeros(1, cfg.width, 5, 4, 3, dtype=torch.float64))
+    f = x[0, :cfg.field_channels]
+    at = lambda c, i, j, k: f[c, min(max(i, 0), 4), min(max(j, 0), 3), min(max(k, 0), 2)]
+    ref = torch.zeros(1, cfg.width, 5, 4, 3, dtype=torch.float64)
+    for i in range(5):
+        for j in range(4):
+            for k in range(3):
+                feats = []
+                for c in range(cfg.field_channels):
+                    g = [(at(c, i + 1, j, k) - at(c, i - 1, j, k)) / 2, (at(c, i, j + 1, k) - at(c, i, j - 1, k)) / 2,
+                         (at(c, i, j, k + 1) - at(c, i, j, k - 1)) / 2]
+                    feats.append(torch.sqrt(sum(t * t for t in g)))
+                for c in range(cfg.field_channels):
+                    feats.append(at(c, i + 1, j, k) + at(c, i - 1, j, k) + at(c, i, j + 1, k) + at(c, i, j - 1, k)
+                                 + at(c, i, j, k + 1) + at(c, i, j, k - 1) - 6 * at(c, i, j, k))
+                ref[0, :, i, j, k] = net.local.weight @ torch.stack(feats)
+    assert torch.allclose(got, ref, atol=1e-12)
+    assert cfg.field_channels == cfg.in_channels - 3
+
+
+def test_weights_without_local_start_a_local_model_as_the_same_function(tmp_path):
+    """train.init: the new convolution starts at zero, so the grown model computes the old one's field."""
+    from npsr.train import _init_from
+    from npsr.weights import save_model
+    torch.manual_seed(12)
+    plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0)).eval()
+    save_model(plain, tmp_path / "plain.safetensors")
+    grown = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True)).eval()
+    _init_from(grown, str(tmp_path / "plain.safetensors"))
+    x = torch.randn(1, grown.cfg.in_channels, 12, 10, 8)
+    with torch.inference_mode():
+        assert torch.equal(grown.local.weight, torch.zeros_like(grown.local.weight))
+        assert torch.allclose(grown(x), plain(x), atol=1e-6)
