@@ -47,6 +47,7 @@ class FNOConfig:
     high_modes: int = 0             # frequencies up to +-high_modes also mixed, by a rank-``rank`` weight (0: none)
     rank: int = 0                   # rank of that low-rank (CP) weight
     local: bool = False             # the lifting also reads the field channels' slope and curvature
+    local_dpsr: bool = False        # ... of the DPSR channel only
 
     # the bounds of every field (checks.check_fields): a value outside them is an NpsrError naming it
     SPEC = {"width": ("int", 1, 1024), "modes": ("int", 1, 64), "blocks": ("int", 1, 32),
@@ -55,7 +56,7 @@ class FNOConfig:
             "coords": ("bool",), "sigma": ("float", 0.0, 0.25), "sigma_voxels": ("float", 0.0, 64.0),
             "sigma_noise": ("float", 0.0, 100.0), "block": ("str", ("fourier", "conv3d")),
             "extent": ("float", 0.0, 1.0, True), "residual": ("bool",), "high_modes": ("int", 0, 64),
-            "rank": ("int", 0, 4096), "local": ("bool",)}
+            "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -63,6 +64,8 @@ class FNOConfig:
             raise NpsrError("one of sigma, sigma_voxels and sigma_noise must be positive (the rasteriser's smoothing)")
         if self.residual and not self.has_dpsr:
             raise NpsrError("residual needs the DPSR channel (dpsr_channel or input_kind 'indicator')")
+        if self.local_dpsr and not (self.local and self.has_dpsr):
+            raise NpsrError("local_dpsr needs local and the DPSR channel")
         if self.high_modes and (self.high_modes <= self.modes or self.rank < 1 or self.block != "fourier"):
             raise NpsrError(f"high_modes ({self.high_modes}) must exceed modes ({self.modes}), with rank >= 1 and "
                             "block 'fourier'")
@@ -74,8 +77,13 @@ class FNOConfig:
 
     @property
     def field_channels(self) -> int:
-        """Input channels before the coordinates (those whose slope and curvature ``local`` reads)."""
+        """Input channels before the coordinates."""
         return self.in_channels - 3 * int(self.coords)
+
+    @property
+    def local_channels(self) -> slice:
+        """The input channels whose slope and curvature ``local`` reads."""
+        return slice(self.dpsr_index, self.dpsr_index + 1) if self.local_dpsr else slice(0, self.field_channels)
 
     @property
     def has_dpsr(self) -> bool:
@@ -129,7 +137,8 @@ class FNO3d(nn.Module):
         w = cfg.width
         self.lift = nn.Linear(cfg.in_channels, w)
         if cfg.local:
-            self.local = nn.Linear(2 * cfg.field_channels, w, bias=False)
+            c = cfg.local_channels
+            self.local = nn.Linear(2 * (c.stop - c.start), w, bias=False)
         if cfg.block == "fourier":
             self.spectral = nn.ModuleList(SpectralConv3d(w, w, cfg.modes, cfg.high_modes, cfg.rank)
                                           for _ in range(cfg.blocks))
@@ -168,7 +177,7 @@ class FNO3d(nn.Module):
 
     def _padded_fields(self, x: torch.Tensor) -> torch.Tensor:
         """The field channels of (B, C, X, Y, Z) ``x`` with their border voxels repeated once."""
-        return torch.nn.functional.pad(x[:, :self.cfg.field_channels], (1,) * 6, mode="replicate")
+        return torch.nn.functional.pad(x[:, self.cfg.local_channels], (1,) * 6, mode="replicate")
 
     def _add_residual(self, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """(B, X, Y, Z) projection + 0.5 + a * (B, X, Y, Z) DPSR channel of ``x`` (the same slab)."""

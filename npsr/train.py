@@ -464,8 +464,8 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
 
 
 ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
-                "high_modes", "rank", "local")
-GROWABLE = ("high_modes", "rank", "local")  # weights without these may start a model with them (they start at zero)
+                "high_modes", "rank", "local", "local_dpsr")
+GROWABLE = ("high_modes", "rank", "local", "local_dpsr")  # weights without these may start a model with them (they start at zero)
 
 
 def _init_from(model: FNO3d, path: str) -> None:
@@ -473,7 +473,7 @@ def _init_from(model: FNO3d, path: str) -> None:
     Weights without high modes may start a model with them, and weights without ``local`` a model
     with it (``GROWABLE``: the new terms start at zero, so the new model starts as the old one)."""
     src = load_model(path if path != "default" else None)
-    grows = {"high_modes": src.cfg.high_modes == 0, "rank": src.cfg.high_modes == 0, "local": not src.cfg.local}
+    grows = {"high_modes": src.cfg.high_modes == 0, "rank": src.cfg.high_modes == 0, "local": not src.cfg.local, "local_dpsr": not src.cfg.local}
     diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and not grows.get(k, False)]
     if diff:
         raise NpsrError(f"init weights {path} differ from the model config in " + ", ".join(

@@ -228,3 +228,24 @@ def test_weights_without_local_start_a_local_model_as_the_same_function(tmp_path
     with torch.inference_mode():
         assert torch.equal(grown.local.weight, torch.zeros_like(grown.local.weight))
         assert torch.allclose(grown(x), plain(x), atol=1e-6)
+
+
+def test_local_dpsr_reads_the_dpsr_channel_alone():
+    """``local_dpsr``: the slope and curvature of the DPSR channel only; the slab path agrees, and
+    the option is refused without ``local``."""
+    from npsr.errors import NpsrError
+    torch.manual_seed(13)
+    cfg = FNOConfig(width=4, modes=2, proj_hidden=4, dropout=0.0, local=True, local_dpsr=True)
+    net = FNO3d(cfg).eval()
+    assert net.local.weight.shape == (4, 2)
+    x = torch.randn(1, cfg.in_channels, 10, 8, 6)
+    y = x.clone()
+    y[:, 0] += torch.randn(10, 8, 6)                     # the divergence channel: not read by local
+    with torch.no_grad():
+        base = net._local(net._padded_fields(x), torch.zeros(1, 4, 10, 8, 6))
+        assert torch.equal(base, net._local(net._padded_fields(y), torch.zeros(1, 4, 10, 8, 6)))
+        full = net._forward_full(x)
+    with torch.inference_mode():
+        assert torch.allclose(net(x), full, atol=1e-5 * full.abs().max().item())
+    with pytest.raises(NpsrError, match="local_dpsr"):
+        FNOConfig(local_dpsr=True)
