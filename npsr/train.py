@@ -465,7 +465,8 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
 
 ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
                 "high_modes", "rank", "local", "local_dpsr")
-GROWABLE = ("high_modes", "rank", "local", "local_dpsr")  # weights without these may start a model with them (they start at zero)
+# config fields that weights may grow into, each with the switch that must be off in the weights (their new terms start at zero)
+GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local"}
 
 
 def _init_from(model: FNO3d, path: str) -> None:
@@ -473,8 +474,8 @@ def _init_from(model: FNO3d, path: str) -> None:
     Weights without high modes may start a model with them, and weights without ``local`` a model
     with it (``GROWABLE``: the new terms start at zero, so the new model starts as the old one)."""
     src = load_model(path if path != "default" else None)
-    grows = {"high_modes": src.cfg.high_modes == 0, "rank": src.cfg.high_modes == 0, "local": not src.cfg.local, "local_dpsr": not src.cfg.local}
-    diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and not grows.get(k, False)]
+    grows = {k for k, switch in GROWABLE.items() if not getattr(src.cfg, switch)}
+    diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and k not in grows]
     if diff:
         raise NpsrError(f"init weights {path} differ from the model config in " + ", ".join(
             f"{k} ({getattr(src.cfg, k)} vs {getattr(model.cfg, k)})" for k in diff))
