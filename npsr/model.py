@@ -48,6 +48,7 @@ class FNOConfig:
     rank: int = 0                   # rank of that low-rank (CP) weight
     local: bool = False             # the lifting also reads the field channels' slope and curvature
     local_dpsr: bool = False        # ... of the DPSR channel only
+    local_blur: int = 0             # passes of a [1, 2, 1] / 4 filter per axis on the other field channels first
 
     # the bounds of every field (checks.check_fields): a value outside them is an NpsrError naming it
     SPEC = {"width": ("int", 1, 1024), "modes": ("int", 1, 64), "blocks": ("int", 1, 32),
@@ -56,7 +57,8 @@ class FNOConfig:
             "coords": ("bool",), "sigma": ("float", 0.0, 0.25), "sigma_voxels": ("float", 0.0, 64.0),
             "sigma_noise": ("float", 0.0, 100.0), "block": ("str", ("fourier", "conv3d")),
             "extent": ("float", 0.0, 1.0, True), "residual": ("bool",), "high_modes": ("int", 0, 64),
-            "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",)}
+            "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",),
+            "local_blur": ("int", 0, 8)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -66,6 +68,8 @@ class FNOConfig:
             raise NpsrError("residual needs the DPSR channel (dpsr_channel or input_kind 'indicator')")
         if self.local_dpsr and not (self.local and self.has_dpsr):
             raise NpsrError("local_dpsr needs local and the DPSR channel")
+        if self.local_blur and not (self.local and not self.local_dpsr and self.field_channels > int(self.has_dpsr)):
+            raise NpsrError("local_blur needs local and a field channel besides the DPSR one (not local_dpsr)")
         if self.high_modes and (self.high_modes <= self.modes or self.rank < 1 or self.block != "fourier"):
             raise NpsrError(f"high_modes ({self.high_modes}) must exceed modes ({self.modes}), with rank >= 1 and "
                             "block 'fourier'")
@@ -175,9 +179,26 @@ class FNO3d(nn.Module):
         return add.reshape(b, add.shape[1], -1).baddbmm(self.local.weight.expand(b, -1, -1),
                                                         f.reshape(b, f.shape[1], -1)).view(add.shape)
 
+    @staticmethod
+    def _blur(f: torch.Tensor, passes: int) -> torch.Tensor:
+        """(B, F, X, Y, Z) -> the same shape: ``passes`` times a [1, 2, 1] / 4 filter along each axis,
+        each border voxel read again past the edge."""
+        pad = torch.nn.functional.pad
+        for _ in range(passes):
+            for d in (2, 3, 4):
+                fp = pad(f, [int(a == d) for a in (4, 4, 3, 3, 2, 2)], mode="replicate")  # pad's last-dim-first order
+                n = f.shape[d]
+                f = (fp.narrow(d, 0, n) + 2.0 * fp.narrow(d, 1, n) + fp.narrow(d, 2, n)) * 0.25
+        return f
+
     def _padded_fields(self, x: torch.Tensor) -> torch.Tensor:
-        """The field channels of (B, C, X, Y, Z) ``x`` with their border voxels repeated once."""
-        return torch.nn.functional.pad(x[:, self.cfg.local_channels], (1,) * 6, mode="replicate")
+        """The field channels of (B, C, X, Y, Z) ``x`` that ``local`` reads, the channels before the
+        DPSR one blurred ``local_blur`` times, with their border voxels repeated once."""
+        f = x[:, self.cfg.local_channels]
+        if self.cfg.local_blur:
+            k = self.cfg.field_channels - int(self.cfg.has_dpsr)
+            f = torch.cat([self._blur(f[:, :k], self.cfg.local_blur), f[:, k:]], dim=1)
+        return torch.nn.functional.pad(f, (1,) * 6, mode="replicate")
 
     def _add_residual(self, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """(B, X, Y, Z) projection + 0.5 + a * (B, X, Y, Z) DPSR channel of ``x`` (the same slab)."""

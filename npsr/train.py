@@ -464,9 +464,9 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
 
 
 ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
-                "high_modes", "rank", "local", "local_dpsr")
+                "high_modes", "rank", "local", "local_dpsr", "local_blur")
 # config fields that weights may grow into, each with the switch that must be off in the weights (their new terms start at zero)
-GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local"}
+GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local", "local_blur": "local"}
 
 
 def _init_from(model: FNO3d, path: str) -> None:

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -249,3 +250,31 @@ def test_local_dpsr_reads_the_dpsr_channel_alone():
         assert torch.allclose(net(x), full, atol=1e-5 * full.abs().max().item())
     with pytest.raises(NpsrError, match="local_dpsr"):
         FNOConfig(local_dpsr=True)
+
+
+def test_local_blur_smooths_the_divergence_before_its_slope_and_keeps_the_dpsr_channel():
+    """``local_blur``: passes of [1, 2, 1] / 4 along each axis (scipy's convolve1d, the border
+    voxel read again) on the channels before the DPSR one; the slab path agrees; refused without
+    a channel to blur."""
+    from scipy.ndimage import convolve1d
+
+    from npsr.errors import NpsrError
+    torch.manual_seed(14)
+    cfg = FNOConfig(width=4, modes=2, proj_hidden=4, dropout=0.0, local=True, local_blur=2)
+    net = FNO3d(cfg).double().eval()
+    x = torch.randn(1, cfg.in_channels, 7, 6, 5, dtype=torch.float64)
+    ref = x[0, 0].numpy()
+    for _ in range(2):
+        for axis in range(3):
+            ref = convolve1d(ref, [0.25, 0.5, 0.25], axis=axis, mode="nearest")
+    got = net._padded_fields(x)[0, :, 1:-1, 1:-1, 1:-1]
+    assert np.allclose(got[0].numpy(), ref, atol=1e-12)
+    assert torch.equal(got[1], x[0, cfg.dpsr_index])
+    with torch.no_grad():
+        full = net._forward_full(x)
+    with torch.inference_mode():
+        assert torch.allclose(net(x), full, atol=1e-9 * full.abs().max().item())
+    for bad in ({"local_blur": 1}, {"local": True, "local_dpsr": True, "local_blur": 1},
+                {"local": True, "input_kind": "indicator", "local_blur": 1}):
+        with pytest.raises(NpsrError, match="local_blur"):
+            FNOConfig(**bad)
