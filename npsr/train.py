@@ -36,6 +36,13 @@ RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "
 RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "config.json", "log.jsonl")  # what a run writes in out
 
 
+def shipped_model() -> FNOConfig:
+    """The model of the shipped weights' recipe: the paper's FNO, trained with the smoothing floor it
+    runs with, whose lifting reads the fields' slope and curvature, the divergence's after two passes
+    of blur (docs/design.md, "Slope and curvature at the lifting")."""
+    return FNOConfig(sigma=3 / 512, local=True, local_blur=2)
+
+
 @dataclass
 class TrainConfig:
     out: str = "runs/default"
@@ -43,7 +50,7 @@ class TrainConfig:
     shapes: int = 320            # generated training shapes (seeds 0 .. shapes-1)
     walled: int = 160            # thin-walled training parts besides them (seeds shapes.WALLED_SEED0 ..)
     val_shapes: int = 8          # held-back generated shapes (seeds VAL_SEED0 ..)
-    seed: int = 17
+    seed: int = 41
     steps: int = 900
     batch: int = 4
     resolution: int = 64
@@ -62,7 +69,7 @@ class TrainConfig:
     normal_noise_max: float = 0.1
     field_noise: float = 0.05    # paper 3.1, step 3
     denoise: int = 3             # passes of denoise.denoise on each training cloud (as reconstruct does)
-    target_width: float = 0.0    # occupancy ramp width, box units (0: one voxel of the training grid)
+    target_width: float = 1 / 32  # occupancy ramp width, box units (0: one voxel of the training grid)
     surface_weight: float = 0.0  # extra loss weight on voxels inside the ramp (0 < target < 1)
     target_gain: float = 1.0     # steepen the cached ramp: clip(0.5 + gain (occ - 0.5)), i.e. width / gain
     level_weight: float = 0.1    # weight of the mean (f - 0.5)^2 of the prediction at true surface samples
@@ -82,7 +89,7 @@ class TrainConfig:
     threads: int = 2
     workers: int = 2             # processes preparing shapes
     surface_points: int = 50000  # Poisson-disk samples cached per shape
-    model: FNOConfig = field(default_factory=FNOConfig)
+    model: FNOConfig = field(default_factory=shipped_model)
     init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
 
     SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
@@ -151,8 +158,8 @@ class TrainConfig:
         model = d.pop("model", {})
         if not isinstance(model, dict):
             raise NpsrError(f"model must be an object of model fields, got {model!r}")
-        try:
-            m = FNOConfig.from_dict(model)
+        try:  # the fields given change those of the default model
+            m = FNOConfig.from_dict(shipped_model().to_dict() | model)
         except NpsrError as e:
             raise NpsrError(f"model.{e}") from None
         known = {f.name for f in fields(TrainConfig)}

@@ -72,9 +72,6 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     from npsr.weights import default_weights_path, read_metadata
     card = json.loads(read_metadata(default_weights_path())["npsr_card"])
     recipe = TrainConfig().recipe()
-    # model switches added after the shipped card was written: absent from it, and off by default
-    for k in set(recipe["model"]) - set(card["recipe"]["model"]):
-        assert k in ("local", "local_dpsr", "local_blur") and recipe["model"].pop(k) in (False, 0), k
     assert recipe == card["recipe"]
     # the shipped model runs with the smoothing it was trained with, except where the card sets another
     changed = card.get("inference_smoothing", {}).get("set", {})
