@@ -96,7 +96,7 @@ def main() -> None:
     ap.add_argument("--out", default="docs/gallery")
     ap.add_argument("--meshes", nargs="*", default=[])
     ap.add_argument("--weights")
-    ap.add_argument("--compare", metavar="W", help="also show npsr with these weights, as a column 'npsr W-name'")
+    ap.add_argument("--compare", metavar="W", help="also show npsr with these weights, as a column 'npsr NAME' (the run folder of a model.safetensors, else the file stem)")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--clean", type=int, nargs="+", metavar="N", default=[25000],
@@ -109,7 +109,9 @@ def main() -> None:
     shapes = made_shapes(a.meshes)
     methods = {name: make_method(name, a.weights) for name in COLUMNS}
     if a.compare:
-        methods = {"npsr": methods.pop("npsr"), f"npsr {Path(a.compare).parent.name}": make_method("npsr", a.compare), **methods}
+        w = Path(a.compare)  # a run's model.safetensors is named by its run folder, any other file by its stem
+        label = f"npsr {w.parent.name if w.stem == 'model' else w.stem}"
+        methods = {"npsr": methods.pop("npsr"), label: make_method("npsr", a.compare), **methods}
     png, table = draw_grid(shapes, conditions, methods, a.resolution, a.size)
     write_atomic(out / "gallery.png", png)
     text = (f"Median angle (degrees) between output face normals and the true normals, {a.resolution}³ "
