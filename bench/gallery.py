@@ -96,7 +96,8 @@ def main() -> None:
     ap.add_argument("--out", default="docs/gallery")
     ap.add_argument("--meshes", nargs="*", default=[])
     ap.add_argument("--weights")
-    ap.add_argument("--compare", metavar="W", help="also show npsr with these weights, as a column 'npsr NAME' (the run folder of a model.safetensors, else the file stem)")
+    ap.add_argument("--compare", metavar="W", help="also show npsr with these weights, as a column 'npsr NAME' "
+                    "(NAME: the run folder of a model.safetensors, else the file stem)")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--clean", type=int, nargs="+", metavar="N", default=[25000],
