@@ -12,6 +12,11 @@ one change in the field it cuts, at the grid n (128 above):
   the network's cost at n.
 - ``npsr_lowblend``: the network at n, with its lowest frequencies (those of the n/2 grid) taken
   from the network run at n/2, where it was trained: ``N_n - up(down(N_n)) + up(N_c)``.
+- ``npsr_flip2``, ``npsr_flip8``: the mean of the network's outputs over mirror images of the
+  cloud (the identity and the point reflection; or all 8 sign changes of the axes), each
+  mirrored back. The box is centred and the grid cell-centred, so a mirror maps voxels onto
+  voxels. DPSR is mirror-symmetric, so this measures the network's own variance; it costs 2 or 8
+  network passes.
 - ``npsr_hybrid``: which voxels are inside comes from the network (cut at its own points level);
   where the surface crosses each voxel edge comes from the DPSR channel: marching cubes at 0 on
   ``sign(N_n - level) * |chi_n|``. Applied to DPSR itself, this is DPSR unchanged.
@@ -44,7 +49,9 @@ from npsr.features import make_inputs
 from npsr.metrics import compare_meshes
 from npsr.reconstruct import Reconstructor
 
-VARIANTS = ("npsr_twogrid", "npsr_lowblend", "npsr_hybrid")
+VARIANTS = ("npsr_twogrid", "npsr_lowblend", "npsr_hybrid", "npsr_flip2", "npsr_flip8")
+FLIPS = {"npsr_flip2": ((), (0, 1, 2)),
+         "npsr_flip8": tuple(tuple(a for a in range(3) if m >> a & 1) for m in range(8))}
 NEAR = 1.0  # voxels near the surface for the slope: |chi_c| under this multiple of its median
 
 
@@ -63,6 +70,14 @@ class Combined(Reconstructor):
 
     def _solve(self, p, n, r, progress):
         k = self.cfg.dpsr_index
+        if self.variant in FLIPS:  # the mean over mirror images of the cloud, each output mirrored back
+            out = 0
+            for axes in FLIPS[self.variant]:
+                s = torch.ones(3)
+                s[list(axes)] = -1
+                f = self.model(make_inputs(p * s, n * s, r, self.cfg))
+                out = out + (f.flip([a + 1 for a in axes]) if axes else f)
+            return out / len(FLIPS[self.variant])
         x = make_inputs(p, n, r, self.cfg)
         if self.variant == "npsr_hybrid":
             f = self.model(x)
