@@ -67,6 +67,8 @@ class TrainConfig:
     noise_max: float = 0.025     # position noise std, unit-box units (longest edge 1)
     clean_prob: float = 0.3      # share of clean samples
     normal_noise_max: float = 0.1
+    outlier_max: float = 0.0     # > 0: half the samples get a share in [0, outlier_max] of points moved to random places
+    flip_patch_prob: float = 0.0  # share of samples with a patch of flipped normals (a ball around a random point)
     field_noise: float = 0.05    # paper 3.1, step 3
     denoise: int = 3             # passes of denoise.denoise on each training cloud (as reconstruct does)
     target_width: float = 1 / 32  # occupancy ramp width, box units (0: one voxel of the training grid)
@@ -100,6 +102,7 @@ class TrainConfig:
             "fine_target_width": ("float", 0.0, 0.5), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
+            "outlier_max": ("float", 0.0, 0.5), "flip_patch_prob": ("float", 0.0, 1.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
             "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
             "thin_walls": ("bool",), "level_weight": ("float", 0.0, 1e6), "normal_weight": ("float", 0.0, 1e6),
@@ -203,6 +206,29 @@ def _apply_symmetry(points, normals, occ, perm, signs):
     return points, normals, np.ascontiguousarray(occ)
 
 
+FLIP_PATCH_RADIUS = (0.05, 0.15)  # of the extent: the range of a flipped patch's radius
+OUTLIER_BOX = 0.55                # outliers fill this share of the extent either side of the centre
+
+
+def _gross_errors(p: np.ndarray, n: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Outliers and a patch of flipped normals on one training cloud ((N, 3) box-unit points and
+    normals), drawn from ``rng`` with the shares of ``cfg``. An outlier gets a random position in the
+    cube of half-edge ``OUTLIER_BOX`` x extent (inside the grid's box) and a random normal."""
+    p, n = p.copy(), n.copy()
+    extent = cfg.model.extent
+    if cfg.outlier_max and rng.random() < 0.5:
+        k = int(round(rng.uniform(0, cfg.outlier_max) * len(p)))
+        idx = rng.choice(len(p), size=k, replace=False)
+        p[idx] = rng.uniform(-OUTLIER_BOX * extent, OUTLIER_BOX * extent, (k, 3))
+        r = rng.standard_normal((k, 3))
+        n[idx] = r / np.linalg.norm(r, axis=1, keepdims=True)
+    if cfg.flip_patch_prob and rng.random() < cfg.flip_patch_prob:
+        centre = p[rng.integers(len(p))]
+        radius = rng.uniform(*FLIP_PATCH_RADIUS) * extent
+        n[np.linalg.norm(p - centre, axis=1) < radius] *= -1
+    return p, n
+
+
 def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1), mesh_records=None
                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
     """This process's share of the batch of step ``step``: ((b, N, 3) points, (b, N, 3) normals,
@@ -228,6 +254,8 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         nnoise = rng.uniform(0, cfg.normal_noise_max) if noisy else 0.0
         p, n = corrupt(rec["points"], rec["normals"], rng, count, noise, nnoise)
         perm, signs = _symmetry(rng)
+        if cfg.outlier_max or cfg.flip_patch_prob:  # their own generator: without them, batches are as before
+            p, n = _gross_errors(p, n, cfg, np.random.default_rng([cfg.seed, step, i, 3]))
         p, n, o = _apply_symmetry(p, n, rec[f"occ{res}"], perm, signs)
         if cfg.level_weight or cfg.normal_weight:  # samples only for a loss that reads them
             pick = np.random.default_rng([cfg.seed, step, i, 1]).integers(len(rec["points"]), size=cfg.surface_samples)

@@ -183,3 +183,42 @@ def test_training_meshes_are_drawn_at_their_share(tmp_path, train_cache):
     with pytest.raises(NpsrError, match="does not exist"):  # before any shape is prepared or folder made
         train(bad)
     assert not (tmp_path / "never").exists()
+
+
+def test_gross_errors_add_outliers_and_a_flipped_patch(tmp_path, train_cache):
+    """``outlier_max`` moves up to that share of a sample's points to random places inside the grid's
+    box, on half the samples; ``flip_patch_prob`` flips the normals inside one ball. Both off, the
+    batches are exactly those of the recipe without them."""
+    import numpy as np
+    import torch
+    from npsr.data import load_records
+    from npsr.errors import NpsrError
+    from npsr.train import FLIP_PATCH_RADIUS, OUTLIER_BOX, _gross_errors, make_batch
+    shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
+    cfg = tiny_cfg(tmp_path, "gross", train_cache).override(["batch=4"])
+    off = make_batch(shapes, cfg, 3)
+    again = make_batch(shapes, cfg.override(["outlier_max=0", "flip_patch_prob=0"]), 3)
+    assert all(torch.equal(a, b) for a, b in zip(off[:3], again[:3]))
+    on = make_batch(shapes, cfg.override(["outlier_max=0.05", "flip_patch_prob=1"]), 3)
+    assert torch.equal(off[2], on[2])                        # the same shapes and targets
+    assert not torch.equal(off[1], on[1])
+
+    rec = shapes[0]
+    p, n = rec["points"][:3000], rec["normals"][:3000]
+    extent = cfg.model.extent
+    moved, flips = [], []
+    for seed in range(40):
+        q, m = _gross_errors(p, n, cfg.override(["outlier_max=0.05", "flip_patch_prob=1"]), np.random.default_rng(seed))
+        out = np.abs(q - p).sum(axis=1) > 0
+        assert np.abs(q).max() <= max(np.abs(p).max(), OUTLIER_BOX * extent) and np.allclose(np.linalg.norm(m, axis=1), 1)
+        flip = ~out & (np.einsum("ni,ni->n", m, n) < 0)
+        if flip.any():  # one ball: every flipped point within twice the largest radius of each other
+            span = np.linalg.norm(p[flip][:, None] - p[flip][None], axis=-1).max()
+            assert span <= 2 * FLIP_PATCH_RADIUS[1] * extent
+        moved.append(out.mean()), flips.append(flip.mean())
+    moved = np.array(moved)
+    assert moved.max() <= 0.05 + 1e-9 and 10 <= (moved > 0).sum() <= 30   # about half the samples
+    assert (np.array(flips) > 0).mean() > 0.9
+    for bad in ("outlier_max=0.6", "flip_patch_prob=1.5", "outlier_max=-0.1"):
+        with pytest.raises(NpsrError):
+            cfg.override([bad])
