@@ -214,14 +214,9 @@ def _gross_errors(p: np.ndarray, n: np.ndarray, cfg: TrainConfig, rng: np.random
     """Outliers and a patch of flipped normals on one training cloud ((N, 3) box-unit points and
     normals), drawn from ``rng`` with the shares of ``cfg``. An outlier gets a random position in the
     cube of half-edge ``OUTLIER_BOX`` x extent (inside the grid's box) and a random normal."""
-    p, n = p.copy(), n.copy()
     extent = cfg.model.extent
-    if cfg.outlier_max and rng.random() < 0.5:
-        k = int(round(rng.uniform(0, cfg.outlier_max) * len(p)))
-        idx = rng.choice(len(p), size=k, replace=False)
-        p[idx] = rng.uniform(-OUTLIER_BOX * extent, OUTLIER_BOX * extent, (k, 3))
-        r = rng.standard_normal((k, 3))
-        n[idx] = r / np.linalg.norm(r, axis=1, keepdims=True)
+    share = rng.uniform(0, cfg.outlier_max) if cfg.outlier_max and rng.random() < 0.5 else 0.0
+    p, n = corrupt(p, n, rng, outliers=share, outlier_box=OUTLIER_BOX * extent)  # copies
     if cfg.flip_patch_prob and rng.random() < cfg.flip_patch_prob:
         centre = p[rng.integers(len(p))]
         radius = rng.uniform(*FLIP_PATCH_RADIUS) * extent
