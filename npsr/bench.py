@@ -1,7 +1,8 @@
 """``npsr bench``: the paper's Tables 1 and 2 on any folder of meshes or voxel files.
 
 Every shape is normalised to the unit box, sampled at each point count (Poisson-disk, face
-normals) with each corruption (Gaussian noise in box units, a share of outliers), and
+normals) with each corruption (Gaussian noise in box units, a share of outliers, holes from
+occlusion, uneven density), and
 reconstructed by each method at each resolution; ``npsr.evaluate`` does the work, keeps
 ``results.csv`` resumable and aggregates the rows (``evaluate.aggregate``, the means that
 ``summary.md`` shows too). This module turns the means into (each file written atomically):
@@ -23,12 +24,14 @@ METRICS = (("chamfer_l1", "CD-L1", "{:.4f}"), ("fscore@0.01", "F@1%", "{:.3f}"),
            ("normal_consistency", "NC", "{:.3f}"), ("seconds", "s", "{:.2f}"))
 
 
-def conditions(points, noise=(0.0,), outliers=(0.0,)) -> list[Condition]:
-    """Every combination of point count, noise and outlier share, named like ``3000_noise0.005``."""
+def conditions(points, noise=(0.0,), outliers=(0.0,), views=(0,), density=(1.0,)) -> list[Condition]:
+    """Every combination of point count, noise, outlier share, sensor count (0: no occlusion) and
+    density ratio (1: even), named like ``3000_noise0.005`` or ``3000_views3_density10``."""
     out = []
-    for p, nz, ol in itertools.product(points, noise, outliers):
-        name = f"{p}" + (f"_noise{nz:g}" if nz else "") + (f"_outliers{ol:g}" if ol else "") + ("" if nz or ol else "_clean")
-        out.append(Condition(name, int(p), float(nz), float(ol)))
+    for p, nz, ol, v, d in itertools.product(points, noise, outliers, views, density):
+        name = (f"{p}" + (f"_noise{nz:g}" if nz else "") + (f"_outliers{ol:g}" if ol else "")
+                + (f"_views{v}" if v else "") + (f"_density{d:g}" if d > 1 else ""))
+        out.append(Condition(name if name != f"{p}" else f"{p}_clean", int(p), float(nz), float(ol), int(v), float(d)))
     return out
 
 
@@ -75,7 +78,7 @@ def plots(rows, conds: list[Condition], methods, resolutions, out: Path) -> None
     import matplotlib.pyplot as plt
     mean = aggregate(rows)
     base = conds[0]
-    same = [c for c in conds if c.noise == base.noise and c.outliers == base.outliers]
+    same = [c for c in conds if (c.noise, c.outliers, c.views, c.density) == (base.noise, base.outliers, base.views, base.density)]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, (k, label, _) in zip(axes, METRICS):
         for m in methods:
@@ -99,10 +102,10 @@ def plots(rows, conds: list[Condition], methods, resolutions, out: Path) -> None
 
 
 def run_bench(folder, out, points=(1000, 3000, 10000), noise=(0.0,), outliers=(0.0,), resolutions=(64, 128),
-              methods=("npsr", "dpsr"), weights=None, limit: int | None = None) -> Path:
+              methods=("npsr", "dpsr"), weights=None, limit: int | None = None, views=(0,), density=(1.0,)) -> Path:
     """Score, then write the tables and plots; returns the output folder."""
     out = Path(out)
-    conds = conditions(points, noise, outliers)
+    conds = conditions(points, noise, outliers, views, density)
     csv_path = run_evaluation(folder, out, resolutions, weights, limit, methods, conds, voxels=True)
     rows = [r for r in read_results(csv_path) if r["condition"] in {c.name for c in conds}
             and r["method"] in methods and int(r["resolution"]) in resolutions]

@@ -270,11 +270,13 @@ def _bench(a: argparse.Namespace) -> int:
         return 0
     if any(p < 10 for p in a.points) or any(not 0 <= x < 1 for x in a.noise + a.outliers):
         raise NpsrError("--points must be >= 10; --noise and --outliers must be in [0, 1)")
+    if any(not 0 <= v <= 64 for v in a.views) or any(not 1 <= d <= 1000 for d in a.density):
+        raise NpsrError("--views must be in 0..64 and --density in [1, 1000]")
     for r in a.resolution:
         check_resolution(r, name="--resolution")
     if a.limit is not None:
         check_count("--limit", a.limit, 1)
-    run_bench(a.folder, a.out, a.points, a.noise, a.outliers, a.resolution, a.method, a.weights, a.limit)
+    run_bench(a.folder, a.out, a.points, a.noise, a.outliers, a.resolution, a.method, a.weights, a.limit, a.views, a.density)
     return 0
 
 
@@ -377,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     methods = list(METHODS)
     b = sub.add_parser("bench", help="Tables 1 and 2 on a folder of meshes or voxel files: CSV, Markdown, PNG plots",
                        description="Every watertight mesh (OBJ/OFF/STL/PLY/GLB) and voxel file (binvox/.mat/.npz/.npy) "
-                                   "under FOLDER, sampled at each --points with each --noise and --outliers. "
+                                   "under FOLDER, sampled at each --points with each --noise, --outliers, --views and --density. "
                                    "Resumable: rows already in OUT/results.csv are skipped.")
     b.add_argument("folder", nargs="?")
     b.add_argument("--scenes", choices=["street", "room"],
@@ -388,6 +390,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--points", type=int, nargs="+", default=[1000, 3000, 10000])
     b.add_argument("--noise", type=float, nargs="+", default=[0.0], help="Gaussian noise std, unit-box units")
     b.add_argument("--outliers", type=float, nargs="+", default=[0.0], help="share of points replaced by outliers")
+    b.add_argument("--views", type=int, nargs="+", default=[0],
+                   help="keep only the points seen from this many random sensor positions (holes from occlusion; 0: all)")
+    b.add_argument("--density", type=float, nargs="+", default=[1.0],
+                   help="the density falls by this factor across each shape along a random direction (1: even)")
     b.add_argument("--resolution", type=int, nargs="+", default=[64, 128])
     b.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=methods)
     b.add_argument("--weights")

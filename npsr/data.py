@@ -154,10 +154,11 @@ def prepare_generated(cache: str | Path, seeds: Sequence[int], resolutions=(32, 
     return _make_missing(_write_generated, jobs, workers, "preparing shapes", "shape")
 
 
-def read_mesh_list(path: str | Path, root: str | Path | None = None) -> list[tuple[str, str]]:
+def read_mesh_list(path: str | Path, root: str | Path | None = None, licences: bool = True) -> list[tuple[str, str]]:
     """(mesh path, licence) of each line ``path licence`` of a training mesh list; ``#`` starts a
-    comment. With ``root``, every path must name a file under it. An unreadable list, a malformed
-    line, an empty list or a missing file is an NpsrError naming it."""
+    comment. With ``root``, every path must name a file under it. Without ``licences``, a line is
+    a path alone and its licence reads "". An unreadable list, a malformed line, an empty list or
+    a missing file is an NpsrError naming it."""
     try:
         text = Path(path).read_text()
     except (OSError, UnicodeDecodeError) as e:
@@ -166,7 +167,7 @@ def read_mesh_list(path: str | Path, root: str | Path | None = None) -> list[tup
     for i, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if line:
-            parts = line.split()
+            parts = line.split() if licences else [line, ""]
             if len(parts) != 2:
                 raise NpsrError(f"{path}:{i}: expected 'path licence', got {line!r}")
             if root is not None and not (Path(root) / parts[0]).is_file():

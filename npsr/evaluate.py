@@ -31,7 +31,7 @@ from .io import MESH_FORMATS, VOXEL_FORMATS, read_voxels, write_atomic
 from .metrics import compare_meshes
 from .occupancy import mesh_from_field
 from .grid import to_unit_cube
-from .sampling import corrupt, poisson_disk_sample
+from .sampling import VIEW_DISTANCE, corrupt, occlude, poisson_disk_sample, random_viewpoints, uneven_keep
 
 FIELDS = ["shape", "condition", "method", "resolution", "chamfer_l1", "fscore@0.01", "fscore@0.015", "fscore@0.02",
           "normal_consistency", "watertight", "seconds"]
@@ -44,7 +44,11 @@ class Condition:
     points: int
     noise: float = 0.0      # unit-box units
     outliers: float = 0.0
+    views: int = 0          # > 0: only the points seen from this many sensor positions (holes from occlusion)
+    density: float = 1.0    # > 1: the density falls by this factor across the shape
 
+
+COVERAGE_OVERSAMPLE = 8  # a condition with holes or uneven density draws this many times its points, then thins them
 
 DEFAULT_CONDITIONS = (Condition("3k_noise0.005", 3000, 0.005), Condition("1k_clean", 1000, 0.0))
 
@@ -121,7 +125,16 @@ def make_input(gt: trimesh.Trimesh, cond: Condition, seed: int, with_clean: bool
     """The (N, 3) points and (N, 3) true normals of ``cond`` on ``gt``, and with ``with_clean`` also
     the (N, 3) points before their noise (where the sampler put them)."""
     rng = np.random.default_rng(seed)
-    p, n = poisson_disk_sample(gt, cond.points, rng, smooth_normals=False)
+    if cond.views or cond.density > 1:  # thin a denser sample, then keep the count
+        p, n = poisson_disk_sample(gt, COVERAGE_OVERSAMPLE * cond.points, rng, smooth_normals=False)
+        keep = uneven_keep(p, cond.density, rng) if cond.density > 1 else np.ones(len(p), dtype=bool)
+        if cond.views:
+            keep &= occlude(p, random_viewpoints(cond.views, np.zeros(3), VIEW_DISTANCE, rng))
+        idx = np.flatnonzero(keep)
+        idx = np.sort(rng.choice(idx, size=min(cond.points, len(idx)), replace=False))
+        p, n = p[idx], n[idx]
+    else:
+        p, n = poisson_disk_sample(gt, cond.points, rng, smooth_normals=False)
     noisy, n = corrupt(p, n, rng, noise=cond.noise, outliers=cond.outliers)
     return (noisy, n, p) if with_clean else (noisy, n)
 

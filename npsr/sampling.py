@@ -112,3 +112,50 @@ def corrupt(points: np.ndarray, normals: np.ndarray, rng: np.random.Generator, c
         r = rng.standard_normal((k, 3))
         normals[idx] = r / np.linalg.norm(r, axis=1, keepdims=True)
     return points, normals
+
+
+def visible_from(points: np.ndarray, viewpoint: np.ndarray, flip_radius: float = 100.0) -> np.ndarray:
+    """(N,) bool: the points of a surface cloud that a sensor at ``viewpoint`` (3,) sees, by hidden
+    point removal (Katz, Tal and Basri 2007): relative to the viewpoint, every point is mirrored
+    through a sphere ``flip_radius`` times the farthest point's distance, and the points on the
+    convex hull of the mirrored cloud and the viewpoint are the visible ones. Same units as ``points``."""
+    from scipy.spatial import ConvexHull, QhullError
+    q = np.asarray(points, dtype=np.float64) - np.asarray(viewpoint, dtype=np.float64)
+    d = np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+    big = flip_radius * float(d.max())
+    flipped = q + 2.0 * (big - d) * q / d
+    try:
+        hull = ConvexHull(np.vstack([flipped, np.zeros((1, 3))]))
+    except QhullError:  # flat or tiny clouds: nothing to hide
+        return np.ones(len(q), dtype=bool)
+    seen = np.zeros(len(q) + 1, dtype=bool)
+    seen[hull.vertices] = True
+    return seen[:-1]
+
+
+def occlude(points: np.ndarray, viewpoints: np.ndarray) -> np.ndarray:
+    """(N,) bool: the points seen from at least one of the (V, 3) ``viewpoints`` (``visible_from``),
+    the holes of a scan from a few sensor positions."""
+    seen = np.zeros(len(points), dtype=bool)
+    for v in np.asarray(viewpoints, dtype=np.float64).reshape(-1, 3):
+        seen |= visible_from(points, v)
+    return seen
+
+
+VIEW_DISTANCE = 2.0  # sensors of a scan with holes stand this many times the shape's extent from its centre
+
+
+def random_viewpoints(count: int, centre: np.ndarray, distance: float, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) sensor positions at ``distance`` from ``centre`` in directions uniform on the sphere."""
+    d = rng.standard_normal((count, 3))
+    return np.asarray(centre, dtype=np.float64) + distance * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def uneven_keep(points: np.ndarray, ratio: float, rng: np.random.Generator) -> np.ndarray:
+    """(N,) bool: a thinning whose density falls by ``ratio`` (>= 1) across the cloud along a random
+    direction, geometrically, as the density of a scan falls with the distance from its sensor; the
+    densest end keeps every point."""
+    d = rng.standard_normal(3)
+    t = np.asarray(points, dtype=np.float64) @ (d / np.linalg.norm(d))
+    t = (t - t.min()) / max(float(np.ptp(t)), 1e-12)
+    return rng.random(len(t)) < ratio ** -t

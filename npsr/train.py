@@ -27,13 +27,16 @@ from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .occupancy import narrow_thin
 from .ranks import rank_and_world
-from .sampling import corrupt
+from .sampling import VIEW_DISTANCE, corrupt, occlude, random_viewpoints, uneven_keep
 from .shapes import WALLED_SEED0
 from .weights import atomic_save_file, load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
-RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "init", "mesh_root")  # how a run executes
-RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "config.json", "log.jsonl")  # what a run writes in out
+RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "init", "mesh_root",
+              "val_meshes")  # how a run executes
+RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "best.safetensors", "config.json",
+             "log.jsonl")  # what a run writes in out
+MESH_VAL = ((3000, 0.005), (3000, 0.025))  # (points, noise in unit-box units) of the validation on real meshes
 
 
 def shipped_model() -> FNOConfig:
@@ -69,6 +72,8 @@ class TrainConfig:
     normal_noise_max: float = 0.1
     outlier_max: float = 0.0     # > 0: half the samples get a share in [0, outlier_max] of points moved to random places
     flip_patch_prob: float = 0.0  # share of samples with a patch of flipped normals (a ball around a random point)
+    occlusion_prob: float = 0.0  # share of samples reduced to the points seen from 1-4 random sensor positions
+    uneven_prob: float = 0.0     # share of samples whose density falls across the shape (by a ratio in DENSITY_RATIO)
     field_noise: float = 0.05    # paper 3.1, step 3
     denoise: int = 3             # passes of denoise.denoise on each training cloud (as reconstruct does)
     target_width: float = 1 / 32  # occupancy ramp width, box units (0: one voxel of the training grid)
@@ -86,6 +91,7 @@ class TrainConfig:
     scene_windows: int = 16      # windows cut from each scene
     voxel_size: float = 0.15     # metres, the voxel of the street windows
     room_voxel_size: float = 0.05  # metres, the voxel of the room windows
+    val_meshes: str = ""         # closed real meshes to validate on (one path a line, under mesh_root; never trained on)
     val_every: int = 450
     ckpt_every: int = 25
     threads: int = 2
@@ -103,11 +109,12 @@ class TrainConfig:
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
             "outlier_max": ("float", 0.0, 0.5), "flip_patch_prob": ("float", 0.0, 1.0),
+            "occlusion_prob": ("float", 0.0, 1.0), "uneven_prob": ("float", 0.0, 1.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
             "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
             "thin_walls": ("bool",), "level_weight": ("float", 0.0, 1e6), "normal_weight": ("float", 0.0, 1e6),
             "surface_samples": ("int", 1, 10 ** 7), "meshes": ("str", None), "mesh_root": ("str", None),
-            "mesh_share": ("float", 0.0, 1.0), "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
+            "mesh_share": ("float", 0.0, 1.0), "val_meshes": ("str", None), "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
             "scene_windows": ("int", 1, 10 ** 4), "voxel_size": ("float", 0.0, 100.0, True),
             "room_voxel_size": ("float", 0.0, 100.0, True),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
@@ -224,11 +231,33 @@ def _gross_errors(p: np.ndarray, n: np.ndarray, cfg: TrainConfig, rng: np.random
     return p, n
 
 
+OCCLUSION_VIEWS = (1, 4)  # the range of a holed sample's sensor count
+DENSITY_RATIO = (2.0, 30.0)  # the range (log-uniform) of an uneven sample's density ratio
+MIN_KEPT = 100               # a sample keeps its points when holes or thinning would leave fewer
+
+
+def _coverage(p: np.ndarray, n: np.ndarray, cfg: TrainConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Holes from occlusion and uneven density on one training cloud ((N, 3) box-unit points and
+    normals, centred), drawn from ``rng`` with the shares of ``cfg``: the points seen from 1-4
+    sensors at ``VIEW_DISTANCE`` x extent (``sampling.occlude``), and a thinning along a random
+    direction (``sampling.uneven_keep``). The target stays the whole shape: the network learns to
+    close what a scan leaves open."""
+    keep = np.ones(len(p), dtype=bool)
+    if cfg.uneven_prob and rng.random() < cfg.uneven_prob:
+        keep &= uneven_keep(p, math.exp(rng.uniform(*np.log(DENSITY_RATIO))), rng)
+    if cfg.occlusion_prob and rng.random() < cfg.occlusion_prob:
+        views = random_viewpoints(int(rng.integers(OCCLUSION_VIEWS[0], OCCLUSION_VIEWS[1] + 1)), np.zeros(3),
+                                  VIEW_DISTANCE * cfg.model.extent, rng)
+        keep &= occlude(p, views)
+    return (p[keep], n[keep]) if keep.sum() >= MIN_KEPT else (p, n)
+
+
 def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1), mesh_records=None
-               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-    """This process's share of the batch of step ``step``: ((b, N, 3) points, (b, N, 3) normals,
-    (b, n, n, n) occupancy, (b, S, 3) clean true surface samples, (b, S, 3) their outward normals),
-    box units, S = ``cfg.surface_samples``; the last two are None when no surface term is weighted.
+               ) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """This process's share of the batch of step ``step``: (b (N_i, 3) point tensors, b (N_i, 3)
+    normal tensors, (b, n, n, n) occupancy, (b, S, 3) clean true surface samples, (b, S, 3) their
+    outward normals), box units, S = ``cfg.surface_samples``; the last two are None when no surface
+    term is weighted. N_i is the step's point count, less what holes and thinning (``_coverage``) remove.
     n and b are ``cfg.grid(step)``; ``records`` must hold that grid's occupancy (``occ{n}``).
     ``shard = (rank, world)`` takes items rank, rank + world, ...;
     every item has its own generator, so the union over ranks is the one-process batch.
@@ -249,7 +278,9 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         nnoise = rng.uniform(0, cfg.normal_noise_max) if noisy else 0.0
         p, n = corrupt(rec["points"], rec["normals"], rng, count, noise, nnoise)
         perm, signs = _symmetry(rng)
-        if cfg.outlier_max or cfg.flip_patch_prob:  # their own generator: without them, batches are as before
+        if cfg.occlusion_prob or cfg.uneven_prob:  # each its own generator: without them, batches are as before
+            p, n = _coverage(p, n, cfg, np.random.default_rng([cfg.seed, step, i, 4]))
+        if cfg.outlier_max or cfg.flip_patch_prob:
             p, n = _gross_errors(p, n, cfg, np.random.default_rng([cfg.seed, step, i, 3]))
         p, n, o = _apply_symmetry(p, n, rec[f"occ{res}"], perm, signs)
         if cfg.level_weight or cfg.normal_weight:  # samples only for a loss that reads them
@@ -257,13 +288,14 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
             ss.append(rec["points"][pick][:, perm] * signs), sns.append(rec["normals"][pick][:, perm] * signs)
         ps.append(p), ns.append(n), os_.append(o)
     to = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32)
+    each = lambda a: [torch.as_tensor(x, dtype=torch.float32) for x in a]
     occ = to(os_) / 255.0
     if cfg.target_gain != 1.0:
         occ = (0.5 + cfg.target_gain * (occ - 0.5)).clamp_(0.0, 1.0)
     if cfg.thin_walls:
         width = cfg.fine_target_width if cfg.is_fine(step) else cfg.target_width
         occ = narrow_thin(occ, (width or 1.0 / res) * res / cfg.target_gain)
-    return to(ps), to(ns), occ, (to(ss) if ss else None), (to(sns) if sns else None)
+    return each(ps), each(ns), occ, (to(ss) if ss else None), (to(sns) if sns else None)
 
 
 def make_scene_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0, 1)):
@@ -313,19 +345,19 @@ class _Batches(torch.utils.data.IterableDataset):
             recs = self.fine_records if cfg.is_fine(step) else self.records
             p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard, self.mesh_records)
             if cfg.denoise:
-                p = torch.stack([denoise(p[j], n[j], cfg.denoise) for j in range(len(p))])
-            x = torch.cat([make_inputs(p[j:j + 1], n[j:j + 1], res, cfg.model, cfg.field_noise, g)
+                p = [denoise(p[j], n[j], cfg.denoise) for j in range(len(p))]
+            x = torch.cat([make_inputs(p[j][None], n[j][None], res, cfg.model, cfg.field_noise, g)
                            for j, g in enumerate(gens)])
             yield step, x, occ, sp, sn
 
 
-def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int):
+def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int, count: int = 3000, noise: float = 0.005):
     """(index, record, (n, n, n) occupancy, (N, 3) input points, (N, 3) their normals) of each held-back
-    shape, from 3 000 points with noise 0.005 (box units)."""
+    shape, from ``count`` points with noise ``noise`` (unit-box units)."""
     with torch.inference_mode():
         for i, rec in enumerate(records):
             rng = np.random.default_rng([cfg.seed, 99, i])
-            p, n = corrupt(rec["points"], rec["normals"], rng, 3000, 0.005 * cfg.model.extent)
+            p, n = corrupt(rec["points"], rec["normals"], rng, count, noise * cfg.model.extent)
             pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
             pt = denoise(pt, nt, cfg.denoise)
             yield i, rec, model(make_inputs(pt, nt, resolution, cfg.model))[0].numpy(), pt.numpy(), n
@@ -343,14 +375,32 @@ def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "points",
     return s.chamfer_l1, s.fscore[0.01]
 
 
-def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int) -> dict[str, float]:
-    """Chamfer-L1 and F-score@1% on held-back shapes, 3 000 points with noise 0.005 (unit-box units)."""
+def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int, count: int = 3000, noise: float = 0.005,
+             prefix: str = "val") -> dict[str, float]:
+    """Chamfer-L1 and F-score@1% on held-back shapes from ``count`` points with noise ``noise``
+    (unit-box units), as ``{prefix}_cd_{resolution}`` and ``{prefix}_f_{resolution}``."""
     model.eval()
     scores = [score_field(occ, rec, cfg, i, points=p, normals=n)
-              for i, rec, occ, p, n in val_fields(model, records, cfg, resolution)]
+              for i, rec, occ, p, n in val_fields(model, records, cfg, resolution, count, noise)]
     model.train()
-    return {f"val_cd_{resolution}": float(np.mean([c for c, _ in scores])),
-            f"val_f_{resolution}": float(np.mean([f for _, f in scores]))}
+    return {f"{prefix}_cd_{resolution}": float(np.mean([c for c, _ in scores])),
+            f"{prefix}_f_{resolution}": float(np.mean([f for _, f in scores]))}
+
+
+def validate_meshes(model: FNO3d, records, cfg: TrainConfig) -> dict[str, float]:
+    """``validate`` on the real meshes of ``cfg.val_meshes`` in each condition of ``MESH_VAL``, at the
+    training grid (keys ``mesh{points}n{noise}_cd_{n}`` and ``..._f_{n}``)."""
+    row = {}
+    for count, noise in MESH_VAL:
+        row |= validate(model, records, cfg, cfg.resolution, count, noise, prefix=f"mesh{count}n{noise:g}")
+    return row
+
+
+def mesh_score(row: dict) -> float:
+    """The geometric mean of a log row's real-mesh Chamfer-L1 values (``validate_meshes``), inf
+    without them: the figure that picks ``best.safetensors`` (lower is better)."""
+    cds = [v for k, v in row.items() if k.startswith("mesh") and "_cd_" in k]
+    return math.exp(sum(math.log(max(c, 1e-12)) for c in cds) / len(cds)) if cds else math.inf
 
 
 def validate_scenes(model: FNO3d, records, cfg: TrainConfig) -> dict[str, float]:
@@ -465,19 +515,23 @@ def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
     return step
 
 
-def _trim_log(path: Path, step: int) -> None:
-    """Keep the log rows of steps 1..step (those the checkpoint has seen); drop a torn last line."""
-    if not path.exists():
-        return
+def _log_rows(path: Path) -> list[dict]:
+    """The rows of a run's log that parse (none when it does not exist)."""
     rows = []
-    for line in path.read_text().splitlines():
+    for line in path.read_text().splitlines() if path.exists() else []:
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue
-        if isinstance(row, dict) and row.get("step", step + 1) <= step:
-            rows.append(line + "\n")
-    write_atomic(path, "".join(rows).encode())
+        if isinstance(row, dict):
+            rows.append(row)
+    return rows
+
+
+def _trim_log(path: Path, step: int) -> None:
+    """Keep the log rows of steps 1..step (those the checkpoint has seen); drop a torn last line."""
+    if path.exists():
+        write_atomic(path, "".join(json.dumps(r) + "\n" for r in _log_rows(path) if r.get("step", step + 1) <= step).encode())
 
 
 def fine_seeds(cfg: TrainConfig) -> list[int]:
@@ -554,6 +608,12 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         check_resolution(cfg.fine_resolution, m.width, m.proj_hidden, m.in_channels, autograd=True,
                          batch=cfg.fine_batch, parameters=m.parameter_count(), name="fine_resolution")
     mesh_names = [name for name, _ in read_mesh_list(cfg.meshes, cfg.mesh_root)] if cfg.meshes else []
+    val_names = [name for name, _ in read_mesh_list(cfg.val_meshes, cfg.mesh_root, licences=False)] if cfg.val_meshes else []
+    if set(val_names) & set(mesh_names):
+        raise NpsrError(f"val_meshes and meshes share {sorted(set(val_names) & set(mesh_names))[0]}: never validate on "
+                        "a training mesh")
+    if val_names and cfg.on_scenes:
+        raise NpsrError("val_meshes validates shape models, not scene models")
     model = FNO3d(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
@@ -568,7 +628,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         for name in RUN_FILES:  # temporary files of this run's own writes that a kill interrupted
             for stale in out.glob(temp_name_glob(name)):
                 stale.unlink(missing_ok=True)
-    fine_recs = mesh_recs = None
+    fine_recs = mesh_recs = val_mesh_recs = None
     if cfg.on_scenes:
         train_recs, val_recs = _scene_records(cfg)
     else:
@@ -578,6 +638,9 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                                                     cfg.target_width))
         val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
                                                   cfg.workers, cfg.surface_points, cfg.target_width))
+        if val_names:
+            val_mesh_recs = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, val_names, res, cfg.workers,
+                                                        cfg.surface_points, cfg.target_width))
         if mesh_names:
             mesh_recs = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, mesh_names, res, cfg.workers,
                                                     cfg.surface_points, cfg.target_width))
@@ -596,6 +659,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     model.train()
     bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", dynamic_ncols=True, disable=not writer)
     t0, seen = time.time(), 0
+    best = min((mesh_score(r) for r in _log_rows(out / "log.jsonl")), default=math.inf) if writer else math.inf
     try:
         for step, x, occ, sp, sn in loader:
             for g in opt.param_groups:
@@ -639,6 +703,12 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                         row.update(validate(model, val_recs[:4], cfg, 64))
                     if cfg.fine_resolution:
                         row.update(validate(model, val_recs[:4], cfg, cfg.fine_resolution))
+                    if val_mesh_recs:  # the real-mesh validation keeps the weights that did best on it
+                        row.update(validate_meshes(model, val_mesh_recs, cfg))
+                        if mesh_score(row) < best:
+                            best = mesh_score(row)
+                            save_model(model, out / "best.safetensors")
+                            row["best"] = True
                 tqdm.write(json.dumps(row))
             log.write(json.dumps(row) + "\n")
             log.flush()

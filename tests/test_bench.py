@@ -177,3 +177,34 @@ def test_make_input_returns_the_points_before_their_noise():
     on_face = np.isclose(np.abs(clean), half, atol=1e-9).any(axis=1) & (np.abs(clean) <= half + 1e-9).all(axis=1)
     assert on_face.all()
     assert 0.007 < np.std(p - clean) < 0.013
+
+
+def test_conditions_with_holes_and_uneven_density(tmp_path, capsys):
+    """--views keeps the points seen from that many sensors and --density thins along a direction:
+    the condition still has its point count, drawn from the surface, and a far side left empty."""
+    from npsr.bench import conditions
+    from npsr.evaluate import make_input
+    names = [c.name for c in conditions([3000], [0.0, 0.005], [0.0], [0, 2], [1.0, 10.0])]
+    assert names[:4] == ["3000_clean", "3000_density10", "3000_views2", "3000_views2_density10"]
+    assert names[-1] == "3000_noise0.005_views2_density10"
+    ball = trimesh.creation.icosphere(4)
+    ball.vertices *= 0.5
+    for cond in conditions([3000], [0.0], [0.0], [1], [1.0, 10.0]):
+        p, n = make_input(ball, cond, 7)
+        assert p.shape == n.shape == (3000, 3)
+        assert np.allclose(np.linalg.norm(p, axis=1), 0.5, atol=2e-3)
+        assert len(np.unique(p, axis=0)) == 3000
+        if cond.density == 1:  # one sensor at distance 2 sees the cap facing it, p . v > r^2 / 2
+            axis = p.mean(axis=0) / np.linalg.norm(p.mean(axis=0))
+            assert (p @ axis > 0.25 / 2 - 0.04).all() and np.median(p @ axis) > 0.25
+    data = tmp_path / "shapes"
+    data.mkdir()
+    trimesh.creation.icosphere(subdivisions=2).export(data / "ball.obj")
+    out = tmp_path / "bench"
+    assert main(["bench", str(data), "--out", str(out), "--points", "400", "--views", "3", "--density", "5",
+                 "--resolution", "16", "--method", "dpsr"]) == 0
+    assert {r["condition"] for r in csv.DictReader(open(out / "results.csv"))} == {"400_views3_density5"}
+    for bad in (["--views", "-1"], ["--density", "0.5"], ["--density", "nan"]):
+        capsys.readouterr()
+        assert main(["bench", str(data), "--out", str(out), "--points", "400", *bad]) == 2
+        assert "--views" in capsys.readouterr().err

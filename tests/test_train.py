@@ -198,10 +198,11 @@ def test_gross_errors_add_outliers_and_a_flipped_patch(tmp_path, train_cache):
     cfg = tiny_cfg(tmp_path, "gross", train_cache).override(["batch=4"])
     off = make_batch(shapes, cfg, 3)
     again = make_batch(shapes, cfg.override(["outlier_max=0", "flip_patch_prob=0"]), 3)
-    assert all(torch.equal(a, b) for a, b in zip(off[:3], again[:3]))
+    same = lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b)) and len(a) == len(b)
+    assert all(same(a, b) for a, b in zip(off[:2], again[:2])) and torch.equal(off[2], again[2])
     on = make_batch(shapes, cfg.override(["outlier_max=0.05", "flip_patch_prob=1"]), 3)
     assert torch.equal(off[2], on[2])                        # the same shapes and targets
-    assert not torch.equal(off[1], on[1])
+    assert not same(off[1], on[1])
 
     rec = shapes[0]
     p, n = rec["points"][:3000], rec["normals"][:3000]
@@ -222,3 +223,55 @@ def test_gross_errors_add_outliers_and_a_flipped_patch(tmp_path, train_cache):
     for bad in ("outlier_max=0.6", "flip_patch_prob=1.5", "outlier_max=-0.1"):
         with pytest.raises(NpsrError):
             cfg.override([bad])
+
+
+def test_holes_and_uneven_density_thin_each_cloud(tmp_path, train_cache):
+    """``occlusion_prob`` keeps the points seen from 1-4 sensors and ``uneven_prob`` thins a cloud
+    along a direction; each item keeps its own count, the targets stay the whole shapes, and with
+    both off the batches are exactly as before."""
+    import numpy as np
+    import torch
+    from npsr.data import load_records
+    from npsr.train import make_batch
+    shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
+    cfg = tiny_cfg(tmp_path, "cover", train_cache).override(["batch=4"])
+    off = make_batch(shapes, cfg, 5)
+    again = make_batch(shapes, cfg.override(["occlusion_prob=0", "uneven_prob=0"]), 5)
+    assert all(torch.equal(x, y) for a, b in zip(off[:2], again[:2]) for x, y in zip(a, b)) and torch.equal(off[2], again[2])
+    for fields in (["occlusion_prob=1"], ["uneven_prob=1"]):
+        on = make_batch(shapes, cfg.override(fields), 5)
+        assert torch.equal(off[2], on[2])
+        kept = np.array([len(q) for q in on[0]]) / np.array([len(q) for q in off[0]])
+        assert ((kept > 0.1) & (kept < 0.95)).all(), (fields, kept)
+        for q, m in zip(on[0], on[1]):  # what is kept is a subset of the clean cloud's points, normals with them
+            assert len(q) == len(m)
+    cfg2 = cfg.override(["occlusion_prob=0.5", "uneven_prob=0.5", "steps=2", "val_every=100"])
+    train(cfg2)  # clouds of different sizes in one batch train
+    assert len(losses(tmp_path / "cover")) == 2
+
+
+def test_real_mesh_validation_keeps_the_best_weights(tmp_path, train_cache):
+    """``val_meshes`` names real meshes (a path a line) scored in each ``MESH_VAL`` condition at
+    every validation; the weights of the best ``mesh_score`` so far are ``best.safetensors``, and a
+    training mesh may not be a validation mesh."""
+    import trimesh
+    from npsr.errors import NpsrError
+    from npsr.train import MESH_VAL, mesh_score
+    trimesh.creation.box((1.0, 0.6, 0.4)).export(tmp_path / "slab.stl")
+    trimesh.creation.icosphere(2).export(tmp_path / "ball.stl")
+    (tmp_path / "val.txt").write_text("slab.stl\nball.stl\n")
+    cfg = tiny_cfg(tmp_path, "meshval", train_cache).override(
+        [f"val_meshes={tmp_path / 'val.txt'}", f"mesh_root={tmp_path}", "steps=4", "val_every=2"])
+    train(cfg)
+    rows = [json.loads(line) for line in (tmp_path / "meshval" / "log.jsonl").read_text().splitlines()]
+    keys = [f"mesh{c}n{nz:g}_cd_32" for c, nz in MESH_VAL]
+    assert all(k in rows[1] and 0 < rows[1][k] < 1 for k in keys) and "mesh3000n0.005_cd_32" not in rows[0]
+    scores = [mesh_score(r) for r in rows]
+    best = [r["step"] for r in rows if r.get("best")]
+    assert best and best[0] == 2 and scores[best[-1] - 1] == min(scores)
+    assert load_model(tmp_path / "meshval" / "best.safetensors").cfg.width == 4
+    (tmp_path / "train.txt").write_text("slab.stl MIT\n")
+    both = cfg.override([f"meshes={tmp_path / 'train.txt'}", "mesh_share=0.5", "out=" + str(tmp_path / "never")])
+    with pytest.raises(NpsrError, match="never validate on a training mesh"):
+        train(both)
+    assert not (tmp_path / "never").exists()
