@@ -3,8 +3,9 @@
     python bench/gallery.py --out docs/gallery [--meshes A.stl B.obj ...] [--weights W] [--resolution 128]
 
 Rows: a sphere, a torus and a box (made here), then each mesh given with ``--meshes``; each at
-25 000 clean points (or the counts given with ``--clean``) and at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
-with face normals, as ``npsr bench`` makes them). Columns: npsr, dpsr_denoise, spsr, the truth.
+25 000 clean points (or the counts given with ``--clean``), at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
+with face normals, as ``npsr bench`` makes them) and, with ``--views K``, at 3 000 points seen from K sensors.
+Columns: npsr, dpsr_denoise, spsr, the truth.
 The renderer is the project's flat-shaded one (``npsr.render``), so terraces and ripples show.
 
 ``smoothness.md`` gives the median angle (degrees) between each output face's normal and the
@@ -102,8 +103,11 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--clean", type=int, nargs="+", metavar="N", default=[25000],
                     help="point counts of the clean rows (default 25000); the noisy row stays 3000, noise 0.005")
+    ap.add_argument("--views", type=int, nargs="+", metavar="K", default=[],
+                    help="also rows of 3000 clean points seen from K random sensors (holes, as npsr bench --views)")
     a = ap.parse_args()
-    conditions = [Condition(f"{c}_clean", c, 0.0, 0.0) for c in a.clean] + [CONDITIONS[1]]
+    conditions = ([Condition(f"{c}_clean", c, 0.0, 0.0) for c in a.clean] + [CONDITIONS[1]]
+                  + [Condition(f"3000_views{k}", 3000, 0.0, 0.0, k) for k in a.views])
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -119,6 +123,7 @@ def main() -> None:
             f"(`python bench/gallery.py --out {a.out}" + (f" --meshes {' '.join(a.meshes)}" if a.meshes else "")
             + (f" --weights {a.weights}" if a.weights else "") + (f" --compare {a.compare}" if a.compare else "")
             + (f" --clean {' '.join(map(str, a.clean))}" if a.clean != [25000] else "")
+            + (f" --views {' '.join(map(str, a.views))}" if a.views else "")
             + "`).\n\n" + "\n".join(table) + "\n")
     write_atomic(out / "smoothness.md", text.encode())
     print(f"wrote {out / 'gallery.png'} and {out / 'smoothness.md'}")

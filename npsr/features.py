@@ -8,6 +8,11 @@ so a model can ask for a fixed width in box units (``sigma`` alone, the paper), 
 that follows the grid (``sigma_voxels``: finer grids keep finer detail), and more
 smoothing where the cloud is noisy (``sigma_noise`` times ``normals.estimate_noise``).
 The choice is made on detached points: it is a setting, not part of the graph.
+
+With ``area_k`` each normal is scaled by the surface area its point stands for
+(``point_areas``), so that the splatted field approximates the surface integral of the
+normals whatever the sampling density: without it, a sparse side of a cloud gives a
+weaker divergence, and one level cannot cut both sides. The weights too are a setting.
 """
 from __future__ import annotations
 
@@ -18,7 +23,43 @@ from .model import FNOConfig
 from .normals import estimate_noise
 from .poisson import divergence_and_dpsr, dpsr
 from .grid import grid_centers
+from .knn import knn
 from .rasterize import _batch, normal_field, rasterize
+
+AREA_K = 8        # the neighbours of the area estimate that the object pipeline weights normals with
+AREA_CLIP = 4.0   # an area estimate stays within this factor of the median either way (strays, clumps)
+
+
+def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K) -> torch.Tensor:
+    """(N,) float32 weights, mean 1, proportional to the surface area each of the (N, 3) points
+    stands for on its own sheet: the squared distance to its k-th nearest neighbour among those
+    whose (N, 3) normals agree with its own (positive dot product; the other side of a thin wall
+    does not count), within its 2k nearest, averaged over those k neighbours and kept within
+    ``AREA_CLIP`` times the median. Any units; detached."""
+    as_np = lambda a: a.detach().to("cpu", torch.float64).numpy() if isinstance(a, torch.Tensor) else np.asarray(a, np.float64)
+    p, nrm = as_np(points), as_np(normals)
+    if len(p) <= 2 * k + 1:
+        return torch.ones(len(p))
+    d, idx = knn(p, k=2 * k + 1)  # each point is its own first neighbour
+    agree = np.einsum("nkc,nc->nk", nrm[idx], nrm) > 0
+    agree[:, 0] = True
+    count = np.cumsum(agree, axis=1)
+    col = np.where(count[:, -1] >= k + 1, np.argmax(count >= k + 1, axis=1), 2 * k)
+    a = d[np.arange(len(p)), col] ** 2
+    mine = agree & (count <= k + 1)  # the point and its first k agreeing neighbours
+    a = (a[idx] * mine).sum(axis=1) / mine.sum(axis=1)
+    med = np.median(a)
+    a = np.clip(a, med / AREA_CLIP, med * AREA_CLIP) if med > 0 else np.ones(len(p))
+    return torch.as_tensor(a / a.mean(), dtype=torch.float32)
+
+
+def area_weighted(points: torch.Tensor, normals: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, N, 3) or (N, 3) normals scaled by their points' ``point_areas`` (unchanged for k = 0)."""
+    if not k:
+        return normals
+    flat = lambda a: a.reshape(-1, *a.shape[-2:])
+    w = torch.stack([point_areas(p, n, k) for p, n in zip(flat(points), flat(normals))])
+    return normals * w.reshape(points.shape[:-1]).unsqueeze(-1).to(normals)
 
 
 def smoothing(points: torch.Tensor | np.ndarray, n: int, sigma: float, sigma_voxels: float = 0.0,
@@ -45,13 +86,14 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
     Args:
         points, normals: (B, N, 3) or (N, 3), box units (already normalised).
         n: grid size.
-        cfg: the model's config (input kind, DPSR channel, coordinates, smoothing).
+        cfg: the model's config (input kind, DPSR channel, coordinates, smoothing, area weights).
         noise: Gaussian noise, as a fraction of the mean absolute value of each field
             channel (paper: 0.05 while training, 0 at inference).
     Returns:
         (B, cfg.in_channels, n, n, n), channels-first.
     """
     points, normals = _batch(points, normals)
+    normals = area_weighted(points, normals, cfg.area_k)
     sig = [cloud_sigma(p, n, cfg) for p in points]
     if len(set(sig)) > 1:  # one grid per cloud when their smoothings differ
         return torch.cat([_inputs(points[i:i + 1], normals[i:i + 1], n, cfg, s, noise, generator)

@@ -62,7 +62,7 @@ class FieldMethod(Method, Protocol):
 METHODS = {
     "npsr": "the shipped FNO (or --weights), 3 passes of denoising",
     "dpsr": "the classical spectral Poisson solver at Shape As Points' smoothing",
-    "dpsr_denoise": "dpsr given npsr's denoising",
+    "dpsr_denoise": "dpsr given npsr's denoising and area weights",
     "dpsr_twin": "dpsr given npsr's denoising and the smoothing rule of npsr's weights (--weights)",
     "spsr": "Open3D screened Poisson, depth log2(resolution) (npsr[open3d])",
     "spsr_trim0.05": "spsr with vertices below the 5 % density quantile dropped (open)",
@@ -101,20 +101,21 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
     check_method(name)
     from .baselines import BallPivoting, Open3DRecipe, ScreenedPoisson, Unoriented
     from .denoise import DENOISE_ITERATIONS
+    from .features import AREA_K
     from .reconstruct import DPSR, Reconstructor
     from .weights import load_model
     passes = DENOISE_ITERATIONS if denoise is None else denoise
     factories = {
         "npsr": lambda: Reconstructor.load(weights, device, passes, model),
         "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0),
-        "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS),
+        "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K),
         # DPSR on exactly the field npsr's weights read: their smoothing rule and extent, npsr's denoising
         "dpsr_twin": lambda: DPSR.like(load_model(weights).cfg, device or "cpu", DENOISE_ITERATIONS),
         "spsr": lambda: ScreenedPoisson(),
         "spsr_trim0.05": lambda: ScreenedPoisson(trim=0.05),
         "bpa": lambda: BallPivoting(),
         "npsr_unoriented": lambda: Unoriented(Reconstructor.load(weights), "npsr_unoriented"),
-        "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS), "dpsr_unoriented"),
+        "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K), "dpsr_unoriented"),
         "o3d_recipe": lambda: Open3DRecipe(),
     }
     method = factories[name]()

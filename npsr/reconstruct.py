@@ -20,7 +20,7 @@ from .checks import check_cloud, check_number, check_resolution
 from .denoise import DENOISE_ITERATIONS, DENOISE_K, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
-from .features import make_inputs, smoothing
+from .features import area_weighted, make_inputs, smoothing
 from .model import FNO3d
 from .grid import UnitBox, normalize_torch
 from .knn import neighbours
@@ -224,8 +224,9 @@ class DPSR(GridMethod):
     SAP_SIGMA_VOXELS = math.sqrt(2.0) / math.pi
 
     def __init__(self, sigma: float = 0.0, extent: float = 0.8, device: str | torch.device = "cpu",
-                 sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0, denoise: int = 0):
+                 sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0, denoise: int = 0, area_k: int = 0):
         self.sigma, self.sigma_voxels, self.sigma_noise = sigma, sigma_voxels, sigma_noise
+        self.area_k = area_k  # > 0: normals weighted by their points' areas (features.point_areas), as a model may ask
         self.denoise = denoise
         self.extent = extent
         self.device = torch.device(device)
@@ -234,10 +235,10 @@ class DPSR(GridMethod):
     def like(cls, cfg, device: str | torch.device = "cpu", denoise: int = 0) -> "DPSR":
         """The solver on exactly the field a model with config ``cfg`` reads (same smoothing rule),
         after ``denoise`` passes of denoising."""
-        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise, denoise)
+        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise, denoise, cfg.area_k)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
-        return dpsr(p, n, resolution, self.cloud_sigma(p, resolution) if sigma is None else sigma)
+        return dpsr(p, area_weighted(p, n, self.area_k), resolution, self.cloud_sigma(p, resolution) if sigma is None else sigma)
 
     def level(self, field: np.ndarray, threshold: str) -> float | None:
         return 0.0  # the indicator is shifted so that the input points sit on its 0 level

@@ -4,6 +4,7 @@
     python scripts/ship_default.py --recard configs/finetune64.json   # the shipped tensors, card refreshed
     python scripts/ship_default.py --recard configs/finetune64.json --smoothing sigma_noise=0 --why "..."
     python scripts/ship_default.py runs/scene64 --scene --init-note "..."   # the scene model (scene.safetensors)
+    python scripts/ship_default.py --recard configs/scene_rooms64.json --scene --smoothing area_k=8 --why "..."
 
 The card's ``recipe`` is the run's ``TrainConfig.recipe()``; tests/test_default_model.py checks that
 the ``TrainConfig`` defaults equal it. ``--recard`` rewrites the card of the shipped weights (tensors
@@ -44,18 +45,19 @@ def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", 
     path.write_text(text)
 
 
-SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise")  # what --smoothing may set: inputs, not tensors
+SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise", "area_k")  # what --smoothing may set: inputs, not tensors
 
 
-def recard(config: Path, smoothing: list[str] = (), note: str = "") -> None:
-    """Add the recipe of ``config`` to the shipped weights' card; the tensors are written back unchanged.
+def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool = False) -> None:
+    """Add the recipe of ``config`` to the shipped weights' card (the scene model's with ``scene``);
+    the tensors are written back unchanged.
 
     ``smoothing`` (``key=value`` of ``SMOOTHING_FIELDS``) sets the rasteriser smoothing the shipped
     model runs with, where it differs from the one it was trained with; the card records both
     (``inference_smoothing``) and ``note`` says why.
     """
     from dataclasses import replace
-    out = default_weights_path()
+    out = shipped_weights_path("scene") if scene else default_weights_path()
     card = json.loads(read_metadata(out)["npsr_card"])
     card["recipe"] = TrainConfig.from_dict(json.loads(config.read_text())).recipe()
     model = load_model(out)
@@ -64,17 +66,20 @@ def recard(config: Path, smoothing: list[str] = (), note: str = "") -> None:
         bad = set(pairs) - set(SMOOTHING_FIELDS)
         if bad:
             raise SystemExit(f"--smoothing sets only {', '.join(SMOOTHING_FIELDS)}, not {', '.join(sorted(bad))}")
-        values = {k: float(v) for k, v in pairs.items()}
+        values = {k: int(v) if k == "area_k" else float(v) for k, v in pairs.items()}
         cfg = replace(model.cfg, **values)
         tuned = type(model)(cfg)
         tuned.load_state_dict(model.state_dict())
         model = tuned
         card["inference_smoothing"] = {"set": values, "trained_with": {k: card["recipe"]["model"][k] for k in values},
                                        "why": note}
-    card["model"] = {k: v for k, v in model.cfg.to_dict().items() if k in card["model"]}
-    card["smoothing"] = ("sigma = max({sigma:g}, {sigma_voxels:g} voxel, {sigma_noise:g} x estimated noise) in box units "
+    card["model"] = model.cfg.to_dict()  # fields added since the card was written included
+    card["smoothing"] = ("sigma = max({sigma!r}, {sigma_voxels:g} voxel, {sigma_noise:g} x estimated noise) in box units "
                          "(npsr.features.smoothing)".format(**card["model"]))
-    _write(model, card, out)
+    if card["model"].get("area_k"):
+        card["smoothing"] += (f"; each normal weighted by its point's area from its {card['model']['area_k']} nearest "
+                              "neighbours (npsr.features.point_areas)")
+    _write(model, card, out, scene)
 
 
 def _write(model, card: dict, out: Path, scene: bool = False) -> None:
@@ -94,13 +99,14 @@ def main() -> None:
     ap.add_argument("--recard", type=Path, help="a config: refresh the shipped card's recipe from it, tensors unchanged")
     ap.add_argument("--init-note", default="", help="how the init weights of a fine-tuning run were trained")
     ap.add_argument("--smoothing", nargs="+", default=[], metavar="KEY=VALUE",
-                    help="with --recard: the smoothing the shipped model runs with (sigma, sigma_voxels, sigma_noise)")
+                    help="with --recard: the rasteriser settings the shipped model runs with (sigma, sigma_voxels, "
+                         "sigma_noise, area_k)")
     ap.add_argument("--why", default="", help="with --smoothing: why it differs from the training's (for the card)")
     ap.add_argument("--scene", action="store_true", help="the run trained on scene windows: ship it as the scene model")
     ap.add_argument("--machine", default=f"{platform.machine()} CPU, {torch.get_num_threads()} threads, no GPU")
     a = ap.parse_args()
     if a.recard:
-        return recard(a.recard, a.smoothing, a.why)
+        return recard(a.recard, a.smoothing, a.why, a.scene)
     run = Path(a.run)
     cfg = json.loads((run / "config.json").read_text())
     rows = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]

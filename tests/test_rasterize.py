@@ -60,3 +60,54 @@ def test_dpsr_indicator_is_positive_inside():
     r = c.norm(dim=-1)
     assert (chi[r < 0.2] > 0).all()
     assert (chi[r > 0.4] < 0).all()
+
+
+def test_point_areas_match_a_slow_reference_and_follow_the_density():
+    """``point_areas``: per point, the squared distance to its k-th nearest neighbour among those with
+    agreeing normals (within its 2k nearest), averaged over those neighbours, clipped about the
+    median, mean 1. A cloud twice as dense on one side: its sparse side's points stand for about
+    twice the area. Two sheets of a thin wall do not count each other."""
+    from npsr.features import AREA_CLIP, point_areas
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-0.5, 0.5, (400, 3))
+    n = rng.standard_normal((400, 3))
+    k = 8
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    ref = np.empty(len(p))
+    own = []
+    for i in range(len(p)):
+        near = np.argsort(d[i], kind="stable")[: 2 * k + 1]
+        ok = [j for j in near if j == i or n[j] @ n[i] > 0]
+        own.append(ok[: k + 1])
+        ref[i] = d[i, ok[k]] ** 2 if len(ok) > k else d[i, near[-1]] ** 2
+    ref = np.array([ref[o].mean() for o in own])
+    ref = np.clip(ref, np.median(ref) / AREA_CLIP, np.median(ref) * AREA_CLIP)
+    np.testing.assert_allclose(point_areas(p, n, k).numpy(), ref / ref.mean(), rtol=1e-5)
+    q = rng.uniform(-0.5, 0.5, (30000, 2))
+    q = q[(q[:, 0] < 0) | (rng.random(len(q)) < 0.5)]
+    up = np.tile([0.0, 0.0, 1.0], (len(q), 1))
+    w = point_areas(np.c_[q, np.zeros(len(q))], up, k).numpy()
+    ratio = np.median(w[q[:, 0] > 0.1]) / np.median(w[q[:, 0] < -0.1])
+    assert 1.8 < ratio < 2.2 and abs(w.mean() - 1) < 1e-5
+    # a wall 0.002 thick, far thinner than the spacing: each sheet's areas are those of a sheet alone
+    wall = np.r_[np.c_[q, np.zeros(len(q))], np.c_[q, np.full(len(q), 0.002)]]
+    both = point_areas(wall, np.r_[-up, up], k).numpy()
+    np.testing.assert_allclose(both[: len(q)], w, rtol=0.02)
+    assert torch.equal(point_areas(p[:5], n[:5], k), torch.ones(5))  # too few points to judge
+
+
+def test_area_weights_level_an_unevenly_sampled_sphere():
+    """A sphere sampled ten times as densely on one side: unweighted, the sparse side's divergence is
+    weaker and the mesh cut at one level is off there; weighted by area it is round again."""
+    import trimesh
+    from npsr.metrics import compare_meshes
+    from npsr.reconstruct import DPSR
+    from npsr.sampling import uneven_keep, uniform_sample
+    ball = trimesh.creation.icosphere(4, radius=0.5)
+    rng = np.random.default_rng(3)
+    p, n = uniform_sample(ball, 30000, rng)
+    keep = uneven_keep(p, 10.0, rng)
+    p, n = p[keep], n[keep]
+    plain = compare_meshes(DPSR().reconstruct(p, n, 48), ball).chamfer_l1
+    weighted = compare_meshes(DPSR(area_k=8).reconstruct(p, n, 48), ball).chamfer_l1
+    assert weighted < 0.7 * plain, (weighted, plain)

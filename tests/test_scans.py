@@ -212,11 +212,15 @@ def test_scenes_use_the_scene_model_unless_told_otherwise(tmp_path, capsys):
     assert not (tmp_path / "x.ply").exists() and not (tmp_path / "y.ply").exists()
 
 
-def test_the_scene_model_beats_the_object_model_on_a_scanned_street():
-    """A small street that no model trained on (a test seed), scanned by the virtual LiDAR:
-    the scene model's surface is nearer the truth, both ways, than the object model's."""
+def test_area_weights_and_the_scene_model_on_a_scanned_street():
+    """A small street that no model trained on (a test seed), scanned by the virtual LiDAR, whose
+    density falls with the range: the object model's surface is nearer the truth, both ways, with
+    its normals weighted by area (as shipped) than without, and the scene model's nearer still."""
+    from dataclasses import replace
+
     import torch
     from npsr.knn import knn
+    from npsr.model import FNO3d
     from npsr.orientation import oriented_normals
     from npsr.reconstruct import Reconstructor
     from npsr.scanner import spin_lidar, street_path
@@ -230,12 +234,17 @@ def test_the_scene_model_beats_the_object_model_on_a_scanned_street():
     normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
     truth = world.surface(40000, rng)[0]
     truth = truth[knn(points, truth, max_distance=0.5)[0] < np.inf]      # the part a scan can see
+    shipped = Reconstructor.load(model="object")
+    assert shipped.cfg.area_k > 0
+    plain = FNO3d(replace(shipped.cfg, area_k=0))
+    plain.load_state_dict(shipped.model.state_dict())
     cd = {}
-    for model in ("object", "scene"):
-        mesh = reconstruct_scene(Reconstructor.load(model=model), points, normals, 0.2, trim=3.0, progress=False)
+    for name, rec in (("object", shipped), ("unweighted", Reconstructor(plain)), ("scene", Reconstructor.load(model="scene"))):
+        mesh = reconstruct_scene(rec, points, normals, 0.2, trim=3.0, progress=False)
         pred = trimesh.sample.sample_surface(mesh, 40000, seed=0)[0]
-        cd[model] = 0.5 * (knn(truth, pred)[0].mean() + knn(pred, truth)[0].mean())
-    assert cd["scene"] < 0.9 * cd["object"], cd
+        cd[name] = 0.5 * (knn(truth, pred)[0].mean() + knn(pred, truth)[0].mean())
+    assert cd["object"] < 0.85 * cd["unweighted"], cd
+    assert cd["scene"] < 0.95 * cd["object"], cd
 
 
 def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
