@@ -4,7 +4,8 @@
 
 Rows: a sphere, a torus and a box (made here), then each mesh given with ``--meshes``; each at
 25 000 clean points (or the counts given with ``--clean``), at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
-with face normals, as ``npsr bench`` makes them) and, with ``--views K``, at 3 000 points seen from K sensors.
+with face normals, as ``npsr bench`` makes them) and, with ``--views K`` and ``--density R``, at 3 000
+points seen from K sensors and 3 000 points whose density falls R times across the shape.
 Columns: npsr, dpsr_denoise, spsr, the truth.
 The renderer is the project's flat-shaded one (``npsr.render``), so terraces and ripples show.
 
@@ -105,9 +106,12 @@ def main() -> None:
                     help="point counts of the clean rows (default 25000); the noisy row stays 3000, noise 0.005")
     ap.add_argument("--views", type=int, nargs="+", metavar="K", default=[],
                     help="also rows of 3000 clean points seen from K random sensors (holes, as npsr bench --views)")
+    ap.add_argument("--density", type=float, nargs="+", metavar="R", default=[],
+                    help="also rows of 3000 clean points whose density falls R times across the shape (npsr bench --density)")
     a = ap.parse_args()
     conditions = ([Condition(f"{c}_clean", c, 0.0, 0.0) for c in a.clean] + [CONDITIONS[1]]
-                  + [Condition(f"3000_views{k}", 3000, 0.0, 0.0, k) for k in a.views])
+                  + [Condition(f"3000_views{k}", 3000, 0.0, 0.0, k) for k in a.views]
+                  + [Condition(f"3000_density{r:g}", 3000, 0.0, 0.0, 0, r) for r in a.density])
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -124,6 +128,7 @@ def main() -> None:
             + (f" --weights {a.weights}" if a.weights else "") + (f" --compare {a.compare}" if a.compare else "")
             + (f" --clean {' '.join(map(str, a.clean))}" if a.clean != [25000] else "")
             + (f" --views {' '.join(map(str, a.views))}" if a.views else "")
+            + (f" --density {' '.join(f'{r:g}' for r in a.density)}" if a.density else "")
             + "`).\n\n" + "\n".join(table) + "\n")
     write_atomic(out / "smoothness.md", text.encode())
     print(f"wrote {out / 'gallery.png'} and {out / 'smoothness.md'}")
