@@ -154,15 +154,16 @@ def prepare_generated(cache: str | Path, seeds: Sequence[int], resolutions=(32, 
     return _make_missing(_write_generated, jobs, workers, "preparing shapes", "shape")
 
 
-def read_mesh_list(path: str | Path, root: str | Path | None = None, licences: bool = True) -> list[tuple[str, str]]:
+def read_mesh_list(path: str | Path, root: str | Path | None = None, licences: bool = True,
+                   kind: str = "training") -> list[tuple[str, str]]:
     """(mesh path, licence) of each line ``path licence`` of a training mesh list; ``#`` starts a
     comment. With ``root``, every path must name a file under it. Without ``licences``, a line is
-    a path alone and its licence reads "". An unreadable list, a malformed line, an empty list or
+    a path alone and its licence reads "". ``kind`` names the list in errors. An unreadable list, a malformed line, an empty list or
     a missing file is an NpsrError naming it."""
     try:
         text = Path(path).read_text()
     except (OSError, UnicodeDecodeError) as e:
-        raise NpsrError(f"cannot read the training mesh list {path}: {e}") from None
+        raise NpsrError(f"cannot read the {kind} mesh list {path}: {e}") from None
     out = []
     for i, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
@@ -171,10 +172,10 @@ def read_mesh_list(path: str | Path, root: str | Path | None = None, licences: b
             if len(parts) != 2:
                 raise NpsrError(f"{path}:{i}: expected 'path licence', got {line!r}")
             if root is not None and not (Path(root) / parts[0]).is_file():
-                raise NpsrError(f"{path}:{i}: training mesh {Path(root) / parts[0]} does not exist")
+                raise NpsrError(f"{path}:{i}: {kind} mesh {Path(root) / parts[0]} does not exist")
             out.append((parts[0], parts[1]))
     if not out:
-        raise NpsrError(f"the training mesh list {path} names no mesh")
+        raise NpsrError(f"the {kind} mesh list {path} names no mesh")
     return out
 
 

@@ -608,7 +608,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         check_resolution(cfg.fine_resolution, m.width, m.proj_hidden, m.in_channels, autograd=True,
                          batch=cfg.fine_batch, parameters=m.parameter_count(), name="fine_resolution")
     mesh_names = [name for name, _ in read_mesh_list(cfg.meshes, cfg.mesh_root)] if cfg.meshes else []
-    val_names = [name for name, _ in read_mesh_list(cfg.val_meshes, cfg.mesh_root, licences=False)] if cfg.val_meshes else []
+    val_names = [name for name, _ in read_mesh_list(cfg.val_meshes, cfg.mesh_root, licences=False, kind="validation")
+                 ] if cfg.val_meshes else []
     if set(val_names) & set(mesh_names):
         raise NpsrError(f"val_meshes and meshes share {sorted(set(val_names) & set(mesh_names))[0]}: never validate on "
                         "a training mesh")
