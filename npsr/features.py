@@ -27,15 +27,17 @@ from .knn import knn
 from .rasterize import _batch, normal_field, rasterize
 
 AREA_K = 8        # the neighbours of the area estimate that the object pipeline weights normals with
-AREA_CLIP = 4.0   # an area estimate stays within this factor of the median either way (strays, clumps)
+AREA_CLIP = 4.0   # an area under the median / this is raised to it (clumps)
+AREA_STRAY = 9.0  # over the median x this (3 times the typical spacing), a point is a stray and weighs as a typical one
 
 
 def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K) -> torch.Tensor:
     """(N,) float32 weights, mean 1, proportional to the surface area each of the (N, 3) points
     stands for on its own sheet: the squared distance to its k-th nearest neighbour among those
     whose (N, 3) normals agree with its own (positive dot product; the other side of a thin wall
-    does not count), within its 2k nearest, averaged over those k neighbours and kept within
-    ``AREA_CLIP`` times the median. Any units; detached."""
+    does not count), within its 2k nearest, set to the median where over ``AREA_STRAY`` times it (a
+    stray point, such as an outlier, weighs as a typical one), averaged over those k neighbours and
+    raised to the median / ``AREA_CLIP``. Any units; detached."""
     as_np = lambda a: a.detach().to("cpu", torch.float64).numpy() if isinstance(a, torch.Tensor) else np.asarray(a, np.float64)
     p, nrm = as_np(points), as_np(normals)
     if len(p) <= 2 * k + 1:
@@ -46,10 +48,15 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     count = np.cumsum(agree, axis=1)
     col = np.where(count[:, -1] >= k + 1, np.argmax(count >= k + 1, axis=1), 2 * k)
     a = d[np.arange(len(p)), col] ** 2
+    med = np.median(a)
+    if not med > 0:
+        return torch.ones(len(p))
+    # a stray point far from the rest weighs as a typical point, not as the face its distance suggests,
+    # before the average too, so that it does not inflate the points that have it for a neighbour
+    a = np.where(a > med * AREA_STRAY, med, a)
     mine = agree & (count <= k + 1)  # the point and its first k agreeing neighbours
     a = (a[idx] * mine).sum(axis=1) / mine.sum(axis=1)
-    med = np.median(a)
-    a = np.clip(a, med / AREA_CLIP, med * AREA_CLIP) if med > 0 else np.ones(len(p))
+    a = np.maximum(a, np.median(a) / AREA_CLIP)
     return torch.as_tensor(a / a.mean(), dtype=torch.float32)
 
 

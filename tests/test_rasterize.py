@@ -67,7 +67,7 @@ def test_point_areas_match_a_slow_reference_and_follow_the_density():
     agreeing normals (within its 2k nearest), averaged over those neighbours, clipped about the
     median, mean 1. A cloud twice as dense on one side: its sparse side's points stand for about
     twice the area. Two sheets of a thin wall do not count each other."""
-    from npsr.features import AREA_CLIP, point_areas
+    from npsr.features import AREA_CLIP, AREA_STRAY, point_areas
     rng = np.random.default_rng(0)
     p = rng.uniform(-0.5, 0.5, (400, 3))
     n = rng.standard_normal((400, 3))
@@ -80,8 +80,9 @@ def test_point_areas_match_a_slow_reference_and_follow_the_density():
         ok = [j for j in near if j == i or n[j] @ n[i] > 0]
         own.append(ok[: k + 1])
         ref[i] = d[i, ok[k]] ** 2 if len(ok) > k else d[i, near[-1]] ** 2
+    ref = np.where(ref > np.median(ref) * AREA_STRAY, np.median(ref), ref)
     ref = np.array([ref[o].mean() for o in own])
-    ref = np.clip(ref, np.median(ref) / AREA_CLIP, np.median(ref) * AREA_CLIP)
+    ref = np.maximum(ref, np.median(ref) / AREA_CLIP)
     np.testing.assert_allclose(point_areas(p, n, k).numpy(), ref / ref.mean(), rtol=1e-5)
     q = rng.uniform(-0.5, 0.5, (30000, 2))
     q = q[(q[:, 0] < 0) | (rng.random(len(q)) < 0.5)]
@@ -93,6 +94,13 @@ def test_point_areas_match_a_slow_reference_and_follow_the_density():
     wall = np.r_[np.c_[q, np.zeros(len(q))], np.c_[q, np.full(len(q), 0.002)]]
     both = point_areas(wall, np.r_[-up, up], k).numpy()
     np.testing.assert_allclose(both[: len(q)], w, rtol=0.02)
+    # strays far off the plane (spacing about 100 times the plane's) weigh about as typical points,
+    # not as the area their distance suggests, and the plane's points beside them are not inflated
+    flat = np.c_[q, np.zeros(len(q))]
+    far = np.c_[rng.uniform(-0.5, 0.5, (20, 2)), rng.uniform(0.3, 0.6, 20)]
+    ws = point_areas(np.r_[flat, far], np.r_[up, rng.standard_normal((20, 3))], k).numpy()
+    assert ws[-20:].max() < 4 * np.median(ws[:-20])
+    np.testing.assert_allclose(ws[:-20] / ws[:-20].mean(), w, rtol=0.02)
     assert torch.equal(point_areas(p[:5], n[:5], k), torch.ones(5))  # too few points to judge
 
 
