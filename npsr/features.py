@@ -31,6 +31,11 @@ AREA_CLIP = 4.0   # an area under the median / this is raised to it (clumps)
 AREA_STRAY = 9.0  # over the median x this (3 times the typical spacing), a point is a stray and weighs as a typical one
 
 
+def _float64(a: torch.Tensor | np.ndarray) -> np.ndarray:
+    """A detached float64 numpy copy of a tensor (any device) or array: what the settings are computed on."""
+    return a.detach().to("cpu", torch.float64).numpy() if isinstance(a, torch.Tensor) else np.asarray(a, np.float64)
+
+
 def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K) -> torch.Tensor:
     """(N,) float32 weights, mean 1, proportional to the surface area each of the (N, 3) points
     stands for on its own sheet: the squared distance to its k-th nearest neighbour among those
@@ -38,8 +43,7 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     does not count), within its 2k nearest, set to the median where over ``AREA_STRAY`` times it (a
     stray point, such as an outlier, weighs as a typical one), averaged over those k neighbours and
     raised to the median / ``AREA_CLIP``. Any units; detached."""
-    as_np = lambda a: a.detach().to("cpu", torch.float64).numpy() if isinstance(a, torch.Tensor) else np.asarray(a, np.float64)
-    p, nrm = as_np(points), as_np(normals)
+    p, nrm = _float64(points), _float64(normals)
     if len(p) <= 2 * k + 1:
         return torch.ones(len(p))
     d, idx = knn(p, k=2 * k + 1)  # each point is its own first neighbour
@@ -74,7 +78,7 @@ def smoothing(points: torch.Tensor | np.ndarray, n: int, sigma: float, sigma_vox
     """Rasteriser smoothing in box units for one (N, 3) box-unit cloud (tensor or array) at grid size ``n``."""
     s = max(sigma, sigma_voxels / n)
     if sigma_noise > 0:
-        p = points.detach().to("cpu", torch.float64).numpy() if isinstance(points, torch.Tensor) else np.asarray(points, np.float64)
+        p = _float64(points)
         s = max(s, sigma_noise * estimate_noise(p[np.isfinite(p).all(axis=1)]))
     if not s > 0:
         raise ValueError("the rasteriser needs a positive smoothing (sigma, sigma_voxels or sigma_noise)")

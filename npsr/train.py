@@ -706,8 +706,9 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                         row.update(validate(model, val_recs[:4], cfg, cfg.fine_resolution))
                     if val_mesh_recs:  # the real-mesh validation keeps the weights that did best on it
                         row.update(validate_meshes(model, val_mesh_recs, cfg))
-                        if mesh_score(row) < best:
-                            best = mesh_score(row)
+                        score = mesh_score(row)
+                        if score < best:
+                            best = score
                             save_model(model, out / "best.safetensors")
                             row["best"] = True
                 tqdm.write(json.dumps(row))
