@@ -29,6 +29,7 @@ from .rasterize import _batch, normal_field, rasterize
 AREA_K = 8        # the neighbours of the area estimate that the object pipeline weights normals with
 AREA_CLIP = 4.0   # an area under the median / this is raised to it (clumps)
 AREA_STRAY = 9.0  # over the median x this (3 times the typical spacing), a point is a stray and weighs as a typical one
+AREA_OFF = 0.5    # farther than this x its neighbours' typical k-th distance off their tangent planes, a point is a stray
 
 
 def _float64(a: torch.Tensor | np.ndarray) -> np.ndarray:
@@ -40,9 +41,10 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     """(N,) float32 weights, mean 1, proportional to the surface area each of the (N, 3) points
     stands for on its own sheet: the squared distance to its k-th nearest neighbour among those
     whose (N, 3) normals agree with its own (positive dot product; the other side of a thin wall
-    does not count), within its 2k nearest, set to the median where over ``AREA_STRAY`` times it (a
-    stray point, such as an outlier, weighs as a typical one), averaged over those k neighbours and
-    raised to the median / ``AREA_CLIP``. Any units; detached."""
+    does not count), within its 2k nearest; set to the median for a stray point (over ``AREA_STRAY`` times it,
+    or off its neighbours' tangent planes by ``AREA_OFF`` of their k-th distance: an outlier weighs
+    as a typical point); averaged over those k neighbours and raised to the median / ``AREA_CLIP``.
+    Any units; detached."""
     p, nrm = _float64(points), _float64(normals)
     if len(p) <= 2 * k + 1:
         return torch.ones(len(p))
@@ -55,9 +57,15 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     med = np.median(a)
     if not med > 0:
         return torch.ones(len(p))
-    # a stray point far from the rest weighs as a typical point, not as the face its distance suggests,
-    # before the average too, so that it does not inflate the points that have it for a neighbour
-    a = np.where(a > med * AREA_STRAY, med, a)
+    # A stray point weighs as a typical point, not as the face its distance suggests, before the
+    # average too, so that it does not inflate the points that have it for a neighbour. A stray is far
+    # from the rest, or off the sheet its k nearest lie on: the median distance from their tangent
+    # planes, against their own k-th distance, so that the sparse part of a sheet is not one.
+    near = idx[:, 1:k + 1]
+    unit = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    off = np.median(np.abs(np.einsum("nkc,nkc->nk", p[near] - p[:, None], unit[near])), axis=1)
+    stray = (a > med * AREA_STRAY) | (off > AREA_OFF * np.sqrt(np.median(a[near], axis=1)))
+    a = np.where(stray, med, a)
     mine = agree & (count <= k + 1)  # the point and its first k agreeing neighbours
     a = (a[idx] * mine).sum(axis=1) / mine.sum(axis=1)
     a = np.maximum(a, np.median(a) / AREA_CLIP)

@@ -64,23 +64,30 @@ def test_dpsr_indicator_is_positive_inside():
 
 def test_point_areas_match_a_slow_reference_and_follow_the_density():
     """``point_areas``: per point, the squared distance to its k-th nearest neighbour among those with
-    agreeing normals (within its 2k nearest), averaged over those neighbours, clipped about the
-    median, mean 1. A cloud twice as dense on one side: its sparse side's points stand for about
-    twice the area. Two sheets of a thin wall do not count each other."""
-    from npsr.features import AREA_CLIP, AREA_STRAY, point_areas
+    agreeing normals (within its 2k nearest), the median for a stray (far, or off its neighbours'
+    tangent planes), averaged over those neighbours, clipped about the median, mean 1. A cloud
+    twice as dense on one side: its sparse side's points stand for about twice the area. Two sheets
+    of a thin wall do not count each other. Outliers weigh as typical points."""
+    from npsr.features import AREA_CLIP, AREA_OFF, AREA_STRAY, point_areas
     rng = np.random.default_rng(0)
     p = rng.uniform(-0.5, 0.5, (400, 3))
     n = rng.standard_normal((400, 3))
     k = 8
     d = np.linalg.norm(p[:, None] - p[None], axis=-1)
     ref = np.empty(len(p))
-    own = []
+    own, nearest = [], []
     for i in range(len(p)):
         near = np.argsort(d[i], kind="stable")[: 2 * k + 1]
         ok = [j for j in near if j == i or n[j] @ n[i] > 0]
         own.append(ok[: k + 1])
+        nearest.append(near[1: k + 1])
         ref[i] = d[i, ok[k]] ** 2 if len(ok) > k else d[i, near[-1]] ** 2
-    ref = np.where(ref > np.median(ref) * AREA_STRAY, np.median(ref), ref)
+    unit = n / np.linalg.norm(n, axis=1, keepdims=True)
+    off = np.array([np.median([abs(unit[j] @ (p[i] - p[j])) for j in nearest[i]]) for i in range(len(p))])
+    local = np.array([np.sqrt(np.median(ref[o])) for o in nearest])
+    stray = (ref > np.median(ref) * AREA_STRAY) | (off > AREA_OFF * local)
+    assert 0 < stray.sum() < len(p)  # the reference tests both kinds of point
+    ref = np.where(stray, np.median(ref), ref)
     ref = np.array([ref[o].mean() for o in own])
     ref = np.maximum(ref, np.median(ref) / AREA_CLIP)
     np.testing.assert_allclose(point_areas(p, n, k).numpy(), ref / ref.mean(), rtol=1e-5)
@@ -101,6 +108,11 @@ def test_point_areas_match_a_slow_reference_and_follow_the_density():
     ws = point_areas(np.r_[flat, far], np.r_[up, rng.standard_normal((20, 3))], k).numpy()
     assert ws[-20:].max() < 4 * np.median(ws[:-20])
     np.testing.assert_allclose(ws[:-20] / ws[:-20].mean(), w, rtol=0.02)
+    # outliers 3 spacings off the plane, near enough for their distance to look like a sparse patch,
+    # are off its tangent planes: they too weigh about as typical points (over 4 times without that test)
+    hover = np.c_[rng.uniform(-0.4, -0.1, (30, 2)), np.full(30, 0.02)]
+    wh = point_areas(np.r_[flat, hover], np.r_[up, rng.standard_normal((30, 3))], k).numpy()
+    assert wh[-30:].max() < 1.5 * np.median(wh[:-30])
     assert torch.equal(point_areas(p[:5], n[:5], k), torch.ones(5))  # too few points to judge
 
 
