@@ -37,6 +37,13 @@ def _float64(a: torch.Tensor | np.ndarray) -> np.ndarray:
     return a.detach().to("cpu", torch.float64).numpy() if isinstance(a, torch.Tensor) else np.asarray(a, np.float64)
 
 
+def _row_median(x: np.ndarray) -> np.ndarray:
+    """The median of each row of a (N, K) array (as ``np.median(x, axis=1)``, faster for small K)."""
+    s = np.sort(x, axis=1)
+    k = x.shape[1]
+    return s[:, k // 2] if k % 2 else 0.5 * (s[:, k // 2 - 1] + s[:, k // 2])
+
+
 def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K) -> torch.Tensor:
     """(N,) float32 weights, mean 1, proportional to the surface area each of the (N, 3) points
     stands for on its own sheet: the squared distance to its k-th nearest neighbour among those
@@ -63,8 +70,8 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     # planes, against their own k-th distance, so that the sparse part of a sheet is not one.
     near = idx[:, 1:k + 1]
     unit = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    off = np.median(np.abs(np.einsum("nkc,nkc->nk", p[near] - p[:, None], unit[near])), axis=1)
-    stray = (a > med * AREA_STRAY) | (off > AREA_OFF * np.sqrt(np.median(a[near], axis=1)))
+    off = _row_median(np.abs(np.einsum("nkc,nkc->nk", p[near] - p[:, None], unit[near])))
+    stray = (a > med * AREA_STRAY) | (off > AREA_OFF * np.sqrt(_row_median(a[near])))
     a = np.where(stray, med, a)
     mine = agree & (count <= k + 1)  # the point and its first k agreeing neighbours
     a = (a[idx] * mine).sum(axis=1) / mine.sum(axis=1)
