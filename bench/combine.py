@@ -68,7 +68,7 @@ class Combined(Reconstructor):
     def level(self, field, threshold_name):
         return 0.0 if self.variant == "npsr_hybrid" else None
 
-    def _solve(self, p, n, r, progress):
+    def _solve(self, p, n, r, progress, neighbours=None):  # the flips and grids move the points: own queries
         k = self.cfg.dpsr_index
         if self.variant in FLIPS:  # the mean over mirror images of the cloud, each output mirrored back
             out = 0

@@ -44,23 +44,40 @@ def _row_median(x: np.ndarray) -> np.ndarray:
     return s[:, k // 2] if k % 2 else 0.5 * (s[:, k // 2 - 1] + s[:, k // 2])
 
 
-def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K) -> torch.Tensor:
+def _nearest(p: np.ndarray, k: int, neighbours: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(squared distances, indices), each (N, k), of each of the (N, 3) points' k nearest, itself
+    first: a query, or the k nearest here of the given (N, >= k) ``neighbours`` of nearly the same points."""
+    if neighbours is None:
+        d, idx = knn(p, k=k)
+        return d * d, idx
+    idx = np.asarray(neighbours)
+    if idx.ndim != 2 or idx.shape != (len(p), idx.shape[1]) or idx.shape[1] < k:
+        raise ValueError(f"neighbours must be ({len(p)}, >= {k}) indices, got {idx.shape}")
+    diff = np.take(p, idx, axis=0) - p[:, None]  # np.take: several times faster than p[idx]
+    d2 = np.einsum("nkc,nkc->nk", diff, diff)
+    order = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(d2, order, axis=1), np.take_along_axis(idx, order, axis=1)
+
+
+def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K,
+                neighbours: np.ndarray | None = None) -> torch.Tensor:
     """(N,) float32 weights, mean 1, proportional to the surface area each of the (N, 3) points
     stands for on its own sheet: the squared distance to its k-th nearest neighbour among those
     whose (N, 3) normals agree with its own (positive dot product; the other side of a thin wall
     does not count), within its 2k nearest; set to the median for a stray point (over ``AREA_STRAY`` times it,
     or off its neighbours' tangent planes by ``AREA_OFF`` of their k-th distance: an outlier weighs
     as a typical point); averaged over those k neighbours and raised to the median / ``AREA_CLIP``.
-    Any units; detached."""
+    Any units; detached. ``neighbours``: (N, >= 2k + 1) indices from ``knn.neighbours`` of these
+    points or of the same points before a small move (denoising), in place of a query of their own."""
     p, nrm = _float64(points), _float64(normals)
     if len(p) <= 2 * k + 1:
         return torch.ones(len(p))
-    d, idx = knn(p, k=2 * k + 1)  # each point is its own first neighbour
-    agree = np.einsum("nkc,nc->nk", nrm[idx], nrm) > 0
+    d2, idx = _nearest(p, 2 * k + 1, neighbours)  # each point is its own first neighbour
+    agree = np.einsum("nkc,nc->nk", np.take(nrm, idx, axis=0), nrm) > 0
     agree[:, 0] = True
     count = np.cumsum(agree, axis=1)
     col = np.where(count[:, -1] >= k + 1, np.argmax(count >= k + 1, axis=1), 2 * k)
-    a = d[np.arange(len(p)), col] ** 2
+    a = np.take_along_axis(d2, col[:, None], axis=1)[:, 0]
     med = np.median(a)
     if not med > 0:
         return torch.ones(len(p))
@@ -70,21 +87,25 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     # planes, against their own k-th distance, so that the sparse part of a sheet is not one.
     near = idx[:, 1:k + 1]
     unit = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    off = _row_median(np.abs(np.einsum("nkc,nkc->nk", p[near] - p[:, None], unit[near])))
-    stray = (a > med * AREA_STRAY) | (off > AREA_OFF * np.sqrt(_row_median(a[near])))
+    lift = np.einsum("nkc,nkc->nk", np.take(p, near, axis=0) - p[:, None], np.take(unit, near, axis=0))
+    off = _row_median(np.abs(lift))
+    stray = (a > med * AREA_STRAY) | (off > AREA_OFF * np.sqrt(_row_median(np.take(a, near))))
     a = np.where(stray, med, a)
     mine = agree & (count <= k + 1)  # the point and its first k agreeing neighbours
-    a = (a[idx] * mine).sum(axis=1) / mine.sum(axis=1)
+    a = (np.take(a, idx) * mine).sum(axis=1) / mine.sum(axis=1)
     a = np.maximum(a, np.median(a) / AREA_CLIP)
     return torch.as_tensor(a / a.mean(), dtype=torch.float32)
 
 
-def area_weighted(points: torch.Tensor, normals: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, N, 3) or (N, 3) normals scaled by their points' ``point_areas`` (unchanged for k = 0)."""
+def area_weighted(points: torch.Tensor, normals: torch.Tensor, k: int, neighbours: np.ndarray | None = None) -> torch.Tensor:
+    """(B, N, 3) or (N, 3) normals scaled by their points' ``point_areas`` (unchanged for k = 0);
+    ``neighbours`` as there, for a single cloud."""
     if not k:
         return normals
     flat = lambda a: a.reshape(-1, *a.shape[-2:])
-    w = torch.stack([point_areas(p, n, k) for p, n in zip(flat(points), flat(normals))])
+    if neighbours is not None and flat(points).shape[0] != 1:
+        raise ValueError("neighbours are for a single cloud")
+    w = torch.stack([point_areas(p, n, k, neighbours) for p, n in zip(flat(points), flat(normals))])
     return normals * w.reshape(points.shape[:-1]).unsqueeze(-1).to(normals)
 
 
@@ -106,7 +127,7 @@ def cloud_sigma(points: torch.Tensor | np.ndarray, n: int, cfg: FNOConfig) -> fl
 
 
 def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOConfig, noise: float = 0.0,
-                generator: torch.Generator | None = None) -> torch.Tensor:
+                generator: torch.Generator | None = None, neighbours: np.ndarray | None = None) -> torch.Tensor:
     """Channels-last input grid for ``FNO3d``.
 
     Args:
@@ -115,11 +136,12 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
         cfg: the model's config (input kind, DPSR channel, coordinates, smoothing, area weights).
         noise: Gaussian noise, as a fraction of the mean absolute value of each field
             channel (paper: 0.05 while training, 0 at inference).
+        neighbours: for a single cloud, its ``knn.neighbours`` for the area weights (``point_areas``).
     Returns:
         (B, cfg.in_channels, n, n, n), channels-first.
     """
     points, normals = _batch(points, normals)
-    normals = area_weighted(points, normals, cfg.area_k)
+    normals = area_weighted(points, normals, cfg.area_k, neighbours)
     sig = [cloud_sigma(p, n, cfg) for p in points]
     if len(set(sig)) > 1:  # one grid per cloud when their smoothings differ
         return torch.cat([_inputs(points[i:i + 1], normals[i:i + 1], n, cfg, s, noise, generator)

@@ -43,8 +43,10 @@ class FieldMethod(Method, Protocol):
         """(r, r, r) field over the cloud's padded box, differentiable in points and normals."""
         ...
 
-    def field(self, p: "torch.Tensor", n: "torch.Tensor", resolution: int, sigma: float | None = None) -> "torch.Tensor":
-        """(1, r, r, r) field of box-unit points as they are, smoothed by ``sigma`` box units."""
+    def field(self, p: "torch.Tensor", n: "torch.Tensor", resolution: int, sigma: float | None = None,
+              neighbours: "np.ndarray | None" = None) -> "torch.Tensor":
+        """(1, r, r, r) field of box-unit points as they are, smoothed by ``sigma`` box units
+        (``neighbours``: the points' ``knn.neighbours``, for area weights)."""
         ...
 
     def cloud_sigma(self, p, resolution: int) -> float:

@@ -61,10 +61,13 @@ class GridMethod:
     denoise: int = 0  # passes of ``denoise.denoise`` on the normalised cloud before the field
     fix_orientation: bool = True  # negate (with a warning) the normals of parts that point inwards
     threads: int | str | None = "auto"  # torch threads for reconstruct ("auto": threads.free_cores; None: untouched)
+    area_k: int = 0  # > 0: normals weighted by their points' areas from this many neighbours (features.point_areas)
 
-    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
+    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
+              neighbours: np.ndarray | None = None) -> torch.Tensor:
         """The (1, r, r, r) field of (N, 3) box-unit points and unit normals as they are (no orientation
-        check, no denoising), smoothed by ``sigma`` box units (default: ``cloud_sigma`` of these points)."""
+        check, no denoising), smoothed by ``sigma`` box units (default: ``cloud_sigma`` of these points).
+        ``neighbours``: the points' (N, >= 2 area_k + 1) ``knn.neighbours``, for the area weights."""
         raise NotImplementedError
 
     def cloud_sigma(self, p, resolution: int) -> float:
@@ -84,24 +87,26 @@ class GridMethod:
         grid with ``points`` points would not fit in the memory budget (``max_memory``), before any work."""
         return self._check_resolution(resolution, points=points, name=name)
 
-    def _solve(self, p: torch.Tensor, n: torch.Tensor, resolution: int, progress: Callable[[str], None]) -> torch.Tensor:
+    def _solve(self, p: torch.Tensor, n: torch.Tensor, resolution: int, progress: Callable[[str], None],
+               neighbours: np.ndarray | None = None) -> torch.Tensor:
         """``field`` with the stages named to ``progress``."""
         progress("field")
-        return self.field(p, n, resolution)
+        return self.field(p, n, resolution, neighbours=neighbours)
 
     def _prepare(self, points, normals, resolution: int, progress: Callable[[str], None] = quiet
-                 ) -> tuple[UnitBox, torch.Tensor, torch.Tensor]:
+                 ) -> tuple[UnitBox, torch.Tensor, torch.Tensor, np.ndarray | None]:
         """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
-        on the device; a cloud denser than the ``resolution`` grid can use is merged (``merge``)."""
+        on the device, and the (N, K) ``knn.neighbours`` of the points before denoising (None when no
+        stage needs them); a cloud denser than the ``resolution`` grid can use is merged (``merge``)."""
         p64, n64 = check_cloud(*cloud_of(points, normals, fix_orientation=self.fix_orientation))
         box = UnitBox.fit(p64, self.extent)
         pb, n64 = merge_dense(box.forward(p64), n64, resolution)
         if len(pb) < len(p64):
             p64 = box.inverse(pb)
         p = torch.as_tensor(pb, dtype=torch.float32, device=self.device)
-        # one neighbour query for the orientation check and the denoising
-        idx = neighbours(p.cpu().double().numpy(), max(DENOISE_K, PART_K + 1)) \
-            if self.fix_orientation or self.denoise > 0 else None
+        # one neighbour query for the orientation check, the denoising and the area weights
+        k = max(DENOISE_K, PART_K + 1, 2 * self.area_k + 1)
+        idx = neighbours(p.cpu().double().numpy(), k) if self.fix_orientation or self.denoise > 0 or self.area_k else None
         if self.fix_orientation:
             n64, flipped, total = fix_inverted(p64, n64, neighbours=idx)
             if flipped:
@@ -109,7 +114,7 @@ class GridMethod:
                               "flipped (`fix_orientation=False` keeps them)", stacklevel=3)
         n = torch.as_tensor(n64, dtype=torch.float32, device=self.device)
         progress("denoise")
-        return box, denoise(p, n, self.denoise, neighbours=idx), n
+        return box, denoise(p, n, self.denoise, neighbours=idx), n, idx
 
     def occupancy(self, points, normals, resolution: int = 64) -> torch.Tensor:
         """The (resolution,)*3 field over the cloud's padded bounding box.
@@ -124,7 +129,8 @@ class GridMethod:
             n = torch.nn.functional.normalize(normals.to(self.device), dim=1)
             p = denoise(normalize_torch(points.to(self.device), self.extent), n, self.denoise)
         else:
-            _, p, n = self._prepare(points, normals, r)
+            _, p, n, idx = self._prepare(points, normals, r)
+            return self.field(p, n, r, neighbours=idx)[0]
         return self.field(p, n, r)[0]
 
     def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points",
@@ -155,9 +161,9 @@ class GridMethod:
     def _reconstruct(self, points, normals, r: int, threshold: str, progress: Callable[[str], None],
                      trim: float | None = None) -> trimesh.Trimesh:
         progress("normals")
-        box, p, n = self._prepare(points, normals, r, progress)
+        box, p, n, idx = self._prepare(points, normals, r, progress)
         with torch.inference_mode():
-            field = self._solve(p, n, r, progress)[0].float().cpu().numpy()
+            field = self._solve(p, n, r, progress, idx)[0].float().cpu().numpy()
         progress("mesh")
         try:
             mesh = extract_mesh(field, level=self.level(field, threshold), method=threshold,
@@ -184,6 +190,7 @@ class Reconstructor(GridMethod):
         self.extent = model.cfg.extent
         self.sigma, self.sigma_voxels, self.sigma_noise = model.cfg.sigma, model.cfg.sigma_voxels, model.cfg.sigma_noise
         self.denoise = denoise
+        self.area_k = model.cfg.area_k
 
     @classmethod
     def load(cls, weights: str | Path | None = None, device: str | torch.device | None = None,
@@ -200,13 +207,15 @@ class Reconstructor(GridMethod):
         return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels,
                                 budget=self.max_memory, autograd=autograd, points=points, name=name)
 
-    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
+    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
+              neighbours: np.ndarray | None = None) -> torch.Tensor:
         cfg = self.cfg if sigma is None else replace(self.cfg, sigma=sigma, sigma_voxels=0.0, sigma_noise=0.0)
-        return self.model(make_inputs(p, n, resolution, cfg))
+        return self.model(make_inputs(p, n, resolution, cfg, neighbours=neighbours))
 
-    def _solve(self, p: torch.Tensor, n: torch.Tensor, resolution: int, progress: Callable[[str], None]) -> torch.Tensor:
+    def _solve(self, p: torch.Tensor, n: torch.Tensor, resolution: int, progress: Callable[[str], None],
+               neighbours: np.ndarray | None = None) -> torch.Tensor:
         progress("field")
-        x = make_inputs(p, n, resolution, self.cfg)
+        x = make_inputs(p, n, resolution, self.cfg, neighbours=neighbours)
         progress("network")
         return self.model(x)
 
@@ -237,8 +246,10 @@ class DPSR(GridMethod):
         after ``denoise`` passes of denoising."""
         return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise, denoise, cfg.area_k)
 
-    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None) -> torch.Tensor:
-        return dpsr(p, area_weighted(p, n, self.area_k), resolution, self.cloud_sigma(p, resolution) if sigma is None else sigma)
+    def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
+              neighbours: np.ndarray | None = None) -> torch.Tensor:
+        return dpsr(p, area_weighted(p, n, self.area_k, neighbours), resolution,
+                    self.cloud_sigma(p, resolution) if sigma is None else sigma)
 
     def level(self, field: np.ndarray, threshold: str) -> float | None:
         return 0.0  # the indicator is shifted so that the input points sit on its 0 level

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from npsr.poisson import dpsr
@@ -114,6 +115,28 @@ def test_point_areas_match_a_slow_reference_and_follow_the_density():
     wh = point_areas(np.r_[flat, hover], np.r_[up, rng.standard_normal((30, 3))], k).numpy()
     assert wh[-30:].max() < 1.5 * np.median(wh[:-30])
     assert torch.equal(point_areas(p[:5], n[:5], k), torch.ones(5))  # too few points to judge
+
+
+def test_point_areas_reuse_a_neighbour_graph():
+    """Given the graph of the same points (more columns than needed, shuffled past the first),
+    ``point_areas`` reads as with its own query; given the graph of the points before a small move
+    along their normals (what denoising does), it reads as a query of the moved points would."""
+    from npsr.features import area_weighted, point_areas
+    from npsr.knn import neighbours
+    rng = np.random.default_rng(1)
+    u, v = rng.uniform(0, 2 * np.pi, 3000), np.arccos(rng.uniform(-1, 1, 3000))
+    n = np.c_[np.sin(v) * np.cos(u), np.sin(v) * np.sin(u), np.cos(v)]
+    p = 0.4 * n
+    own = point_areas(p, n, 8).numpy()
+    idx = neighbours(p, 20)
+    idx[:, 1:] = idx[:, 1:][:, rng.permutation(19)]
+    np.testing.assert_allclose(point_areas(p, n, 8, idx).numpy(), own, rtol=1e-6)
+    moved = p + n * rng.normal(0, 0.001, (3000, 1))
+    np.testing.assert_allclose(point_areas(moved, n, 8, idx).numpy(), point_areas(moved, n, 8).numpy(), rtol=0.02)
+    with pytest.raises(ValueError, match="neighbours must be"):  # the graph is read, and checked
+        point_areas(p, n, 8, idx[:, :10])
+    with pytest.raises(ValueError, match="single cloud"):
+        area_weighted(torch.as_tensor(p[None].repeat(2, 0)), torch.as_tensor(n[None].repeat(2, 0)), 8, idx)
 
 
 def test_area_weights_level_an_unevenly_sampled_sphere():
