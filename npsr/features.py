@@ -28,7 +28,7 @@ from .rasterize import _batch, normal_field, rasterize
 
 AREA_K = 8        # the neighbours of the area estimate that the object pipeline weights normals with
 AREA_CLIP = 4.0   # an area under the median / this is raised to it (clumps)
-AREA_STRAY = 9.0  # over the median x this (3 times the typical spacing), a point is a stray and weighs as a typical one
+AREA_STRAY = FNOConfig.area_far  # over the median x this (3 times the typical spacing), a point is a stray and weighs as a typical one
 AREA_OFF = 0.5    # farther than this x its neighbours' typical k-th distance off their tangent planes, a point is a stray
 
 
@@ -60,15 +60,16 @@ def _nearest(p: np.ndarray, k: int, neighbours: np.ndarray | None) -> tuple[np.n
 
 
 def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K,
-                neighbours: np.ndarray | None = None) -> torch.Tensor:
+                neighbours: np.ndarray | None = None, far: float = AREA_STRAY) -> torch.Tensor:
     """(N,) float32 weights, mean 1, proportional to the surface area each of the (N, 3) points
     stands for on its own sheet: the squared distance to its k-th nearest neighbour among those
     whose (N, 3) normals agree with its own (positive dot product; the other side of a thin wall
-    does not count), within its 2k nearest; set to the median for a stray point (over ``AREA_STRAY`` times it,
+    does not count), within its 2k nearest; set to the median for a stray point (over ``far`` times it,
     or off its neighbours' tangent planes by ``AREA_OFF`` of their k-th distance: an outlier weighs
     as a typical point); averaged over those k neighbours and raised to the median / ``AREA_CLIP``.
     Any units; detached. ``neighbours``: (N, >= 2k + 1) indices from ``knn.neighbours`` of these
-    points or of the same points before a small move (denoising), in place of a query of their own."""
+    points or of the same points before a small move (denoising), in place of a query of their own.
+    ``far`` 0: no distance test, only the plane test."""
     p, nrm = _float64(points), _float64(normals)
     if len(p) <= 2 * k + 1:
         return torch.ones(len(p))
@@ -89,7 +90,9 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     unit = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
     lift = np.einsum("nkc,nkc->nk", np.take(p, near, axis=0) - p[:, None], np.take(unit, near, axis=0))
     off = _row_median(np.abs(lift))
-    stray = (a > med * AREA_STRAY) | (off > AREA_OFF * np.sqrt(_row_median(np.take(a, near))))
+    stray = off > AREA_OFF * np.sqrt(_row_median(np.take(a, near)))
+    if far > 0:
+        stray |= a > med * far
     a = np.where(stray, med, a)
     mine = agree & (count <= k + 1)  # the point and its first k agreeing neighbours
     a = (np.take(a, idx) * mine).sum(axis=1) / mine.sum(axis=1)
@@ -97,15 +100,16 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     return torch.as_tensor(a / a.mean(), dtype=torch.float32)
 
 
-def area_weighted(points: torch.Tensor, normals: torch.Tensor, k: int, neighbours: np.ndarray | None = None) -> torch.Tensor:
+def area_weighted(points: torch.Tensor, normals: torch.Tensor, k: int, neighbours: np.ndarray | None = None,
+                  far: float = AREA_STRAY) -> torch.Tensor:
     """(B, N, 3) or (N, 3) normals scaled by their points' ``point_areas`` (unchanged for k = 0);
-    ``neighbours`` as there, for a single cloud."""
+    ``neighbours`` (for a single cloud) and ``far`` as there."""
     if not k:
         return normals
     flat = lambda a: a.reshape(-1, *a.shape[-2:])
     if neighbours is not None and flat(points).shape[0] != 1:
         raise ValueError("neighbours are for a single cloud")
-    w = torch.stack([point_areas(p, n, k, neighbours) for p, n in zip(flat(points), flat(normals))])
+    w = torch.stack([point_areas(p, n, k, neighbours, far) for p, n in zip(flat(points), flat(normals))])
     return normals * w.reshape(points.shape[:-1]).unsqueeze(-1).to(normals)
 
 
@@ -141,7 +145,7 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
         (B, cfg.in_channels, n, n, n), channels-first.
     """
     points, normals = _batch(points, normals)
-    normals = area_weighted(points, normals, cfg.area_k, neighbours)
+    normals = area_weighted(points, normals, cfg.area_k, neighbours, cfg.area_far)
     sig = [cloud_sigma(p, n, cfg) for p in points]
     if len(set(sig)) > 1:  # one grid per cloud when their smoothings differ
         return torch.cat([_inputs(points[i:i + 1], normals[i:i + 1], n, cfg, s, noise, generator)

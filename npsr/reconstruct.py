@@ -20,7 +20,7 @@ from .checks import check_cloud, check_number, check_resolution
 from .denoise import DENOISE_ITERATIONS, DENOISE_K, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
-from .features import area_weighted, make_inputs, smoothing
+from .features import AREA_STRAY, area_weighted, make_inputs, smoothing
 from .model import FNO3d
 from .grid import UnitBox, normalize_torch
 from .knn import neighbours
@@ -233,9 +233,11 @@ class DPSR(GridMethod):
     SAP_SIGMA_VOXELS = math.sqrt(2.0) / math.pi
 
     def __init__(self, sigma: float = 0.0, extent: float = 0.8, device: str | torch.device = "cpu",
-                 sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0, denoise: int = 0, area_k: int = 0):
+                 sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0, denoise: int = 0, area_k: int = 0,
+                 area_far: float = AREA_STRAY):
         self.sigma, self.sigma_voxels, self.sigma_noise = sigma, sigma_voxels, sigma_noise
         self.area_k = area_k  # > 0: normals weighted by their points' areas (features.point_areas), as a model may ask
+        self.area_far = area_far  # ... and their stray rule (features.point_areas' far)
         self.denoise = denoise
         self.extent = extent
         self.device = torch.device(device)
@@ -244,11 +246,11 @@ class DPSR(GridMethod):
     def like(cls, cfg, device: str | torch.device = "cpu", denoise: int = 0) -> "DPSR":
         """The solver on exactly the field a model with config ``cfg`` reads (same smoothing rule),
         after ``denoise`` passes of denoising."""
-        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise, denoise, cfg.area_k)
+        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise, denoise, cfg.area_k, cfg.area_far)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
               neighbours: np.ndarray | None = None) -> torch.Tensor:
-        return dpsr(p, area_weighted(p, n, self.area_k, neighbours), resolution,
+        return dpsr(p, area_weighted(p, n, self.area_k, neighbours, self.area_far), resolution,
                     self.cloud_sigma(p, resolution) if sigma is None else sigma)
 
     def level(self, field: np.ndarray, threshold: str) -> float | None:

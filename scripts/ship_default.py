@@ -4,7 +4,7 @@
     python scripts/ship_default.py --recard configs/finetune64.json   # the shipped tensors, card refreshed
     python scripts/ship_default.py --recard configs/finetune64.json --smoothing sigma_noise=0 --why "..."
     python scripts/ship_default.py runs/scene64 --scene --init-note "..."   # the scene model (scene.safetensors)
-    python scripts/ship_default.py --recard configs/scene_rooms64.json --scene --smoothing area_k=8 --why "..."
+    python scripts/ship_default.py --recard configs/scene_rooms64.json --scene --smoothing area_k=8 area_far=40 --why "..."
 
 The card's ``recipe`` is the run's ``TrainConfig.recipe()``; tests/test_default_model.py checks that
 the ``TrainConfig`` defaults equal it. ``--recard`` rewrites the card of the shipped weights (tensors
@@ -45,7 +45,7 @@ def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", 
     path.write_text(text)
 
 
-SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise", "area_k")  # what --smoothing may set: inputs, not tensors
+SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far")  # what --smoothing may set: inputs, not tensors
 
 
 def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool = False) -> None:
@@ -77,8 +77,10 @@ def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool 
     card["smoothing"] = ("sigma = max({sigma!r}, {sigma_voxels:g} voxel, {sigma_noise:g} x estimated noise) in box units "
                          "(npsr.features.smoothing)".format(**card["model"]))
     if card["model"].get("area_k"):
+        far = card["model"].get("area_far", 9.0)
         card["smoothing"] += (f"; each normal weighted by its point's area from its {card['model']['area_k']} nearest "
-                              "neighbours (npsr.features.point_areas)")
+                              "neighbours (npsr.features.point_areas; a point off its neighbours' planes"
+                              + (f" or over {far:g} times the median area" if far else "") + " weighs as a typical one)")
     _write(model, card, out, scene)
 
 
@@ -100,7 +102,7 @@ def main() -> None:
     ap.add_argument("--init-note", default="", help="how the init weights of a fine-tuning run were trained")
     ap.add_argument("--smoothing", nargs="+", default=[], metavar="KEY=VALUE",
                     help="with --recard: the rasteriser settings the shipped model runs with (sigma, sigma_voxels, "
-                         "sigma_noise, area_k)")
+                         "sigma_noise, area_k, area_far)")
     ap.add_argument("--why", default="", help="with --smoothing: why it differs from the training's (for the card)")
     ap.add_argument("--scene", action="store_true", help="the run trained on scene windows: ship it as the scene model")
     ap.add_argument("--machine", default=f"{platform.machine()} CPU, {torch.get_num_threads()} threads, no GPU")

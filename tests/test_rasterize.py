@@ -115,6 +115,15 @@ def test_point_areas_match_a_slow_reference_and_follow_the_density():
     wh = point_areas(np.r_[flat, hover], np.r_[up, rng.standard_normal((30, 3))], k).numpy()
     assert wh[-30:].max() < 1.5 * np.median(wh[:-30])
     assert torch.equal(point_areas(p[:5], n[:5], k), torch.ones(5))  # too few points to judge
+    # a part of a sheet 25 times sparser than the rest: over 9 times the median, its points are strays
+    # and weigh as typical points; without the distance test (far 0, for scans) they weigh their area
+    thin = rng.uniform(-0.5, 0.5, (40000, 2))
+    thin = thin[(thin[:, 0] < 0.2) | (rng.random(len(thin)) < 1 / 25)]
+    sheet, thin_up = np.c_[thin, np.zeros(len(thin))], np.tile([0.0, 0.0, 1.0], (len(thin), 1))
+    sparse, dense = thin[:, 0] > 0.3, thin[:, 0] < 0.1
+    ratio = lambda w: np.median(w[sparse]) / np.median(w[dense])
+    assert ratio(point_areas(sheet, thin_up, k).numpy()) < 1.5
+    assert 18 < ratio(point_areas(sheet, thin_up, k, far=0.0).numpy()) < 35
 
 
 def test_point_areas_reuse_a_neighbour_graph():
