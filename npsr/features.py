@@ -51,7 +51,7 @@ def _nearest(p: np.ndarray, k: int, neighbours: np.ndarray | None) -> tuple[np.n
         d, idx = knn(p, k=k)
         return d * d, idx
     idx = np.asarray(neighbours)
-    if idx.ndim != 2 or idx.shape != (len(p), idx.shape[1]) or idx.shape[1] < k:
+    if idx.ndim != 2 or len(idx) != len(p) or idx.shape[1] < k:
         raise ValueError(f"neighbours must be ({len(p)}, >= {k}) indices, got {idx.shape}")
     diff = np.take(p, idx, axis=0) - p[:, None]  # np.take: several times faster than p[idx]
     d2 = np.einsum("nkc,nkc->nk", diff, diff)

@@ -127,11 +127,10 @@ class GridMethod:
             if points.shape != normals.shape or points.dim() != 2 or points.shape[1] != 3:
                 raise NpsrError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
             n = torch.nn.functional.normalize(normals.to(self.device), dim=1)
-            p = denoise(normalize_torch(points.to(self.device), self.extent), n, self.denoise)
+            p, idx = denoise(normalize_torch(points.to(self.device), self.extent), n, self.denoise), None
         else:
             _, p, n, idx = self._prepare(points, normals, r)
-            return self.field(p, n, r, neighbours=idx)[0]
-        return self.field(p, n, r)[0]
+        return self.field(p, n, r, neighbours=idx)[0]
 
     def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points",
                     progress: Callable[[str], None] | None = None, trim: float | None = None) -> trimesh.Trimesh:
