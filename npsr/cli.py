@@ -305,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("reconstruct", help="reconstruct a mesh from an oriented point cloud",
-                       description="Formats in: PLY, XYZ/PTS/TXT (6 columns), NPY (N, 6), NPZ (points, normals), "
+                       description="Formats in: PLY, text (XYZ/XYZN/XYZRGB/PTS/TXT/CSV/ASC; docs/cli.md), NPY (N, 6), NPZ (points, normals), "
                                    "PCD, KITTI .bin, LAS/LAZ, and meshes (PLY/OBJ/OFF/STL/GLB with faces: sampled by "
                                    "area with face normals). Out: PLY, OBJ, STL, OFF, GLB.")
     r.add_argument("input")

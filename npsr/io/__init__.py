@@ -1,7 +1,7 @@
 """All file formats in one place: oriented clouds in, meshes out (atomically).
 
 Clouds: PLY (vertex x y z with nx ny nz or normal_x normal_y normal_z), OBJ (v, with vn),
-XYZ / PTS / TXT (6 columns, or 3 without normals), NPY ((N, 6) or (N, 3) array), NPZ
+text clouds (XYZ, XYZN, XYZRGB, PTS, TXT, CSV, ASC: ``text``), NPY ((N, 6) or (N, 3) array), NPZ
 (arrays ``points``, ``normals`` and optionally ``viewpoints``), meshes (PLY, OBJ, OFF,
 STL, GLB/GLTF with faces: sampled by area, with face normals), and scans: PCD (ascii, binary,
 binary_compressed; its VIEWPOINT is the sensor position), KITTI Velodyne .bin (float32 x y z
@@ -10,7 +10,7 @@ Meshes out: PLY, OBJ, STL, OFF, GLB, chosen by the output's extension.
 Voxel grids (training and evaluation ground truth): binvox, ModelNet .mat (key
 ``instance``), .npz / .npy grids ((r, r, r) or a stack (K, r, r, r)).
 
-Modules: ``clouds`` (the cloud readers), ``pcd`` (PCD with LZF), ``meshes`` (mesh reading and
+Modules: ``clouds`` (the cloud readers), ``text`` (text clouds), ``pcd`` (PCD with LZF), ``meshes`` (mesh reading and
 writing), ``voxels``, ``atomic`` (atomic writes) and ``base`` (what they share); this package
 re-exports their public names.
 """

@@ -1,6 +1,6 @@
 """Oriented clouds in: ``read_cloud`` / ``read_cloud_file`` pick a reader by extension and give
 (N, 3) float64 points with (N, 3) normals or None (``CloudFile`` adds a sensor position and RGB
-colours). Plain files (PLY, OBJ, XYZ / PTS / TXT, NPY), NPZ, KITTI .bin and LAS / LAZ are read here,
+colours). Plain files (PLY, OBJ, NPY; text clouds in ``text``), NPZ, KITTI .bin and LAS / LAZ are read here,
 PCD in ``pcd``; a mesh (faces) is sampled by area with its face normals (``mesh_cloud``). A header
 whose point count would not fit the memory budget is refused before anything is allocated.
 ``cloud_of`` takes the API's in-memory clouds; ``transfer_colors`` colours a mesh from its cloud.
@@ -20,11 +20,12 @@ from ..defaults import MESH_SAMPLES
 from .base import CloudFile, _ext
 from .meshes import _check_faces, _load_mesh_like
 from .pcd import _read_pcd
+from .text import TEXT_FORMATS, read_text_cloud
 
 if TYPE_CHECKING:
     import trimesh
 
-CLOUD_FORMATS = (".ply", ".xyz", ".pts", ".txt", ".npy", ".npz", ".obj", ".off", ".stl", ".glb", ".gltf",
+CLOUD_FORMATS = (".ply", *TEXT_FORMATS, ".npy", ".npz", ".obj", ".off", ".stl", ".glb", ".gltf",
                  ".pcd", ".bin", ".las", ".laz")
 
 
@@ -261,16 +262,8 @@ def check_input(path: str | Path) -> None:
 
 
 def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> CloudFile:
-    if ext in (".xyz", ".pts", ".txt"):
-        try:
-            with warnings.catch_warnings():  # an empty file is reported below
-                warnings.simplefilter("ignore", UserWarning)
-                a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"))
-        except (ValueError, UnicodeDecodeError) as e:
-            raise NpsrError(f"cannot read {path}: expected 6 numeric columns per line ({str(e).splitlines()[0]})") from None
-        if a.shape[1] < 3:
-            raise NpsrError(f"{path} has {a.shape[1]} columns: need x y z (and nx ny nz for normals)")
-        return CloudFile(a[:, :3], (a[:, 3:6] if a.shape[1] >= 6 else None))
+    if ext in TEXT_FORMATS:
+        return read_text_cloud(path)
     if ext == ".npy":
         try:
             a = np.load(path, allow_pickle=False)

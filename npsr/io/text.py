@@ -1,0 +1,152 @@
+"""Clouds as text: one point a line, as Open3D, CloudCompare, Leica and most scripts write them.
+
+``read_text_cloud`` gives a ``CloudFile`` of (N, 3) float64 points, (N, 3) normals or None, and
+(N, 3) uint8 colours or None. The rules (docs/cli.md, "Text clouds"):
+
+- the separator is the first data line's: a comma, a semicolon, or else white space;
+- lines starting with ``#`` are comments, and so are lines starting with ``//`` unless one of
+  them names the columns (CloudCompare writes ``//X,Y,Z,Nx,Ny,Nz``);
+- a first line of one whole number is a point count (Leica PTS) and must match the rows;
+- a line of names (``x y z nx ny nz red green blue``, any case; ``normal_x ..``, ``r g b``)
+  says which column is which;
+- without names, the first three columns are x y z. Of six columns, the last three are the
+  normals (of any length) unless they are colours: values in [0, 1] or [0, 255] that are not
+  unit vectors. Of more, the normals are the three consecutive columns after x y z that hold
+  unit vectors, and the colours are the last three other columns where they hold such values;
+  a warning says where neither is found. So ``x y z nx ny nz``, ``x y z r g b`` (Open3D's
+  .xyzrgb) and ``x y z i r g b`` (Leica PTS) all read as they were meant.
+"""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import NpsrError
+from .base import CloudFile
+
+TEXT_FORMATS = (".xyz", ".xyzn", ".xyzrgb", ".pts", ".txt", ".csv", ".asc")
+SNIFF_LINES = 64
+COLUMN_NAMES = {
+    "points": (("x", "y", "z"),),
+    "normals": (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"), ("normalx", "normaly", "normalz")),
+    "colors": (("r", "g", "b"), ("red", "green", "blue")),
+}
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _split(line: str, sep: str | None) -> list[str]:
+    return [t.strip() for t in line.split(sep)] if sep else line.split()
+
+
+def _layout(path: Path) -> tuple[str | None, int, list[str] | None, int | None]:
+    """(separator, lines to skip, column names or None, the point count line's value or None)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            head = [line for _, line in zip(range(SNIFF_LINES), f)]
+    except UnicodeDecodeError:
+        raise NpsrError(f"cannot read {path}: it is not a text file of numbers") from None
+    names, count, skip = None, None, 0
+    data = None
+    for i, raw in enumerate(head):
+        line = raw.strip()
+        if not line:
+            continue
+        named = line.lstrip("/#").strip()
+        if line.startswith(("#", "//")):
+            if names is None and data is None and not any(_is_number(t) for t in named.replace(",", " ").replace(";", " ").split()):
+                tokens = [t.lower() for t in named.replace(",", " ").replace(";", " ").split()]
+                if {"x", "y", "z"} <= set(tokens):
+                    names, skip = tokens, i + 1
+            continue
+        tokens = line.replace(",", " ").replace(";", " ").split()
+        if data is None and names is None and count is None and not all(_is_number(t) for t in tokens):
+            names, skip = [t.lower() for t in tokens], i + 1
+            continue
+        if data is None and names is None and count is None and len(tokens) == 1 and tokens[0].isdigit():
+            count, skip = int(tokens[0]), i + 1
+            continue
+        data = line
+        break
+    if data is None:
+        raise NpsrError(f"{path} holds no points")
+    sep = "," if "," in data else ";" if ";" in data else None
+    return sep, skip, names, count
+
+
+def _unit(block: np.ndarray) -> float:
+    """How far (N, 3) columns are from unit vectors: the median of |length - 1|, inf if they cannot be."""
+    length = np.linalg.norm(block, axis=1)
+    off = np.abs(length - 1)
+    if not np.isfinite(length).all() or np.mean(off < 0.1) < 0.9:
+        return np.inf
+    if not (block < 0).any() and np.mean(off < 0.01) < 0.99:  # non-negative and only roughly unit: colours
+        return np.inf
+    return float(np.median(off))
+
+
+def _as_colors(block: np.ndarray) -> np.ndarray | None:
+    if block.min() < 0 or block.max() > 255:
+        return None
+    scale = 255.0 if block.max() <= 1 else 1.0
+    return np.clip(np.round(block * scale), 0, 255).astype(np.uint8)
+
+
+def _by_names(path: Path, a: np.ndarray, names: list[str]) -> CloudFile:
+    if len(names) != a.shape[1]:
+        raise NpsrError(f"{path} names {len(names)} columns but its rows have {a.shape[1]}")
+
+    def find(kind):
+        for keys in COLUMN_NAMES[kind]:
+            if all(k in names for k in keys):
+                return [names.index(k) for k in keys]
+        return None
+
+    xyz = find("points")
+    if xyz is None:
+        raise NpsrError(f"{path}: its header line names no x y z columns ({' '.join(names)})")
+    n, rgb = find("normals"), find("colors")
+    return CloudFile(a[:, xyz], None if n is None else a[:, n], colors=None if rgb is None else _as_colors(a[:, rgb]))
+
+
+def _by_position(path: Path, a: np.ndarray) -> CloudFile:
+    cols = a.shape[1]
+    if cols == 6:  # x y z and normals of any length, unless the three are colours
+        colors = _as_colors(a[:, 3:]) if _unit(a[:, 3:]) == np.inf else None
+        return CloudFile(a[:, :3], None if colors is not None else a[:, 3:], colors=colors)
+    fits = {s: _unit(a[:, s:s + 3]) for s in range(3, cols - 2)}
+    normal_at = min(fits, key=fits.get) if fits and min(fits.values()) < np.inf else None
+    rest = [c for c in range(3, cols) if normal_at is None or not normal_at <= c < normal_at + 3]
+    colors = _as_colors(a[:, rest[-3:]]) if len(rest) >= 3 else None
+    if normal_at is None and colors is None and cols > 6:
+        warnings.warn(f"no three columns of {path.name} after x y z hold unit vectors or colours, so it is read without "
+                      f"normals (name the columns in a first line such as 'x y z nx ny nz')", stacklevel=3)
+    return CloudFile(a[:, :3], None if normal_at is None else a[:, normal_at:normal_at + 3], colors=colors)
+
+
+def read_text_cloud(path: str | Path) -> CloudFile:
+    """Read a text cloud by the rules of this module's docstring."""
+    path = Path(path)
+    sep, skip, names, count = _layout(path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"), delimiter=sep, skiprows=skip)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise NpsrError(f"cannot read {path}: expected the same count of numbers on every line "
+                        f"({str(e).splitlines()[0]})") from None
+    if a.size == 0:
+        raise NpsrError(f"{path} holds no points")
+    if count is not None and count != len(a):
+        raise NpsrError(f"{path} starts with the point count {count} but holds {len(a)} points")
+    if a.shape[1] < 3:
+        raise NpsrError(f"{path} has {a.shape[1]} columns: need x y z (and nx ny nz for normals)")
+    return _by_names(path, a, names) if names is not None else _by_position(path, a)
