@@ -120,9 +120,20 @@ class GridMethod:
         """The (resolution,)*3 field over the cloud's padded bounding box.
 
         Tensors keep their autograd graph: the result is differentiable with respect to
-        both ``points`` (N, 3) and ``normals`` (N, 3). Arrays are accepted too.
+        both ``points`` (N, 3) and ``normals`` (N, 3). Arrays are accepted too. A batch, as
+        (B, N, 3) tensors or as lists of B (N_i, 3) tensors, gives (B, resolution, resolution,
+        resolution), each cloud in its own box.
         """
         r = self._check_resolution(resolution, autograd=torch.is_grad_enabled())
+        batched = isinstance(points, (list, tuple)) and isinstance(normals, (list, tuple))
+        if isinstance(points, torch.Tensor) and isinstance(normals, torch.Tensor) and points.dim() == 3:
+            if points.shape != normals.shape or len(points) == 0:
+                raise NpsrError(f"points and normals must both be (B, N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
+            batched = True
+        if batched:
+            if len(points) != len(normals) or len(points) == 0:
+                raise NpsrError(f"a batch needs as many clouds of normals as of points, at least one; got {len(points)} and {len(normals)}")
+            return torch.stack([self.occupancy(p, n, r) for p, n in zip(points, normals)])
         if isinstance(points, torch.Tensor) and isinstance(normals, torch.Tensor):
             if points.shape != normals.shape or points.dim() != 2 or points.shape[1] != 3:
                 raise NpsrError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")

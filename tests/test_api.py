@@ -51,6 +51,26 @@ def test_tiny_model_occupancy_is_differentiable_in_points_and_normals():
         assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
 
 
+def test_batched_occupancy_is_the_stack_of_single_clouds():
+    """(B, N, 3) tensors and lists of clouds of different sizes give (B, r, r, r), each as alone."""
+    rec = tiny()
+    clouds = [sphere_cloud(300, r=0.3, seed=1), sphere_cloud(300, r=0.2, seed=2)]
+    p = torch.tensor(np.stack([c[0] for c in clouds]), dtype=torch.float32, requires_grad=True)
+    n = torch.tensor(np.stack([c[1] for c in clouds]), dtype=torch.float32)
+    occ = rec.occupancy(p, n, 16)
+    assert occ.shape == (2, 16, 16, 16)
+    for i in range(2):
+        assert torch.allclose(occ[i], rec.occupancy(p[i], n[i], 16), atol=1e-6)
+    occ[1].sum().backward()
+    assert p.grad[0].abs().sum() == 0 and p.grad[1].abs().sum() > 0
+    ragged = rec.occupancy([p[0].detach(), p[1].detach()[:200]], [n[0], n[1][:200]], 16)
+    assert ragged.shape == (2, 16, 16, 16) and torch.allclose(ragged[0], occ[0].detach(), atol=1e-6)
+    with pytest.raises(NpsrError, match="as many clouds"):
+        rec.occupancy([p[0]], [n[0], n[1]], 16)
+    with pytest.raises(NpsrError, match=r"\(B, N, 3\)"):
+        rec.occupancy(p, n[:, :100], 16)
+
+
 @pytest.mark.parametrize("bad,msg", [
     (dict(points=np.zeros((5, 3)), normals=np.ones((5, 3))), "too few"),
     (dict(points=np.random.rand(50, 3), normals=np.ones((49, 3))), "different lengths"),
