@@ -105,16 +105,16 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
     from .denoise import DENOISE_ITERATIONS
     from .features import AREA_K
     from .reconstruct import DPSR, Reconstructor
-    from .weights import load_model, shipped_weights_path
+    from .weights import read_config, shipped_weights_path
     passes = DENOISE_ITERATIONS if denoise is None else denoise
     factories = {
         "npsr": lambda: Reconstructor.load(weights, device, passes, model),
         "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0),
         # the stray rule of the model's area weights too (the scene model keeps far points: a scan's density falls with range)
         "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K,
-                                     area_far=load_model(weights or shipped_weights_path(model)).cfg.area_far),
+                                     area_far=read_config(weights or shipped_weights_path(model)).area_far),
         # DPSR on exactly the field npsr's weights read: their smoothing rule and extent, npsr's denoising
-        "dpsr_twin": lambda: DPSR.like(load_model(weights).cfg, device or "cpu", DENOISE_ITERATIONS),
+        "dpsr_twin": lambda: DPSR.like(read_config(weights), device or "cpu", DENOISE_ITERATIONS),
         "spsr": lambda: ScreenedPoisson(),
         "spsr_trim0.05": lambda: ScreenedPoisson(trim=0.05),
         "bpa": lambda: BallPivoting(),

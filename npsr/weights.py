@@ -60,13 +60,12 @@ def read_metadata(path: str | Path) -> dict[str, str]:
 FLOAT_DTYPES = ("F16", "BF16", "F32", "F64")  # safetensors' names of the dtypes a weights file may hold
 
 
-def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> FNO3d:
-    """Load a model from a weights file (default: the shipped one), in eval mode, float32.
+def read_config(path: str | Path | None = None) -> FNOConfig:
+    """The ``FNOConfig`` of a weights file (default: the shipped one), read from its header only.
 
     The config (``FNOConfig``'s bounds) and every tensor's name, shape and dtype are checked
-    from the file's header, against a model built on the meta device, before any tensor is
-    read or any model memory is allocated. Raises NpsrError for a missing, corrupt or
-    mismatched file.
+    against a model built on the meta device; no tensor is read. Raises NpsrError for a
+    missing, corrupt or mismatched file.
     """
     from safetensors import safe_open
     path = Path(path) if path is not None else default_weights_path()
@@ -99,6 +98,18 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         if dtype not in FLOAT_DTYPES:
             raise NpsrError(f"weights file {path}: tensor {k} has dtype {dtype}; weights are floating point "
                             f"({', '.join(FLOAT_DTYPES)})")
+    return cfg
+
+
+def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> FNO3d:
+    """Load a model from a weights file (default: the shipped one), in eval mode, float32.
+
+    Everything ``read_config`` checks is checked before any tensor is read or any model memory
+    is allocated, and then every tensor's values are checked to be finite. Raises NpsrError for
+    a missing, corrupt or mismatched file.
+    """
+    path = Path(path) if path is not None else default_weights_path()
+    cfg = read_config(path)
     try:
         tensors = load_file(str(path))
     except (SafetensorError, OSError, ValueError) as e:

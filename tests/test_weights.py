@@ -7,7 +7,7 @@ from safetensors.torch import save_file
 
 from npsr.errors import NpsrError
 from npsr.model import FNO3d, FNOConfig
-from npsr.weights import load_model, read_metadata, save_model
+from npsr.weights import load_model, read_config, read_metadata, save_model
 
 
 def _tiny():
@@ -45,3 +45,19 @@ def test_files_that_are_not_npsr_weights_are_refused(tmp_path):
     save_file(tensors, str(tmp_path / "nan.safetensors"), metadata=meta)
     with pytest.raises(NpsrError, match="non-finite"):
         load_model(tmp_path / "nan.safetensors")
+
+
+def test_read_config_checks_the_header_without_the_tensors(tmp_path):
+    """The config of a good file; a shape that does not match its config is refused from the header."""
+    model = _tiny()
+    path = tmp_path / "m.safetensors"
+    save_model(model, path)
+    assert read_config(path) == model.cfg
+    from safetensors.torch import load_file
+    tensors = load_file(str(path))
+    k = next(iter(tensors))
+    tensors[k] = torch.zeros(tensors[k].numel() + 1)
+    save_file(tensors, str(tmp_path / "bad.safetensors"), metadata=read_metadata(path))
+    for read in (read_config, load_model):
+        with pytest.raises(NpsrError, match="has shape"):
+            read(tmp_path / "bad.safetensors")
