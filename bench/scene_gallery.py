@@ -1,5 +1,6 @@
-"""Pictures of generated test scenes: the scan, npsr's scene model, its classical twin, screened
-Poisson and the truth, one PNG per scene.
+"""Pictures of generated test scenes: the scan, npsr's scene model, its classical twin
+(``dpsr_denoise``: the same denoising, area weights and stray rule), screened Poisson and the
+truth, one PNG per scene.
 
     python bench/scene_gallery.py --out docs/scenes [--scene-weights W] [--count 2]
 
@@ -17,11 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from npsr.baselines import ScreenedPoisson
-from npsr.denoise import DENOISE_ITERATIONS
 from npsr.io import write_atomic
+from npsr.methods import make_method
 from npsr.orientation import oriented_normals
-from npsr.reconstruct import DPSR, Reconstructor
 from npsr.render import render_mesh, render_points, strip_png, z_up_view
 from npsr.scene_bench import SCENE_KINDS, make_test_scene, observed_surface, scene_runner
 from npsr.scene_data import TEST_SCENE_SEED0
@@ -37,7 +36,8 @@ def main() -> None:
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    scene_model = Reconstructor.load(a.scene_weights) if a.scene_weights else Reconstructor.load(model="scene")
+    # the scene bench's methods: dpsr_denoise has the scene model's denoising, area weights and stray rule
+    methods = {name: make_method(name, a.scene_weights, model="scene") for name in ("npsr", "dpsr_denoise", "spsr_trim0.05")}
     for kind, k in SCENE_KINDS.items():
         for s in range(a.count):
             seed = TEST_SCENE_SEED0 + s
@@ -45,8 +45,8 @@ def main() -> None:
             normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
             extent = float(np.ptp(points, axis=0).max())
             meshes = {name: scene_runner(method, k.voxel_size, extent)(points, normals) for name, method in
-                      (("npsr, scene model", scene_model), ("dpsr + npsr's denoising", DPSR(denoise=DENOISE_ITERATIONS)),
-                       ("spsr, density trim 0.05", ScreenedPoisson(trim=0.05)))}
+                      (("npsr, scene model", methods["npsr"]), ("dpsr_denoise", methods["dpsr_denoise"]),
+                       ("spsr, density trim 0.05", methods["spsr_trim0.05"]))}
             truth = observed_surface(gt, points, k)
             top = points[:, 2].max() - 0.3 if kind == "room" else np.inf
             view = z_up_view(30.0, 60.0 if kind == "room" else 50.0)

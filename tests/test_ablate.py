@@ -1,4 +1,5 @@
-"""npsr ablate at toy scale: every variant trains, is scored, and lands in the table."""
+"""npsr ablate at toy scale: every variant trains, is scored, and lands in the table (on the 3 shapes
+of the shared training cache: no thin-walled parts, which would be made afresh)."""
 from npsr.ablate import matched_conv, run_ablations
 from npsr.model import FNO3d, FNOConfig
 
@@ -13,7 +14,7 @@ def test_conv3d_variant_matches_the_parameter_count():
 
 def test_ablations_train_score_and_tabulate(tmp_path, train_cache):
     md = run_ablations(tmp_path / "abl", steps=2, cache=str(train_cache),
-                       overrides=["shapes=3", "val_shapes=1", "surface_points=4000", "max_points=3000", "threads=1",
+                       overrides=["shapes=3", "walled=0", "val_shapes=1", "surface_points=4000", "max_points=3000", "threads=1",
                                   "workers=1", "model.width=4"])
     text = md.read_text()
     for name in ("base", "normals_input", "sigma_1_64", "sigma_4_64", "conv3d"):
