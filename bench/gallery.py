@@ -6,7 +6,8 @@ Rows: a sphere, a torus and a box (made here), then each mesh given with ``--mes
 25 000 clean points (or the counts given with ``--clean``), at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
 with face normals, as ``npsr bench`` makes them) and, with ``--views K`` and ``--density R``, at 3 000
 points seen from K sensors and 3 000 points whose density falls R times across the shape.
-Columns: npsr, dpsr_denoise, spsr, the truth.
+Columns: npsr, dpsr_denoise, spsr, the truth; with ``--unrefined`` also npsr and dpsr_denoise with
+their vertices where marching cubes put them (``refine`` off, ``npsr.refine``).
 The renderer is the project's flat-shaded one (``npsr.render``), so terraces and ripples show.
 
 ``smoothness.md`` gives the median angle (degrees) between each output face's normal and the
@@ -100,6 +101,8 @@ def main() -> None:
     ap.add_argument("--weights")
     ap.add_argument("--compare", metavar="W", help="also show npsr with these weights, as a column 'npsr NAME' "
                     "(NAME: the run folder of a model.safetensors, else the file stem)")
+    ap.add_argument("--unrefined", action="store_true",
+                    help="also npsr and dpsr_denoise with their vertices where marching cubes put them (refine off)")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--clean", type=int, nargs="+", metavar="N", default=[25000],
@@ -121,6 +124,12 @@ def main() -> None:
         w = Path(a.compare)  # a run's model.safetensors is named by its run folder, any other file by its stem
         label = f"npsr {w.parent.name if w.stem == 'model' else w.stem}"
         methods = {"npsr": methods.pop("npsr"), label: make_method("npsr", a.compare), **methods}
+    if a.unrefined:
+        for name in ("npsr", "dpsr_denoise"):
+            methods[f"{name}, no refine"] = make_method(name, a.weights)
+            methods[f"{name}, no refine"].refine = False
+        order = ["npsr", "npsr, no refine", "dpsr_denoise", "dpsr_denoise, no refine"]
+        methods = {k: methods[k] for k in order + [k for k in methods if k not in order]}
     png, table = draw_grid(shapes, conditions, methods, a.resolution, a.size)
     write_atomic(out / "gallery.png", png)
     text = (f"Median angle (degrees) between output face normals and the true normals, {a.resolution}³ "

@@ -6,7 +6,8 @@ solved in one forward pass by a 3D Fourier Neural Operator.
 Pipeline, one module per stage:
     io (formats) -> orientation / normals (signs, estimation) -> grid -> denoise
     -> rasterize (divergence field) -> poisson (DPSR) / model (FNO, layers)
-    -> extract (level + marching cubes); reconstruct is the API, methods the registry,
+    -> extract (level + marching cubes) -> refine (vertices onto the points' tangent planes);
+    reconstruct is the API, methods the registry,
     scene the sliding windows; data, shapes, sampling, occupancy and train for training,
     worlds, scanner and scene_data for the scene model's scans;
     metrics, evaluate and bench for evaluation; cli for the commands.

@@ -131,6 +131,8 @@ def _method(a: argparse.Namespace):
     method.threads = a.threads
     method.max_memory = a.max_memory
     method.fix_orientation = not a.keep_orientation
+    if hasattr(method, "refine"):
+        method.refine = method.refine and not a.no_refine
     return method
 
 
@@ -336,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--keep-orientation", action="store_true",
                    help="keep normals that point inwards and bodies wound inside-out (by default they are flipped, "
                         "with a warning)")
+    r.add_argument("--no-refine", action="store_true",
+                   help="leave the mesh's vertices where marching cubes puts them (by default they are moved onto the "
+                        "points' tangent planes, at most a voxel)")
     r.add_argument("--voxel-size", type=float, metavar="S",
                    help="reconstruct a scene in overlapping windows of voxels of edge S (input units)")
     r.add_argument("--window", type=int, default=96, help="voxels per window edge with --voxel-size (default 96)")

@@ -109,7 +109,7 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
     passes = DENOISE_ITERATIONS if denoise is None else denoise
     factories = {
         "npsr": lambda: Reconstructor.load(weights, device, passes, model),
-        "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0),
+        "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0, refine=False),  # Shape As Points as published
         # the stray rule of the model's area weights too (the scene model keeps far points: a scan's density falls with range)
         "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K,
                                      area_far=read_config(weights or shipped_weights_path(model)).area_far),

@@ -29,6 +29,7 @@ from .io import cloud_of
 from .orientation import PART_K, fix_inverted
 from .poisson import dpsr
 from .progress import quiet
+from .refine import refine_vertices
 from .threads import limited_threads
 from .trim import open_mesh
 from .weights import load_model
@@ -62,6 +63,7 @@ class GridMethod:
     fix_orientation: bool = True  # negate (with a warning) the normals of parts that point inwards
     threads: int | str | None = "auto"  # torch threads for reconstruct ("auto": threads.free_cores; None: untouched)
     area_k: int = 0  # > 0: normals weighted by their points' areas from this many neighbours (features.point_areas)
+    refine: bool = True  # move the mesh's vertices onto the points' tangent planes (refine.refine_vertices)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
               neighbours: np.ndarray | None = None) -> torch.Tensor:
@@ -180,6 +182,8 @@ class GridMethod:
                                 points=p.cpu().numpy(), normals=n.cpu().numpy())
         except ValueError as e:
             raise NpsrError(f"no surface found: {e}") from None
+        if self.refine:
+            mesh = refine_vertices(mesh, p.cpu().double().numpy(), n.cpu().double().numpy(), 1.0 / r)
         if trim is not None:
             mesh = open_mesh(mesh, p.cpu().double().numpy(), 1.0 / r, trim)
             if not len(mesh.faces):
@@ -244,8 +248,9 @@ class DPSR(GridMethod):
 
     def __init__(self, sigma: float = 0.0, extent: float = 0.8, device: str | torch.device = "cpu",
                  sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0, denoise: int = 0, area_k: int = 0,
-                 area_far: float = AREA_STRAY):
+                 area_far: float = AREA_STRAY, refine: bool = True):
         self.sigma, self.sigma_voxels, self.sigma_noise = sigma, sigma_voxels, sigma_noise
+        self.refine = refine  # False: the vertices where marching cubes puts them (Shape As Points' own output)
         self.area_k = area_k  # > 0: normals weighted by their points' areas (features.point_areas), as a model may ask
         self.area_far = area_far  # ... and their stray rule (features.point_areas' far)
         self.denoise = denoise

@@ -249,7 +249,7 @@ def test_area_weights_and_the_scene_model_on_a_scanned_street():
 
 def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
     """A room that no model trained on, scanned from inside: the scene model's trimmed mesh is
-    nearer the truth, both ways, than the object model's."""
+    nearer the truth, both ways, than the object model's, and refining its vertices brings it nearer."""
     import torch
     from npsr.orientation import oriented_normals
     from npsr.reconstruct import Reconstructor
@@ -261,7 +261,12 @@ def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
     normals = oriented_normals(points, 16, viewpoint=sensors, scene=True)
     kind = SCENE_KINDS["room"]
     seen = observed_surface(truth, points, kind)
-    cd = {model: scene_scores(reconstruct_scene(Reconstructor.load(model=model), points, normals, 0.08, trim=3.0,
-                                                progress=False), truth, seen, kind)["cd_l1"]
-          for model in ("object", "scene")}
-    assert cd["scene"] < 0.9 * cd["object"], cd
+
+    def cd(model, refine):
+        method = Reconstructor.load(model=model)
+        method.refine = refine
+        mesh = reconstruct_scene(method, points, normals, 0.08, trim=3.0, progress=False)
+        return scene_scores(mesh, truth, seen, kind)["cd_l1"]
+    plain = {model: cd(model, False) for model in ("object", "scene")}  # the models' own fields
+    assert plain["scene"] < 0.9 * plain["object"], plain
+    assert cd("scene", True) < 0.8 * plain["scene"]  # the vertices onto the scan's tangent planes (npsr.refine)

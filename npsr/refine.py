@@ -1,0 +1,87 @@
+"""Mesh vertices onto the points' tangent planes: the stage after marching cubes.
+
+Marching cubes puts each vertex where the field crosses the level along a voxel edge. Where the
+field steps from inside to outside within about a voxel (the network's does), those places are
+quantised, and a smooth surface comes out in bands. ``refine_vertices`` moves each vertex along
+the local normal of the cloud to the points' tangent planes near it (docs/design.md, "Vertices
+onto the tangent planes"):
+
+    d = sum_j w_j n_j . (v - p_j) / sum_j w_j,   w_j = exp(-|v - p_j|^2 / (H h)^2)
+
+over the points p_j within ``RADIUS`` voxels (h) of the vertex v whose normals n_j are within 60
+degrees of the vertex normal (the other side of a thin wall does not count). The move is shrunk
+where d is not known well (a Wiener factor d^2 / (d^2 + ``SHRINK`` se^2), se the standard error of
+the mean offset: noisy points; the scatter of a vertex with few points is blended with the mesh's
+median one, ``PRIOR`` pseudo-points of it), and where the evidence is thin (W / (W + ``EVIDENCE``),
+W the sum of the weights), then clamped to ``CLAMP`` voxels. A vertex with no such point stays where it is.
+The faces are kept, so the mesh stays watertight. The same step serves every field method.
+
+Shapes: vertices (V, 3) and points (N, 3) in box units, normals (N, 3) unit; float64.
+"""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from .knn import knn, tree
+
+RADIUS = 3.0      # voxels: the points that count lie within this of the vertex
+WIDTH = 1.5       # voxels: the Gaussian width of their weights
+CLAMP = 1.0       # voxels: the largest move
+EVIDENCE = 1.0    # the weight at which a vertex takes half its move
+SHRINK = 16.0     # the Wiener factor's weight on the squared standard error of the mean offset
+PRIOR = 2.0       # pseudo-points of the mesh's typical scatter in each vertex's own
+PRIOR_COUNT = 3.0  # vertices with at least this effective number of points set that typical scatter
+NEIGHBOURS = 16   # at most this many points per vertex
+AGREE = 0.5       # cos of the largest angle between a point's normal and the vertex normal
+CHUNK = 1 << 16   # vertices per query (memory: CHUNK x NEIGHBOURS x 3 floats a few times over)
+
+
+def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.ndarray, normals: np.ndarray,
+                 voxel: float) -> np.ndarray:
+    """(V, 3) displacements of the (V, 3) vertices (with unit ``vertex_normals``) onto the tangent
+    planes of the (N, 3) points with unit ``normals``; ``voxel`` is the grid spacing, same units."""
+    t = tree(points)
+    mean, var, count, total = (np.zeros(len(vertices)) for _ in range(4))
+    direction = np.zeros_like(vertices)
+    for s in range(0, len(vertices), CHUNK):
+        v, vn = vertices[s:s + CHUNK], vertex_normals[s:s + CHUNK]
+        d, j = knn(t, v, k=min(NEIGHBOURS, len(points)), max_distance=RADIUS * voxel)
+        d, j = d.reshape(len(v), -1), j.reshape(len(v), -1)
+        found = np.isfinite(d)
+        j = np.where(found, j, 0)
+        nj = np.take(normals, j, axis=0)                                    # (v, k, 3)
+        agree = found & (np.einsum("vkc,vc->vk", nj, vn) > AGREE)
+        w = np.where(agree, np.exp(-np.square(np.where(found, d, 0.0) / (WIDTH * voxel))), 0.0)
+        W = w.sum(axis=1)
+        safe = np.maximum(W, 1e-300)
+        off = np.einsum("vkc,vkc->vk", nj, v[:, None] - np.take(points, j, axis=0))  # signed, to each tangent plane
+        m = (w * off).sum(axis=1) / safe
+        sl = slice(s, s + len(v))
+        mean[sl], total[sl] = m, W
+        var[sl] = (w * np.square(off - m[:, None])).sum(axis=1) / safe
+        count[sl] = np.square(W) / np.maximum(np.square(w).sum(axis=1), 1e-300)  # the effective number of points
+        direction[sl] = np.einsum("vk,vkc->vc", w, nj)
+    # a vertex with few points cannot measure their scatter: it borrows the mesh's typical one
+    measured = count >= PRIOR_COUNT
+    typical = float(np.median(var[measured])) if measured.any() else 0.0
+    var = (count * var + PRIOR * typical) / (count + PRIOR)
+    se2 = var / np.maximum(count, 1e-300)
+    mean2 = np.square(mean)
+    step = np.where(mean2 > 0, mean * mean2 / np.maximum(mean2 + SHRINK * se2, 1e-300), 0.0)
+    step = np.clip(step, -CLAMP * voxel, CLAMP * voxel) * (total / (total + EVIDENCE))
+    norm = np.linalg.norm(direction, axis=1, keepdims=True)
+    return -step[:, None] * np.where(norm > 0, direction / np.maximum(norm, 1e-300), 0.0)
+
+
+def refine_vertices(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, voxel: float) -> trimesh.Trimesh:
+    """``mesh`` with its vertices moved onto the tangent planes of the (N, 3) ``points`` with unit
+    ``normals`` (``vertex_moves``); the faces are unchanged. ``voxel``: the grid spacing."""
+    if not len(mesh.vertices) or not len(points):
+        return mesh
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    moved = v + vertex_moves(v, np.asarray(mesh.vertex_normals, dtype=np.float64), np.asarray(points, np.float64),
+                             np.asarray(normals, np.float64), voxel)
+    out = mesh.copy()
+    out.vertices = moved
+    return out
