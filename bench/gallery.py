@@ -60,14 +60,15 @@ def face_angles(mesh: trimesh.Trimesh, truth: trimesh.Trimesh, samples: int = 40
     return float(np.degrees(np.median(np.arccos(np.clip(cos, -1, 1)))))
 
 
-def _tile(mesh, label: str, size: int) -> Image.Image:
-    img = render_mesh(mesh, np.zeros(3), 0.85 * size / np.sqrt(3), size) if mesh is not None else Image.new("RGB", (size, size), "white")
+def _tile(mesh, label: str, size: int, zoom: float = 1.0) -> Image.Image:
+    img = (render_mesh(mesh, np.zeros(3), zoom * 0.85 * size / np.sqrt(3), size) if mesh is not None
+           else Image.new("RGB", (size, size), "white"))
     ImageDraw.Draw(img).text((6, 6), label, fill="black")
     return img
 
 
 def draw_grid(shapes: dict[str, trimesh.Trimesh], conditions, methods: dict, resolution: int,
-              size: int) -> tuple[bytes, list[str]]:
+              size: int, zoom: float = 1.0) -> tuple[bytes, list[str]]:
     """One row of tiles per shape and condition (each method's mesh, then the truth) as PNG bytes, and
     the markdown table of their median face-normal angles (``face_angles``), printed row by row."""
     rows, table = [], ["| shape | condition | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
@@ -78,8 +79,8 @@ def draw_grid(shapes: dict[str, trimesh.Trimesh], conditions, methods: dict, res
             for col, method in methods.items():
                 mesh = method.reconstruct(p, n, resolution)
                 cells.append(f"{face_angles(mesh, gt):.2f}")
-                tiles.append(_tile(mesh, f"{col}  {name} {cond.name}", size))
-            tiles.append(_tile(gt, f"truth  {name}", size))
+                tiles.append(_tile(mesh, f"{col}  {name} {cond.name}", size, zoom))
+            tiles.append(_tile(gt, f"truth  {name}", size, zoom))
             row = Image.new("RGB", (size * len(tiles), size), "white")
             for i, t in enumerate(tiles):
                 row.paste(t, (i * size, 0))
@@ -105,6 +106,7 @@ def main() -> None:
                     help="also npsr and dpsr_denoise with their vertices where marching cubes put them (refine off)")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--zoom", type=float, default=1.0, help="magnify each tile about the box centre (a close look)")
     ap.add_argument("--clean", type=int, nargs="+", metavar="N", default=[25000],
                     help="point counts of the clean rows (default 25000); the noisy row stays 3000, noise 0.005")
     ap.add_argument("--views", type=int, nargs="+", metavar="K", default=[],
@@ -130,11 +132,13 @@ def main() -> None:
             methods[f"{name}, no refine"].refine = False
         order = ["npsr", "npsr, no refine", "dpsr_denoise", "dpsr_denoise, no refine"]
         methods = {k: methods[k] for k in order + [k for k in methods if k not in order]}
-    png, table = draw_grid(shapes, conditions, methods, a.resolution, a.size)
+    png, table = draw_grid(shapes, conditions, methods, a.resolution, a.size, a.zoom)
     write_atomic(out / "gallery.png", png)
     text = (f"Median angle (degrees) between output face normals and the true normals, {a.resolution}³ "
             f"(`python bench/gallery.py --out {a.out}" + (f" --meshes {' '.join(a.meshes)}" if a.meshes else "")
             + (f" --weights {a.weights}" if a.weights else "") + (f" --compare {a.compare}" if a.compare else "")
+            + (" --unrefined" if a.unrefined else "")
+            + (f" --size {a.size}" if a.size != 256 else "") + (f" --zoom {a.zoom:g}" if a.zoom != 1 else "")
             + (f" --clean {' '.join(map(str, a.clean))}" if a.clean != [25000] else "")
             + (f" --views {' '.join(map(str, a.views))}" if a.views else "")
             + (f" --density {' '.join(f'{r:g}' for r in a.density)}" if a.density else "")

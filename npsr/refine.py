@@ -48,18 +48,18 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
         v, vn = vertices[s:s + CHUNK], vertex_normals[s:s + CHUNK]
         d, j = knn(t, v, k=min(NEIGHBOURS, len(points)), max_distance=RADIUS * voxel)
         d, j = d.reshape(len(v), -1), j.reshape(len(v), -1)
-        found = np.isfinite(d)
-        j = np.where(found, j, 0)
-        nj = np.take(normals, j, axis=0)                                    # (v, k, 3)
-        agree = found & (np.einsum("vkc,vc->vk", nj, vn) > AGREE)
-        w = np.where(agree, np.exp(-np.square(np.where(found, d, 0.0) / (WIDTH * voxel))), 0.0)
+        # a missing neighbour reads distance inf (weight 0) and index N (clipped: any point will do)
+        nj = np.take(normals, j, axis=0, mode="clip")                        # (v, k, 3)
+        w = np.exp(-np.square(d * (1.0 / (WIDTH * voxel))))
+        w *= np.einsum("vkc,vc->vk", nj, vn) > AGREE
         W = w.sum(axis=1)
         safe = np.maximum(W, 1e-300)
-        off = np.einsum("vkc,vkc->vk", nj, v[:, None] - np.take(points, j, axis=0))  # signed, to each tangent plane
-        m = (w * off).sum(axis=1) / safe
+        off = np.einsum("vkc,vkc->vk", nj, v[:, None] - np.take(points, j, axis=0, mode="clip"))  # signed, to each plane
+        wo = w * off
+        m = wo.sum(axis=1) / safe
         sl = slice(s, s + len(v))
         mean[sl], total[sl] = m, W
-        var[sl] = (w * np.square(off - m[:, None])).sum(axis=1) / safe
+        var[sl] = np.maximum((wo * off).sum(axis=1) / safe - np.square(m), 0.0)
         count[sl] = np.square(W) / np.maximum(np.square(w).sum(axis=1), 1e-300)  # the effective number of points
         direction[sl] = np.einsum("vk,vkc->vc", w, nj)
     # a vertex with few points cannot measure their scatter: it borrows the mesh's typical one
@@ -80,8 +80,16 @@ def refine_vertices(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarr
     if not len(mesh.vertices) or not len(points):
         return mesh
     v = np.asarray(mesh.vertices, dtype=np.float64)
-    moved = v + vertex_moves(v, np.asarray(mesh.vertex_normals, dtype=np.float64), np.asarray(points, np.float64),
+    moved = v + vertex_moves(v, face_weighted_normals(v, mesh.faces), np.asarray(points, np.float64),
                              np.asarray(normals, np.float64), voxel)
-    out = mesh.copy()
-    out.vertices = moved
-    return out
+    return trimesh.Trimesh(moved, mesh.faces, process=False)
+
+
+def face_weighted_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit vertex normals: the sum of the adjacent faces' normals weighted by their areas
+    (a vertex of no face gets 0)."""
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])           # twice the area times the normal
+    out = np.stack([np.bincount(faces.ravel(), np.repeat(cross[:, c], 3), len(vertices)) for c in range(3)], axis=1)
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.where(norm > 0, out / np.maximum(norm, 1e-300), 0.0)

@@ -36,7 +36,7 @@ from .grid import cell_centres
 from .knn import tree, within
 from .methods import FieldMethod
 from .ranks import barrier, rank_and_world, share
-from .refine import vertex_moves
+from .refine import face_weighted_normals, vertex_moves
 from .threads import limited_threads
 from .trim import compact, point_distance, trim_faces
 from .windows import WINDOW_POINTS, WindowPlan, plan_windows, unique_cells
@@ -212,7 +212,7 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     g -= 0.5                                                   # the denoised points in vertex units
     v, f = _drop_unsupported(v, f, g)
     if getattr(method, "refine", False):                       # onto the points' tangent planes (npsr.refine)
-        v = v + vertex_moves(v, trimesh.Trimesh(v, f, process=False).vertex_normals, g, n, 1.0)
+        v = v + vertex_moves(v, face_weighted_normals(v, f), g, n, 1.0)
     del g
     support = tree((raw - origin) / voxel_size - 0.5)          # the raw points, in global voxel units
     if trim is not None:
