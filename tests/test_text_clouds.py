@@ -53,6 +53,16 @@ def test_text_conventions(tmp_path, cloud, name):
     assert (c.colors is not None) == has_c and (not has_c or np.abs(c.colors.astype(int) - rgb).max() <= 1)
 
 
+@pytest.mark.parametrize("header", ["x,y,z,nx,ny,nz", None])
+def test_a_byte_order_mark_is_dropped(tmp_path, cloud, header):
+    """Spreadsheets write CSV with a UTF-8 byte-order mark before the first line."""
+    p, n, _, _ = cloud
+    path = _write(tmp_path / "a.csv", np.hstack([p, n]), header, sep=",")
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    c = read_cloud_file(path)
+    assert np.allclose(c.points, p, atol=1e-6) and np.allclose(c.normals, n, atol=1e-6)
+
+
 def test_six_columns_of_long_normals_are_normals(tmp_path, cloud):
     """Six columns with negative values are normals of any length, as they always were."""
     p, n, _, _ = cloud

@@ -50,7 +50,7 @@ def _split(line: str, sep: str | None) -> list[str]:
 def _layout(path: Path) -> tuple[str | None, int, list[str] | None, int | None]:
     """(separator, lines to skip, column names or None, the point count line's value or None)."""
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(path, encoding="utf-8-sig") as f:  # -sig: a byte-order mark (spreadsheet CSV) is dropped
             head = [line for _, line in zip(range(SNIFF_LINES), f)]
     except UnicodeDecodeError:
         raise NpsrError(f"cannot read {path}: it is not a text file of numbers") from None
@@ -139,7 +139,8 @@ def read_text_cloud(path: str | Path) -> CloudFile:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
-            a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"), delimiter=sep, skiprows=skip)
+            a = np.loadtxt(path, dtype=np.float64, ndmin=2, comments=("#", "//"), delimiter=sep, skiprows=skip,
+                           encoding="utf-8-sig")
     except (ValueError, UnicodeDecodeError) as e:
         raise NpsrError(f"cannot read {path}: expected the same count of numbers on every line "
                         f"({str(e).splitlines()[0]})") from None
