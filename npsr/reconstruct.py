@@ -177,15 +177,16 @@ class GridMethod:
         with torch.inference_mode():
             field = self._solve(p, n, r, progress, idx)[0].float().cpu().numpy()
         progress("mesh")
+        p32, n32 = p.cpu().numpy(), n.cpu().numpy()  # one host copy for the level, the refinement and the trim
         try:
-            mesh = extract_mesh(field, level=self.level(field, threshold), method=threshold,
-                                points=p.cpu().numpy(), normals=n.cpu().numpy())
+            mesh = extract_mesh(field, level=self.level(field, threshold), method=threshold, points=p32, normals=n32)
         except ValueError as e:
             raise NpsrError(f"no surface found: {e}") from None
+        p64 = p32.astype(np.float64)
         if self.refine:
-            mesh = refine_vertices(mesh, p.cpu().double().numpy(), n.cpu().double().numpy(), 1.0 / r)
+            mesh = refine_vertices(mesh, p64, n32.astype(np.float64), 1.0 / r)
         if trim is not None:
-            mesh = open_mesh(mesh, p.cpu().double().numpy(), 1.0 / r, trim)
+            mesh = open_mesh(mesh, p64, 1.0 / r, trim)
             if not len(mesh.faces):
                 raise NpsrError(f"no surface within trim = {trim:g} voxels of the points")
         mesh.vertices = box.inverse(mesh.vertices)

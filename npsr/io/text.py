@@ -43,8 +43,9 @@ def _is_number(token: str) -> bool:
     return True
 
 
-def _split(line: str, sep: str | None) -> list[str]:
-    return [t.strip() for t in line.split(sep)] if sep else line.split()
+def _tokens(line: str) -> list[str]:
+    """The fields of a line, whichever of comma, semicolon or white space separates them."""
+    return line.replace(",", " ").replace(";", " ").split()
 
 
 def _layout(path: Path) -> tuple[str | None, int, list[str] | None, int | None]:
@@ -54,26 +55,24 @@ def _layout(path: Path) -> tuple[str | None, int, list[str] | None, int | None]:
             head = [line for _, line in zip(range(SNIFF_LINES), f)]
     except UnicodeDecodeError:
         raise NpsrError(f"cannot read {path}: it is not a text file of numbers") from None
-    names, count, skip = None, None, 0
-    data = None
+    names, count, skip, data = None, None, 0, None
     for i, raw in enumerate(head):
         line = raw.strip()
         if not line:
             continue
-        named = line.lstrip("/#").strip()
-        if line.startswith(("#", "//")):
-            if names is None and data is None and not any(_is_number(t) for t in named.replace(",", " ").replace(";", " ").split()):
-                tokens = [t.lower() for t in named.replace(",", " ").replace(";", " ").split()]
-                if {"x", "y", "z"} <= set(tokens):
-                    names, skip = tokens, i + 1
+        if line.startswith(("#", "//")):  # a comment, unless it names the columns (CloudCompare)
+            tokens = [t.lower() for t in _tokens(line.lstrip("/#"))]
+            if names is None and not any(_is_number(t) for t in tokens) and {"x", "y", "z"} <= set(tokens):
+                names, skip = tokens, i + 1
             continue
-        tokens = line.replace(",", " ").replace(";", " ").split()
-        if data is None and names is None and count is None and not all(_is_number(t) for t in tokens):
-            names, skip = [t.lower() for t in tokens], i + 1
-            continue
-        if data is None and names is None and count is None and len(tokens) == 1 and tokens[0].isdigit():
-            count, skip = int(tokens[0]), i + 1
-            continue
+        tokens = _tokens(line)
+        if names is None and count is None:  # the first line that is not a comment: names, a count, or data
+            if not all(_is_number(t) for t in tokens):
+                names, skip = [t.lower() for t in tokens], i + 1
+                continue
+            if len(tokens) == 1 and tokens[0].isdigit():
+                count, skip = int(tokens[0]), i + 1
+                continue
         data = line
         break
     if data is None:
