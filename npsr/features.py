@@ -74,7 +74,9 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     if len(p) <= 2 * k + 1:
         return torch.ones(len(p))
     d2, idx = _nearest(p, 2 * k + 1, neighbours)  # each point is its own first neighbour
-    agree = np.einsum("nkc,nc->nk", np.take(nrm, idx, axis=0), nrm) > 0
+    unit = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+    ui = np.take(unit, idx, axis=0)                                          # (N, 2k + 1, 3)
+    agree = np.einsum("nkc,nc->nk", ui, unit) > 0
     agree[:, 0] = True
     count = np.cumsum(agree, axis=1)
     col = np.where(count[:, -1] >= k + 1, np.argmax(count >= k + 1, axis=1), 2 * k)
@@ -87,8 +89,7 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     # from the rest, or off the sheet its k nearest lie on: the median distance from their tangent
     # planes, against their own k-th distance, so that the sparse part of a sheet is not one.
     near = idx[:, 1:k + 1]
-    unit = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    lift = np.einsum("nkc,nkc->nk", np.take(p, near, axis=0) - p[:, None], np.take(unit, near, axis=0))
+    lift = np.einsum("nkc,nkc->nk", np.take(p, near, axis=0) - p[:, None], ui[:, 1:k + 1])
     off = _row_median(np.abs(lift))
     stray = off > AREA_OFF * np.sqrt(_row_median(np.take(a, near)))
     if far > 0:

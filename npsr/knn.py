@@ -13,8 +13,9 @@ WORKERS = -1  # query threads: all
 
 def tree(points: np.ndarray | cKDTree) -> cKDTree:
     """A KD-tree of the (N, D) points, to pass to ``knn`` or ``within`` in their place (a tree is
-    returned as it is)."""
-    return points if isinstance(points, cKDTree) else cKDTree(np.asarray(points))
+    returned as it is). Split at the sliding midpoint, not the median: a third faster to build, and
+    the queries' answers are the same exact neighbours."""
+    return points if isinstance(points, cKDTree) else cKDTree(np.asarray(points), balanced_tree=False)
 
 
 def knn(points: np.ndarray | cKDTree, queries: np.ndarray | None = None, k: int = 1,
@@ -42,10 +43,10 @@ def neighbour_chunks(points: np.ndarray, k: int, chunk: int = 1 << 18):
     """(rows, (len(rows), k) indices) for consecutive row ranges of ``neighbours(points, k)``: one
     tree, queried ``chunk`` points at a time, so that memory holds one chunk's answers."""
     k = min(k, len(points))
-    tree = cKDTree(points)
+    t = tree(points)
     for start in range(0, len(points), chunk):
         rows = slice(start, min(start + chunk, len(points)))
-        yield rows, tree.query(points[rows], k=k, workers=WORKERS)[1].reshape(-1, k)
+        yield rows, t.query(points[rows], k=k, workers=WORKERS)[1].reshape(-1, k)
 
 
 def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
@@ -60,4 +61,4 @@ def within(points: np.ndarray | cKDTree, queries: np.ndarray, radius: float) -> 
 
 def pairs_within(points: np.ndarray, radius: float) -> np.ndarray:
     """(P, 2) index pairs i < j of points at most ``radius`` apart."""
-    return cKDTree(points).query_pairs(radius, output_type="ndarray")
+    return tree(points).query_pairs(radius, output_type="ndarray")

@@ -184,7 +184,7 @@ class GridMethod:
             raise NpsrError(f"no surface found: {e}") from None
         p64 = p32.astype(np.float64)
         if self.refine:
-            mesh = refine_vertices(mesh, p64, n32.astype(np.float64), 1.0 / r)
+            mesh = refine_vertices(mesh, p64, n32.astype(np.float64), 1.0 / r, neighbours=idx)
         if trim is not None:
             mesh = open_mesh(mesh, p64, 1.0 / r, trim)
             if not len(mesh.faces):

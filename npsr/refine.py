@@ -37,24 +37,47 @@ AGREE = 0.5       # cos of the largest angle between a point's normal and the ve
 CHUNK = 1 << 16   # vertices per query (memory: CHUNK x NEIGHBOURS x 3 floats a few times over)
 
 
+def _candidates(t, v: np.ndarray, k: int, voxel: float, neighbours: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(distances, indices, vertex minus point), (len(v), k') and (len(v), k', 3), of the points that
+    may count for each vertex: its ``k`` nearest within ``RADIUS`` voxels (a query), or the
+    ``neighbours`` row of its nearest point (one nearest-point query). A point farther than
+    ``RADIUS`` voxels reads distance inf and index N (the difference is then to any point)."""
+    n = t.n
+    if neighbours is None:
+        d, j = knn(t, v, k=min(k, n), max_distance=RADIUS * voxel)
+        d, j = d.reshape(len(v), -1), j.reshape(len(v), -1)
+        return d, j, v[:, None] - np.take(t.data, j, axis=0, mode="clip")
+    _, near = knn(t, v, k=1, max_distance=RADIUS * voxel)
+    j = np.take(neighbours, near, axis=0, mode="clip")                        # (v, K); a vertex with none: clipped
+    diff = v[:, None] - np.take(t.data, j, axis=0)
+    d = np.sqrt(np.einsum("vkc,vkc->vk", diff, diff))
+    d[(d > RADIUS * voxel) | (near == n)[:, None]] = np.inf
+    return d, np.where(np.isfinite(d), j, n), diff
+
+
 def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.ndarray, normals: np.ndarray,
-                 voxel: float) -> np.ndarray:
+                 voxel: float, neighbours: np.ndarray | None = None) -> np.ndarray:
     """(V, 3) displacements of the (V, 3) vertices (with unit ``vertex_normals``) onto the tangent
-    planes of the (N, 3) points with unit ``normals``; ``voxel`` is the grid spacing, same units."""
+    planes of the (N, 3) points with unit ``normals``; ``voxel`` is the grid spacing, same units.
+    ``neighbours``: (N, K) indices of each point's K nearest (``knn.neighbours``, of these points or
+    of the same points before a small move); then the points that count for a vertex are its nearest
+    point's neighbours within ``RADIUS`` voxels, in place of a ``NEIGHBOURS``-nearest query."""
     t = tree(points)
+    if neighbours is not None and (np.ndim(neighbours) != 2 or len(neighbours) != len(points)):
+        raise ValueError(f"neighbours must be ({len(points)}, K) indices, got {np.shape(neighbours)}")
     mean, var, count, total = (np.zeros(len(vertices)) for _ in range(4))
     direction = np.zeros_like(vertices)
     for s in range(0, len(vertices), CHUNK):
         v, vn = vertices[s:s + CHUNK], vertex_normals[s:s + CHUNK]
-        d, j = knn(t, v, k=min(NEIGHBOURS, len(points)), max_distance=RADIUS * voxel)
-        d, j = d.reshape(len(v), -1), j.reshape(len(v), -1)
+        d, j, diff = _candidates(t, v, NEIGHBOURS, voxel, neighbours)
         # a missing neighbour reads distance inf (weight 0) and index N (clipped: any point will do)
         nj = np.take(normals, j, axis=0, mode="clip")                        # (v, k, 3)
         w = np.exp(-np.square(d * (1.0 / (WIDTH * voxel))))
         w *= np.einsum("vkc,vc->vk", nj, vn) > AGREE
         W = w.sum(axis=1)
         safe = np.maximum(W, 1e-300)
-        off = np.einsum("vkc,vkc->vk", nj, v[:, None] - np.take(points, j, axis=0, mode="clip"))  # signed, to each plane
+        off = np.einsum("vkc,vkc->vk", nj, diff)                             # signed, to each plane
         wo = w * off
         m = wo.sum(axis=1) / safe
         sl = slice(s, s + len(v))
@@ -74,14 +97,15 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
     return -step[:, None] * np.where(norm > 0, direction / np.maximum(norm, 1e-300), 0.0)
 
 
-def refine_vertices(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, voxel: float) -> trimesh.Trimesh:
+def refine_vertices(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, voxel: float,
+                    neighbours: np.ndarray | None = None) -> trimesh.Trimesh:
     """``mesh`` with its vertices moved onto the tangent planes of the (N, 3) ``points`` with unit
-    ``normals`` (``vertex_moves``); the faces are unchanged. ``voxel``: the grid spacing."""
+    ``normals`` (``vertex_moves``, ``neighbours`` as there); the faces are unchanged. ``voxel``: the grid spacing."""
     if not len(mesh.vertices) or not len(points):
         return mesh
     v = np.asarray(mesh.vertices, dtype=np.float64)
     moved = v + vertex_moves(v, face_weighted_normals(v, mesh.faces), np.asarray(points, np.float64),
-                             np.asarray(normals, np.float64), voxel)
+                             np.asarray(normals, np.float64), voxel, neighbours)
     return trimesh.Trimesh(moved, mesh.faces, process=False)
 
 

@@ -5,17 +5,19 @@ import trimesh
 
 from npsr import DPSR
 from npsr import refine as R
+from npsr.knn import neighbours
 from npsr.refine import refine_vertices, vertex_moves
 
 from conftest import sphere_cloud
 
 
-def _slow_moves(v, vn, p, n, voxel):
-    """One vertex at a time, straight from the formulas of the module docstring."""
+def _slow_moves(v, vn, p, n, voxel, graph=None):
+    """One vertex at a time, straight from the formulas of the module docstring; with ``graph``
+    ((N, K) neighbour indices) the candidates are the nearest point's row of it."""
     stats = []
     for i in range(len(v)):
         d = np.linalg.norm(p - v[i], axis=1)
-        near = np.argsort(d, kind="stable")[:R.NEIGHBOURS]
+        near = np.argsort(d, kind="stable")[:R.NEIGHBOURS] if graph is None else graph[np.argmin(d)]
         near = near[(d[near] <= R.RADIUS * voxel) & (n[near] @ vn[i] > R.AGREE)]
         if not len(near):
             stats.append(None)
@@ -51,6 +53,25 @@ def test_moves_match_the_slow_reference():
     fast = vertex_moves(v, vn, p, n, voxel)
     assert np.abs(fast).max() > 0
     np.testing.assert_allclose(fast, _slow_moves(v, vn, p, n, voxel), atol=1e-12)
+
+
+def test_moves_from_the_neighbour_graph_match_the_slow_reference():
+    """With the points' own neighbour lists (as the pipeline passes them), a vertex's candidates are
+    its nearest point's row; on a dense cloud that gives nearly the moves of the 16-nearest query."""
+    rng = np.random.default_rng(3)
+    p, n = sphere_cloud(3000, r=0.3, seed=4)
+    v = 0.3 * (1 + 0.01 * rng.standard_normal(300))[:, None] * sphere_cloud(300, seed=5)[0] / 0.3
+    v[:5] *= 2.0  # far from every point: not moved
+    vn = v / np.linalg.norm(v, axis=1, keepdims=True)
+    voxel = 1 / 64
+    graph = neighbours(p, 17)
+    fast = vertex_moves(v, vn, p, n, voxel, neighbours=graph)
+    np.testing.assert_allclose(fast, _slow_moves(v, vn, p, n, voxel, graph), atol=1e-12)
+    assert not fast[:5].any() and np.abs(fast).max() > 0
+    query = vertex_moves(v, vn, p, n, voxel)
+    assert np.linalg.norm(fast - query) < 0.1 * np.linalg.norm(query)
+    with pytest.raises(ValueError, match="neighbours"):
+        vertex_moves(v, vn, p, n, voxel, neighbours=graph[:10])
 
 
 def test_a_terraced_plane_comes_flat_and_the_far_side_does_not_pull():
