@@ -37,26 +37,23 @@ def _float64(a: torch.Tensor | np.ndarray) -> np.ndarray:
     return a.detach().to("cpu", torch.float64).numpy() if isinstance(a, torch.Tensor) else np.asarray(a, np.float64)
 
 
-def _row_median(x: np.ndarray) -> np.ndarray:
-    """The median of each row of a (N, K) array (as ``np.median(x, axis=1)``, faster for small K)."""
-    s = np.sort(x, axis=1)
+def _row_median(x: torch.Tensor) -> torch.Tensor:
+    """The median of each row of a (N, K) tensor, the mean of the two middle values for even K (as
+    ``np.median(x, axis=1)``)."""
+    s = torch.sort(x, dim=1).values
     k = x.shape[1]
     return s[:, k // 2] if k % 2 else 0.5 * (s[:, k // 2 - 1] + s[:, k // 2])
 
 
-def _nearest(p: np.ndarray, k: int, neighbours: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """(squared distances, indices), each (N, k), of each of the (N, 3) points' k nearest, itself
-    first: a query, or the k nearest here of the given (N, >= k) ``neighbours`` of nearly the same points."""
-    if neighbours is None:
-        d, idx = knn(p, k=k)
-        return d * d, idx
-    idx = np.asarray(neighbours)
-    if idx.ndim != 2 or len(idx) != len(p) or idx.shape[1] < k:
-        raise ValueError(f"neighbours must be ({len(p)}, >= {k}) indices, got {idx.shape}")
-    diff = np.take(p, idx, axis=0) - p[:, None]  # np.take: several times faster than p[idx]
-    d2 = np.einsum("nkc,nkc->nk", diff, diff)
-    order = np.argsort(d2, axis=1, kind="stable")[:, :k]
-    return np.take_along_axis(d2, order, axis=1), np.take_along_axis(idx, order, axis=1)
+def _median(x: torch.Tensor) -> float:
+    """``np.median`` of a 1-D tensor."""
+    return float(np.median(x.numpy()))
+
+
+def _gather_rows(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(N, K, ...) rows of the (M, ...) tensor ``a`` at the (N, K) indices (``index_select``: several
+    times faster on the CPU than indexing with a tensor)."""
+    return torch.index_select(a, 0, idx.reshape(-1)).reshape(*idx.shape, *a.shape[1:])
 
 
 def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K,
@@ -67,38 +64,50 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
     does not count), within its 2k nearest; set to the median for a stray point (over ``far`` times it,
     or off its neighbours' tangent planes by ``AREA_OFF`` of their k-th distance: an outlier weighs
     as a typical point); averaged over those k neighbours and raised to the median / ``AREA_CLIP``.
-    Any units; detached. ``neighbours``: (N, >= 2k + 1) indices from ``knn.neighbours`` of these
-    points or of the same points before a small move (denoising), in place of a query of their own.
+    Any units; detached; computed in float64 on the CPU. ``neighbours``: (N, >= 2k + 1) indices from
+    ``knn.neighbours`` of these points or of the same points before a small move (denoising), in
+    place of a query of their own; they are ranked again by distance here.
     ``far`` 0: no distance test, only the plane test."""
-    p, nrm = _float64(points), _float64(normals)
-    if len(p) <= 2 * k + 1:
-        return torch.ones(len(p))
-    d2, idx = _nearest(p, 2 * k + 1, neighbours)  # each point is its own first neighbour
-    unit = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-    ui = np.take(unit, idx, axis=0)                                          # (N, 2k + 1, 3)
-    agree = np.einsum("nkc,nc->nk", ui, unit) > 0
+    p, nrm = torch.as_tensor(_float64(points)), torch.as_tensor(_float64(normals))
+    n, K = len(p), 2 * k + 1
+    if n <= K:
+        return torch.ones(n)
+    if neighbours is None:
+        idx = torch.as_tensor(knn(p.numpy(), k=K)[1], dtype=torch.int64)  # ranked; each point its own first
+    else:
+        idx = torch.as_tensor(np.asarray(neighbours), dtype=torch.int64)
+        if idx.dim() != 2 or len(idx) != n or idx.shape[1] < K:
+            raise ValueError(f"neighbours must be ({n}, >= {K}) indices, got {tuple(idx.shape)}")
+    unit = nrm / nrm.norm(dim=1, keepdim=True).clamp_min(1e-300)
+    diff, ui = _gather_rows(p, idx) - p[:, None], _gather_rows(unit, idx)     # (N, K', 3) each
+    d2 = torch.einsum("nkc,nkc->nk", diff, diff)
+    agree = torch.einsum("nkc,nc->nk", ui, unit) > 0
+    lift = torch.einsum("nkc,nkc->nk", diff, ui)  # each neighbour's height over the point's tangent plane
+    if neighbours is not None:  # ranked by the distances now
+        d2, order = torch.sort(d2, dim=1, stable=True)
+        d2, order = d2[:, :K], order[:, :K]
+        idx, agree, lift = idx.gather(1, order), agree.gather(1, order), lift.gather(1, order)
     agree[:, 0] = True
-    count = np.cumsum(agree, axis=1)
-    col = np.where(count[:, -1] >= k + 1, np.argmax(count >= k + 1, axis=1), 2 * k)
-    a = np.take_along_axis(d2, col[:, None], axis=1)[:, 0]
-    med = np.median(a)
+    count = torch.cumsum(agree, dim=1)
+    col = torch.where(count[:, -1] >= k + 1, torch.argmax((count >= k + 1).to(torch.uint8), dim=1),
+                      torch.full_like(count[:, 0], 2 * k))
+    a = d2.gather(1, col[:, None])[:, 0]
+    med = _median(a)
     if not med > 0:
-        return torch.ones(len(p))
+        return torch.ones(n)
     # A stray point weighs as a typical point, not as the face its distance suggests, before the
     # average too, so that it does not inflate the points that have it for a neighbour. A stray is far
     # from the rest, or off the sheet its k nearest lie on: the median distance from their tangent
     # planes, against their own k-th distance, so that the sparse part of a sheet is not one.
     near = idx[:, 1:k + 1]
-    lift = np.einsum("nkc,nkc->nk", np.take(p, near, axis=0) - p[:, None], ui[:, 1:k + 1])
-    off = _row_median(np.abs(lift))
-    stray = off > AREA_OFF * np.sqrt(_row_median(np.take(a, near)))
+    stray = _row_median(lift[:, 1:k + 1].abs()) > AREA_OFF * torch.sqrt(_row_median(a[near]))
     if far > 0:
         stray |= a > med * far
-    a = np.where(stray, med, a)
+    a = torch.where(stray, torch.full_like(a, med), a)
     mine = agree & (count <= k + 1)  # the point and its first k agreeing neighbours
-    a = (np.take(a, idx) * mine).sum(axis=1) / mine.sum(axis=1)
-    a = np.maximum(a, np.median(a) / AREA_CLIP)
-    return torch.as_tensor(a / a.mean(), dtype=torch.float32)
+    a = (a[idx] * mine).sum(dim=1) / mine.sum(dim=1)
+    a = a.clamp_min(_median(a) / AREA_CLIP)
+    return (a / a.mean()).to(torch.float32)
 
 
 def area_weighted(points: torch.Tensor, normals: torch.Tensor, k: int, neighbours: np.ndarray | None = None,

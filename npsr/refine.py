@@ -16,11 +16,13 @@ median one, ``PRIOR`` pseudo-points of it), and where the evidence is thin (W / 
 W the sum of the weights), then clamped to ``CLAMP`` voxels. A vertex with no such point stays where it is.
 The faces are kept, so the mesh stays watertight. The same step serves every field method.
 
-Shapes: vertices (V, 3) and points (N, 3) in box units, normals (N, 3) unit; float64.
+Shapes: vertices (V, 3) and points (N, 3) in box units, normals (N, 3) unit; float64 arrays in
+and out (torch inside, for its threaded gathers).
 """
 from __future__ import annotations
 
 import numpy as np
+import torch
 import trimesh
 
 from .knn import knn, tree
@@ -37,23 +39,29 @@ AGREE = 0.5       # cos of the largest angle between a point's normal and the ve
 CHUNK = 1 << 16   # vertices per query (memory: CHUNK x NEIGHBOURS x 3 floats a few times over)
 
 
-def _candidates(t, v: np.ndarray, k: int, voxel: float, neighbours: np.ndarray | None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(distances, indices, vertex minus point), (len(v), k') and (len(v), k', 3), of the points that
-    may count for each vertex: its ``k`` nearest within ``RADIUS`` voxels (a query), or the
-    ``neighbours`` row of its nearest point (one nearest-point query). A point farther than
-    ``RADIUS`` voxels reads distance inf and index N (the difference is then to any point)."""
+def _rows(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(V, K, ...) rows of the (N, ...) tensor ``a`` at the (V, K) indices (``index_select``)."""
+    return torch.index_select(a, 0, idx.reshape(-1)).reshape(*idx.shape, *a.shape[1:])
+
+
+def _candidates(t, v: np.ndarray, voxel: float, neighbours: torch.Tensor | None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(distances, indices, vertex minus point), (V, K) and (V, K, 3), of the points that may count
+    for each of the (V, 3) vertices: its ``NEIGHBOURS`` nearest within ``RADIUS`` voxels (a query of
+    the tree ``t``), or the ``neighbours`` row of its nearest point (a nearest-point query). A point
+    farther than ``RADIUS`` voxels reads distance inf (index and difference: any point's)."""
     n = t.n
     if neighbours is None:
-        d, j = knn(t, v, k=min(k, n), max_distance=RADIUS * voxel)
-        d, j = d.reshape(len(v), -1), j.reshape(len(v), -1)
-        return d, j, v[:, None] - np.take(t.data, j, axis=0, mode="clip")
+        d, j = knn(t, v, k=min(NEIGHBOURS, n), max_distance=RADIUS * voxel)
+        d, j = torch.as_tensor(d.reshape(len(v), -1)), torch.as_tensor(j.reshape(len(v), -1)).clamp_max(n - 1)
+        return d, j, torch.as_tensor(v)[:, None] - _rows(torch.as_tensor(t.data), j)
     _, near = knn(t, v, k=1, max_distance=RADIUS * voxel)
-    j = np.take(neighbours, near, axis=0, mode="clip")                        # (v, K); a vertex with none: clipped
-    diff = v[:, None] - np.take(t.data, j, axis=0)
-    d = np.sqrt(np.einsum("vkc,vkc->vk", diff, diff))
-    d[(d > RADIUS * voxel) | (near == n)[:, None]] = np.inf
-    return d, np.where(np.isfinite(d), j, n), diff
+    near = torch.as_tensor(near)
+    j = _rows(neighbours, near.clamp_max(n - 1))                                 # (V, K)
+    diff = torch.as_tensor(v)[:, None] - _rows(torch.as_tensor(t.data), j)
+    d = torch.einsum("vkc,vkc->vk", diff, diff).sqrt()
+    d[(d > RADIUS * voxel) | (near == n)[:, None]] = float("inf")
+    return d, j, diff
 
 
 def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.ndarray, normals: np.ndarray,
@@ -62,39 +70,42 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
     planes of the (N, 3) points with unit ``normals``; ``voxel`` is the grid spacing, same units.
     ``neighbours``: (N, K) indices of each point's K nearest (``knn.neighbours``, of these points or
     of the same points before a small move); then the points that count for a vertex are its nearest
-    point's neighbours within ``RADIUS`` voxels, in place of a ``NEIGHBOURS``-nearest query."""
-    t = tree(points)
+    point's neighbours within ``RADIUS`` voxels, in place of a ``NEIGHBOURS``-nearest query.
+    float64 throughout, on the CPU."""
     if neighbours is not None and (np.ndim(neighbours) != 2 or len(neighbours) != len(points)):
         raise ValueError(f"neighbours must be ({len(points)}, K) indices, got {np.shape(neighbours)}")
-    mean, var, count, total = (np.zeros(len(vertices)) for _ in range(4))
-    direction = np.zeros_like(vertices)
+    t = tree(np.asarray(points, np.float64))
+    nrm = torch.as_tensor(np.asarray(normals, np.float64))
+    graph = None if neighbours is None else torch.as_tensor(np.asarray(neighbours), dtype=torch.int64)
+    vertices = np.asarray(vertices, np.float64)
+    VN = torch.as_tensor(np.asarray(vertex_normals, np.float64))
+    parts = []
     for s in range(0, len(vertices), CHUNK):
-        v, vn = vertices[s:s + CHUNK], vertex_normals[s:s + CHUNK]
-        d, j, diff = _candidates(t, v, NEIGHBOURS, voxel, neighbours)
-        # a missing neighbour reads distance inf (weight 0) and index N (clipped: any point will do)
-        nj = np.take(normals, j, axis=0, mode="clip")                        # (v, k, 3)
-        w = np.exp(-np.square(d * (1.0 / (WIDTH * voxel))))
-        w *= np.einsum("vkc,vc->vk", nj, vn) > AGREE
-        W = w.sum(axis=1)
-        safe = np.maximum(W, 1e-300)
-        off = np.einsum("vkc,vkc->vk", nj, diff)                             # signed, to each plane
+        vn = VN[s:s + CHUNK]
+        d, j, diff = _candidates(t, vertices[s:s + CHUNK], voxel, graph)
+        nj = _rows(nrm, j)                                                  # (v, k, 3)
+        w = torch.exp(-torch.square(d * (1.0 / (WIDTH * voxel))))          # a missing point weighs 0
+        w *= torch.einsum("vkc,vc->vk", nj, vn) > AGREE
+        W = w.sum(dim=1)
+        safe = W.clamp_min(1e-300)
+        off = torch.einsum("vkc,vkc->vk", nj, diff)                         # signed, to each plane
         wo = w * off
-        m = wo.sum(axis=1) / safe
-        sl = slice(s, s + len(v))
-        mean[sl], total[sl] = m, W
-        var[sl] = np.maximum((wo * off).sum(axis=1) / safe - np.square(m), 0.0)
-        count[sl] = np.square(W) / np.maximum(np.square(w).sum(axis=1), 1e-300)  # the effective number of points
-        direction[sl] = np.einsum("vk,vkc->vc", w, nj)
+        m = wo.sum(dim=1) / safe
+        var = ((wo * off).sum(dim=1) / safe - m * m).clamp_min(0.0)
+        count = W * W / (w * w).sum(dim=1).clamp_min(1e-300)               # the effective number of points
+        parts.append((m, W, var, count, torch.einsum("vk,vkc->vc", w, nj)))
+    mean, total, var, count, direction = (torch.cat(x) for x in zip(*parts))
     # a vertex with few points cannot measure their scatter: it borrows the mesh's typical one
     measured = count >= PRIOR_COUNT
-    typical = float(np.median(var[measured])) if measured.any() else 0.0
+    typical = float(np.median(var[measured].numpy())) if bool(measured.any()) else 0.0
     var = (count * var + PRIOR * typical) / (count + PRIOR)
-    se2 = var / np.maximum(count, 1e-300)
-    mean2 = np.square(mean)
-    step = np.where(mean2 > 0, mean * mean2 / np.maximum(mean2 + SHRINK * se2, 1e-300), 0.0)
-    step = np.clip(step, -CLAMP * voxel, CLAMP * voxel) * (total / (total + EVIDENCE))
-    norm = np.linalg.norm(direction, axis=1, keepdims=True)
-    return -step[:, None] * np.where(norm > 0, direction / np.maximum(norm, 1e-300), 0.0)
+    se2 = var / count.clamp_min(1e-300)
+    mean2 = mean * mean
+    step = torch.where(mean2 > 0, mean * mean2 / (mean2 + SHRINK * se2).clamp_min(1e-300), torch.zeros_like(mean))
+    step = step.clamp(-CLAMP * voxel, CLAMP * voxel) * (total / (total + EVIDENCE))
+    norm = direction.norm(dim=1, keepdim=True)
+    unit = torch.where(norm > 0, direction / norm.clamp_min(1e-300), torch.zeros_like(direction))
+    return (-step[:, None] * unit).numpy()
 
 
 def refine_vertices(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, voxel: float,
