@@ -23,7 +23,7 @@ from .model import FNOConfig
 from .normals import estimate_noise
 from .poisson import divergence_and_dpsr, dpsr
 from .grid import grid_centers
-from .knn import knn
+from .knn import gather_rows, knn
 from .rasterize import _batch, normal_field, rasterize
 
 AREA_K = 8        # the neighbours of the area estimate that the object pipeline weights normals with
@@ -50,12 +50,6 @@ def _median(x: torch.Tensor) -> float:
     return float(np.median(x.numpy()))
 
 
-def _gather_rows(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """(N, K, ...) rows of the (M, ...) tensor ``a`` at the (N, K) indices (``index_select``: several
-    times faster on the CPU than indexing with a tensor)."""
-    return torch.index_select(a, 0, idx.reshape(-1)).reshape(*idx.shape, *a.shape[1:])
-
-
 def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.ndarray, k: int = AREA_K,
                 neighbours: np.ndarray | None = None, far: float = AREA_STRAY) -> torch.Tensor:
     """(N,) float32 weights, mean 1, proportional to the surface area each of the (N, 3) points
@@ -79,7 +73,7 @@ def point_areas(points: torch.Tensor | np.ndarray, normals: torch.Tensor | np.nd
         if idx.dim() != 2 or len(idx) != n or idx.shape[1] < K:
             raise ValueError(f"neighbours must be ({n}, >= {K}) indices, got {tuple(idx.shape)}")
     unit = nrm / nrm.norm(dim=1, keepdim=True).clamp_min(1e-300)
-    diff, ui = _gather_rows(p, idx) - p[:, None], _gather_rows(unit, idx)     # (N, K', 3) each
+    diff, ui = gather_rows(p, idx) - p[:, None], gather_rows(unit, idx)     # (N, K', 3) each
     d2 = torch.einsum("nkc,nkc->nk", diff, diff)
     agree = torch.einsum("nkc,nc->nk", ui, unit) > 0
     lift = torch.einsum("nkc,nkc->nk", diff, ui)  # each neighbour's height over the point's tangent plane

@@ -2,10 +2,12 @@
 
 Units are those of the points given; nothing is normalised here. ``knn`` and ``within`` take
 the points or a ``tree`` of them, so that several queries of a large cloud build one tree.
+``gather_rows`` reads a tensor at neighbour lists.
 """
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
 
 WORKERS = -1  # query threads: all
@@ -62,3 +64,9 @@ def within(points: np.ndarray | cKDTree, queries: np.ndarray, radius: float) -> 
 def pairs_within(points: np.ndarray, radius: float) -> np.ndarray:
     """(P, 2) index pairs i < j of points at most ``radius`` apart."""
     return tree(points).query_pairs(radius, output_type="ndarray")
+
+
+def gather_rows(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(N, K, ...) rows of the (M, ...) tensor ``a`` at the (N, K) indices, such as neighbour lists
+    (``index_select``: several times faster on the CPU than indexing with a tensor)."""
+    return torch.index_select(a, 0, idx.reshape(-1)).reshape(*idx.shape, *a.shape[1:])

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import trimesh
 
-from .knn import knn, tree
+from .knn import gather_rows, knn, tree
 
 RADIUS = 3.0      # voxels: the points that count lie within this of the vertex
 WIDTH = 1.5       # voxels: the Gaussian width of their weights
@@ -39,11 +39,6 @@ AGREE = 0.5       # cos of the largest angle between a point's normal and the ve
 CHUNK = 1 << 16   # vertices per query (memory: CHUNK x NEIGHBOURS x 3 floats a few times over)
 
 
-def _rows(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """(V, K, ...) rows of the (N, ...) tensor ``a`` at the (V, K) indices (``index_select``)."""
-    return torch.index_select(a, 0, idx.reshape(-1)).reshape(*idx.shape, *a.shape[1:])
-
-
 def _candidates(t, v: np.ndarray, voxel: float, neighbours: torch.Tensor | None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(distances, indices, vertex minus point), (V, K) and (V, K, 3), of the points that may count
@@ -54,11 +49,11 @@ def _candidates(t, v: np.ndarray, voxel: float, neighbours: torch.Tensor | None
     if neighbours is None:
         d, j = knn(t, v, k=min(NEIGHBOURS, n), max_distance=RADIUS * voxel)
         d, j = torch.as_tensor(d.reshape(len(v), -1)), torch.as_tensor(j.reshape(len(v), -1)).clamp_max(n - 1)
-        return d, j, torch.as_tensor(v)[:, None] - _rows(torch.as_tensor(t.data), j)
+        return d, j, torch.as_tensor(v)[:, None] - gather_rows(torch.as_tensor(t.data), j)
     _, near = knn(t, v, k=1, max_distance=RADIUS * voxel)
     near = torch.as_tensor(near)
-    j = _rows(neighbours, near.clamp_max(n - 1))                                 # (V, K)
-    diff = torch.as_tensor(v)[:, None] - _rows(torch.as_tensor(t.data), j)
+    j = gather_rows(neighbours, near.clamp_max(n - 1))                           # (V, K)
+    diff = torch.as_tensor(v)[:, None] - gather_rows(torch.as_tensor(t.data), j)
     d = torch.einsum("vkc,vkc->vk", diff, diff).sqrt()
     d[(d > RADIUS * voxel) | (near == n)[:, None]] = float("inf")
     return d, j, diff
@@ -74,6 +69,8 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
     float64 throughout, on the CPU."""
     if neighbours is not None and (np.ndim(neighbours) != 2 or len(neighbours) != len(points)):
         raise ValueError(f"neighbours must be ({len(points)}, K) indices, got {np.shape(neighbours)}")
+    if not len(vertices):
+        return np.zeros((0, 3))
     t = tree(np.asarray(points, np.float64))
     nrm = torch.as_tensor(np.asarray(normals, np.float64))
     graph = None if neighbours is None else torch.as_tensor(np.asarray(neighbours), dtype=torch.int64)
@@ -83,7 +80,7 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
     for s in range(0, len(vertices), CHUNK):
         vn = VN[s:s + CHUNK]
         d, j, diff = _candidates(t, vertices[s:s + CHUNK], voxel, graph)
-        nj = _rows(nrm, j)                                                  # (v, k, 3)
+        nj = gather_rows(nrm, j)                                            # (v, k, 3)
         w = torch.exp(-torch.square(d * (1.0 / (WIDTH * voxel))))          # a missing point weighs 0
         w *= torch.einsum("vkc,vc->vk", nj, vn) > AGREE
         W = w.sum(dim=1)

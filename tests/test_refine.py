@@ -126,6 +126,8 @@ def test_reconstruct_refines_unless_told_not_to():
 @pytest.mark.parametrize("points", [np.zeros((0, 3))])
 def test_nothing_to_refine_leaves_the_mesh(points, sphere_mesh):
     assert refine_vertices(sphere_mesh, points, points, 0.01) is sphere_mesh
+    p, n = sphere_cloud(50, seed=6)
+    assert vertex_moves(np.zeros((0, 3)), np.zeros((0, 3)), p, n, 0.01).shape == (0, 3)  # a window with no vertex
 
 
 def test_cli_refines_unless_no_refine(tmp_path):
