@@ -5,7 +5,8 @@
 Rows: a sphere, a torus and a box (made here), then each mesh given with ``--meshes``; each at
 25 000 clean points (or the counts given with ``--clean``), at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
 with face normals, as ``npsr bench`` makes them) and, with ``--views K`` and ``--density R``, at 3 000
-points seen from K sensors and 3 000 points whose density falls R times across the shape.
+points seen from K sensors and 3 000 points whose density falls R times across the shape; ``--noise S``
+puts rows of 3 000 points with noise S (each S given) in place of the noise-0.005 row.
 Columns: npsr, dpsr_denoise, spsr, the truth; with ``--unrefined`` also npsr and dpsr_denoise with
 their vertices where marching cubes put them (``refine`` off, ``npsr.refine``).
 The renderer is the project's flat-shaded one (``npsr.render``), so terraces and ripples show.
@@ -31,7 +32,6 @@ from npsr.methods import make_method
 from npsr.grid import to_unit_cube
 from npsr.render import render_mesh
 
-CONDITIONS = (Condition("25000_clean", 25000, 0.0, 0.0), Condition("3000_noise0.005", 3000, 0.005, 0.0))
 COLUMNS = ("npsr", "dpsr_denoise", "spsr")
 
 
@@ -109,12 +109,17 @@ def main() -> None:
     ap.add_argument("--zoom", type=float, default=1.0, help="magnify each tile about the box centre (a close look)")
     ap.add_argument("--clean", type=int, nargs="+", metavar="N", default=[25000],
                     help="point counts of the clean rows (default 25000); the noisy row stays 3000, noise 0.005")
+    ap.add_argument("--noise", type=float, nargs="+", metavar="S", default=[0.005],
+                    help="noise (unit-box units) of the 3000-point noisy rows (default 0.005)")
     ap.add_argument("--views", type=int, nargs="+", metavar="K", default=[],
                     help="also rows of 3000 clean points seen from K random sensors (holes, as npsr bench --views)")
     ap.add_argument("--density", type=float, nargs="+", metavar="R", default=[],
                     help="also rows of 3000 clean points whose density falls R times across the shape (npsr bench --density)")
     a = ap.parse_args()
-    conditions = ([Condition(f"{c}_clean", c, 0.0, 0.0) for c in a.clean] + [CONDITIONS[1]]
+    if any(not 0 < s < 0.5 for s in a.noise):
+        ap.error(f"--noise must lie in (0, 0.5), got {a.noise}")
+    conditions = ([Condition(f"{c}_clean", c, 0.0, 0.0) for c in a.clean]
+                  + [Condition(f"3000_noise{s:g}", 3000, s, 0.0) for s in a.noise]
                   + [Condition(f"3000_views{k}", 3000, 0.0, 0.0, k) for k in a.views]
                   + [Condition(f"3000_density{r:g}", 3000, 0.0, 0.0, 0, r) for r in a.density])
     logging.getLogger("trimesh").setLevel(logging.ERROR)
@@ -140,6 +145,7 @@ def main() -> None:
             + (" --unrefined" if a.unrefined else "")
             + (f" --size {a.size}" if a.size != 256 else "") + (f" --zoom {a.zoom:g}" if a.zoom != 1 else "")
             + (f" --clean {' '.join(map(str, a.clean))}" if a.clean != [25000] else "")
+            + (f" --noise {' '.join(f'{s:g}' for s in a.noise)}" if a.noise != [0.005] else "")
             + (f" --views {' '.join(map(str, a.views))}" if a.views else "")
             + (f" --density {' '.join(f'{r:g}' for r in a.density)}" if a.density else "")
             + "`).\n\n" + "\n".join(table) + "\n")

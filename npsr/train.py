@@ -33,7 +33,7 @@ from .weights import atomic_save_file, load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
 RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "init", "mesh_root",
-              "val_meshes")  # how a run executes
+              "val_meshes", "val_resolution")  # how a run executes
 RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "best.safetensors", "config.json",
              "log.jsonl")  # what a run writes in out
 MESH_VAL = ((3000, 0.005), (3000, 0.025))  # (points, noise in unit-box units) of the validation on real meshes
@@ -92,6 +92,7 @@ class TrainConfig:
     voxel_size: float = 0.15     # metres, the voxel of the street windows
     room_voxel_size: float = 0.05  # metres, the voxel of the room windows
     val_meshes: str = ""         # closed real meshes to validate on (one path a line, under mesh_root; never trained on)
+    val_resolution: int = 0      # > 0: validate on them at this grid (the grid of inference) instead of the training grid
     val_every: int = 450
     ckpt_every: int = 25
     threads: int = 2
@@ -114,7 +115,8 @@ class TrainConfig:
             "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
             "thin_walls": ("bool",), "level_weight": ("float", 0.0, 1e6), "normal_weight": ("float", 0.0, 1e6),
             "surface_samples": ("int", 1, 10 ** 7), "meshes": ("str", None), "mesh_root": ("str", None),
-            "mesh_share": ("float", 0.0, 1.0), "val_meshes": ("str", None), "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
+            "mesh_share": ("float", 0.0, 1.0), "val_meshes": ("str", None), "val_resolution": ("int", 0, 4096),
+            "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
             "scene_windows": ("int", 1, 10 ** 4), "voxel_size": ("float", 0.0, 100.0, True),
             "room_voxel_size": ("float", 0.0, 100.0, True),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
@@ -127,9 +129,9 @@ class TrainConfig:
             raise NpsrError(f"model must be a model config, got {self.model!r}")
         if self.max_points < self.min_points:
             raise NpsrError(f"max_points ({self.max_points}) must be at least min_points ({self.min_points})")
-        if self.resolution % 8 or self.fine_resolution % 8:
-            raise NpsrError(f"resolution and fine_resolution must be multiples of 8, got {self.resolution} and "
-                            f"{self.fine_resolution}")
+        if self.resolution % 8 or self.fine_resolution % 8 or self.val_resolution % 8:
+            raise NpsrError(f"resolution, fine_resolution and val_resolution must be multiples of 8, got "
+                            f"{self.resolution}, {self.fine_resolution} and {self.val_resolution}")
         if self.fine_resolution and self.on_scenes:
             raise NpsrError("fine_resolution trains on generated shapes only, not on scenes")
         if not self.out:
@@ -388,11 +390,12 @@ def validate(model: FNO3d, records, cfg: TrainConfig, resolution: int, count: in
 
 
 def validate_meshes(model: FNO3d, records, cfg: TrainConfig) -> dict[str, float]:
-    """``validate`` on the real meshes of ``cfg.val_meshes`` in each condition of ``MESH_VAL``, at the
-    training grid (keys ``mesh{points}n{noise}_cd_{n}`` and ``..._f_{n}``)."""
+    """``validate`` on the real meshes of ``cfg.val_meshes`` in each condition of ``MESH_VAL``, at
+    ``cfg.val_resolution`` or else the training grid n (keys ``mesh{points}n{noise}_cd_{n}`` and ``..._f_{n}``)."""
     row = {}
     for count, noise in MESH_VAL:
-        row |= validate(model, records, cfg, cfg.resolution, count, noise, prefix=f"mesh{count}n{noise:g}")
+        row |= validate(model, records, cfg, cfg.val_resolution or cfg.resolution, count, noise,
+                        prefix=f"mesh{count}n{noise:g}")
     return row
 
 

@@ -252,8 +252,8 @@ def test_holes_and_uneven_density_thin_each_cloud(tmp_path, train_cache):
 
 def test_real_mesh_validation_keeps_the_best_weights(tmp_path, train_cache):
     """``val_meshes`` names real meshes (a path a line) scored in each ``MESH_VAL`` condition at
-    every validation; the weights of the best ``mesh_score`` so far are ``best.safetensors``, and a
-    training mesh may not be a validation mesh."""
+    every validation, at the training grid or at ``val_resolution``; the weights of the best
+    ``mesh_score`` so far are ``best.safetensors``, and a training mesh may not be a validation mesh."""
     import trimesh
     from npsr.errors import NpsrError
     from npsr.train import MESH_VAL, mesh_score
@@ -270,6 +270,12 @@ def test_real_mesh_validation_keeps_the_best_weights(tmp_path, train_cache):
     best = [r["step"] for r in rows if r.get("best")]
     assert best and best[0] == 2 and scores[best[-1] - 1] == min(scores)
     assert load_model(tmp_path / "meshval" / "best.safetensors").cfg.width == 4
+    at40 = cfg.override(["val_resolution=40", "steps=2", "out=" + str(tmp_path / "meshval40")])
+    train(at40)
+    row = [json.loads(line) for line in (tmp_path / "meshval40" / "log.jsonl").read_text().splitlines()][-1]
+    assert all(0 < row[f"mesh{c}n{nz:g}_cd_40"] < 1 for c, nz in MESH_VAL) and "mesh3000n0.005_cd_32" not in row
+    with pytest.raises(ValueError, match="val_resolution"):
+        TrainConfig(val_resolution=44)
     (tmp_path / "train.txt").write_text("slab.stl MIT\n")
     both = cfg.override([f"meshes={tmp_path / 'train.txt'}", "mesh_share=0.5", "out=" + str(tmp_path / "never")])
     with pytest.raises(NpsrError, match="never validate on a training mesh"):
