@@ -69,6 +69,8 @@ class TrainConfig:
     max_points: int = 50000
     noise_max: float = 0.025     # position noise std, unit-box units (longest edge 1)
     clean_prob: float = 0.3      # share of clean samples
+    heavy_noise_prob: float = 0.0  # share of the noisy samples whose noise std is drawn from (noise_max, heavy_noise_max)
+    heavy_noise_max: float = 0.05  # unit-box units
     normal_noise_max: float = 0.1
     outlier_max: float = 0.0     # > 0: half the samples get a share in [0, outlier_max] of points moved to random places
     flip_patch_prob: float = 0.0  # share of samples with a patch of flipped normals (a ball around a random point)
@@ -108,7 +110,8 @@ class TrainConfig:
             "fine_batch": ("int", 1, 4096), "fine_shapes": ("int", 1, 10 ** 7),
             "fine_target_width": ("float", 0.0, 0.5), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
-            "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0), "normal_noise_max": ("float", 0.0, 10.0),
+            "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0),
+            "heavy_noise_prob": ("float", 0.0, 1.0), "heavy_noise_max": ("float", 0.0, 0.5), "normal_noise_max": ("float", 0.0, 10.0),
             "outlier_max": ("float", 0.0, 0.5), "flip_patch_prob": ("float", 0.0, 1.0),
             "occlusion_prob": ("float", 0.0, 1.0), "uneven_prob": ("float", 0.0, 1.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
@@ -127,6 +130,8 @@ class TrainConfig:
         check_fields(self, self.SPEC)
         if not isinstance(self.model, FNOConfig):
             raise NpsrError(f"model must be a model config, got {self.model!r}")
+        if self.heavy_noise_prob and self.heavy_noise_max < self.noise_max:
+            raise NpsrError(f"heavy_noise_max ({self.heavy_noise_max}) must be at least noise_max ({self.noise_max})")
         if self.max_points < self.min_points:
             raise NpsrError(f"max_points ({self.max_points}) must be at least min_points ({self.min_points})")
         if self.resolution % 8 or self.fine_resolution % 8 or self.val_resolution % 8:
@@ -277,6 +282,10 @@ def make_batch(records, cfg: TrainConfig, step: int, shard: tuple[int, int] = (0
         rec = pool[rng.integers(len(pool))]
         noisy = rng.random() > cfg.clean_prob
         noise = rng.uniform(0, cfg.noise_max) * extent if noisy else 0.0
+        if noisy and cfg.heavy_noise_prob:  # its own generator: without it, batches are as before
+            heavy = np.random.default_rng([cfg.seed, step, i, 5])
+            if heavy.random() < cfg.heavy_noise_prob:
+                noise = heavy.uniform(cfg.noise_max, cfg.heavy_noise_max) * extent
         nnoise = rng.uniform(0, cfg.normal_noise_max) if noisy else 0.0
         p, n = corrupt(rec["points"], rec["normals"], rng, count, noise, nnoise)
         perm, signs = _symmetry(rng)

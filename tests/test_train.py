@@ -225,6 +225,36 @@ def test_gross_errors_add_outliers_and_a_flipped_patch(tmp_path, train_cache):
             cfg.override([bad])
 
 
+def test_heavy_noise_draws_above_the_noise_range(tmp_path, train_cache, monkeypatch):
+    """``heavy_noise_prob`` gives that share of the noisy samples a noise std drawn from
+    (``noise_max``, ``heavy_noise_max``); at 0 the batches are exactly those of the recipe without it."""
+    import torch
+    import npsr.train as T
+    from npsr.data import load_records
+    from npsr.errors import NpsrError
+    shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
+    cfg = tiny_cfg(tmp_path, "heavy", train_cache).override(["batch=4", "clean_prob=0"])
+    same = lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b)) and len(a) == len(b)
+    off, again = T.make_batch(shapes, cfg, 3), T.make_batch(shapes, cfg.override(["heavy_noise_prob=0"]), 3)
+    assert all(same(a, b) for a, b in zip(off[:2], again[:2]))
+    seen = []
+    real = T.corrupt
+    monkeypatch.setattr(T, "corrupt", lambda p, n, rng, count, noise, nnoise: seen.append(noise) or real(p, n, rng, count, noise, nnoise))
+    extent = cfg.model.extent
+    for prob, lo, hi in ((0.0, 0.0, cfg.noise_max), (1.0, cfg.noise_max, 0.05)):
+        seen.clear()
+        for step in range(5):
+            T.make_batch(shapes, cfg.override([f"heavy_noise_prob={prob}", "heavy_noise_max=0.05"]), step)
+        assert len(seen) == 20 and all(lo * extent <= s <= hi * extent for s in seen)
+    seen.clear()
+    for step in range(10):
+        T.make_batch(shapes, cfg.override(["heavy_noise_prob=0.5"]), step)
+    heavy = sum(s > cfg.noise_max * extent for s in seen)
+    assert 8 <= heavy <= 32                                   # about half of the 40
+    with pytest.raises(NpsrError, match="heavy_noise_max"):
+        cfg.override(["heavy_noise_prob=0.5", "heavy_noise_max=0.01"])
+
+
 def test_holes_and_uneven_density_thin_each_cloud(tmp_path, train_cache):
     """``occlusion_prob`` keeps the points seen from 1-4 sensors and ``uneven_prob`` thins a cloud
     along a direction; each item keeps its own count, the targets stay the whole shapes, and with
