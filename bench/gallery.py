@@ -108,7 +108,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--zoom", type=float, default=1.0, help="magnify each tile about the box centre (a close look)")
     ap.add_argument("--clean", type=int, nargs="+", metavar="N", default=[25000],
-                    help="point counts of the clean rows (default 25000); the noisy row stays 3000, noise 0.005")
+                    help="point counts of the clean rows (default 25000); the noisy rows stay 3000 points (see --noise)")
     ap.add_argument("--noise", type=float, nargs="+", metavar="S", default=[0.005],
                     help="noise (unit-box units) of the 3000-point noisy rows (default 0.005)")
     ap.add_argument("--views", type=int, nargs="+", metavar="K", default=[],
