@@ -82,15 +82,15 @@ class BallPivoting:
 
 class Unoriented:
     """A method given x y z only: the normals passed in are dropped and estimated by npsr
-    (``orientation.oriented_normals``: kNN PCA, orientation by virtual views)."""
+    (``orientation.oriented_normals``: orientation by virtual views, directions by ``estimator``)."""
 
-    def __init__(self, method, name: str, k: int = 16):
-        self.method, self.name, self.k = method, name, k
+    def __init__(self, method, name: str, k: int = 16, estimator: str = "learned"):
+        self.method, self.name, self.k, self.estimator = method, name, k, estimator
 
     def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points") -> trimesh.Trimesh:
         from .orientation import oriented_normals
         p = np.asarray(points, dtype=np.float64)
-        return self.method.reconstruct(p, oriented_normals(p, self.k), resolution)
+        return self.method.reconstruct(p, oriented_normals(p, self.k, estimator=self.estimator), resolution)
 
 
 class Open3DRecipe(ScreenedPoisson):

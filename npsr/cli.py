@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import MESH_SAMPLES, ORIENT_METHODS
+from .defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, ORIENT_METHODS
 from .errors import NpsrError
 from .methods import GRID_METHODS, METHODS
 
@@ -72,7 +72,7 @@ def _check_options(a: argparse.Namespace) -> None:
         raise NpsrError(f"--overlap must be even, got {a.overlap}")
 
 
-def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "views"):
+def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "views", estimator: str = "learned"):
     """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by
     ``--orient`` (``orientation.oriented_normals``)."""
     import numpy as np
@@ -84,7 +84,7 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "
     view = _viewpoint(viewpoint)
     if view is None and cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
         view = cloud.viewpoint
-    return p, oriented_normals(p, k, view, scene, orient=orient)
+    return p, oriented_normals(p, k, view, scene, orient=orient, estimator=estimator)
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
@@ -151,7 +151,8 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
         check_float32_room(out, points, 0.5 * voxel)
     if a.estimate_normals:  # the file's own normals, if any, are replaced
         stage("normals")
-        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None, orient=a.orient)
+        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None, orient=a.orient,
+                                    estimator=a.estimator)
     t = time.perf_counter()
     if a.voxel_size is not None:
         from .scene import reconstruct_scene
@@ -331,6 +332,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how estimated normals of an object are oriented without a sensor: views (default: virtual "
                         "views from all round, for closed objects) or propagation (along the neighbour graph); "
                         "scenes are always propagated")
+    r.add_argument("--estimator", choices=NORMAL_ESTIMATORS, default=NORMAL_ESTIMATORS[0],
+                   help="directions of an object's estimated normals: learned (default: the shipped normal model, "
+                        "docs/model_card_normals.md) or pca (the plane of the --k nearest points); scenes use pca")
     r.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position to orient estimated normals towards")
     r.add_argument("--k", type=int, default=16, help="neighbours for normal estimation (default 16)")
     r.add_argument("--samples", type=int, default=MESH_SAMPLES, metavar="N",
@@ -419,7 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
 # the API's parameters that library messages name in backquotes, and the flags that set them
 FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overlap", "trim": "--trim",
          "resolution": "--resolution", "max_memory": "--max-memory", "estimate_normals": "--estimate-normals",
-         "orient": "--orient",
+         "orient": "--orient", "estimator": "--estimator",
          "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out"}
 
 

@@ -70,6 +70,7 @@ METHODS = {
     "spsr_trim0.05": "spsr with vertices below the 5 % density quantile dropped (open)",
     "bpa": "Open3D ball pivoting (open)",
     "npsr_unoriented": "npsr on normals estimated and oriented by npsr (virtual views), the given normals dropped",
+    "npsr_unoriented_pca": "npsr_unoriented with the PCA directions in place of the learned estimator's",
     "dpsr_unoriented": "dpsr_denoise on the same estimated normals",
     "o3d_recipe": "Open3D's recipe for x y z only: estimate_normals, orient_normals_consistent_tangent_plane, spsr",
 }
@@ -119,6 +120,7 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
         "spsr_trim0.05": lambda: ScreenedPoisson(trim=0.05),
         "bpa": lambda: BallPivoting(),
         "npsr_unoriented": lambda: Unoriented(Reconstructor.load(weights), "npsr_unoriented"),
+        "npsr_unoriented_pca": lambda: Unoriented(Reconstructor.load(weights), "npsr_unoriented_pca", estimator="pca"),
         "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K), "dpsr_unoriented"),
         "o3d_recipe": lambda: Open3DRecipe(),
     }
