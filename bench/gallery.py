@@ -7,7 +7,7 @@ Rows: a sphere, a torus and a box (made here), then each mesh given with ``--mes
 with face normals, as ``npsr bench`` makes them) and, with ``--views K`` and ``--density R``, at 3 000
 points seen from K sensors and 3 000 points whose density falls R times across the shape; ``--noise S``
 puts rows of 3 000 points with noise S (each S given) in place of the noise-0.005 row.
-Columns: npsr, dpsr_denoise, spsr, the truth; with ``--unrefined`` also npsr and dpsr_denoise with
+Columns: npsr, dpsr_denoise, spsr (or the ``--methods`` given), the truth; with ``--unrefined`` also npsr and dpsr_denoise with
 their vertices where marching cubes put them (``refine`` off, ``npsr.refine``).
 The renderer is the project's flat-shaded one (``npsr.render``), so terraces and ripples show.
 
@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from npsr.evaluate import Condition, case_seed, load_shape, make_input
 from npsr.io import write_atomic
-from npsr.methods import make_method
+from npsr.methods import METHODS, make_method
 from npsr.grid import to_unit_cube
 from npsr.render import render_mesh
 
@@ -100,6 +100,9 @@ def main() -> None:
     ap.add_argument("--out", default="docs/gallery")
     ap.add_argument("--meshes", nargs="*", default=[])
     ap.add_argument("--weights")
+    ap.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=list(COLUMNS), metavar="NAME",
+                    help=f"the columns before the truth (default: {' '.join(COLUMNS)}; e.g. npsr_unoriented "
+                         "npsr_unoriented_pca dpsr_unoriented o3d_recipe npsr for x y z input)")
     ap.add_argument("--compare", metavar="W", help="also show npsr with these weights, as a column 'npsr NAME' "
                     "(NAME: the run folder of a model.safetensors, else the file stem)")
     ap.add_argument("--unrefined", action="store_true",
@@ -126,7 +129,9 @@ def main() -> None:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     shapes = made_shapes(a.meshes)
-    methods = {name: make_method(name, a.weights) for name in COLUMNS}
+    methods = {name: make_method(name, a.weights) for name in a.methods}
+    if (a.compare or a.unrefined) and a.methods != list(COLUMNS):
+        ap.error("--compare and --unrefined add to the default columns: drop --methods")
     if a.compare:
         w = Path(a.compare)  # a run's model.safetensors is named by its run folder, any other file by its stem
         label = f"npsr {w.parent.name if w.stem == 'model' else w.stem}"
@@ -141,7 +146,8 @@ def main() -> None:
     write_atomic(out / "gallery.png", png)
     text = (f"Median angle (degrees) between output face normals and the true normals, {a.resolution}³ "
             f"(`python bench/gallery.py --out {a.out}" + (f" --meshes {' '.join(a.meshes)}" if a.meshes else "")
-            + (f" --weights {a.weights}" if a.weights else "") + (f" --compare {a.compare}" if a.compare else "")
+            + (f" --weights {a.weights}" if a.weights else "")
+            + (f" --methods {' '.join(a.methods)}" if a.methods != list(COLUMNS) else "") + (f" --compare {a.compare}" if a.compare else "")
             + (" --unrefined" if a.unrefined else "")
             + (f" --size {a.size}" if a.size != 256 else "") + (f" --zoom {a.zoom:g}" if a.zoom != 1 else "")
             + (f" --clean {' '.join(map(str, a.clean))}" if a.clean != [25000] else "")

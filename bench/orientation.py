@@ -144,17 +144,18 @@ def main() -> None:
     lines += [f"- {o}, {c}: " + (", ".join(f"{name} {v:.3f}" for name, v in rows if v > 0.05) or "none")
               for (o, c), rows in excess.items()]
     mesh, _, _ = generated_mesh(7)
-    lines += ["", "Time of `oriented_normals` (estimation, orientation and sharpening, k = 16) on generated shape 7, "
-              "median of 3:", "",
-              "| points | " + " | ".join(f"{o} (s)" for o in ORIENT_METHODS) + " |", "|---|" + "---|" * len(ORIENT_METHODS)]
+    runs = [(o, "learned") for o in ORIENT_METHODS] + [(ORIENT_METHODS[0], "pca")]
+    lines += ["", "Time of `oriented_normals` (estimation, orientation, sharpening and, with `learned`, the learned "
+              "directions; k = 16) on generated shape 7, median of 3:", "",
+              "| points | " + " | ".join(f"{o}, {e} (s)" for o, e in runs) + " |", "|---|" + "---|" * len(runs)]
     for count in (10_000, 200_000):
         p, _ = uniform_sample(mesh, count, np.random.default_rng(0))
         cells = []
-        for o in ORIENT_METHODS:
+        for o, e in runs:
             ts = []
             for _ in range(3):
                 t = time.perf_counter()
-                oriented_normals(p, 16, orient=o)
+                oriented_normals(p, 16, orient=o, estimator=e)
                 ts.append(time.perf_counter() - t)
             cells.append(f"{np.median(ts):.2f}")
         lines.append(f"| {count} | " + " | ".join(cells) + " |")

@@ -342,9 +342,9 @@ def unseen_wall_votes(points: np.ndarray, oriented: np.ndarray, normals: np.ndar
     normals within ``FACE_COS``) whose view votes are a small share of the cloud's. Patches that
     meet at an edge are linked, since both normals must point to the same side of the edge,
     so a cavity's walls are signed together. Each linked group takes the sign whose winding
-    field (area-weighted normals through DPSR: 0 outside, 1 inside a closed outward surface)
-    strays less from [0, 1]: walls that face into the cavity leave it at 0, walls that face
-    out of it raise it to 2. A group whose two signs differ by less than ``WIND_MARGIN`` keeps
+    field (area-weighted normals through DPSR, negated: 0 outside, -1 inside a closed outward
+    surface) strays less from [0, 1]: walls that face into the cavity leave it at 0, walls that
+    face out of it take it to -2, which strays further than the walls' -1. A group whose two signs differ by less than ``WIND_MARGIN`` keeps
     its spread sign.
 
     Args:
@@ -409,8 +409,9 @@ def _winding_fields(points: np.ndarray, normals: np.ndarray, neighbours: np.ndar
     field those points imply at ``WIND_RESOLUTION``.
 
     Each normal is weighted by its point's share of the surface (the area of the disc to its k-th
-    neighbour over the neighbours on its own sheet), so a closed outward surface reads 1 inside.
-    The field is linear in the normals, up to a constant (``_stray`` takes the border as 0).
+    neighbour over the neighbours on its own sheet), so a closed outward surface reads -1 inside
+    (the negated indicator: docs/orientation_notes.md says why the sign is kept). The field is
+    linear in the normals, up to a constant (``_stray`` takes the border as 0).
     """
     import torch
     from .grid import UnitBox
