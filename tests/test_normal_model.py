@@ -126,3 +126,25 @@ def test_bad_training_options_exit_2_before_any_work(tmp_path, capsys, args, mes
         main(["--out", str(tmp_path / "run"), *args])
     assert e.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_the_cli_takes_the_estimator(tmp_path, capsys):
+    """`--estimator learned` (the default) and `pca` reconstruct x y z through the CLI; a bad name exits 2."""
+    from npsr.cli import main
+    p, _ = _noisy_box(noise=0.005, n=2000)
+    src = tmp_path / "box.xyz"
+    np.savetxt(src, p)
+    scores = {}
+    for est in ("learned", "pca"):
+        out = tmp_path / f"{est}.ply"
+        assert main(["reconstruct", str(src), "-o", str(out), "--estimate-normals", "--estimator", est,
+                     "--resolution", "64", "--method", "dpsr"]) == 0
+        mesh = trimesh.load(out)
+        assert mesh.is_watertight
+        scores[est] = abs(mesh.volume - 0.35) / 0.35       # the box is 1 x 0.7 x 0.5
+    assert max(scores.values()) < 0.15
+    capsys.readouterr()
+    assert main(["reconstruct", str(src), "-o", str(tmp_path / "x.ply"), "--estimate-normals", "--estimator", "magic"]) == 2
+    err = capsys.readouterr().err
+    assert "--estimator" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.ply").exists()
