@@ -33,8 +33,8 @@ SHIPPED = "normals.safetensors"  # inside npsr/weights (docs/model_card_normals.
 @dataclass(frozen=True)
 class PatchNetConfig:
     k: int = 32           # neighbours in a patch, the point itself included
-    width: int = 64       # channels of the first per-point layer; then 2x and 4x
-    head: int = 256       # channels of the head's first layer
+    width: int = 32       # channels of the first per-point layer; then 2x and 4x
+    head: int = 128       # channels of the head's first layer
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -48,11 +48,11 @@ class NormalTrainConfig:
     clean_prob: float = 0.35
     noise_min: float = 0.001     # of the shape's longest edge
     noise_max: float = 0.012
-    steps: int = 6000
-    batch: int = 1024
+    steps: int = 12000
+    batch: int = 512
     lr: float = 1e-3
     seed: int = 0
-    workers: int = 2
+    workers: int = 2             # run fields: how the sampling and the steps are spread, not the recipe
     threads: int = 2
     model: PatchNetConfig = PatchNetConfig()
 

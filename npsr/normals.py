@@ -344,8 +344,8 @@ def unseen_wall_votes(points: np.ndarray, oriented: np.ndarray, normals: np.ndar
     so a cavity's walls are signed together. Each linked group takes the sign whose winding
     field (area-weighted normals through DPSR, negated: 0 outside, -1 inside a closed outward
     surface) strays less from [0, 1]: walls that face into the cavity leave it at 0, walls that
-    face out of it take it to -2, which strays further than the walls' -1. A group whose two signs differ by less than ``WIND_MARGIN`` keeps
-    its spread sign.
+    face out of it take it to -2, which strays further than the walls' -1. A group whose two
+    signs differ by less than ``WIND_MARGIN`` keeps its spread sign.
 
     Args:
         points: (N, 3); oriented: (N, 3) normals signed by the spread views; normals: (N, 3) PCA

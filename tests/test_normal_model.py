@@ -148,3 +148,17 @@ def test_the_cli_takes_the_estimator(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--estimator" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x.ply").exists()
+
+
+def test_the_training_defaults_are_the_shipped_recipe():
+    """`python -m npsr.normal_train` with no --set retrains the shipped weights' recipe."""
+    from dataclasses import asdict
+    from npsr.normal_train import NormalTrainConfig
+    from npsr.normal_model import SHIPPED
+    from npsr.weights import read_metadata
+    from importlib import resources
+    meta = json.loads(read_metadata(resources.files("npsr") / "weights" / SHIPPED)["npsr_normals"])
+    run = ("workers", "threads")
+    recipe = {k: v for k, v in meta["recipe"].items() if k not in run}
+    defaults = {k: v for k, v in asdict(NormalTrainConfig()).items() if k not in run + ("out", "cache")}
+    assert recipe == defaults
