@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
 import numpy as np
+from timing import busy_core
 
 
 def main() -> None:
@@ -44,9 +43,8 @@ def main() -> None:
     base = Reconstructor.load()
     base.cfg, base.area_k, base.refine = dataclasses.replace(base.cfg, area_k=0), 0, False
     runs = {"baseline": base, "area weights only": area, "shipped": ship}
-    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if a.busy else None
     rows = []
-    try:
+    with busy_core(a.busy):
         for r in a.resolution:
             for rec in runs.values():  # warm-up
                 rec.reconstruct(p, n, r)
@@ -60,9 +58,6 @@ def main() -> None:
             rows.append(f"| {r}³ | {np.median(b):.3f} | " + " | ".join(
                 f"{np.median(t[k]):.3f} ({np.median(np.array(t[k]) / b):.3f}×)" for k in list(runs)[1:]) + " |")
             print(rows[-1], flush=True)
-    finally:
-        if busy is not None:
-            busy.kill()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     head = (f"{a.points} points of generated shape 7, {a.pairs} turns{', beside a busy loop' if a.busy else ''}; "

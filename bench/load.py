@@ -12,15 +12,12 @@ holding a core. The table gives each time and the ratio npsr / screened Poisson,
 from __future__ import annotations
 
 import argparse
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
 import numpy as np
 import torch
-from timing import median_seconds
+from timing import busy_core, median_seconds
 
 
 def _times(rec, spsr, p, n, res: int, repeats: int) -> dict[str, float]:
@@ -56,16 +53,10 @@ def main() -> None:
         clouds[m] = make_input(gt, cond, case_seed(m, cond))
     rows = {}
     for state in ("idle", "loaded"):
-        busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if state == "loaded" else None
-        try:
-            time.sleep(0.5 if busy else 0.0)
+        with busy_core(state == "loaded"):
             for m, (p, n) in clouds.items():
                 rows[(m, state)] = _times(rec, spsr, np.asarray(p), np.asarray(n), a.resolution, a.repeats)
                 print(m, state, rows[(m, state)], flush=True)
-        finally:
-            if busy:
-                busy.kill()
-                busy.wait()
     lines = [f"{a.points} points at {a.resolution}³ (screened Poisson at depth {a.resolution.bit_length() - 1}); "
              f"torch {torch.__version__}, torch threads {torch.get_num_threads()}; medians of {a.repeats} (s). "
              f"`auto`: `threads=\"auto\"` (the default); `fixed`: torch's own count. Loaded: one busy process.\n",

@@ -7,7 +7,8 @@ condition (3 000 clean, 3 000 with noise 0.005, 10 000 clean points), the true n
 normals are estimated and oriented by ``orientation.oriented_normals`` with each ``orient`` method
 (virtual views, propagation), then checked for inverted parts (``fix_inverted``, as reconstruct
 does), and the share of points whose normal points away from the true one is reported. The time
-of the orientation is measured at 10 000 and 200 000 points on a generated shape.
+of the orientation is measured at 10 000 and 200 000 points on a generated shape, as the CLI runs
+it (``threads="auto"``), alone and beside a busy loop.
 
 Two references say which flips no method could avoid. The nearest-surface oracle gives each
 point the true normal of the surface nearest to it (of 400 000 samples of the truth): where noise
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import time
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,8 @@ from npsr.metrics import winding_numbers
 from npsr.defaults import ORIENT_METHODS
 from npsr.orientation import fix_inverted, oriented_normals
 from npsr.sampling import uniform_sample
+from npsr.threads import limited_threads
+from timing import busy_core, median_seconds
 
 CONDITIONS = (Condition("3000_clean", 3000, 0.0, 0.0), Condition("3000_noise0.005", 3000, 0.005, 0.0),
               Condition("10000_clean", 10000, 0.0, 0.0))
@@ -145,20 +147,21 @@ def main() -> None:
               for (o, c), rows in excess.items()]
     mesh, _, _ = generated_mesh(7)
     runs = [(o, "learned") for o in ORIENT_METHODS] + [(ORIENT_METHODS[0], "pca")]
-    lines += ["", "Time of `oriented_normals` (estimation, orientation, sharpening and, with `learned`, the learned "
-              "directions; k = 16) on generated shape 7, median of 3:", "",
-              "| points | " + " | ".join(f"{o}, {e} (s)" for o, e in runs) + " |", "|---|" + "---|" * len(runs)]
+    lines += ["", "Time of `oriented_normals` (estimation, orientation, sharpening; k = 16) on generated shape 7, "
+              "median of 3 after a warm-up, with torch's threads as the CLI sets them (`threads=\"auto\"`), "
+              "alone and beside a busy loop holding one core:", "",
+              "| points | state | " + " | ".join(f"{o}, {e} (s)" for o, e in runs) + " |",
+              "|---|---|" + "---|" * len(runs)]
     for count in (10_000, 200_000):
         p, _ = uniform_sample(mesh, count, np.random.default_rng(0))
-        cells = []
-        for o, e in runs:
-            ts = []
-            for _ in range(3):
-                t = time.perf_counter()
-                oriented_normals(p, 16, orient=o, estimator=e)
-                ts.append(time.perf_counter() - t)
-            cells.append(f"{np.median(ts):.2f}")
-        lines.append(f"| {count} | " + " | ".join(cells) + " |")
+        for state in ("alone", "loaded"):
+            cells = []
+            with busy_core(state == "loaded"):
+                for o, e in runs:
+                    with limited_threads("auto"):
+                        cells.append(f"{median_seconds(lambda: oriented_normals(p, 16, orient=o, estimator=e), 3):.2f}")
+            lines.append(f"| {count} | {state} | " + " | ".join(cells) + " |")
+            print(lines[-1], flush=True)
     lines += ["", "What these shares leave out, the cases no method can sign, and the ideas measured and not adopted "
               "are in docs/orientation_notes.md (written by hand; this file is rewritten by the bench)."]
     text = "\n".join(lines) + "\n"

@@ -1,9 +1,14 @@
-"""The benchmarks' one timer: the median wall time of repeated calls after a warm-up."""
+"""The benchmarks' one timer (the median wall time of repeated calls after a warm-up) and their one
+competing load (a CPU-bound process beside the timing, as on a busy laptop)."""
 from __future__ import annotations
 
 import math
 import statistics
+import subprocess
+import sys
 import time
+from contextlib import contextmanager
+from typing import Iterator
 
 
 def median_seconds(f, repeats: int, once_after: float = math.inf) -> float:
@@ -20,3 +25,19 @@ def median_seconds(f, repeats: int, once_after: float = math.inf) -> float:
         f()
         ts.append(time.perf_counter() - t)
     return statistics.median(ts)
+
+
+@contextmanager
+def busy_core(on: bool = True) -> Iterator[None]:
+    """Run the block beside one CPU-bound process (a pure-Python busy loop), or alone if not ``on``;
+    the process is stopped afterwards, whatever the block raises."""
+    if not on:
+        yield
+        return
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)  # let it take its core
+        yield
+    finally:
+        busy.kill()
+        busy.wait()

@@ -26,7 +26,7 @@ from torch import nn
 from .errors import NpsrError
 from .knn import neighbours as knn_neighbours
 
-PATCH_CHUNK = 1 << 15  # patches built and run at once
+PATCH_CHUNK = 1 << 12  # patches built and run at once
 SHIPPED = "normals.safetensors"  # inside npsr/weights (docs/model_card_normals.md)
 
 
@@ -65,8 +65,8 @@ class PatchNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         w, h = cfg.width, cfg.head
-        self.point = nn.Sequential(nn.Linear(3, w), nn.ReLU(), nn.Linear(w, 2 * w), nn.ReLU(),
-                                   nn.Linear(2 * w, 4 * w), nn.ReLU())
+        self.point = nn.Sequential(nn.Linear(3, w), nn.ReLU(inplace=True), nn.Linear(w, 2 * w), nn.ReLU(inplace=True),
+                                   nn.Linear(2 * w, 4 * w), nn.ReLU(inplace=True))
         self.head = nn.Sequential(nn.Linear(8 * w, h), nn.ReLU(), nn.Linear(h, h // 2), nn.ReLU(),
                                   nn.Linear(h // 2, 3))
         nn.init.zeros_(self.head[-1].weight)
@@ -74,7 +74,7 @@ class PatchNet(nn.Module):
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
         f = self.point(patches)                                        # (B, k, 4w)
-        g = torch.cat([f.max(dim=1).values, f.mean(dim=1)], dim=1)     # (B, 8w)
+        g = torch.cat([f.amax(dim=1), f.mean(dim=1)], dim=1)     # (B, 8w)
         v = self.head(g) + torch.tensor([0.0, 0.0, 1.0], dtype=patches.dtype, device=patches.device)
         return v / v.norm(dim=1, keepdim=True).clamp_min(1e-12)
 

@@ -225,8 +225,9 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
     of the point's own tangent plane: the other side of a wall is hidden, while the point's own
     sheet, even at a slant, is not.
     """
-    p = np.asarray(points, dtype=np.float64)
-    n = np.asarray(normals, dtype=np.float64)
+    order = _spatial_order(np.asarray(points, dtype=np.float64), VIEW_CELL * spacing)
+    p = np.asarray(points, dtype=np.float64)[order]   # near points next to each other: the image reads stay in cache
+    n = np.asarray(normals, dtype=np.float64)[order]
     votes = np.zeros(len(p))
     reach = (HIDE_RADIUS * spacing) ** 2
     for d in view_directions(views):
@@ -245,23 +246,42 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
         np.minimum.at(nearest, pixel, depth)
         tie = np.flatnonzero(depth == nearest[pixel])
         front = np.full(size, len(p))
-        np.minimum.at(front, pixel[tie], tie)                # the lowest index among equal depths
+        np.minimum.at(front, pixel[tie], tie)                # the first (in cell order) among equal depths
         filled = front < len(p)
-        fu, fv, fd = (np.full(size, np.nan) for _ in range(3))  # NaN: an empty pixel hides nothing
-        fu[filled], fv[filled], fd[filled] = u[front[filled]], v[front[filled]], depth[front[filled]]
+        fuv = np.full(size, np.nan, dtype=complex)             # across the view as u + iv: one read for both
+        fd = np.full(size, np.nan)                            # NaN: an empty pixel hides nothing
+        fuv[filled] = u[front[filled]] + 1j * v[front[filled]]
+        fd[filled] = depth[front[filled]]
+        uv = u + 1j * v
         c, nu, nv = n @ d, n @ a, n @ b
         toward = -np.sign(c)                                 # turns each normal towards the viewer
         hidden = np.zeros(len(p), dtype=bool)
         for du in (-1, 0, 1):
             for dv in (-1, 0, 1):
                 q = pixel + du * width + dv
-                gu, gv = fu[q] - u, fv[q] - v
+                g = fuv[q] - uv
+                gu, gv = g.real, g.imag
                 near = gu * gu + gv * gv <= reach
                 ahead = toward * (gu * nu + gv * nv + (fd[q] - depth) * c) > HIDE_OFFSET * spacing
                 hidden |= near & ahead
         seen = ~hidden & (np.abs(c) > MIN_COS)
         votes[seen] -= c[seen]
-    return votes
+    out = np.empty_like(votes)
+    out[order] = votes
+    return out
+
+
+VIEW_CELL = 16  # spacings: the cells by which view_votes orders the points
+
+
+def _spatial_order(points: np.ndarray, cell: float) -> np.ndarray:
+    """(N,) permutation of (N, 3) points that sorts them by the cubic cell of side ``cell`` holding
+    them (x-major; stable, so the order within a cell is the input's)."""
+    if not cell > 0:
+        return np.arange(len(points))
+    c = np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
+    m = c.max(axis=0) + 1
+    return np.argsort((c[:, 0] * m[1] + c[:, 1]) * m[2] + c[:, 2], kind="stable")
 
 
 def orient_by_views(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K, views: int = VIEWS,

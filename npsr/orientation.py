@@ -136,17 +136,16 @@ def fix_inverted_bodies(mesh):
 
 def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | None = None,
                      scene: bool = False, orient: str = "views", estimator: str = "learned") -> np.ndarray:
-    """Normals for a cloud without them: kNN PCA, oriented towards ``viewpoint`` ((3,) or one
-    (N, 3) sensor position per point) if given, else by ``orient``: ``"views"``, virtual views
-    around a closed object (``normals.orient_by_views``), or ``"propagation"`` along the kNN
-    graph (``normals.orient_normals``), whose parts are then signed by the indicator they imply.
-    A scene (``scene``) is an open surface that views from all round cannot orient, so it is
-    always propagated. An object's oriented normals are then sharpened (``normals.sharpen_normals``:
-    a point beside an edge takes the plane of a neighbour inside one face). With ``estimator``
-    "learned" (the default) an object's normals then take the directions of the learned estimator
-    (``normal_model``, the shipped weights) and keep their signs, except where sharpening took a
-    neighbour's plane; "pca" keeps the PCA directions.
-    A scene's normals are always PCA's.
+    """Normals for a cloud without them. Their directions come first: with ``estimator``
+    "learned" (the default) an object's are the learned estimator's (``normal_model``, the shipped
+    weights), with "pca" (and always for a scene) the kNN PCA planes'. Their signs come next:
+    towards ``viewpoint`` ((3,) or one (N, 3) sensor position per point) if given, else by
+    ``orient``: ``"views"``, virtual views around a closed object (``normals.orient_by_views``), or
+    ``"propagation"`` of the PCA planes along the kNN graph (``normals.orient_normals``), whose
+    parts are then signed by the indicator they imply. A scene (``scene``) is an open surface that views from all round
+    cannot orient, so it is always propagated. Without a viewpoint an object's normals are then
+    sharpened: a point beside an edge takes the PCA plane of a neighbour inside one face where that
+    fits it clearly better (``normals.sharpen_normals``), and keeps its direction elsewhere.
 
     For an object, a single viewpoint inside the cloud's convex hull cannot orient it: a warning
     says so and ``orient`` is used. A room scanned from inside is a scene, where an inside
@@ -154,7 +153,7 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     """
     import warnings
     from .errors import NpsrError
-    from .normals import estimate_normals, orient_by_views, orient_normals, plane_fits, sharpen_normals
+    from .normals import orient_by_views, orient_normals, plane_fits, sharpen_normals
     if orient not in ORIENT_METHODS:
         raise NpsrError(f"`orient` must be one of {', '.join(ORIENT_METHODS)}, got {orient!r}")
     if estimator not in NORMAL_ESTIMATORS:
@@ -165,20 +164,25 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
                       f"normals: orienting them by {orient} instead (a scene scanned from inside needs "
                       "`voxel_size`)", stacklevel=2)
         viewpoint = None
-    if viewpoint is not None:
-        n = orient_normals(p, estimate_normals(p, k), viewpoint, k)
-        return n if scene else _directions(p, n, estimator)
     learned = estimator == "learned" and not scene
     wide = knn_neighbours(p, max(k, _patch_size()) if learned else k)  # each point first, nearest first
     idx = wide[:, :k]
     fits = plane_fits(p, k, neighbours=idx)                      # PCA normals, and what sharpening reads
-    n = fits[0]
+    d = _directions(p, fits[0], wide) if learned else fits[0]    # unsigned
+    if viewpoint is not None:
+        return orient_normals(p, d, viewpoint, k)
     if orient == "views" and not scene:
-        n = sharpen_normals(p, orient_by_views(p, n, k, neighbours=idx), k, neighbours=idx, fits=fits)
-        return _directions(p, n, estimator, wide, own=fits[0])
-    n, labels = orient_normals(p, n, None, k, neighbours=idx, max_slope=SHEET_SLOPE, return_parts=True)
-    n = orient_parts(p, n, labels)
-    return n if scene else _directions(p, sharpen_normals(p, n, k, neighbours=idx, fits=fits), estimator, wide, own=fits[0])
+        n = orient_by_views(p, d, k, neighbours=idx)
+    else:  # propagation keeps to one sheet by the PCA planes, which bend sharply at edges
+        n, labels = orient_normals(p, fits[0], None, k, neighbours=idx, max_slope=SHEET_SLOPE, return_parts=True)
+        n = orient_parts(p, n, labels)
+        if scene:
+            return n
+        n = d * np.where(np.einsum("ni,ni->n", d, n) < 0, -1.0, 1.0)[:, None]
+    s = sharpen_normals(p, n, k, neighbours=idx, fits=fits)
+    took = np.abs(np.einsum("ni,ni->n", fits[0], s)) < 1 - 1e-9  # a neighbour's plane fitted clearly better
+    n[took] = s[took]
+    return n
 
 
 def _patch_size() -> int:
@@ -186,24 +190,12 @@ def _patch_size() -> int:
     return load_normal_model().cfg.k
 
 
-def _directions(points: np.ndarray, oriented: np.ndarray, estimator: str, neighbours: np.ndarray | None = None,
-                own: np.ndarray | None = None) -> np.ndarray:
-    """The (N, 3) ``oriented`` normals, or with "learned" the learned directions with their signs
-    (a cloud smaller than the model's patch keeps its own). Where sharpening gave a point a
-    neighbour's plane (``oriented`` is not the point's ``own`` (N, 3) PCA normal), that plane fitted
-    it clearly better, and it is kept. ``neighbours``: (N, >= patch) kNN indices."""
+def _directions(points: np.ndarray, pca: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """(N, 3) unsigned normals of the learned estimator (the shipped ``normal_model``), or the
+    (N, 3) ``pca`` normals for a cloud smaller than its patch. ``neighbours``: (N, >= patch) kNN indices."""
     from .normal_model import learned_normals, load_normal_model
-    if estimator == "pca":
-        return oriented
     model = load_normal_model()
-    if len(points) < model.cfg.k:
-        return oriented
-    n = learned_normals(model, points, neighbours)
-    n *= np.where(np.einsum("ni,ni->n", n, oriented) < 0, -1.0, 1.0)[:, None]
-    if own is not None:
-        sharpened = np.abs(np.einsum("ni,ni->n", own, oriented)) < 1 - 1e-9
-        n[sharpened] = oriented[sharpened]
-    return n
+    return pca if len(points) < model.cfg.k else learned_normals(model, points, neighbours)
 
 
 SHEET_SLOPE = 0.5   # propagation keeps to edges within 30 degrees of both tangent planes

@@ -4,7 +4,7 @@ Torch's intra-op threads meet at a barrier after each parallel region, so one th
 process keeps off its core stalls all of them: on a loaded CPU fewer threads finish sooner
 (docs/design.md, "Threads under load"). ``free_cores`` counts the cores that no other runnable
 task holds now, from the kernel's count of runnable tasks; ``limited_threads`` runs a block with at
-most that many torch threads and puts the count back afterwards.
+most that many torch threads (and BLAS threads) and puts the counts back afterwards.
 """
 from __future__ import annotations
 
@@ -60,8 +60,9 @@ def free_cores(samples: int = 3, interval: float = 0.005) -> int:
 
 @contextmanager
 def limited_threads(threads: int | str | None) -> Iterator[int]:
-    """Run the block with ``threads`` torch threads ("auto": ``free_cores``, never more than torch's
-    own setting; None: torch's setting untouched); yields the count used."""
+    """Run the block with ``threads`` torch threads, and as many BLAS threads for numpy and scipy
+    ("auto": ``free_cores``, never more than torch's own setting; None: both settings untouched);
+    yields the count used."""
     import torch
     before = torch.get_num_threads()
     if threads is None:
@@ -72,8 +73,10 @@ def limited_threads(threads: int | str | None) -> Iterator[int]:
     else:
         from .checks import check_count
         n = check_count("threads", threads, 1, 4096)
+    from threadpoolctl import threadpool_limits
     torch.set_num_threads(n)
     try:
-        yield n
+        with threadpool_limits(limits=n, user_api="blas"):  # numpy's and scipy's BLAS meet at barriers too
+            yield n
     finally:
         torch.set_num_threads(before)

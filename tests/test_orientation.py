@@ -217,6 +217,17 @@ def test_views_orient_a_thin_walled_tray():
                         "views") == 0.0
 
 
+def test_view_votes_do_not_depend_on_the_order_of_the_points():
+    """view_votes sorts the points into cells for speed; every point gets its own votes back."""
+    from npsr.normals import estimate_normals, view_votes
+    p, _ = _samples(_tray(), 3000, seed=2)
+    n = estimate_normals(p, 16)
+    perm = np.random.default_rng(0).permutation(len(p))
+    votes = view_votes(p, n, 0.02)
+    assert np.abs(votes).max() > 1.0
+    assert np.array_equal(view_votes(p[perm], n[perm], 0.02), votes[perm])
+
+
 def test_views_against_a_slow_reference_of_the_hidden_test():
     """view_votes against a plain loop over points and views on a small cloud."""
     from npsr.normals import HIDE_OFFSET, HIDE_RADIUS, MIN_COS, estimate_normals, view_directions, view_votes

@@ -36,9 +36,13 @@ def test_a_busy_process_takes_a_core():
 def test_limited_threads_restores_and_checks(monkeypatch):
     before = torch.get_num_threads()
     monkeypatch.setattr(threads, "free_cores", lambda: 1)
+    from threadpoolctl import threadpool_info
+    blas = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
     with threads.limited_threads("auto") as n:
         assert n == 1 and torch.get_num_threads() == 1
+        assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")  # numpy's BLAS too
     assert torch.get_num_threads() == before
+    assert [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"] == blas
     with threads.limited_threads(None) as n:
         assert n == before
     with pytest.raises(NpsrError, match="threads"):
