@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .checks import check_fields
 from .errors import NpsrError
 from .knn import neighbours as knn_neighbours
 
@@ -42,16 +43,14 @@ class PatchNetConfig:
     @staticmethod
     def from_dict(d: dict) -> "PatchNetConfig":
         """Checked: exactly the fields, each an int in its range (NpsrError otherwise)."""
-        bounds = {"k": (8, 128), "width": (4, 512), "head": (8, 2048)}
-        if not isinstance(d, dict) or set(d) != set(bounds):
-            raise NpsrError(f"a normal model's config must have the fields {', '.join(bounds)}, got {d!r}")
-        for key, (lo, hi) in bounds.items():
-            v = d[key]
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise NpsrError(f"a normal model's {key} must be an integer in [{lo}, {hi}], got {v!r}")
-        if d["head"] % 2:
-            raise NpsrError(f"a normal model's head must be even, got {d['head']}")
-        return PatchNetConfig(**d)
+        spec = {"k": ("int", 8, 128), "width": ("int", 4, 512), "head": ("int", 8, 2048)}
+        if not isinstance(d, dict) or set(d) != set(spec):
+            raise NpsrError(f"a normal model's config must have the fields {', '.join(spec)}, got {d!r}")
+        cfg = PatchNetConfig(**d)
+        check_fields(cfg, spec, prefix="a normal model's ")
+        if cfg.head % 2:
+            raise NpsrError(f"a normal model's head must be even, got {cfg.head}")
+        return cfg
 
 
 class PatchNet(nn.Module):

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .data import generated_mesh
+from .checks import check_fields
 from .errors import NpsrError
 from .grid import DEFAULT_EXTENT
 from .normal_model import PatchNet, PatchNetConfig, make_patches
@@ -57,16 +58,14 @@ class NormalTrainConfig:
     model: PatchNetConfig = PatchNetConfig()
 
     def check(self) -> None:
-        """NpsrError naming the first value out of its range."""
-        ints = {"shapes": (1, VAL_SEED0), "walled": (0, VAL_SEED0), "val_shapes": (1, 1000), "clouds": (1, 100),
-                "patches": (1, 10 ** 6), "points_min": (self.model.k, 10 ** 7), "points_max": (self.points_min, 10 ** 7),
-                "steps": (1, 10 ** 8), "batch": (1, 10 ** 6), "workers": (1, 256), "threads": (1, 256), "seed": (0, 2 ** 32 - 1)}
-        for key, (lo, hi) in ints.items():
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise NpsrError(f"{key} must be an integer in [{lo}, {hi}], got {v!r}")
-        if not 0 <= self.clean_prob <= 1:
-            raise NpsrError(f"clean_prob must be in [0, 1], got {self.clean_prob!r}")
+        """NpsrError naming the first value out of its range (``checks.check_fields``)."""
+        big = 10 ** 6
+        check_fields(self, {"shapes": ("int", 1, VAL_SEED0), "walled": ("int", 0, VAL_SEED0), "val_shapes": ("int", 1, 1000),
+                            "clouds": ("int", 1, 100), "patches": ("int", 1, big), "points_min": ("int", self.model.k, 10 * big),
+                            "points_max": ("int", self.points_min, 10 * big), "steps": ("int", 1, 100 * big),
+                            "batch": ("int", 1, big), "workers": ("int", 1, 256), "threads": ("int", 1, 256),
+                            "seed": ("int", 0, 2 ** 32 - 1), "clean_prob": ("float", 0, 1), "noise_min": ("float", 0, 0.5, True),
+                            "noise_max": ("float", 0, 0.5, True), "lr": ("float", 0, 1, True)})
         if not 0 < self.noise_min <= self.noise_max < 0.5:
             raise NpsrError(f"noise_min and noise_max must satisfy 0 < noise_min <= noise_max < 0.5, got "
                             f"{self.noise_min!r} and {self.noise_max!r}")

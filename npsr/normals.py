@@ -225,9 +225,9 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
     of the point's own tangent plane: the other side of a wall is hidden, while the point's own
     sheet, even at a slant, is not.
     """
-    order = _spatial_order(np.asarray(points, dtype=np.float64), VIEW_CELL * spacing)
-    p = np.asarray(points, dtype=np.float64)[order]   # near points next to each other: the image reads stay in cache
-    n = np.asarray(normals, dtype=np.float64)[order]
+    p = np.asarray(points, dtype=np.float64)
+    order = _spatial_order(p, VIEW_CELL * spacing)   # near points next to each other: the image reads stay in cache
+    p, n = p[order], np.asarray(normals, dtype=np.float64)[order]
     votes = np.zeros(len(p))
     reach = (HIDE_RADIUS * spacing) ** 2
     for d in view_directions(views):
