@@ -8,7 +8,9 @@ A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the
 With ``residual`` the projection is a correction to the classical solution: the output is
 ``0.5 + a * chi + projection``, where chi is the DPSR input channel (unit RMS, 0 at the
 points) and ``a`` a learned scalar, so a finer grid keeps the finer detail of the classical
-field it runs on. Tensors are channels-first (B, C, X, Y, Z); the pointwise layers are
+field it runs on. With ``cloud`` two more input channels hold the cloud's estimated noise and point spacing, constant
+over the grid (``features.cloud_stats``): they shift the lifting per cloud, so that one network can
+treat a noisy or a sparse cloud otherwise than a clean dense one. Tensors are channels-first (B, C, X, Y, Z); the pointwise layers are
 ``nn.Linear`` parameters applied as one batched matrix product over the channels
 (``pointwise``), which needs no layout copies. The output is the occupancy grid
 (B, X, Y, Z), about 1 inside and 0 outside.
@@ -24,6 +26,8 @@ from .checks import check_fields
 from .errors import NpsrError
 from .layers import SpectralConv3d
 from .grid import DEFAULT_EXTENT
+
+CLOUD_CHANNELS = 2  # with ``cloud``: the estimated noise and the point spacing, each constant over the grid
 
 
 @dataclass
@@ -51,6 +55,7 @@ class FNOConfig:
     local: bool = False             # the lifting also reads the field channels' slope and curvature
     local_dpsr: bool = False        # ... of the DPSR channel only
     local_blur: int = 0             # passes of a [1, 2, 1] / 4 filter per axis on the other field channels first
+    cloud: bool = False             # two constant channels after the coordinates: the cloud's noise and spacing (features.cloud_stats)
 
     # the bounds of every field (checks.check_fields): a value outside them is an NpsrError naming it
     SPEC = {"width": ("int", 1, 1024), "modes": ("int", 1, 64), "blocks": ("int", 1, 32),
@@ -60,7 +65,7 @@ class FNOConfig:
             "sigma_noise": ("float", 0.0, 100.0), "area_k": ("int", 0, 64), "area_far": ("float", 0.0, 1e6), "block": ("str", ("fourier", "conv3d")),
             "extent": ("float", 0.0, 1.0, True), "residual": ("bool",), "high_modes": ("int", 0, 64),
             "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",),
-            "local_blur": ("int", 0, 8)}
+            "local_blur": ("int", 0, 8), "cloud": ("bool",)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -79,12 +84,12 @@ class FNOConfig:
     @property
     def in_channels(self) -> int:
         field = {"normals": 3, "indicator": 0}.get(self.input_kind, 1)
-        return field + int(self.has_dpsr) + 3 * int(self.coords)
+        return field + int(self.has_dpsr) + 3 * int(self.coords) + CLOUD_CHANNELS * int(self.cloud)
 
     @property
     def field_channels(self) -> int:
         """Input channels before the coordinates."""
-        return self.in_channels - 3 * int(self.coords)
+        return self.in_channels - 3 * int(self.coords) - CLOUD_CHANNELS * int(self.cloud)
 
     @property
     def local_channels(self) -> slice:
@@ -100,7 +105,7 @@ class FNOConfig:
         """Input channel holding the DPSR indicator (the last field channel, before the coordinates)."""
         if not self.has_dpsr:
             raise ValueError("this model has no DPSR channel")
-        return self.in_channels - 3 * int(self.coords) - 1
+        return self.field_channels - 1
 
     def to_dict(self) -> dict:
         return asdict(self)

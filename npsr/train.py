@@ -18,11 +18,12 @@ from tqdm import tqdm
 
 from .checks import check_fields, check_resolution
 from .data import load_records, prepare_generated, prepare_meshes, read_mesh_list
-from .denoise import denoise
+from .denoise import DENOISE_K, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs
 from .io import temp_name_glob, write_atomic
+from .knn import neighbours
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .occupancy import narrow_thin
@@ -355,9 +356,13 @@ class _Batches(torch.utils.data.IterableDataset):
                 continue
             recs = self.fine_records if cfg.is_fine(step) else self.records
             p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard, self.mesh_records)
+            # as reconstruct: one neighbour query of the cloud as given, for the denoising, the area
+            # weights and the cloud channels
+            k = max(DENOISE_K, 2 * cfg.model.area_k + 1)
+            idx = [neighbours(q.double().numpy(), k) for q in p] if cfg.denoise else [None] * len(p)
             if cfg.denoise:
-                p = [denoise(p[j], n[j], cfg.denoise) for j in range(len(p))]
-            x = torch.cat([make_inputs(p[j][None], n[j][None], res, cfg.model, cfg.field_noise, g)
+                p = [denoise(p[j], n[j], cfg.denoise, neighbours=idx[j]) for j in range(len(p))]
+            x = torch.cat([make_inputs(p[j][None], n[j][None], res, cfg.model, cfg.field_noise, g, idx[j])
                            for j, g in enumerate(gens)])
             yield step, x, occ, sp, sn
 
@@ -370,8 +375,9 @@ def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int, count: 
             rng = np.random.default_rng([cfg.seed, 99, i])
             p, n = corrupt(rec["points"], rec["normals"], rng, count, noise * cfg.model.extent)
             pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
-            pt = denoise(pt, nt, cfg.denoise)
-            yield i, rec, model(make_inputs(pt, nt, resolution, cfg.model))[0].numpy(), pt.numpy(), n
+            idx = neighbours(p.astype(np.float64), max(DENOISE_K, 2 * cfg.model.area_k + 1))  # as in training
+            pt = denoise(pt, nt, cfg.denoise, neighbours=idx)
+            yield i, rec, model(make_inputs(pt, nt, resolution, cfg.model, neighbours=idx))[0].numpy(), pt.numpy(), n
 
 
 def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "points",
@@ -560,22 +566,28 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
 
 
 ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
-                "high_modes", "rank", "local", "local_dpsr", "local_blur")
+                "high_modes", "rank", "local", "local_dpsr", "local_blur", "cloud")
 # config fields that weights may grow into, each with the switch that must be off in the weights (their new terms start at zero)
-GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local", "local_blur": "local"}
+GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local", "local_blur": "local",
+            "cloud": "cloud"}
 
 
 def _init_from(model: FNO3d, path: str) -> None:
     """Start from trained weights: the architecture must match; smoothing, dropout and extent may differ.
     Weights without high modes may start a model with them, and weights without ``local`` a model
-    with it (``GROWABLE``: the new terms start at zero, so the new model starts as the old one)."""
+    with it, and weights without the ``cloud`` channels a model with them (``GROWABLE``: the new terms
+    start at zero, so the new model starts as the old one)."""
     src = load_model(path if path != "default" else None)
     grows = {k for k, switch in GROWABLE.items() if not getattr(src.cfg, switch)}
     diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and k not in grows]
     if diff:
         raise NpsrError(f"init weights {path} differ from the model config in " + ", ".join(
             f"{k} ({getattr(src.cfg, k)} vs {getattr(model.cfg, k)})" for k in diff))
-    missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
+    state = src.state_dict()
+    if model.cfg.cloud and not src.cfg.cloud:  # the lifting's columns of the new channels start at zero
+        w = state["lift.weight"]
+        state["lift.weight"] = torch.cat([w, w.new_zeros(w.shape[0], model.lift.in_features - w.shape[1])], dim=1)
+    missing, unexpected = model.load_state_dict(state, strict=False)
     if unexpected or any(".factor_" not in k and k != "local.weight" for k in missing):
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
     if "local.weight" in missing:

@@ -72,7 +72,12 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     from npsr.weights import default_weights_path, read_metadata
     card = json.loads(read_metadata(default_weights_path())["npsr_card"])
     recipe = TrainConfig().recipe()
-    assert recipe == card["recipe"]
+    # a field added after the card was written reads as its default, as load_model reads a model config
+    added = set(recipe) - set(card["recipe"]) | {f"model.{k}" for k in set(recipe["model"]) - set(card["recipe"]["model"])}
+    assert added <= {"model.cloud"}
+    assert recipe == TrainConfig.from_dict(card["recipe"]).recipe()
+    assert all(recipe[k] == v for k, v in card["recipe"].items() if k != "model")
+    assert all(recipe["model"][k] == v for k, v in card["recipe"]["model"].items())
     # the shipped model runs with the smoothing it was trained with, except where the card sets another
     changed = card.get("inference_smoothing", {}).get("set", {})
     assert set(changed) <= {"sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far"}

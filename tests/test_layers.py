@@ -278,3 +278,22 @@ def test_local_blur_smooths_the_divergence_before_its_slope_and_keeps_the_dpsr_c
                 {"local": True, "input_kind": "indicator", "local_blur": 1}):
         with pytest.raises(NpsrError, match="local_blur"):
             FNOConfig(**bad)
+
+
+def test_weights_without_cloud_channels_start_a_cloud_model_as_the_same_function(tmp_path):
+    """train.init: the lifting's columns of the two cloud channels start at zero, so the grown model
+    computes the old one's field whatever those channels hold; the field channels stay where they were."""
+    from npsr.train import _init_from
+    from npsr.weights import save_model
+    torch.manual_seed(14)
+    plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True)).eval()
+    save_model(plain, tmp_path / "plain.safetensors")
+    cfg = FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True, cloud=True)
+    assert (cfg.in_channels, cfg.field_channels, cfg.dpsr_index) == (plain.cfg.in_channels + 2, 2, 1)
+    grown = FNO3d(cfg).eval()
+    _init_from(grown, str(tmp_path / "plain.safetensors"))
+    x = torch.randn(1, plain.cfg.in_channels, 12, 10, 8)
+    stats = torch.tensor([0.7, -1.5])[None, :, None, None, None].expand(1, 2, 12, 10, 8)
+    with torch.inference_mode():
+        assert torch.equal(grown.lift.weight[:, -2:], torch.zeros(4, 2))
+        assert torch.allclose(grown(torch.cat([x, stats], dim=1)), plain(x), atol=1e-6)
