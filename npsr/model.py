@@ -8,12 +8,13 @@ A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the
 With ``residual`` the projection is a correction to the classical solution: the output is
 ``0.5 + a * chi + projection``, where chi is the DPSR input channel (unit RMS, 0 at the
 points) and ``a`` a learned scalar, so a finer grid keeps the finer detail of the classical
-field it runs on. With ``cloud`` two more input channels hold the cloud's estimated noise and point spacing, constant
-over the grid (``features.cloud_stats``): they shift the lifting per cloud, so that one network can
-treat a noisy or a sparse cloud otherwise than a clean dense one. Tensors are channels-first (B, C, X, Y, Z); the pointwise layers are
-``nn.Linear`` parameters applied as one batched matrix product over the channels
-(``pointwise``), which needs no layout copies. The output is the occupancy grid
-(B, X, Y, Z), about 1 inside and 0 outside.
+field it runs on. With ``cloud`` two more input channels hold the cloud's estimated noise and point
+spacing, constant over the grid (``features.cloud_stats``): they shift the lifting per cloud, and with
+``cloud_gate`` they also scale the local layer's output channels per cloud, so that one network can
+treat a noisy or a sparse cloud otherwise than a clean dense one. Tensors are channels-first
+(B, C, X, Y, Z); the pointwise layers are ``nn.Linear`` parameters applied as one batched matrix
+product over the channels (``pointwise``), which needs no layout copies. The output is the
+occupancy grid (B, X, Y, Z), about 1 inside and 0 outside.
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from .layers import SpectralConv3d
 from .grid import DEFAULT_EXTENT
 
 CLOUD_CHANNELS = 2  # with ``cloud``: the estimated noise and the point spacing, each constant over the grid
+GATE_GAIN = 8.0     # the cloud gate is 1 + this x a linear map: under Adam its weights then move as fast as this x the others
 
 
 @dataclass
@@ -56,6 +58,7 @@ class FNOConfig:
     local_dpsr: bool = False        # ... of the DPSR channel only
     local_blur: int = 0             # passes of a [1, 2, 1] / 4 filter per axis on the other field channels first
     cloud: bool = False             # two constant channels after the coordinates: the cloud's noise and spacing (features.cloud_stats)
+    cloud_gate: bool = False        # ... which also scale the local layer per cloud and channel (needs cloud and local)
 
     # the bounds of every field (checks.check_fields): a value outside them is an NpsrError naming it
     SPEC = {"width": ("int", 1, 1024), "modes": ("int", 1, 64), "blocks": ("int", 1, 32),
@@ -65,7 +68,7 @@ class FNOConfig:
             "sigma_noise": ("float", 0.0, 100.0), "area_k": ("int", 0, 64), "area_far": ("float", 0.0, 1e6), "block": ("str", ("fourier", "conv3d")),
             "extent": ("float", 0.0, 1.0, True), "residual": ("bool",), "high_modes": ("int", 0, 64),
             "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",),
-            "local_blur": ("int", 0, 8), "cloud": ("bool",)}
+            "local_blur": ("int", 0, 8), "cloud": ("bool",), "cloud_gate": ("bool",)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -77,6 +80,8 @@ class FNOConfig:
             raise NpsrError("local_dpsr needs local and the DPSR channel")
         if self.local_blur and not (self.local and not self.local_dpsr and self.field_channels > int(self.has_dpsr)):
             raise NpsrError("local_blur needs local and a field channel besides the DPSR one (not local_dpsr)")
+        if self.cloud_gate and not (self.cloud and self.local):
+            raise NpsrError("cloud_gate needs cloud and local")
         if self.high_modes and (self.high_modes <= self.modes or self.rank < 1 or self.block != "fourier"):
             raise NpsrError(f"high_modes ({self.high_modes}) must exceed modes ({self.modes}), with rank >= 1 and "
                             "block 'fourier'")
@@ -150,6 +155,10 @@ class FNO3d(nn.Module):
         if cfg.local:
             c = cfg.local_channels
             self.local = nn.Linear(2 * (c.stop - c.start), w, bias=False)
+        if cfg.cloud_gate:
+            self.gate = nn.Linear(CLOUD_CHANNELS, w)
+            nn.init.zeros_(self.gate.weight)
+            nn.init.zeros_(self.gate.bias)
         if cfg.block == "fourier":
             self.spectral = nn.ModuleList(SpectralConv3d(w, w, cfg.modes, cfg.high_modes, cfg.rank)
                                           for _ in range(cfg.blocks))
@@ -179,11 +188,22 @@ class FNO3d(nn.Module):
         curvature = sum(hi + lo for hi, lo in ends) - 6.0 * c
         return torch.cat([slope, curvature], dim=1)
 
-    def _local(self, fields: torch.Tensor, add: torch.Tensor) -> torch.Tensor:
-        """``add`` (B, width, X, Y, Z) plus the ``local`` layer of the padded fields' slope and curvature."""
+    def _local_weight(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, width, 2F) weight of the ``local`` layer for each cloud of (B, C, X, Y, Z) ``x``: with
+        ``cloud_gate`` each output channel scaled by 1 + GATE_GAIN x a linear map of the cloud channels."""
+        w = self.local.weight.expand(x.shape[0], -1, -1)
+        if not self.cfg.cloud_gate:
+            return w
+        stats = x[:, -CLOUD_CHANNELS:, 0, 0, 0]                       # (B, 2): constant over the grid
+        return w * (1.0 + GATE_GAIN * self.gate(stats))[:, :, None]
+
+    def _local(self, fields: torch.Tensor, add: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """``add`` (B, width, X, Y, Z) plus the ``local`` layer of the padded fields' slope and curvature
+        (``weight``: the layer's (B, width, 2F) weight, default the layer's own for every cloud)."""
         f = self._slope_and_curvature(fields)
         b = f.shape[0]
-        return add.reshape(b, add.shape[1], -1).baddbmm(self.local.weight.expand(b, -1, -1),
+        weight = self.local.weight.expand(b, -1, -1) if weight is None else weight
+        return add.reshape(b, add.shape[1], -1).baddbmm(weight,
                                                         f.reshape(b, f.shape[1], -1)).view(add.shape)
 
     @staticmethod
@@ -220,7 +240,7 @@ class FNO3d(nn.Module):
         """The plain forward pass, with autograd (training, gradients of the occupancy)."""
         v = pointwise(self.lift, x)
         if self.cfg.local:
-            v = self._local(self._padded_fields(x), v)
+            v = self._local(self._padded_fields(x), v, self._local_weight(x))
         for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
             v = self.act(pointwise(skip, v, add=spec(v)))
             if i < len(self.spectral) - 1:
@@ -248,7 +268,7 @@ class FNO3d(nn.Module):
             v[s].view(b, w, -1).add_(self.lift.bias[None, :, None])
         if self.cfg.local:
             xp = self._padded_fields(x)
-            wl = self.local.weight.expand(b, -1, -1)
+            wl = self._local_weight(x)
             for s in range(s_count):
                 f = self._slope_and_curvature(xp[:, :, s * step:(s + 1) * step + 2])
                 v[s].view(b, w, -1).baddbmm_(wl, f.reshape(b, f.shape[1], -1))

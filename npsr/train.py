@@ -566,17 +566,17 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
 
 
 ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
-                "high_modes", "rank", "local", "local_dpsr", "local_blur", "cloud")
+                "high_modes", "rank", "local", "local_dpsr", "local_blur", "cloud", "cloud_gate")
 # config fields that weights may grow into, each with the switch that must be off in the weights (their new terms start at zero)
 GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local", "local_blur": "local",
-            "cloud": "cloud"}
+            "cloud": "cloud", "cloud_gate": "cloud_gate"}
 
 
 def _init_from(model: FNO3d, path: str) -> None:
     """Start from trained weights: the architecture must match; smoothing, dropout and extent may differ.
     Weights without high modes may start a model with them, and weights without ``local`` a model
-    with it, and weights without the ``cloud`` channels a model with them (``GROWABLE``: the new terms
-    start at zero, so the new model starts as the old one)."""
+    with it, and weights without the ``cloud`` channels or their ``cloud_gate`` a model with them
+    (``GROWABLE``: the new terms start at zero, so the new model starts as the old one)."""
     src = load_model(path if path != "default" else None)
     grows = {k for k, switch in GROWABLE.items() if not getattr(src.cfg, switch)}
     diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and k not in grows]
@@ -588,7 +588,7 @@ def _init_from(model: FNO3d, path: str) -> None:
         w = state["lift.weight"]
         state["lift.weight"] = torch.cat([w, w.new_zeros(w.shape[0], model.lift.in_features - w.shape[1])], dim=1)
     missing, unexpected = model.load_state_dict(state, strict=False)
-    if unexpected or any(".factor_" not in k and k != "local.weight" for k in missing):
+    if unexpected or any(".factor_" not in k and k not in ("local.weight", "gate.weight", "gate.bias") for k in missing):
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
     if "local.weight" in missing:
         with torch.no_grad():

@@ -297,3 +297,37 @@ def test_weights_without_cloud_channels_start_a_cloud_model_as_the_same_function
     with torch.inference_mode():
         assert torch.equal(grown.lift.weight[:, -2:], torch.zeros(4, 2))
         assert torch.allclose(grown(torch.cat([x, stats], dim=1)), plain(x), atol=1e-6)
+
+
+def test_cloud_gate_scales_the_local_layer_per_cloud_and_the_slab_path_agrees(tmp_path):
+    """``cloud_gate``: the local layer's output channels are scaled by 1 + GATE_GAIN x a linear map of
+    each cloud's two constant channels; it starts at zero (the grown model is the old function), and
+    the inference path equals the autograd path with a gate that differs between two clouds."""
+    from npsr.errors import NpsrError
+    from npsr.model import GATE_GAIN
+    from npsr.train import _init_from
+    from npsr.weights import save_model
+    torch.manual_seed(15)
+    plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True)).eval()
+    with torch.no_grad():
+        plain.local.weight.normal_()
+    save_model(plain, tmp_path / "plain.safetensors")
+    net = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True, cloud=True, cloud_gate=True)).eval()
+    _init_from(net, str(tmp_path / "plain.safetensors"))
+    x = torch.randn(2, plain.cfg.in_channels, 12, 10, 8)
+    stats = torch.tensor([[0.2, 1.0], [1.5, -1.0]])[:, :, None, None, None].expand(2, 2, 12, 10, 8)
+    xs = torch.cat([x, stats], dim=1)
+    with torch.inference_mode():
+        assert torch.allclose(net(xs), plain(x), atol=1e-6)
+    with torch.no_grad():
+        net.gate.weight.normal_()
+        net.gate.bias.normal_()
+        w = net._local_weight(xs)
+        for b in range(2):
+            want = net.local.weight * (1 + GATE_GAIN * (net.gate.weight @ stats[b, :, 0, 0, 0] + net.gate.bias))[:, None]
+            assert torch.allclose(w[b], want, atol=1e-6)
+        full = net._forward_full(xs)
+    with torch.inference_mode():
+        assert torch.allclose(net(xs), full, atol=1e-5 * full.abs().max().item())
+    with pytest.raises(NpsrError, match="cloud_gate"):
+        FNOConfig(local=True, cloud_gate=True)
