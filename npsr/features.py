@@ -23,7 +23,8 @@ from .model import FNOConfig
 from .normals import estimate_noise
 from .poisson import divergence_and_dpsr, dpsr
 from .grid import grid_centers
-from .knn import gather_rows, knn
+from .denoise import DENOISE_K
+from .knn import gather_rows, knn, neighbours as knn_neighbours
 from .rasterize import _batch, normal_field, rasterize
 
 AREA_K = 8        # the neighbours of the area estimate that the object pipeline weights normals with
@@ -151,6 +152,13 @@ def cloud_stats(points: torch.Tensor | np.ndarray, neighbours: np.ndarray | None
         d = np.sort(np.linalg.norm(p[np.asarray(neighbours)[rows]] - p[rows, None], axis=2), axis=1)[:, SPACING_K]
     spacing = float(np.median(d))
     return estimate_noise(p, sample=CLOUD_SAMPLE) / CLOUD_UNIT, float(np.log2(max(spacing, 1e-9) / CLOUD_UNIT))
+
+
+def shared_neighbours(points: np.ndarray, area_k: int, at_least: int = 0) -> np.ndarray:
+    """(N, K) ``knn.neighbours`` of the (N, 3) points, the one query that the denoising, the area
+    weights (``area_k``) and the cloud channels share: K = max(DENOISE_K, 2 area_k + 1,
+    SPACING_K + 1, ``at_least``)."""
+    return knn_neighbours(points, max(DENOISE_K, 2 * area_k + 1, SPACING_K + 1, at_least))
 
 
 def cloud_sigma(points: torch.Tensor | np.ndarray, n: int, cfg: FNOConfig) -> float:

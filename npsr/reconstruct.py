@@ -17,13 +17,12 @@ import torch
 import trimesh
 
 from .checks import check_cloud, check_number, check_resolution
-from .denoise import DENOISE_ITERATIONS, DENOISE_K, denoise
+from .denoise import DENOISE_ITERATIONS, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
-from .features import AREA_STRAY, area_weighted, make_inputs, smoothing
+from .features import AREA_STRAY, area_weighted, make_inputs, shared_neighbours, smoothing
 from .model import FNO3d
 from .grid import UnitBox, normalize_torch
-from .knn import neighbours
 from .merge import merge_dense
 from .io import cloud_of
 from .orientation import PART_K, fix_inverted
@@ -106,9 +105,9 @@ class GridMethod:
         if len(pb) < len(p64):
             p64 = box.inverse(pb)
         p = torch.as_tensor(pb, dtype=torch.float32, device=self.device)
-        # one neighbour query for the orientation check, the denoising and the area weights
-        k = max(DENOISE_K, PART_K + 1, 2 * self.area_k + 1)
-        idx = neighbours(p.cpu().double().numpy(), k) if self.fix_orientation or self.denoise > 0 or self.area_k else None
+        # one neighbour query for the orientation check, the denoising, the area weights and the cloud channels
+        idx = (shared_neighbours(p.cpu().double().numpy(), self.area_k, at_least=PART_K + 1)
+               if self.fix_orientation or self.denoise > 0 or self.area_k else None)
         if self.fix_orientation:
             n64, flipped, total = fix_inverted(p64, n64, neighbours=idx)
             if flipped:

@@ -18,12 +18,11 @@ from tqdm import tqdm
 
 from .checks import check_fields, check_resolution
 from .data import load_records, prepare_generated, prepare_meshes, read_mesh_list
-from .denoise import DENOISE_K, denoise
+from .denoise import denoise
 from .errors import NpsrError
 from .extract import extract_mesh
-from .features import make_inputs
+from .features import make_inputs, shared_neighbours
 from .io import temp_name_glob, write_atomic
-from .knn import neighbours
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .occupancy import narrow_thin
@@ -358,10 +357,8 @@ class _Batches(torch.utils.data.IterableDataset):
             p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard, self.mesh_records)
             # as reconstruct: one neighbour query of the cloud as given, for the denoising, the area
             # weights and the cloud channels
-            k = max(DENOISE_K, 2 * cfg.model.area_k + 1)
-            idx = [neighbours(q.double().numpy(), k) for q in p] if cfg.denoise else [None] * len(p)
-            if cfg.denoise:
-                p = [denoise(p[j], n[j], cfg.denoise, neighbours=idx[j]) for j in range(len(p))]
+            idx = [shared_neighbours(q.double().numpy(), cfg.model.area_k) for q in p] if cfg.denoise else [None] * len(p)
+            p = [denoise(q, m, cfg.denoise, neighbours=i) for q, m, i in zip(p, n, idx)]  # 0 passes: unchanged
             x = torch.cat([make_inputs(p[j][None], n[j][None], res, cfg.model, cfg.field_noise, g, idx[j])
                            for j, g in enumerate(gens)])
             yield step, x, occ, sp, sn
@@ -375,7 +372,7 @@ def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int, count: 
             rng = np.random.default_rng([cfg.seed, 99, i])
             p, n = corrupt(rec["points"], rec["normals"], rng, count, noise * cfg.model.extent)
             pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
-            idx = neighbours(p.astype(np.float64), max(DENOISE_K, 2 * cfg.model.area_k + 1))  # as in training
+            idx = shared_neighbours(p.astype(np.float64), cfg.model.area_k)  # as in training
             pt = denoise(pt, nt, cfg.denoise, neighbours=idx)
             yield i, rec, model(make_inputs(pt, nt, resolution, cfg.model, neighbours=idx))[0].numpy(), pt.numpy(), n
 
