@@ -15,14 +15,26 @@ MAX_COORDINATE = 1e100  # |coordinate| at most this: squared distances stay fini
 MIN_EXTENT = 1e-100     # the cloud's longest bounding-box edge at least this: its inverse stays finite
 
 
+def _float_array(values, name: str) -> np.ndarray:
+    """Numbers as a float64 array: an array, a list, or a torch tensor on any device (detached from
+    its graph: a mesh is not differentiable); anything else is an NpsrError naming ``name``."""
+    if hasattr(values, "detach") and hasattr(values, "cpu"):  # a torch tensor (torch need not be loaded here)
+        values = values.detach().cpu().double().numpy()
+    try:
+        return np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise NpsrError(f"{name} must be an (N, 3) array of numbers ({str(e).splitlines()[0]})") from None
+
+
 def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
     """Validate an oriented cloud; returns float64 (N, 3) points and unit normals.
 
+    ``points`` and ``normals`` are arrays, lists or torch tensors (detached, on any device).
     Coordinates must be finite and at most ``MAX_COORDINATE``, the cloud at least ``MIN_EXTENT``
     across; normals of any non-zero finite length are normalised in float64 without overflow.
     """
-    p = np.asarray(points, dtype=np.float64)
-    n = np.asarray(normals, dtype=np.float64) if normals is not None else None
+    p = _float_array(points, "points")
+    n = _float_array(normals, "normals") if normals is not None else None
     if n is None:
         raise NpsrError("the point cloud has no normals: estimate them (`estimate_normals`; npsr.oriented_normals in Python) "
                         "or use a file with nx ny nz")

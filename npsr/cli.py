@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, ORIENT_METHODS
+from .defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, ORIENT_METHODS, THRESHOLDS
 from .errors import NpsrError
 from .methods import GRID_METHODS, METHODS
 
@@ -320,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(trained on windows of LiDAR scans; the default with --voxel-size)")
     r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
     r.add_argument("--method", choices=GRID_METHODS, default="npsr", help="dpsr: the classical spectral Poisson solver")
-    r.add_argument("--threshold", choices=["points", "otsu", "iso", "mean"], default="points",
+    r.add_argument("--threshold", choices=THRESHOLDS, default=THRESHOLDS[0],
                    help="where to cut the field: through the input points (default), Otsu (the paper), 0.5, the mean")
     r.add_argument("--denoise", type=int, metavar="N",
                    help="passes moving each point along its normal towards its neighbours' surface before "

@@ -3,3 +3,4 @@
 MESH_SAMPLES = 50_000  # points drawn by area from a mesh given as input
 ORIENT_METHODS = ("views", "propagation")  # orientation of estimated normals without a sensor; the first is the default
 NORMAL_ESTIMATORS = ("learned", "pca")  # directions of estimated normals: the first is the default
+THRESHOLDS = ("points", "otsu", "iso", "mean")  # where the field is cut (extract.threshold); the first is the default

@@ -17,6 +17,7 @@ import torch
 import trimesh
 
 from .checks import check_cloud, check_number, check_resolution
+from .defaults import THRESHOLDS
 from .denoise import DENOISE_ITERATIONS, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
@@ -138,11 +139,17 @@ class GridMethod:
         if isinstance(points, torch.Tensor) and isinstance(normals, torch.Tensor):
             if points.shape != normals.shape or points.dim() != 2 or points.shape[1] != 3:
                 raise NpsrError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
-            n = torch.nn.functional.normalize(normals.to(self.device), dim=1)
-            p, idx = denoise(normalize_torch(points.to(self.device), self.extent), n, self.denoise), None
+            dtype = self._field_dtype(points, normals)
+            n = torch.nn.functional.normalize(normals.to(self.device, dtype), dim=1)
+            p, idx = denoise(normalize_torch(points.to(self.device, dtype), self.extent), n, self.denoise), None
         else:
             _, p, n, idx = self._prepare(points, normals, r)
         return self.field(p, n, r, neighbours=idx)[0]
+
+    def _field_dtype(self, points: torch.Tensor, normals: torch.Tensor) -> torch.dtype:
+        """The dtype ``occupancy`` computes tensors in: their common one, float32 unless both are float64."""
+        common = torch.promote_types(points.dtype, normals.dtype)
+        return common if common == torch.float64 else torch.float32
 
     def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points",
                     progress: Callable[[str], None] | None = None, trim: float | None = None) -> trimesh.Trimesh:
@@ -166,6 +173,8 @@ class GridMethod:
         r = self._check_resolution(resolution, points=_point_count(points))
         if trim is not None:
             check_number("trim", trim, 0.0, low_open=True)
+        if threshold not in THRESHOLDS:
+            raise NpsrError(f"threshold must be one of {', '.join(THRESHOLDS)}, got {threshold!r}")
         with limited_threads(self.threads):
             return self._reconstruct(points, normals, r, threshold, progress, trim)
 
@@ -220,6 +229,9 @@ class Reconstructor(GridMethod):
     def _check_resolution(self, resolution, autograd: bool = False, points: int = 0, name: str = "resolution") -> int:
         return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels,
                                 budget=self.max_memory, autograd=autograd, points=points, name=name)
+
+    def _field_dtype(self, points: torch.Tensor, normals: torch.Tensor) -> torch.dtype:
+        return next(self.model.parameters()).dtype  # the model's: float64 tensors into float32 weights work too
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
               neighbours: np.ndarray | None = None) -> torch.Tensor:

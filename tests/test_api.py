@@ -141,3 +141,41 @@ def test_library_errors_name_parameters_and_the_cli_names_flags():
     assert "--" not in str(e.value)
     assert _flags(str(e.value)).startswith("--voxel-size 0.01 is too small") and "use --voxel-size" in _flags(str(e.value))
     assert _flags("(`fix_orientation=False` keeps them)") == "(--keep-orientation keeps them)"
+
+
+def test_reconstruct_takes_tensors_that_require_grad():
+    """A mesh is not differentiable: tensors with autograd (float32 or float64) are read detached,
+    and give the mesh of the same numbers as arrays."""
+    p, n = sphere_cloud(1500)
+    want = DPSR().reconstruct(p, n, 16)
+    for dtype in (torch.float32, torch.float64):
+        pt = torch.tensor(p, dtype=dtype, requires_grad=True)
+        nt = torch.tensor(n, dtype=dtype, requires_grad=True)
+        got = DPSR().reconstruct(pt, nt, 16)
+        assert got.is_watertight and np.allclose(got.bounds, want.bounds, atol=1e-3)
+
+
+def test_occupancy_takes_float64_tensors_into_float32_weights():
+    """float64 tensors (torch.tensor of a numpy array) and mixed dtypes are computed in the model's
+    dtype, and the gradient reaches the float64 leaves."""
+    rec = tiny()
+    p, n = sphere_cloud(300)
+    want = rec.occupancy(torch.tensor(p, dtype=torch.float32), torch.tensor(n, dtype=torch.float32), 16)
+    pt = torch.tensor(p, requires_grad=True)
+    occ = rec.occupancy(pt, torch.tensor(n, dtype=torch.float32), 16)
+    assert occ.dtype == torch.float32 and torch.allclose(occ, want, atol=1e-5)
+    occ.sum().backward()
+    assert pt.grad.dtype == torch.float64 and pt.grad.abs().sum() > 0
+    mixed = DPSR().occupancy(torch.tensor(p, dtype=torch.float32), torch.tensor(n), 16)
+    assert mixed.shape == (16, 16, 16)
+
+
+def test_api_refuses_a_bad_threshold_and_non_numbers_with_one_line():
+    p, n = sphere_cloud(100)
+    for method in (DPSR(), tiny()):  # DPSR cuts at 0 whatever the threshold: a typo must not pass
+        with pytest.raises(NpsrError, match="threshold must be one of points, otsu, iso, mean, got 'otsu '"):
+            method.reconstruct(p, n, 16, threshold="otsu ")
+    with pytest.raises(NpsrError, match=r"points must be an \(N, 3\) array of numbers"):
+        DPSR().reconstruct([["a", "b", "c"]] * 20, n[:20], 16)
+    with pytest.raises(NpsrError, match="points must be an"):
+        DPSR().reconstruct([[0.0, 1.0, 2.0], [1.0, 2.0]] * 10, n[:20], 16)
