@@ -53,6 +53,19 @@ def test_text_conventions(tmp_path, cloud, name):
     assert (c.colors is not None) == has_c and (not has_c or np.abs(c.colors.astype(int) - rgb).max() <= 1)
 
 
+@pytest.mark.parametrize("header", [
+    ",x,y,z,nx,ny,nz",                    # pandas' to_csv: its index column has an empty name
+    '"x","y","z","nx","ny","nz"',         # R's write.csv(row.names = FALSE) quotes the names
+    "'x';'y';'z';'nx';'ny';'nz'",
+])
+def test_spreadsheet_and_dataframe_headers(tmp_path, cloud, header):
+    p, n, _, _ = cloud
+    index = header.startswith(",")
+    rows = np.hstack(([np.arange(len(p))[:, None]] if index else []) + [p, n])
+    c = read_cloud_file(_write(tmp_path / "a.csv", rows, header, sep=";" if ";" in header else ","))
+    assert np.allclose(c.points, p, atol=1e-6) and np.allclose(c.normals, n, atol=1e-6)
+
+
 @pytest.mark.parametrize("header", ["x,y,z,nx,ny,nz", None])
 def test_a_byte_order_mark_is_dropped(tmp_path, cloud, header):
     """Spreadsheets write CSV with a UTF-8 byte-order mark before the first line."""

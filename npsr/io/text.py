@@ -7,8 +7,9 @@
 - lines starting with ``#`` are comments, and so are lines starting with ``//`` unless one of
   them names the columns (CloudCompare writes ``//X,Y,Z,Nx,Ny,Nz``);
 - a first line of one whole number is a point count (Leica PTS) and must match the rows;
-- a line of names (``x y z nx ny nz red green blue``, any case; ``normal_x ..``, ``r g b``)
-  says which column is which;
+- a line of names (``x y z nx ny nz red green blue``, any case, quoted or not; ``normal_x ..``,
+  ``r g b``) says which column is which; an empty name between commas is an unnamed column
+  (pandas' index);
 - without names, the first three columns are x y z. Of six columns, the last three are the
   normals (of any length) unless they are colours: values in [0, 1] or [0, 255] that are not
   unit vectors. Of more, the normals are the three consecutive columns after x y z that hold
@@ -48,6 +49,14 @@ def _tokens(line: str) -> list[str]:
     return line.replace(",", " ").replace(";", " ").split()
 
 
+def _names(line: str) -> list[str]:
+    """The column names of a header line, lower case, without quotes. Where commas or semicolons
+    separate them an empty name is a column too: pandas' ``to_csv`` writes ``,x,y,z`` (its index
+    column) and R's ``write.csv`` a ``"x","y","z"`` header."""
+    sep = "," if "," in line else ";" if ";" in line else None
+    return [t.strip().strip("\"'").lower() for t in (line.split(sep) if sep else line.split())]
+
+
 def _layout(path: Path) -> tuple[str | None, int, list[str] | None, int | None]:
     """(separator, lines to skip, column names or None, the point count line's value or None)."""
     try:
@@ -61,14 +70,14 @@ def _layout(path: Path) -> tuple[str | None, int, list[str] | None, int | None]:
         if not line:
             continue
         if line.startswith(("#", "//")):  # a comment, unless it names the columns (CloudCompare)
-            tokens = [t.lower() for t in _tokens(line.lstrip("/#"))]
+            tokens = _names(line.lstrip("/#"))
             if names is None and not any(_is_number(t) for t in tokens) and {"x", "y", "z"} <= set(tokens):
                 names, skip = tokens, i + 1
             continue
         tokens = _tokens(line)
         if names is None and count is None:  # the first line that is not a comment: names, a count, or data
             if not all(_is_number(t) for t in tokens):
-                names, skip = [t.lower() for t in tokens], i + 1
+                names, skip = _names(line), i + 1
                 continue
             if len(tokens) == 1 and tokens[0].isdigit():
                 count, skip = int(tokens[0]), i + 1
