@@ -179,3 +179,18 @@ def test_api_refuses_a_bad_threshold_and_non_numbers_with_one_line():
         DPSR().reconstruct([["a", "b", "c"]] * 20, n[:20], 16)
     with pytest.raises(NpsrError, match="points must be an"):
         DPSR().reconstruct([[0.0, 1.0, 2.0], [1.0, 2.0]] * 10, n[:20], 16)
+
+
+def test_reconstruct_takes_a_trimesh_scene_and_an_open3d_mesh(sphere_mesh):
+    """trimesh.load of a GLB gives a Scene, Open3D's readers a TriangleMesh: each is sampled as a mesh."""
+    scene = trimesh.Scene()
+    scene.add_geometry(sphere_mesh, transform=trimesh.transformations.translation_matrix([1.0, 0, 0]))
+    mesh = DPSR().reconstruct(scene, resolution=16)
+    assert mesh.is_watertight and np.allclose(mesh.bounds.mean(axis=0), [1, 0, 0], atol=0.05)
+    with pytest.raises(NpsrError, match="the scene holds no points"):
+        DPSR().reconstruct(trimesh.Scene(), resolution=16)
+    o3d = pytest.importorskip("open3d")
+    o3d_mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(sphere_mesh.vertices),
+                                         o3d.utility.Vector3iVector(sphere_mesh.faces))
+    mesh = DPSR().reconstruct(o3d_mesh, resolution=16)
+    assert mesh.is_watertight and np.allclose(mesh.bounds.mean(axis=0), 0, atol=0.05)

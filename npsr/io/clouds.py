@@ -91,15 +91,22 @@ def _obj_normals(path: Path, count: int) -> np.ndarray | None:
     return a if a.shape == (count, 3) else None
 
 
+def _scene_geometry(scene, name: str):
+    """The meshes and clouds of a ``trimesh.Scene`` (a GLB, a multi-object OBJ), placed by its
+    transforms, as one Trimesh or PointCloud."""
+    import trimesh
+    parts = [g for g in scene.dump() if isinstance(g, (trimesh.Trimesh, trimesh.PointCloud))]
+    if not parts:
+        raise NpsrError(f"{name} holds no points")
+    return trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
 def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """Points and normals of what trimesh read: a cloud's vertices, or ``samples`` area-weighted
     samples of a mesh's faces with their face normals (inverted closed bodies repaired)."""
     import trimesh
     if isinstance(geom, trimesh.Scene):
-        meshes = [g for g in geom.dump() if isinstance(g, (trimesh.Trimesh, trimesh.PointCloud))]
-        if not meshes:
-            raise NpsrError(f"{path} holds no points")
-        geom = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+        geom = _scene_geometry(geom, str(path))
     if isinstance(geom, trimesh.Trimesh):
         _check_faces(geom, str(path))
     if isinstance(geom, trimesh.Trimesh) and len(geom.faces) and geom.area > 0:
@@ -141,11 +148,16 @@ def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientati
 def cloud_of(obj, normals=None, samples: int = MESH_SAMPLES, fix_orientation: bool = True):
     """What the API accepts as a cloud, as ((N, 3) points, (N, 3) normals or None).
 
-    ``obj`` is an (N, 3) array or tensor (with ``normals``), a ``trimesh.Trimesh`` (sampled by
-    area, ``mesh_cloud``), a ``trimesh.PointCloud`` (normals from its PLY properties or from
-    ``normals``) or an Open3D ``PointCloud`` (its normals, if it has them).
+    ``obj`` is an (N, 3) array or tensor (with ``normals``), a ``trimesh.Trimesh`` or Open3D
+    ``TriangleMesh`` (sampled by area, ``mesh_cloud``), a ``trimesh.Scene`` (what ``trimesh.load``
+    gives for a GLB: its geometry as one), a ``trimesh.PointCloud`` (normals from its PLY
+    properties or from ``normals``) or an Open3D ``PointCloud`` (its normals, if it has them).
     """
     import trimesh
+    if isinstance(obj, trimesh.Scene):
+        obj = _scene_geometry(obj, "the scene")
+    if type(obj).__module__.startswith("open3d") and hasattr(obj, "triangles") and hasattr(obj, "vertices"):
+        obj = trimesh.Trimesh(np.asarray(obj.vertices, dtype=np.float64), np.asarray(obj.triangles), process=False)
     if isinstance(obj, trimesh.Trimesh) and len(obj.faces):
         if normals is not None:
             raise NpsrError("a mesh brings its own normals: pass normals=None")
