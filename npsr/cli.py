@@ -58,6 +58,8 @@ def _check_options(a: argparse.Namespace) -> None:
     _viewpoint(a.viewpoint)
     if a.trim is not None:
         check_number("--trim", a.trim, 0.0, low_open=True)
+    if a.weights and a.method != "npsr":
+        raise NpsrError(f"--weights are npsr's: --method {a.method} has none, so drop --weights")
     if a.model and (a.weights or a.method != "npsr"):
         raise NpsrError("--model chooses npsr's shipped weights: drop it with " + ("--weights" if a.weights else "--method dpsr"))
     if a.voxel_size is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:

@@ -267,7 +267,7 @@ class DPSR(GridMethod):
         self.area_far = area_far  # ... and their stray rule (features.point_areas' far)
         self.denoise = denoise
         self.extent = extent
-        self.device = torch.device(device)
+        self.device = _device(device)  # cuda without CUDA: one NpsrError now, not torch's error mid-run
 
     @classmethod
     def like(cls, cfg, device: str | torch.device = "cpu", denoise: int = 0) -> "DPSR":

@@ -132,7 +132,17 @@ def _bad_commands(d):
         ("--set without =", ["train", "--set", "steps"], "key=value"),
         ("torn checkpoint to resume", ["train", "--set", f"out={d / 'run'}", "--set", f"cache={d / 'cache'}"], "--no-resume"),
         ("evaluate a missing folder", ["evaluate", str(d / "nofolder")], "folder"),
-    ]
+        ("--weights with --method dpsr", ["reconstruct", c, "-o", str(d / "m.ply"), "--method", "dpsr", "--weights",
+                                          str(d / "none.safetensors")], "drop --weights"),
+    ] + ([] if _has_cuda() else [  # torch's own error, mid-run, before: dpsr did not check the device
+        ("--device cuda without CUDA", ["reconstruct", c, "-o", str(d / "m.ply"), "--method", "dpsr", "--device", "cuda",
+                                        "--resolution", "16"], "no CUDA device"),
+    ])
+
+
+def _has_cuda() -> bool:
+    import torch
+    return torch.cuda.is_available()
 
 
 def test_other_bad_commands_fail_with_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
