@@ -31,9 +31,9 @@ def test_help_lists_every_command():
 
 
 @pytest.mark.parametrize("ext", ["ply", "obj", "stl", "off", "glb"])
-def test_reconstruct_writes_every_format(tmp_path, good_ply, tiny_weights, ext):
+def test_reconstruct_writes_every_format(tmp_path, good_ply, ext):
     out = tmp_path / f"out.{ext}"
-    r = npsr("reconstruct", good_ply, "-o", out, "--resolution", 16, "--weights", tiny_weights, "--method", "dpsr")
+    r = npsr("reconstruct", good_ply, "-o", out, "--resolution", 16, "--method", "dpsr")  # dpsr reads no --weights
     assert r.returncode == 0, r.stderr
     assert out.stat().st_size > 0 and " s -> " in r.stdout
 
