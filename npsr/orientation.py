@@ -114,23 +114,32 @@ def inside_hull(points: np.ndarray, viewpoint: np.ndarray) -> bool:
 
 
 def fix_inverted_bodies(mesh):
-    """Invert every closed body of a ``trimesh.Trimesh`` whose signed volume is negative.
+    """Wind every body of a ``trimesh.Trimesh`` consistently and outwards.
 
-    Returns (the mesh, a new one where a body was inverted; the number of bodies inverted;
-    the number of bodies). Open bodies have no signed volume and are kept as they are.
+    A body whose faces are wound inconsistently (some turned over, as in a soup exported by a
+    careless tool) is made consistent first (``trimesh.repair.fix_winding``); then every closed
+    body whose signed volume is negative is inverted. Open bodies have no signed volume: they
+    are only made consistent.
+
+    Returns (the mesh, a new one where a body changed; the number of bodies inverted; the
+    number of bodies; the number of bodies whose winding was made consistent).
     """
     import trimesh
     merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
     merged.merge_vertices()  # STL and other soups repeat each vertex per face
     bodies = merged.split(only_watertight=False) if len(merged.faces) else []
+    mixed = [not b.is_winding_consistent for b in bodies]
+    for b, m in zip(bodies, mixed):
+        if m:
+            trimesh.repair.fix_winding(b)
     bad = [b.is_watertight and b.volume < 0 for b in bodies]
-    if not any(bad):
-        return mesh, 0, len(bodies)
+    if not any(bad) and not any(mixed):
+        return mesh, 0, len(bodies), 0
     for b, inverted in zip(bodies, bad):
         if inverted:
             b.invert()
     out = trimesh.util.concatenate(bodies)
-    return trimesh.Trimesh(out.vertices, out.faces, process=False), sum(bad), len(bodies)  # no stale normals
+    return trimesh.Trimesh(out.vertices, out.faces, process=False), sum(bad), len(bodies), sum(mixed)  # no stale normals
 
 
 

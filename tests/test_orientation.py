@@ -48,8 +48,8 @@ def test_inverted_body_of_a_mesh_is_repaired():
     a, b = _two_bodies()
     b.invert()
     soup = trimesh.util.concatenate([a, b])
-    fixed, flipped, total = fix_inverted_bodies(soup)
-    assert (flipped, total) == (1, 2) and fixed.volume == pytest.approx(a.volume - b.volume, rel=1e-6)
+    fixed, flipped, total, mixed = fix_inverted_bodies(soup)
+    assert (flipped, total, mixed) == (1, 2, 0) and fixed.volume == pytest.approx(a.volume - b.volume, rel=1e-6)
 
 
 def test_inside_hull():
@@ -110,6 +110,33 @@ def test_inverted_stl_is_repaired_with_a_warning_and_the_flag_keeps_it(tmp_path,
     assert trimesh.load(tmp_path / "a.ply").volume == pytest.approx(-tor.volume, rel=0.15)
     assert main(["reconstruct", str(path), "-o", str(tmp_path / "b.ply"), "--resolution", "32", "--keep-orientation"]) == 0
     assert trimesh.load(tmp_path / "b.ply").volume > 5 * -tor.volume
+
+
+def _mixed_winding(mesh, share=0.3):
+    """``mesh`` with a random ``share`` of its faces turned over."""
+    f = mesh.faces.copy()
+    turn = np.random.default_rng(0).random(len(f)) < share
+    f[turn] = f[turn][:, ::-1]
+    return trimesh.Trimesh(mesh.vertices, f, process=False)
+
+
+def test_inconsistent_winding_is_made_consistent():
+    a, b = _two_bodies()
+    soup = trimesh.util.concatenate([_mixed_winding(a), b])
+    fixed, flipped, total, mixed = fix_inverted_bodies(soup)
+    assert mixed == 1 and total == 2 and fixed.is_winding_consistent
+    assert fixed.volume == pytest.approx(a.volume + b.volume, rel=1e-6)
+
+
+def test_inconsistently_wound_stl_is_repaired_with_a_warning(tmp_path, capsys):
+    sphere = trimesh.creation.icosphere(3, radius=0.5)
+    path = tmp_path / "mixed.stl"
+    _mixed_winding(sphere).export(path)
+    assert main(["reconstruct", str(path), "-o", str(tmp_path / "a.ply"), "--resolution", "32"]) == 0
+    err = capsys.readouterr().err
+    assert "wound inconsistently" in err
+    out = trimesh.load(tmp_path / "a.ply")
+    assert len(out.split(only_watertight=False)) == 1 and out.volume == pytest.approx(sphere.volume, rel=0.15)
 
 
 def test_bad_sample_count_is_refused(tmp_path, capsys):

@@ -124,8 +124,8 @@ def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientati
                name: str = "the mesh") -> tuple[np.ndarray, np.ndarray]:
     """A mesh as an oriented cloud: ((samples, 3) points, (samples, 3) face normals), float64.
 
-    Closed bodies wound inside-out are inverted first, with a warning, unless
-    ``fix_orientation`` is False. Face indices out of range are an NpsrError.
+    Bodies whose faces are wound inconsistently are made consistent, and closed bodies wound
+    inside-out are inverted, first, each with a warning, unless ``fix_orientation`` is False. Face indices out of range are an NpsrError.
     """
     from ..orientation import fix_inverted_bodies
     from ..sampling import sample_mesh_input
@@ -135,7 +135,10 @@ def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientati
     if not np.isfinite(np.asarray(mesh.vertices)).all():
         raise NpsrError(f"{name} has vertices with NaN or inf")
     if fix_orientation:
-        mesh, flipped, total = fix_inverted_bodies(mesh)
+        mesh, flipped, total, mixed = fix_inverted_bodies(mesh)
+        if mixed:
+            warnings.warn(f"the faces of {mixed} of {total} bodies of {name} were wound inconsistently and were "
+                          "made consistent (`fix_orientation=False` keeps them)", stacklevel=2)
         if flipped:
             warnings.warn(f"{flipped} of {total} bodies of {name} were wound inside-out and were inverted "
                           "(`fix_orientation=False` keeps them)", stacklevel=2)
