@@ -219,13 +219,15 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
     """(N,) signed evidence that each unit normal points outwards: the sum over the views that
     see the point of ``-n . d`` (d the view direction, away from the viewer).
 
-    Each view is an orthographic image with pixels one ``spacing`` wide that keeps the point
+    Each view is an orthographic image with pixels one ``spacing`` wide (at most ``VIEW_PIXELS``
+    across the cloud's longest side) that keeps the point
     nearest the viewer in each pixel. A point is hidden when one of those front points within
     ``HIDE_RADIUS`` spacings across the view lies more than ``HIDE_OFFSET`` spacings in front
     of the point's own tangent plane: the other side of a wall is hidden, while the point's own
     sheet, even at a slant, is not.
     """
     p = np.asarray(points, dtype=np.float64)
+    spacing = max(spacing, float(np.ptp(p, axis=0).max()) / VIEW_PIXELS)  # a dense cluster beside far points
     order = _spatial_order(p, VIEW_CELL * spacing)   # near points next to each other: the image reads stay in cache
     p, n = p[order], np.asarray(normals, dtype=np.float64)[order]
     votes = np.zeros(len(p))
@@ -272,6 +274,7 @@ def view_votes(points: np.ndarray, normals: np.ndarray, spacing: float, views: i
 
 
 VIEW_CELL = 16  # spacings: the cells by which view_votes orders the points
+VIEW_PIXELS = 4096  # the most pixels across a view: coarser pixels beyond
 
 
 def _spatial_order(points: np.ndarray, cell: float) -> np.ndarray:
@@ -282,6 +285,26 @@ def _spatial_order(points: np.ndarray, cell: float) -> np.ndarray:
     c = np.floor((points - points.min(axis=0)) / cell).astype(np.int64)
     m = c.max(axis=0) + 1
     return np.argsort((c[:, 0] * m[1] + c[:, 1]) * m[2] + c[:, 2], kind="stable")
+
+
+NEAR_TWIN = 1e-3  # of the median distance to the k-th neighbour: nearer neighbours are the same point
+
+
+def point_spacing(points: np.ndarray, neighbours: np.ndarray) -> float:
+    """The cloud's point spacing: the median distance from each of the (N, 3) points to its
+    nearest neighbour (``neighbours``: (N, k) kNN indices, each point first, nearest first).
+
+    Where points come in near twins (a cloud saved twice over, or jittered copies), the nearest
+    neighbour is the twin, so a neighbour nearer than ``NEAR_TWIN`` x the median distance to the
+    k-th one is passed over. Units of the points.
+    """
+    d = np.linalg.norm(points[neighbours[:, 1:]] - points[:, None], axis=2)   # (N, k - 1), ascending
+    spacing = float(np.median(d[:, 0]))
+    near = NEAR_TWIN * float(np.median(d[:, -1]))
+    if spacing > near:
+        return spacing
+    first = np.argmax(d > near, axis=1)                                     # 0 where none is farther
+    return float(np.median(np.where((d > near).any(axis=1), d[np.arange(len(d)), first], d[:, -1])))
 
 
 def orient_by_views(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K, views: int = VIEWS,
@@ -299,7 +322,10 @@ def orient_by_views(points: np.ndarray, normals: np.ndarray, k: int = DEFAULT_K,
     if len(p) < 4:
         return n
     idx = knn_neighbours(p, k) if neighbours is None else neighbours
-    spacing = float(np.median(np.linalg.norm(p[idx[:, 1]] - p, axis=1)))
+    if (p[idx[:, 1]] == p).all(axis=1).any():  # a point repeated is one point: orient each position once
+        unique, first, back = np.unique(p, axis=0, return_index=True, return_inverse=True)
+        return orient_by_views(unique, n[first], k, views)[back.ravel()]
+    spacing = point_spacing(p, idx)
     if spacing <= 0:
         return n
     votes = view_votes(p, n, spacing, views)

@@ -244,6 +244,33 @@ def test_views_orient_a_thin_walled_tray():
                         "views") == 0.0
 
 
+@pytest.mark.parametrize("copies", ["exact", "jittered"])
+def test_views_orient_a_cloud_saved_twice(copies):
+    """Twins made the point spacing 0 (normals left unsigned) or tiny (an image too big to allocate)."""
+    from npsr.orientation import oriented_normals
+    p, n = _samples(trimesh.creation.icosphere(3, radius=0.5), 2000)
+    twin = p if copies == "exact" else p + 1e-9
+    o = oriented_normals(np.r_[p, twin], 16)
+    assert (np.einsum("ni,ni->n", o, np.r_[n, n]) < 0).mean() < 0.01
+
+
+def test_point_spacing_passes_over_twins():
+    from npsr.knn import neighbours
+    from npsr.normals import point_spacing
+    p, _ = _samples(trimesh.creation.icosphere(3, radius=0.5), 2000)
+    alone = point_spacing(p, neighbours(p, 16))
+    assert alone > 0
+    twins = np.r_[p, p + 1e-9]
+    assert point_spacing(twins, neighbours(twins, 16)) == pytest.approx(alone, rel=0.2)
+
+
+def test_views_of_a_dense_cluster_beside_a_far_point():
+    from npsr.normals import orient_by_views
+    p, n = _samples(trimesh.creation.icosphere(3, radius=0.5), 2000)
+    far = np.r_[p * 1e-4, [[1.0, 1.0, 1.0]]]
+    assert orient_by_views(far, np.r_[n, [[1.0, 0.0, 0.0]]], 16).shape == (2001, 3)
+
+
 def test_view_votes_do_not_depend_on_the_order_of_the_points():
     """view_votes sorts the points into cells for speed; every point gets its own votes back."""
     from npsr.normals import estimate_normals, view_votes
