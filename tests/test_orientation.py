@@ -171,6 +171,13 @@ def test_obj_vn_lines(tmp_path, capsys):
     assert main(["reconstruct", str(tmp_path / "c.obj"), "-o", str(tmp_path / "o.ply"), "--resolution", "32"]) == 0
 
 
+def test_obj_with_tabs_after_its_keywords(tmp_path):
+    p = _sphere(200)
+    (tmp_path / "t.obj").write_text("".join(f"v\t{a} {b} {c}\nvn\t{a} {b} {c}\n" for a, b, c in p))
+    q, m = read_cloud(tmp_path / "t.obj")
+    assert np.allclose(q, p) and np.allclose(m, p)
+
+
 def test_api_takes_trimesh_and_open3d_objects():
     mesh = trimesh.creation.icosphere(2, radius=0.4)
     p, n = cloud_of(mesh, samples=3000)

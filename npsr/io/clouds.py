@@ -82,8 +82,9 @@ def _obj_normals(path: Path, count: int) -> np.ndarray | None:
     vn = []
     with open(path, "rb") as f:
         for line in f:
-            if line.startswith(b"vn "):
-                vn.append(line.split()[1:4])
+            words = line.split()
+            if words[:1] == [b"vn"]:
+                vn.append(words[1:4])
     try:
         a = np.array(vn, dtype=np.float64)
     except ValueError:

@@ -24,9 +24,18 @@ MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".glb")
 
 
 def _load_mesh_like(path: Path):
+    """What trimesh reads from ``path`` (a Trimesh, PointCloud or Scene). An OBJ whose keywords
+    are followed by tabs (``v<TAB>x y z``), which trimesh reads as empty, is read again with the
+    tabs as spaces."""
+    import io
     import trimesh
     try:
-        return trimesh.load(str(path), process=False, force=None)
+        geom = trimesh.load(str(path), process=False, force=None)
+        if path.suffix.lower() == ".obj" and isinstance(geom, trimesh.Scene) and geom.is_empty:
+            data = path.read_bytes()
+            if b"\t" in data:
+                geom = trimesh.load(io.BytesIO(data.replace(b"\t", b" ")), file_type="obj", process=False, force=None)
+        return geom
     except Exception as e:  # trimesh raises many types for malformed files
         raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed file'}") from None
 
