@@ -94,7 +94,7 @@ def _reconstruct(a: argparse.Namespace) -> int:
     from .progress import Stages, expected_seconds, show_progress
     _check_options(a)
     check_input(a.input)  # before the model loads: a missing file is refused at once
-    out = check_output(a.output, inputs=(a.input,))
+    out = check_output(a.output, inputs=(a.input, *([a.weights] if a.weights else [])))  # the weights are an input too
     method = plan = None
     if a.voxel_size is None:  # a scene's model loads after its pre-flight, which needs the points
         method = _method(a)

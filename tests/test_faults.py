@@ -279,6 +279,7 @@ FAULTS = [
     ("output-a-directory", "reconstruct {ok} -o {d}/adir.ply", "directory", {}),
     ("output-name-too-long", "reconstruct {ok} -o {d}/" + "n" * 250 + ".ply", "too long", {}),
     ("output-read-only-folder", "reconstruct {ok} -o {ro}/m.ply", "cannot write", {}),
+    ("output-is-the-weights", "reconstruct {ok} -o {d}/wout.ply --weights {d}/wout.ply --resolution 32", "input", {}),
     ("output-stl-far-from-origin", "reconstruct {far} -o {d}/far.stl --method dpsr --resolution 32",
      "float32", {}),
     # clouds
@@ -401,6 +402,8 @@ def faults_dir(tmp_path_factory, tiny_weights):
     _weights_with(d, "w_bool.safetensors", tensors=lambda t: t > 0)
     _weights_with(d, "w_i8.safetensors", tensors=lambda t: t.to(torch.int8))
     _weights_with(d, "w_nan.safetensors", tensors=lambda t: t * float("nan"))
+    import shutil
+    shutil.copy(tiny_weights, d / "wout.ply")  # weights under a mesh's name: never the output
     (d / "list.json").write_text("[1, 2]")
     (d / "steps_text.json").write_text(json.dumps({"steps": "abc"}))
     _checkpoint(d, "ck_width")
