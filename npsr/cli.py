@@ -187,13 +187,11 @@ def _demo(a: argparse.Namespace) -> int:
     from .render import side_by_side
     from .sampling import poisson_disk_sample
     from .checks import check_count, check_resolution
-    from .io import check_writable
+    from .io import check_folder, check_writable
     check_count("--seed", a.seed, 0, 2 ** 32 - 1)
     check_count("--points", a.points, 10, 10 ** 7)
     check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, points=a.points, name="--resolution")
-    out = Path(a.out_dir)
-    if out.exists() and not out.is_dir():
-        raise NpsrError(f"--out-dir {out} is not a folder")
+    out = check_folder(a.out_dir, "--out-dir")
     made = [] if out.exists() else [p for p in [out, *out.parents] if not p.exists()]
     out.mkdir(parents=True, exist_ok=True)
     try:

@@ -27,7 +27,7 @@ import trimesh
 from tqdm import tqdm
 
 from .errors import NpsrError
-from .io import MESH_FORMATS, VOXEL_FORMATS, read_voxels, write_atomic
+from .io import MESH_FORMATS, VOXEL_FORMATS, check_folder, read_voxels, write_atomic
 from .metrics import compare_meshes
 from .occupancy import mesh_from_field
 from .grid import to_unit_cube
@@ -237,8 +237,10 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
     for m in methods:  # a missing Open3D would score every shape as a failure
         check_method(m)
     paths = find_meshes(folder, voxels)  # first: a bad folder writes nothing
+    if not paths:
+        raise NpsrError(f"no shape files under {folder} (looked for {', '.join(shape_formats(voxels))})")
+    out = check_folder(out, "`out`")
     impl = {m: make_method(m, weights) for m in methods}
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "results.csv"
     used, skipped = 0, []

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -93,9 +92,11 @@ def run_scene_bench(kind: str, count: int, out, methods=("npsr", "dpsr_denoise",
     OUT/scenes.md and returns the rows. ``npsr`` is the shipped scene model (or ``weights``);
     ``extra`` maps more row names to ready method objects."""
     from .evaluate import write_report
+    from .io import check_folder
     from .methods import make_method
     from .orientation import oriented_normals
     from .scene_data import TEST_SCENE_SEED0
+    out = check_folder(out, "`out`")  # before the scenes: a file in the way is refused at once
     k = SCENE_KINDS[kind]
     made = {name: make_method(name, weights, model="scene") for name in methods}
     made.update(extra or {})
@@ -113,7 +114,6 @@ def run_scene_bench(kind: str, count: int, out, methods=("npsr", "dpsr_denoise",
                    "seconds": time.perf_counter() - t, "points": len(points)}
             rows.append(row)
             print(" ".join(f"{key}={v:.4f}" if isinstance(v, float) else f"{key}={v}" for key, v in row.items()), flush=True)
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     lines = [",".join(SCENE_FIELDS)] + [",".join(str(r[f]) for f in SCENE_FIELDS) for r in rows]
     write_report(out, "scenes.csv", "\n".join(lines) + "\n")

@@ -22,7 +22,7 @@ from .denoise import denoise
 from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs, shared_neighbours
-from .io import temp_name_glob, write_atomic
+from .io import check_folder, temp_name_glob, write_atomic
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .occupancy import narrow_thin
@@ -613,9 +613,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
 
     ``stop_at`` ends this process after that step (checkpointed), as an interruption would.
     """
-    out = Path(cfg.out)
-    if out.exists() and not out.is_dir():
-        raise NpsrError(f"out {out} is a file, not a folder")
+    out = check_folder(cfg.out, "out")
+    check_folder(cfg.cache, "cache")
     rank, world = rank_and_world()
     if cfg.batch % world or (cfg.fine_resolution and cfg.fine_batch % world):
         raise NpsrError(f"batch {cfg.batch} (and fine_batch {cfg.fine_batch} with a fine_resolution) must be a "

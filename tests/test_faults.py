@@ -351,6 +351,15 @@ FAULTS = [
     ("evaluate-resolution-7", "evaluate {d}/meshes --resolution 7 --out {d}/ev", "multiple of 8", {}),
     ("evaluate-resolution-12", "evaluate {d}/meshes --resolution 12 --out {d}/ev", "multiple of 8", {}),
     ("bench-resolution-7", "bench {d}/meshes --resolution 7 --out {d}/be", "multiple of 8", {}),
+    ("evaluate-no-meshes", "evaluate {d}/no_meshes --resolution 32 --out {d}/ev", "no shape files", {}),
+    ("bench-no-meshes", "bench {d}/no_meshes --resolution 32 --points 500 --out {d}/be", "no shape files", {}),
+    ("evaluate-out-is-a-file", "evaluate {d}/meshes --resolution 32 --out {d}/c.npz", "--out", {}),
+    ("bench-out-is-a-file", "bench {d}/meshes --resolution 32 --points 500 --out {d}/c.npz", "--out", {}),
+    ("bench-scenes-out-is-a-file", "bench --scenes street --limit 1 --out {d}/c.npz", "--out", {}),
+    ("bench-out-under-a-file", "bench {d}/meshes --resolution 32 --points 500 --out {d}/c.npz/be", "--out", {}),
+    ("train-out-under-a-file", "train --set out={d}/c.npz/run --set cache={d}/cache", "c.npz is a file", {}),
+    ("train-cache-is-a-file", "train --set out={d}/run_x --set cache={d}/c.npz", "cache", {}),
+    ("demo-out-dir-under-a-file", "demo --out-dir {d}/c.npz/demo", "c.npz is a file", {}),
 ]
 
 
@@ -412,6 +421,8 @@ def faults_dir(tmp_path_factory, tiny_weights):
     _checkpoint(d, "ck_adam", edit=lambda m: m.pop("adam_steps"))
     _checkpoint(d, "ck_nan", nan=True)
     (d / "meshes").mkdir()
+    (d / "no_meshes").mkdir()
+    (d / "no_meshes" / "notes.txt").write_text("no shape here\n")
     trimesh.creation.icosphere(subdivisions=1).export(d / "meshes" / "s.obj")
     ro = d / "readonly"
     ro.mkdir()

@@ -1,7 +1,8 @@
 """Atomic writes: ``write_atomic`` puts bytes in a temporary file beside the target
 (``.NAME.npsr-XXXXXXXX.tmp``, ``TMP_TAG`` / ``temp_name_glob``), flushes it to disk and renames it
 into place, so a reader sees the old file or the whole new one; ``check_writable`` refuses, before
-any work, a path that could not be written. Depends on no other ``npsr.io`` module.
+any work, a path that could not be written, and ``check_folder`` a folder that a file stands in the
+way of. Depends on no other ``npsr.io`` module.
 """
 from __future__ import annotations
 
@@ -45,6 +46,18 @@ def check_writable(path: str | Path, what: str = "output") -> Path:
         raise NpsrError(f"cannot write {what} {path}: {e.strerror}") from None
     os.close(fd)
     _unlink(tmp)
+    return path
+
+
+def check_folder(path: str | Path, what: str = "folder") -> Path:
+    """Refuse, before any work, a folder that could not be made or used: a file in its place or in the
+    place of one of its parents. A missing folder is fine (it is made when the work writes)."""
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise NpsrError(f"{what} {path} is not a folder" + ("" if p == path else f": {p} is a file"))
+            break
     return path
 
 
