@@ -258,7 +258,7 @@ def _evaluate(a: argparse.Namespace) -> int:
 
 def _bench(a: argparse.Namespace) -> int:
     from .bench import run_bench
-    from .checks import check_count, check_resolution
+    from .checks import check_count, check_number, check_resolution
     if (a.folder is None) == (a.scenes is None):
         raise NpsrError("give a FOLDER of meshes, or --scenes street|room for generated scenes (not both)")
     if a.scenes is not None:
@@ -271,10 +271,15 @@ def _bench(a: argparse.Namespace) -> int:
         from .scene_bench import run_scene_bench, scene_table
         print(scene_table(run_scene_bench(a.scenes, count, a.out, a.method, a.weights), a.scenes))
         return 0
-    if any(p < 10 for p in a.points) or any(not 0 <= x < 1 for x in a.noise + a.outliers):
-        raise NpsrError("--points must be >= 10; --noise and --outliers must be in [0, 1)")
-    if any(not 0 <= v <= 64 for v in a.views) or any(not 1 <= d <= 1000 for d in a.density):
-        raise NpsrError("--views must be in 0..64 and --density in [1, 1000]")
+    for p in a.points:  # each value checked before any shape is read, the error naming its flag
+        check_count("--points", p, 10, 10 ** 7)
+    for name, values in (("--noise", a.noise), ("--outliers", a.outliers)):
+        for x in values:
+            check_number(name, x, 0.0, 1.0, high_open=True)
+    for v in a.views:
+        check_count("--views", v, 0, 64)
+    for d in a.density:
+        check_number("--density", d, 1.0, 1000.0)
     for r in a.resolution:
         check_resolution(r, name="--resolution")
     if a.limit is not None:

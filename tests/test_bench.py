@@ -207,4 +207,4 @@ def test_conditions_with_holes_and_uneven_density(tmp_path, capsys):
     for bad in (["--views", "-1"], ["--density", "0.5"], ["--density", "nan"]):
         capsys.readouterr()
         assert main(["bench", str(data), "--out", str(out), "--points", "400", *bad]) == 2
-        assert "--views" in capsys.readouterr().err
+        assert bad[0] in capsys.readouterr().err
