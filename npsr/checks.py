@@ -152,10 +152,11 @@ def check_memory(need: int, what: str, budget: float | None = None, way_out: str
 
 def check_resolution(resolution, width: int | None = None, proj_hidden: int | None = None, in_channels: int | None = None,
                      budget: float | None = None, autograd: bool = False, batch: int = 1, points: int = 0,
-                     parameters: int = 0, name: str = "`resolution`") -> int:
+                     parameters: int = 0, name: str = "`resolution`", suggest_windows: bool = True) -> int:
     """A positive multiple of 8 (at most ``MAX_RESOLUTION``) whose grid, with ``points`` points and a model
     of ``parameters`` parameters, fits in the memory budget (GiB; see ``memory_budget``). The model's
-    sizes default to ``FNOConfig``'s (the shipped architecture)."""
+    sizes default to ``FNOConfig``'s (the shipped architecture). Over the budget, the error names the
+    largest ``name`` that fits, and with ``suggest_windows`` (one grid of inference) ``voxel_size`` too."""
     if width is None or proj_hidden is None or in_channels is None:
         from .model import FNOConfig
         c = FNOConfig()
@@ -179,11 +180,11 @@ def check_resolution(resolution, width: int | None = None, proj_hidden: int | No
         q = min(q + 16, r - 8)  # the cube root is exact up to round-off: step down to the largest that fits
         while q >= 8 and est(q) > have:
             q -= 8
-        way_out = (f"use `resolution` {q} or lower" if q >= 8 else "use fewer points" if points and est(0) > have
+        way_out = (f"use {name} {q} or lower" if q >= 8 else "use fewer points" if points and est(0) > have
                    else "free some memory")
         what = f"{name} {r}" + (f" with {points} points" if points else "")
         raise NpsrError(f"{what} needs about {need / 2**30:.1f} GiB but the budget is {have / 2**30:.1f} GiB "
-                        f"({src}); {way_out}, or `voxel_size` to reconstruct in windows")
+                        f"({src}); {way_out}" + (", or `voxel_size` to reconstruct in windows" if suggest_windows else ""))
     return r
 
 

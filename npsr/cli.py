@@ -68,7 +68,8 @@ def _check_options(a: argparse.Namespace) -> None:
         check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--resolution")
         return
     check_number("--voxel-size", a.voxel_size, 0.0, low_open=True)
-    check_resolution(a.window, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--window")
+    check_resolution(a.window, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--window",
+                     suggest_windows=False)
     check_count("--overlap", a.overlap, 2, a.window // 2)
     if a.overlap % 2:
         raise NpsrError(f"--overlap must be even, got {a.overlap}")

@@ -623,10 +623,11 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     torch.manual_seed(cfg.seed)
     m = cfg.model
     check_resolution(cfg.resolution, m.width, m.proj_hidden, m.in_channels, autograd=True, batch=cfg.batch,
-                     parameters=m.parameter_count(), name="resolution")
+                     parameters=m.parameter_count(), name="resolution", suggest_windows=False)
     if cfg.fine_resolution:
         check_resolution(cfg.fine_resolution, m.width, m.proj_hidden, m.in_channels, autograd=True,
-                         batch=cfg.fine_batch, parameters=m.parameter_count(), name="fine_resolution")
+                         batch=cfg.fine_batch, parameters=m.parameter_count(), name="fine_resolution",
+                         suggest_windows=False)
     mesh_names = [name for name, _ in read_mesh_list(cfg.meshes, cfg.mesh_root)] if cfg.meshes else []
     val_names = [name for name, _ in read_mesh_list(cfg.val_meshes, cfg.mesh_root, licences=False, kind="validation")
                  ] if cfg.val_meshes else []

@@ -143,7 +143,7 @@ def plan_windows(points: np.ndarray, voxel_size: float, window: int, overlap: in
     """Check a windowed run of the (N, 3) ``points`` (input units) and say what it will cost; every
     refusal is an NpsrError that names the flag, the numbers and a setting that works."""
     check_number("`voxel_size`", voxel_size, 0.0, low_open=True)
-    check_resolution(window, 0, 0, 1, budget=budget, name="`window`")
+    check_resolution(window, 0, 0, 1, budget=budget, name="`window`", suggest_windows=False)
     check_count("`overlap`", overlap, 2, window // 2)
     if overlap % 2:
         raise NpsrError(f"`overlap` must be even and between 2 and window / 2 = {window // 2}, got {overlap}")

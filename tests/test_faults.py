@@ -243,6 +243,7 @@ FAULTS = [
     ("window-0", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 0", "--window", {}),
     ("window-20", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 20", "--window", {}),
     ("window-huge", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 99999999999999999992", "--window", {}),
+    ("window-over-budget", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 512 --max-memory 1", "use --window", {}),
     ("overlap-odd", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 32 --overlap 3", "--overlap", {}),
     ("overlap-too-big", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 32 --overlap 24", "--overlap", {}),
     ("overlap-0", "reconstruct {ok} -o {o} --voxel-size 0.05 --window 32 --overlap 0", "--overlap", {}),
@@ -330,6 +331,8 @@ FAULTS = [
                        ("model.extent=0", "model.extent"), ("model.input_kind=bogus", "model.input_kind"),
                        ("model.dropout=1.5", "model.dropout"), ("clean_prob=2", "clean_prob"), ("threads=0", "threads"),
                        ("model=5", "model"), ("steps.x=1", "steps.x"), ("model.sigma=1e6", "model.sigma")]],
+    ("train-resolution-over-budget", "train --set out={d}/run_x --set cache={d}/cache --set resolution=256",
+     "use resolution", {"NPSR_MEMORY_BUDGET": "2"}),
     ("train-too-big-for-memory", "train --set out={d}/run_x --set cache={d}/cache --set model.modes=60 "
      "--set model.width=1000", "needs about", {}),
     ("train-config-a-list", "train --config {d}/list.json", "config", {}),
@@ -461,6 +464,21 @@ def test_a_fault_gives_one_error_line_and_exit_2(case, faults_dir, tiny_weights,
     assert not out.exists() and not list(tmp_path.glob("*.stl"))
     assert sorted(p.name for p in d.iterdir()) == before, name  # nothing made: no output, no demo folder
     assert not _temp_leftovers(d, tmp_path), name
+
+
+@pytest.mark.parametrize("argv", [["reconstruct", "{c}", "-o", "{d}/o.ply", "--voxel-size", "0.05", "--window", "512"],
+                                  ["train", "--set", "out={d}/run", "--set", "resolution=256"],
+                                  ["train", "--set", "out={d}/run", "--set", "fine_resolution=256"]])
+def test_a_grid_over_budget_names_its_own_way_out(argv, tmp_path, monkeypatch, capsys):
+    """A window or a training grid over the budget is cut by its own option; windows are no way out there."""
+    p, n = sphere_cloud(100)
+    np.savez(tmp_path / "c.npz", points=p, normals=n)
+    monkeypatch.setenv("NPSR_MEMORY_BUDGET", "2")
+    assert main([a.format(c=tmp_path / "c.npz", d=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    option = argv[-2] if argv[0] == "reconstruct" else argv[-1].split("=")[0]
+    assert f"use {option} " in err and "voxel-size" not in err and "voxel_size" not in err, err
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["c.npz"]
 
 
 def test_training_into_an_existing_folder_keeps_files_it_did_not_make(tmp_path, train_cache, capsys):
