@@ -39,9 +39,23 @@ def _viewpoint(text: str | None):
     return view
 
 
+# options of one grid and of windows (--voxel-size), with their defaults and why they do not apply on the other path
+GRID_OPTIONS = {"resolution": (128, "with --voxel-size each window is --window voxels"),
+                "threshold": (THRESHOLDS[0], "with --voxel-size one level is chosen over all the windows")}
+WINDOW_OPTIONS = {"window": (96, "it sizes the windows of a scene"), "overlap": (32, "it is the overlap of a scene's windows")}
+
+
 def _check_options(a: argparse.Namespace) -> None:
     """Every value of ``reconstruct`` checked before any work, each error naming its flag."""
     from .checks import check_count, check_number, check_resolution, memory_budget
+    scene = a.voxel_size is not None
+    for name, (_, why) in (GRID_OPTIONS if scene else WINDOW_OPTIONS).items():
+        if getattr(a, name) is not None:  # given, but not read on this path
+            raise NpsrError(f"--{name} does not apply: {why}; drop --{name}" if scene else
+                            f"--{name} does not apply without --voxel-size ({why}): add --voxel-size, or drop --{name}")
+    for name, (default, _) in (GRID_OPTIONS | WINDOW_OPTIONS).items():
+        if getattr(a, name) is None:
+            setattr(a, name, default)
     check_count("--samples", a.samples, 1, 10 ** 8)
     check_count("--k", a.k, 3, 1000)
     if a.threads != "auto":
@@ -322,15 +336,16 @@ def build_parser() -> argparse.ArgumentParser:
                                    "area with face normals). Out: PLY, OBJ, STL, OFF, GLB.")
     r.add_argument("input")
     r.add_argument("-o", "--output", required=True)
-    r.add_argument("--resolution", type=int, default=128, help="grid size, a positive multiple of 8 (default 128)")
+    r.add_argument("--resolution", type=int, help="grid size, a positive multiple of 8 (default 128; not with --voxel-size)")
     r.add_argument("--weights", help="safetensors weights (default: the shipped model that --model names)")
     r.add_argument("--model", choices=["object", "scene"],
                    help="the shipped model: object (closed objects; the default without --voxel-size) or scene "
                         "(trained on windows of LiDAR scans; the default with --voxel-size)")
     r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
     r.add_argument("--method", choices=GRID_METHODS, default="npsr", help="dpsr: the classical spectral Poisson solver")
-    r.add_argument("--threshold", choices=THRESHOLDS, default=THRESHOLDS[0],
-                   help="where to cut the field: through the input points (default), Otsu (the paper), 0.5, the mean")
+    r.add_argument("--threshold", choices=THRESHOLDS,
+                   help="where to cut the field: through the input points (default), Otsu (the paper), 0.5, the mean "
+                        "(one grid only)")
     r.add_argument("--denoise", type=int, metavar="N",
                    help="passes moving each point along its normal towards its neighbours' surface before "
                         "reconstructing (default: 3 for npsr, 0 for dpsr; 0 turns it off)")
@@ -356,8 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "points' tangent planes, at most a voxel)")
     r.add_argument("--voxel-size", type=float, metavar="S",
                    help="reconstruct a scene in overlapping windows of voxels of edge S (input units)")
-    r.add_argument("--window", type=int, default=96, help="voxels per window edge with --voxel-size (default 96)")
-    r.add_argument("--overlap", type=int, default=32, help="voxels shared by neighbouring windows (default 32)")
+    r.add_argument("--window", type=int, help="voxels per window edge with --voxel-size (default 96)")
+    r.add_argument("--overlap", type=int, help="voxels shared by neighbouring windows with --voxel-size (default 32)")
     r.add_argument("--trim", type=float, metavar="VOXELS",
                    help="drop faces farther than this many voxels from every point (an open mesh of the scanned surfaces)")
     r.add_argument("--threads", type=_thread_count, default="auto",
