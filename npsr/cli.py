@@ -114,9 +114,6 @@ def _reconstruct(a: argparse.Namespace) -> int:
     if a.voxel_size is None:  # a scene's model loads after its pre-flight, which needs the points
         method = _method(a)
         method.check_grid(a.resolution)
-    elif a.weights:  # ... but its file is checked now, from its header: a bad one is refused before the reading
-        from .weights import read_config
-        read_config(a.weights)
     # before reading, the point count is guessed from the file's size (about 24 bytes a point)
     guess = Path(a.input).stat().st_size // 24 if Path(a.input).is_file() else 0
     show = show_progress(a.progress, expected_seconds(guess, a.resolution, a.estimate_normals))

@@ -485,25 +485,6 @@ def test_a_grid_over_budget_names_its_own_way_out(argv, tmp_path, monkeypatch, c
     assert sorted(q.name for q in tmp_path.iterdir()) == ["c.npz"]
 
 
-def test_scene_weights_are_checked_before_the_cloud_is_read(tmp_path, monkeypatch, capsys):
-    """With --voxel-size the model loads after the pre-flight, but a bad --weights file is refused first."""
-    import npsr.io
-    p, n = sphere_cloud(100)
-    np.savez(tmp_path / "c.npz", points=p, normals=n)
-    (tmp_path / "w.safetensors").write_bytes(b"\0" * 64)
-
-    def never(*args, **kw):
-        raise AssertionError("the cloud was read before the weights were checked")
-    monkeypatch.setattr(npsr.io, "read_cloud_file", never)
-    for weights, words in [(tmp_path / "none.safetensors", "not found"), (tmp_path / "w.safetensors", "not a valid")]:
-        argv = ["reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "o.ply"), "--voxel-size", "0.05",
-                "--weights", str(weights)]
-        assert main(argv) == 2
-        err = capsys.readouterr().err
-        assert err.startswith("npsr: error: ") and words in err and err.count("\n") == 1, err
-    assert not (tmp_path / "o.ply").exists()
-
-
 def test_training_into_an_existing_folder_keeps_files_it_did_not_make(tmp_path, train_cache, capsys):
     cfg = _cfg(tmp_path, "run", train_cache, steps=1)
     out = tmp_path / "run"
