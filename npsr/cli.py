@@ -445,7 +445,8 @@ def build_parser() -> argparse.ArgumentParser:
 FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overlap", "trim": "--trim",
          "resolution": "--resolution", "max_memory": "--max-memory", "estimate_normals": "--estimate-normals",
          "orient": "--orient", "estimator": "--estimator",
-         "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out"}
+         "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out",
+         "weights": "--weights"}
 
 
 def _flags(message: str) -> str:

@@ -230,12 +230,13 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
     """Score ``methods`` on every usable shape of ``folder`` (at most ``limit`` shapes scored);
     rows go to ``out/results.csv`` (resumable), the means to ``out/summary.md``."""
     from .checks import check_resolution
-    from .methods import check_method, make_method
+    from .methods import check_method, check_weights_read, make_method
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     for r in resolutions:  # a bad grid would score every shape as a failure
         check_resolution(r)
     for m in methods:  # a missing Open3D would score every shape as a failure
         check_method(m)
+    check_weights_read(methods, weights)
     paths = find_meshes(folder, voxels)  # first: a bad folder writes nothing
     if not paths:
         raise NpsrError(f"no shape files under {folder} (looked for {', '.join(shape_formats(voxels))})")

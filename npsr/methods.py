@@ -79,6 +79,15 @@ METHODS = {
 GRID_METHODS = ("npsr", "dpsr")  # FieldMethods: what ``npsr reconstruct`` (single grids and scenes) offers
 SCENE_METHODS = (*GRID_METHODS, "dpsr_denoise", "spsr", "spsr_trim0.05")  # what ``npsr bench --scenes`` runs
 OPEN3D_METHODS = frozenset({"spsr", "spsr_trim0.05", "bpa", "o3d_recipe"})  # need the extra npsr[open3d]
+WEIGHTED_METHODS = frozenset({"npsr", "dpsr_denoise", "dpsr_twin", "npsr_unoriented", "npsr_unoriented_pca"})  # read --weights
+
+
+def check_weights_read(methods, weights) -> None:
+    """Refuse, before any work, ``weights`` that none of ``methods`` reads (they would be ignored)."""
+    from .errors import NpsrError
+    if weights is not None and not WEIGHTED_METHODS & set(methods):
+        raise NpsrError(f"none of the methods {', '.join(methods)} reads `weights` (only "
+                        f"{', '.join(m for m in METHODS if m in WEIGHTED_METHODS)} do): drop `weights`")
 
 
 def check_method(name: str) -> None:

@@ -93,10 +93,11 @@ def run_scene_bench(kind: str, count: int, out, methods=("npsr", "dpsr_denoise",
     ``extra`` maps more row names to ready method objects."""
     from .evaluate import write_report
     from .io import check_folder
-    from .methods import make_method
+    from .methods import check_weights_read, make_method
     from .orientation import oriented_normals
     from .scene_data import TEST_SCENE_SEED0
     out = check_folder(out, "`out`")  # before the scenes: a file in the way is refused at once
+    check_weights_read(methods, weights)
     k = SCENE_KINDS[kind]
     made = {name: make_method(name, weights, model="scene") for name in methods}
     made.update(extra or {})

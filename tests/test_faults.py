@@ -366,6 +366,11 @@ FAULTS = [
     ("bench-noise-nan", "bench {d}/meshes --resolution 32 --points 500 --noise nan --out {d}/be", "--noise must", {}),
     ("bench-outliers-1", "bench {d}/meshes --resolution 32 --points 500 --outliers 1 --out {d}/be", "--outliers must", {}),
     ("bench-density-0.5", "bench {d}/meshes --resolution 32 --points 500 --density 0.5 --out {d}/be", "--density must", {}),
+    ("evaluate-weights-unread", "evaluate {d}/meshes --resolution 32 --method dpsr --weights {d}/none.safetensors "
+     "--out {d}/ev", "--weights", {}),
+    ("bench-weights-unread", "bench {d}/meshes --resolution 32 --points 500 --method dpsr --weights {w} --out {d}/be",
+     "--weights", {}),
+    ("bench-scenes-weights-unread", "bench --scenes room --limit 1 --method dpsr --weights {w} --out {d}/be", "--weights", {}),
     ("bench-scenes-out-is-a-file", "bench --scenes street --limit 1 --out {d}/c.npz", "--out", {}),
     ("bench-out-under-a-file", "bench {d}/meshes --resolution 32 --points 500 --out {d}/c.npz/be", "--out", {}),
     ("train-out-under-a-file", "train --set out={d}/c.npz/run --set cache={d}/cache", "c.npz is a file", {}),
