@@ -260,9 +260,20 @@ def _train(a: argparse.Namespace) -> int:
     return 0
 
 
+def _once_each(a: argparse.Namespace, names: tuple[str, ...]) -> None:
+    """Refuse a value given twice to one of the list options ``names``: each would be scored twice, and
+    the summary would count every shape once for each repeat."""
+    for name in names:
+        values = getattr(a, name)
+        twice = next((v for i, v in enumerate(values) if v in values[:i]), None)
+        if twice is not None:
+            raise NpsrError(f"--{name} lists {twice:g} twice" if isinstance(twice, float) else f"--{name} lists {twice} twice")
+
+
 def _evaluate(a: argparse.Namespace) -> int:
     from .checks import check_count, check_resolution
     from .evaluate import run_evaluation
+    _once_each(a, ("method", "resolution"))
     for r in a.resolution:
         check_resolution(r, name="--resolution")
     if a.limit is not None:
@@ -276,6 +287,8 @@ def _bench(a: argparse.Namespace) -> int:
     from .checks import check_count, check_number, check_resolution
     if (a.folder is None) == (a.scenes is None):
         raise NpsrError("give a FOLDER of meshes, or --scenes street|room for generated scenes (not both)")
+    _once_each(a, ("method",) if a.scenes is not None else ("method", "resolution", "points", "noise", "outliers",
+                                                             "views", "density"))
     if a.scenes is not None:
         from .methods import SCENE_METHODS, check_method
         for m in a.method:
