@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .data import load_records, prepare_generated
+from .io import check_folder, write_atomic
 from .model import FNO3d, FNOConfig
 from .train import VAL_SEED0, TrainConfig, cache_resolutions, score_field, train, val_fields, validate
 from .weights import load_model
@@ -75,9 +76,9 @@ def run_ablations(out: str | Path, steps: int = 300, cache: str = "cache", only:
                   overrides: list[str] | None = None) -> Path:
     """Train (or reuse) every variant, score them, write ``OUT/ablations.md``; ``overrides`` are
     ``key=value`` changes to the base recipe (``TrainConfig.override``)."""
-    out = Path(out)
+    out = check_folder(out, "`out`")
+    base = base_config(out / "base", steps, cache).override(overrides or [])  # checked before the folder is made
     out.mkdir(parents=True, exist_ok=True)
-    base = base_config(out / "base", steps, cache).override(overrides or [])
     table = variants(base)
     rows = []
     val = None
@@ -107,6 +108,6 @@ def run_ablations(out: str | Path, steps: int = 300, cache: str = "cache", only:
                      f"{s['val_f_64']:.3f} |")
     lines += ["", "Table 7 (threshold, base model, 64³):", "", "| threshold | CD-L1 | F@1% |", "|---|---|---|"]
     lines += [f"| {k} | {cd:.4f} | {f:.3f} |" for k, (cd, f) in thr.items()]
-    (out / "ablations.md").write_text("\n".join(lines) + "\n")
+    write_atomic(out / "ablations.md", ("\n".join(lines) + "\n").encode())
     print("\n".join(lines))
     return out / "ablations.md"

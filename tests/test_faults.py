@@ -377,6 +377,8 @@ FAULTS = [
     ("bench-noise-twice", "bench {d}/meshes --resolution 32 --points 500 --noise 0 0.0 --method dpsr --out {d}/be",
      "--noise", {}),
     ("bench-scenes-method-twice", "bench --scenes room --limit 1 --method dpsr dpsr --out {d}/be", "--method", {}),
+    ("ablate-set-typo", "ablate --out {d}/abl --cache {d}/cache --set stepz=3", "stepz", {}),
+    ("ablate-out-is-a-file", "ablate --out {d}/c.npz --cache {d}/cache", "--out", {}),
     ("bench-scenes-out-is-a-file", "bench --scenes street --limit 1 --out {d}/c.npz", "--out", {}),
     ("bench-out-under-a-file", "bench {d}/meshes --resolution 32 --points 500 --out {d}/c.npz/be", "--out", {}),
     ("train-out-under-a-file", "train --set out={d}/c.npz/run --set cache={d}/cache", "c.npz is a file", {}),
