@@ -43,6 +43,9 @@ def _viewpoint(text: str | None):
 GRID_OPTIONS = {"resolution": (128, "with --voxel-size each window is --window voxels"),
                 "threshold": (THRESHOLDS[0], "with --voxel-size one level is chosen over all the windows")}
 WINDOW_OPTIONS = {"window": (96, "it sizes the windows of a scene"), "overlap": (32, "it is the overlap of a scene's windows")}
+# options of --estimate-normals, with their defaults: refused without it, as --viewpoint is
+ESTIMATE_OPTIONS = {"k": (16, "sets the neighbours"), "orient": (ORIENT_METHODS[0], "orients"),
+                    "estimator": (NORMAL_ESTIMATORS[0], "sets the directions of")}
 
 
 def _check_options(a: argparse.Namespace) -> None:
@@ -53,7 +56,10 @@ def _check_options(a: argparse.Namespace) -> None:
         if getattr(a, name) is not None:  # given, but not read on this path
             raise NpsrError(f"--{name} does not apply: {why}; drop --{name}" if scene else
                             f"--{name} does not apply without --voxel-size ({why}): add --voxel-size, or drop --{name}")
-    for name, (default, _) in (GRID_OPTIONS | WINDOW_OPTIONS).items():
+    for name, (_, what) in ESTIMATE_OPTIONS.items():
+        if getattr(a, name) is not None and not a.estimate_normals:
+            raise NpsrError(f"--{name} {what} estimated normals: add --estimate-normals, or drop --{name}")
+    for name, (default, _) in (GRID_OPTIONS | WINDOW_OPTIONS | ESTIMATE_OPTIONS).items():
         if getattr(a, name) is None:
             setattr(a, name, default)
     check_count("--samples", a.samples, 1, 10 ** 8)
@@ -362,15 +368,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--estimate-normals", action="store_true",
                    help="estimate normals by kNN PCA and orient them (towards --viewpoint, the file's sensor, or by "
                         "--orient); normals in the file are ignored")
-    r.add_argument("--orient", choices=ORIENT_METHODS, default="views",
+    r.add_argument("--orient", choices=ORIENT_METHODS,
                    help="how estimated normals of an object are oriented without a sensor: views (default: virtual "
                         "views from all round, for closed objects) or propagation (along the neighbour graph); "
                         "scenes are always propagated")
-    r.add_argument("--estimator", choices=NORMAL_ESTIMATORS, default=NORMAL_ESTIMATORS[0],
+    r.add_argument("--estimator", choices=NORMAL_ESTIMATORS,
                    help="directions of an object's estimated normals: learned (default: the shipped normal model, "
                         "docs/model_card_normals.md) or pca (the plane of the --k nearest points); scenes use pca")
     r.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position to orient estimated normals towards")
-    r.add_argument("--k", type=int, default=16, help="neighbours for normal estimation (default 16)")
+    r.add_argument("--k", type=int, help="neighbours for normal estimation with --estimate-normals (default 16)")
     r.add_argument("--samples", type=int, default=MESH_SAMPLES, metavar="N",
                    help=f"points drawn by area from a mesh input (default {MESH_SAMPLES})")
     r.add_argument("--keep-orientation", action="store_true",
