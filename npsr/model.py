@@ -50,7 +50,7 @@ class FNOConfig:
     area_k: int = 0                 # > 0: each normal weighs the area its point stands for (features.point_areas, k neighbours)
     area_far: float = 9.0           # ... and a point whose area is over this x the median is a stray (0: no such test)
     block: str = "fourier"          # "fourier" (paper) or "conv3d" (3x3x3 periodic convolutions, Table 6)
-    extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box
+    extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box (0.1 to 1)
     residual: bool = False          # output 0.5 + a * (DPSR channel) + network: the network learns a correction
     high_modes: int = 0             # frequencies up to +-high_modes also mixed, by a rank-``rank`` weight (0: none)
     rank: int = 0                   # rank of that low-rank (CP) weight
@@ -66,7 +66,7 @@ class FNOConfig:
             "input_kind": ("str", ("divergence", "normals", "indicator")), "dpsr_channel": ("bool",),
             "coords": ("bool",), "sigma": ("float", 0.0, 0.25), "sigma_voxels": ("float", 0.0, 64.0),
             "sigma_noise": ("float", 0.0, 100.0), "area_k": ("int", 0, 64), "area_far": ("float", 0.0, 1e6), "block": ("str", ("fourier", "conv3d")),
-            "extent": ("float", 0.0, 1.0, True), "residual": ("bool",), "high_modes": ("int", 0, 64),
+            "extent": ("float", 0.1, 1.0), "residual": ("bool",), "high_modes": ("int", 0, 64),
             "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",),
             "local_blur": ("int", 0, 8), "cloud": ("bool",), "cloud_gate": ("bool",)}
 

@@ -318,6 +318,7 @@ FAULTS = [
     ("weights-extent-5", "reconstruct {ok} -o {o} --weights {d}/w_e5.safetensors", "extent", {}),
     ("weights-extent-negative", "reconstruct {ok} -o {o} --weights {d}/w_eneg.safetensors", "extent", {}),
     ("weights-extent-nan", "reconstruct {ok} -o {o} --weights {d}/w_enan.safetensors", "extent", {}),
+    ("weights-extent-tiny", "reconstruct {ok} -o {o} --weights {d}/w_etiny.safetensors", "extent", {}),
     ("weights-sigma-1e6", "reconstruct {ok} -o {o} --weights {d}/w_s1e6.safetensors", "sigma", {}),
     ("weights-sigma-negative", "reconstruct {ok} -o {o} --weights {d}/w_sneg.safetensors", "sigma", {}),
     ("weights-sigma-nan", "reconstruct {ok} -o {o} --weights {d}/w_snan.safetensors", "sigma", {}),
@@ -429,7 +430,7 @@ def faults_dir(tmp_path_factory, tiny_weights):
     (d / "odd.bin").write_bytes(b"\0" * 100)
     for name, change in [("kind", {"input_kind": "bogus"}), ("wneg", {"width": -3}), ("whuge", {"width": 10 ** 9}),
                          ("mhuge", {"modes": 10 ** 6}), ("m40", {"modes": 40}), ("e0", {"extent": 0}), ("e5", {"extent": 5}),
-                         ("eneg", {"extent": -0.8}), ("enan", {"extent": float("nan")}), ("s1e6", {"sigma": 1e6}),
+                         ("eneg", {"extent": -0.8}), ("enan", {"extent": float("nan")}), ("etiny", {"extent": 1e-300}), ("s1e6", {"sigma": 1e6}),
                          ("sneg", {"sigma": -1}), ("snan", {"sigma": float("nan")}), ("drop", {"dropout": 2}),
                          ("s0", {"sigma": 0.0, "sigma_voxels": 0.0, "sigma_noise": 0.0}), ("block", {"block": "mlp"})]:
         _weights_with(d, f"w_{name}.safetensors", change)
