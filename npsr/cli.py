@@ -357,7 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--model", choices=["object", "scene"],
                    help="the shipped model: object (closed objects; the default without --voxel-size) or scene "
                         "(trained on windows of LiDAR scans; the default with --voxel-size)")
-    r.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
+    r.add_argument("--device", choices=["cpu", "cuda"],
+                   help="default for npsr: cuda if available, else cpu; --method dpsr runs on the cpu unless this says cuda")
     r.add_argument("--method", choices=GRID_METHODS, default="npsr", help="dpsr: the classical spectral Poisson solver")
     r.add_argument("--threshold", choices=THRESHOLDS,
                    help="where to cut the field: through the input points (default), Otsu (the paper), 0.5, the mean "

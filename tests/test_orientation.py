@@ -178,6 +178,15 @@ def test_obj_with_tabs_after_its_keywords(tmp_path):
     assert np.allclose(q, p) and np.allclose(m, p)
 
 
+def test_obj_with_too_few_vn_lines_says_so(tmp_path):
+    p = _sphere(200)
+    (tmp_path / "f.obj").write_text("".join(f"v {a} {b} {c}\n" for a, b, c in p) +
+                                    "".join(f"vn {a} {b} {c}\n" for a, b, c in p[:50]))
+    with pytest.warns(UserWarning, match="50 vn lines for 200 vertices"):
+        q, m = read_cloud(tmp_path / "f.obj")
+    assert len(q) == 200 and m is None
+
+
 def test_api_takes_trimesh_and_open3d_objects():
     mesh = trimesh.creation.icosphere(2, radius=0.4)
     p, n = cloud_of(mesh, samples=3000)

@@ -89,7 +89,11 @@ def _obj_normals(path: Path, count: int) -> np.ndarray | None:
         a = np.array(vn, dtype=np.float64)
     except ValueError:
         raise NpsrError(f"cannot read {path}: malformed vn line") from None
-    return a if a.shape == (count, 3) else None
+    if len(a) and a.shape != (count, 3):
+        warnings.warn(f"{path} has {len(a)} vn lines for {count} vertices, so its normals are not read "
+                      "(one vn line a vertex)", stacklevel=2)
+        return None
+    return a if len(a) else None
 
 
 def _scene_geometry(scene, name: str):
