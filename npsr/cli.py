@@ -44,7 +44,7 @@ GRID_OPTIONS = {"resolution": (128, "with --voxel-size each window is --window v
                 "threshold": (THRESHOLDS[0], "with --voxel-size one level is chosen over all the windows")}
 WINDOW_OPTIONS = {"window": (96, "it sizes the windows of a scene"), "overlap": (32, "it is the overlap of a scene's windows")}
 # options of --estimate-normals, with their defaults: refused without it, as --viewpoint is
-ESTIMATE_OPTIONS = {"k": (16, "sets the neighbours"), "orient": (ORIENT_METHODS[0], "orients"),
+ESTIMATE_OPTIONS = {"k": (16, "sets the neighbours of"), "orient": (ORIENT_METHODS[0], "orients"),
                     "estimator": (NORMAL_ESTIMATORS[0], "sets the directions of")}
 
 

@@ -279,7 +279,7 @@ FAULTS = [
     ("denoise-1000", "reconstruct {ok} -o {o} --denoise 1000", "--denoise", {}),
     ("viewpoint-2-numbers", "reconstruct {ok} -o {o} --estimate-normals --viewpoint 1,2", "--viewpoint", {}),
     ("viewpoint-nan", "reconstruct {ok} -o {o} --estimate-normals --viewpoint 1,2,nan", "--viewpoint", {}),
-    ("k-without-estimate", "reconstruct {ok} -o {o} --k 32", "add --estimate-normals", {}),
+    ("k-without-estimate", "reconstruct {ok} -o {o} --k 32", "--k sets the neighbours of estimated normals", {}),
     ("orient-without-estimate", "reconstruct {ok} -o {o} --orient propagation", "add --estimate-normals", {}),
     ("estimator-without-estimate", "reconstruct {ok} -o {o} --estimator pca", "add --estimate-normals", {}),
     ("viewpoint-without-estimate", "reconstruct {ok} -o {o} --viewpoint 0,0,0", "--estimate-normals", {}),
