@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, ORIENT_METHODS, THRESHOLDS
+from .defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, THRESHOLDS, WINDOW
 from .errors import NpsrError
 from .methods import GRID_METHODS, METHODS
 
@@ -40,11 +40,11 @@ def _viewpoint(text: str | None):
 
 
 # options of one grid and of windows (--voxel-size), with their defaults and why they do not apply on the other path
-GRID_OPTIONS = {"resolution": (128, "with --voxel-size each window is --window voxels"),
+GRID_OPTIONS = {"resolution": (RESOLUTION, "with --voxel-size each window is --window voxels"),
                 "threshold": (THRESHOLDS[0], "with --voxel-size one level is chosen over all the windows")}
-WINDOW_OPTIONS = {"window": (96, "it sizes the windows of a scene"), "overlap": (32, "it is the overlap of a scene's windows")}
+WINDOW_OPTIONS = {"window": (WINDOW, "it sizes the windows of a scene"), "overlap": (OVERLAP, "it is the overlap of a scene's windows")}
 # options of --estimate-normals, with their defaults: refused without it, as --viewpoint is
-ESTIMATE_OPTIONS = {"k": (16, "sets the neighbours of"), "orient": (ORIENT_METHODS[0], "orients"),
+ESTIMATE_OPTIONS = {"k": (NORMAL_K, "sets the neighbours of"), "orient": (ORIENT_METHODS[0], "orients"),
                     "estimator": (NORMAL_ESTIMATORS[0], "sets the directions of")}
 
 
@@ -352,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "area with face normals). Out: PLY, OBJ, STL, OFF, GLB.")
     r.add_argument("input")
     r.add_argument("-o", "--output", required=True)
-    r.add_argument("--resolution", type=int, help="grid size, a positive multiple of 8 (default 128; not with --voxel-size)")
+    r.add_argument("--resolution", type=int, help=f"grid size, a positive multiple of 8 (default {RESOLUTION}; not with --voxel-size)")
     r.add_argument("--weights", help="safetensors weights (default: the shipped model that --model names)")
     r.add_argument("--model", choices=["object", "scene"],
                    help="the shipped model: object (closed objects; the default without --voxel-size) or scene "
@@ -377,7 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="directions of an object's estimated normals: learned (default: the shipped normal model, "
                         "docs/model_card_normals.md) or pca (the plane of the --k nearest points); scenes use pca")
     r.add_argument("--viewpoint", metavar="X,Y,Z", help="sensor position to orient estimated normals towards")
-    r.add_argument("--k", type=int, help="neighbours for normal estimation with --estimate-normals (default 16)")
+    r.add_argument("--k", type=int, help=f"neighbours for normal estimation with --estimate-normals (default {NORMAL_K})")
     r.add_argument("--samples", type=int, default=MESH_SAMPLES, metavar="N",
                    help=f"points drawn by area from a mesh input (default {MESH_SAMPLES})")
     r.add_argument("--keep-orientation", action="store_true",
@@ -388,8 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "points' tangent planes, at most a voxel)")
     r.add_argument("--voxel-size", type=float, metavar="S",
                    help="reconstruct a scene in overlapping windows of voxels of edge S (input units)")
-    r.add_argument("--window", type=int, help="voxels per window edge with --voxel-size (default 96)")
-    r.add_argument("--overlap", type=int, help="voxels shared by neighbouring windows with --voxel-size (default 32)")
+    r.add_argument("--window", type=int, help=f"voxels per window edge with --voxel-size (default {WINDOW})")
+    r.add_argument("--overlap", type=int, help=f"voxels shared by neighbouring windows with --voxel-size (default {OVERLAP})")
     r.add_argument("--trim", type=float, metavar="VOXELS",
                    help="drop faces farther than this many voxels from every point (an open mesh of the scanned surfaces)")
     r.add_argument("--threads", type=_thread_count, default="auto",

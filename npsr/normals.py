@@ -26,11 +26,12 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
+from .defaults import NORMAL_K
 from .errors import NpsrError
 from .knn import neighbour_chunks
 from .knn import neighbours as knn_neighbours
 
-DEFAULT_K = 16
+DEFAULT_K = NORMAL_K
 ESTIMATE_CHUNK = 1 << 18  # points whose neighbourhoods are fitted at once
 VIEWS = 96          # directions of the virtual views (a Fibonacci sphere)
 HIDE_RADIUS = 1.5   # a point is hidden by a front point within this many spacings across the view ...

@@ -17,7 +17,7 @@ import torch
 import trimesh
 
 from .checks import check_cloud, check_number, check_resolution
-from .defaults import THRESHOLDS
+from .defaults import RESOLUTION, THRESHOLDS
 from .denoise import DENOISE_ITERATIONS, denoise
 from .errors import NpsrError
 from .extract import extract_mesh
@@ -151,7 +151,7 @@ class GridMethod:
         common = torch.promote_types(points.dtype, normals.dtype)
         return common if common == torch.float64 else torch.float32
 
-    def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points",
+    def reconstruct(self, points, normals=None, resolution: int = RESOLUTION, threshold: str = THRESHOLDS[0],
                     progress: Callable[[str], None] | None = None, trim: float | None = None) -> trimesh.Trimesh:
         """Watertight mesh of an oriented cloud, in the input's coordinates.
 

@@ -29,6 +29,7 @@ from skimage import measure
 from tqdm import tqdm
 
 from .checks import check_cloud, check_number
+from .defaults import OVERLAP, WINDOW
 from .denoise import denoise
 from .errors import NpsrError
 from .extract import threshold
@@ -91,7 +92,7 @@ def window_points(g: np.ndarray, lo: np.ndarray, window: int) -> tuple[np.ndarra
     return box, (np.abs(box) < 0.5).all(axis=1)
 
 
-def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = 96, overlap: int = 32,
+def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = WINDOW, overlap: int = OVERLAP,
                       sigma_voxels: float | None = None, level: float | None = None,
                       trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None
                       ) -> trimesh.Trimesh | None:
