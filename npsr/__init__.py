@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from typing import TYPE_CHECKING
 
-from .errors import NpsrError
+from .errors import NpsrError, OpenCloudWarning
 
 # Large torch tensors on transparent huge pages: each fresh grid buffer otherwise costs one page
 # fault per 4 KiB (docs/design.md, "Huge pages"). Torch reads this once, at its first allocation,
@@ -32,7 +32,7 @@ if TYPE_CHECKING:
     from .reconstruct import DPSR, Reconstructor
 
 __version__ = "0.1.0"
-__all__ = ["Reconstructor", "DPSR", "FNO3d", "FNOConfig", "NpsrError", "oriented_normals", "__version__"]
+__all__ = ["Reconstructor", "DPSR", "FNO3d", "FNOConfig", "NpsrError", "OpenCloudWarning", "oriented_normals", "__version__"]
 
 _LAZY = {"Reconstructor": "reconstruct", "DPSR": "reconstruct", "FNO3d": "model", "FNOConfig": "model",
          "oriented_normals": "orientation"}

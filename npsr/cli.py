@@ -463,6 +463,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # the API's parameters that library messages name in backquotes, and the flags that set them
 FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overlap", "trim": "--trim",
+         "trim=3": "--trim 3",
          "resolution": "--resolution", "max_memory": "--max-memory", "estimate_normals": "--estimate-normals",
          "orient": "--orient", "estimator": "--estimator",
          "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out",

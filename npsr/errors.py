@@ -1,4 +1,4 @@
-"""The one exception type that user-facing code raises for bad input."""
+"""The one exception type that user-facing code raises for bad input, and the warning of an open cloud."""
 
 
 class NpsrError(ValueError):
@@ -7,3 +7,8 @@ class NpsrError(ValueError):
     The CLI prints ``npsr: error: <message>`` and exits with code 2. Messages name parameters of
     the API in backquotes (```voxel_size```); the CLI shows the flag instead (``cli.FLAGS``).
     """
+
+
+class OpenCloudWarning(UserWarning):
+    """A closed mesh of a cloud that looks open (a single scan, a patch, a cut): much of its area lies
+    far from every point (``trim.unsupported_share``). The bench, which scores closed meshes, ignores it."""

@@ -16,6 +16,7 @@ import logging
 import os
 import sys
 import time
+import warnings
 import zlib
 from dataclasses import dataclass
 from io import StringIO
@@ -26,7 +27,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from .errors import NpsrError
+from .errors import NpsrError, OpenCloudWarning
 from .io import MESH_FORMATS, VOXEL_FORMATS, check_folder, read_voxels, write_atomic
 from .metrics import compare_meshes
 from .occupancy import mesh_from_field
@@ -271,7 +272,9 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
                             pts, nrm = make_input(gt, cond, seed)
                         t = time.perf_counter()
                         try:
-                            mesh = impl[method].reconstruct(pts, nrm, res)
+                            with warnings.catch_warnings():  # its holes are the condition: the closed mesh is scored
+                                warnings.simplefilter("ignore", OpenCloudWarning)
+                                mesh = impl[method].reconstruct(pts, nrm, res)
                         except NpsrError:
                             mesh = None
                         dt = time.perf_counter() - t

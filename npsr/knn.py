@@ -21,13 +21,14 @@ def tree(points: np.ndarray | cKDTree) -> cKDTree:
 
 
 def knn(points: np.ndarray | cKDTree, queries: np.ndarray | None = None, k: int = 1,
-        max_distance: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+        max_distance: float = np.inf, workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(distances, indices) of the ``k`` nearest of the (N, D) ``points`` (or their ``tree``) to
     each (Q, D) query (the points themselves by default, each its own first neighbour): (Q,) each
-    for k = 1, else (Q, k). A neighbour farther than ``max_distance`` reads distance inf and index N."""
+    for k = 1, else (Q, k). A neighbour farther than ``max_distance`` reads distance inf and index N.
+    ``workers``: query threads (default ``WORKERS``; 1 for a few thousand queries, which threads slow down)."""
     t = tree(points)
     q = t.data if queries is None else queries
-    return t.query(q, k=k, distance_upper_bound=max_distance, workers=WORKERS)
+    return t.query(q, k=k, distance_upper_bound=max_distance, workers=WORKERS if workers is None else workers)
 
 
 def neighbours(points: np.ndarray, k: int) -> np.ndarray:
@@ -56,9 +57,10 @@ def nearest(points: np.ndarray, queries: np.ndarray) -> np.ndarray:
     return knn(points, queries)[1]
 
 
-def within(points: np.ndarray | cKDTree, queries: np.ndarray, radius: float) -> np.ndarray:
-    """(M,) mask: whether some of the points (or their ``tree``) lies within ``radius`` of each query."""
-    return np.isfinite(knn(points, queries, max_distance=radius)[0])
+def within(points: np.ndarray | cKDTree, queries: np.ndarray, radius: float, workers: int | None = None) -> np.ndarray:
+    """(M,) mask: whether some of the points (or their ``tree``) lies within ``radius`` of each query
+    (``workers`` as in ``knn``)."""
+    return np.isfinite(knn(points, queries, max_distance=radius, workers=workers)[0])
 
 
 def pairs_within(points: np.ndarray, radius: float) -> np.ndarray:

@@ -299,7 +299,12 @@ def point_spacing(points: np.ndarray, neighbours: np.ndarray) -> float:
     neighbour is the twin, so a neighbour nearer than ``NEAR_TWIN`` x the median distance to the
     k-th one is passed over. Units of the points.
     """
-    d = np.linalg.norm(points[neighbours[:, 1:]] - points[:, None], axis=2)   # (N, k - 1), ascending
+    return spacing_of(np.linalg.norm(points[neighbours[:, 1:]] - points[:, None], axis=2))
+
+
+def spacing_of(d: np.ndarray) -> float:
+    """``point_spacing`` from (M, k - 1) ascending distances of M points to their nearest other
+    points (any M of the cloud's points)."""
     spacing = float(np.median(d[:, 0]))
     near = NEAR_TWIN * float(np.median(d[:, -1]))
     if spacing > near:

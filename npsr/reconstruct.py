@@ -19,7 +19,7 @@ import trimesh
 from .checks import check_cloud, check_number, check_resolution
 from .defaults import RESOLUTION, THRESHOLDS
 from .denoise import DENOISE_ITERATIONS, denoise
-from .errors import NpsrError
+from .errors import NpsrError, OpenCloudWarning
 from .extract import extract_mesh
 from .features import AREA_STRAY, area_weighted, make_inputs, shared_neighbours, smoothing
 from .model import FNO3d
@@ -31,7 +31,7 @@ from .poisson import dpsr
 from .progress import quiet
 from .refine import refine_vertices
 from .threads import limited_threads
-from .trim import open_mesh
+from .trim import OPEN_SHARE, open_mesh, unsupported_share
 from .weights import load_model
 
 
@@ -197,6 +197,10 @@ class GridMethod:
             mesh = open_mesh(mesh, p64, 1.0 / r, trim)
             if not len(mesh.faces):
                 raise NpsrError(f"no surface within trim = {trim:g} voxels of the points")
+        elif (share := unsupported_share(mesh.vertices, mesh.faces, p64, 1.0 / r)) > OPEN_SHARE:
+            warnings.warn(f"{share:.0%} of the mesh's area lies far from every point: the cloud looks open "
+                          "(a single scan, a patch or a cut), or its normals point inwards; the closed mesh caps it, "
+                          "and `trim=3` keeps only the surfaces the points support", OpenCloudWarning, stacklevel=3)
         mesh.vertices = box.inverse(mesh.vertices)
         return mesh
 

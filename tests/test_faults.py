@@ -572,9 +572,10 @@ def test_a_sphere_far_from_the_origin_keeps_its_vertices_in_every_format(tmp_pat
 def test_stl_refuses_a_mesh_that_float32_would_collapse(tmp_path):
     from npsr import NpsrError
     from npsr.io import write_mesh
-    with pytest.raises(NpsrError, match="STL stores float32"):
+    with pytest.raises(NpsrError, match=r"STL stores float32.*or \.glb \(float32 about the mesh's centre\)"):
         write_mesh(_far_sphere(1e7), tmp_path / "m.stl")
     assert not list(tmp_path.iterdir())
+    write_mesh(_far_sphere(1e7), tmp_path / "m.glb")  # the format it names takes the same mesh
     write_mesh(_far_sphere(10.0), tmp_path / "m.stl")  # near the origin float32 is enough
 
 

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from npsr.errors import OpenCloudWarning
 from npsr.cli import main
 from npsr.io import cloud_of, read_cloud, read_mesh
 from npsr.metrics import compare_meshes
@@ -66,7 +67,9 @@ def test_negated_normals_give_the_same_mesh(method):
         bad = rec.reconstruct(p, -n, 32)
     assert np.array_equal(good.vertices, bad.vertices) and np.array_equal(good.faces, bad.faces)
     rec.fix_orientation = False
-    assert rec.reconstruct(p, -n, 32).volume > 5 * good.volume  # the box fills: what the check prevents
+    with pytest.warns(OpenCloudWarning, match="normals point inwards"):  # a filled box is not left unsaid
+        filled = rec.reconstruct(p, -n, 32)
+    assert filled.volume > 5 * good.volume  # the box fills: what the check prevents
 
 
 def _unit(mesh, like):

@@ -1,6 +1,9 @@
 """Open surfaces (npsr.trim): a room scanned from inside comes out without slabs behind its walls."""
 import numpy as np
+import pytest
 import trimesh
+
+from npsr.errors import OpenCloudWarning
 
 from npsr.methods import make_method
 from npsr.trim import point_distance
@@ -25,7 +28,8 @@ def test_a_room_from_inside_has_no_slabs_when_trimmed(tmp_path):
     p, n = _room()
     dpsr = make_method("dpsr")
     dpsr.fix_orientation = False                               # the scanner's normals, into the room
-    closed = dpsr.reconstruct(p, n, 64)
+    with pytest.warns(OpenCloudWarning, match="looks open"):   # the closed mesh caps the room
+        closed = dpsr.reconstruct(p, n, 64)
     voxel = float(np.ptp(p, axis=0).max()) / (dpsr.extent * 64)
     far = lambda mesh: (point_distance(mesh.triangles_center, p, voxel) > 3).mean()
     assert closed.is_watertight and far(closed) > 0.1          # the slabs behind the walls
@@ -67,3 +71,46 @@ def test_trimmed_windows_leave_no_cap_under_a_scanned_floor():
     z = mesh.triangles_center[:, 2]
     assert (np.abs(z) < voxel).mean() > 0.1                         # the floor is there
     assert (z < -1.5 * voxel).mean() < 0.05                         # and no sheet below it (a cap: 0.13)
+
+
+def _sphere(count, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(count, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return p, p.copy()
+
+
+def test_an_open_cloud_is_warned_of_and_a_closed_one_is_not():
+    """A half sphere (one side of an object, as one scan sees it) comes back capped: a warning says
+    so and names the trim. A whole sphere, sparse or saved twice over, and a trimmed mesh get none."""
+    import warnings
+
+    from npsr.trim import unsupported_share
+    dpsr = make_method("dpsr")
+    p, n = _sphere(4000)
+    half = p[:, 2] > 0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        capped = dpsr.reconstruct(p[half], n[half], 48)
+    open_warnings = [w for w in caught if issubclass(w.category, OpenCloudWarning)]
+    assert len(open_warnings) == 1 and "`trim=3`" in str(open_warnings[0].message)
+    assert unsupported_share(capped.vertices, capped.faces, p[half], 1 / 48) > 0.2
+    for q, m, trim in ((p, n, None), (p[:300], n[:300], None), (np.vstack([p, p]), np.vstack([n, n]), None),
+                       (p[half], n[half], 3)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", OpenCloudWarning)
+            mesh = dpsr.reconstruct(q, m, 48, trim=trim)
+        assert len(mesh.faces)
+
+
+def test_the_open_cloud_warning_names_the_flag_on_the_command_line(tmp_path):
+    import subprocess
+    import sys
+    p, n = _sphere(3000)
+    src = tmp_path / "half.xyz"
+    np.savetxt(src, np.hstack([p, n])[p[:, 2] > 0])
+    r = subprocess.run([sys.executable, "-m", "npsr", "reconstruct", str(src), "-o", str(tmp_path / "m.ply"),
+                        "--method", "dpsr", "--resolution", "48"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    line = [s for s in r.stderr.splitlines() if "looks open" in s]
+    assert len(line) == 1 and line[0].startswith("npsr: warning: ") and "--trim 3 keeps only" in line[0]

@@ -125,7 +125,8 @@ def _float32_refusal(path: Path, far: float, moved: float, scale: float) -> None
         share = f"{moved / scale:.0%}" if scale > 0 else "all"
         raise NpsrError(f"{_ext(path)[1:].upper()} stores float32 coordinates, which would move vertices of this mesh "
                         f"({far:.3g} from the origin) by up to {moved:.3g}, {share} of its median edge: write .ply, "
-                        ".obj or .off (float64), or move the cloud nearer the origin")
+                        ".obj or .off (float64)" + (", or .glb (float32 about the mesh's centre)" if _ext(path) == ".stl"
+                                                    else "") + ", or move the cloud nearer the origin")
 
 
 def check_float32_room(path: str | Path, points: np.ndarray, edge: float) -> None:
