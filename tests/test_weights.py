@@ -61,3 +61,24 @@ def test_read_config_checks_the_header_without_the_tensors(tmp_path):
     for read in (read_config, load_model):
         with pytest.raises(NpsrError, match="has shape"):
             read(tmp_path / "bad.safetensors")
+
+
+def test_widened_weights_compute_the_same_and_can_grow(tmp_path):
+    """scripts/widen.py: more channels, the same output; the new channels' outgoing weights start at
+    zero but get gradients, so training grows them."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    torch.manual_seed(0)
+    small = FNO3d(FNOConfig(width=4, modes=2, proj_hidden=4, local=True, local_blur=1))
+    save_model(small, tmp_path / "w4.safetensors")
+    script = Path(__file__).resolve().parents[1] / "scripts" / "widen.py"
+    r = subprocess.run([sys.executable, str(script), "--width", "6", "--weights", str(tmp_path / "w4.safetensors"),
+                        "--out", str(tmp_path / "w6.safetensors")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    wide = load_model(tmp_path / "w6.safetensors")
+    assert wide.cfg.width == 6 and wide.cfg.local
+    x = torch.randn(2, small.cfg.in_channels, 8, 8, 8)
+    assert torch.allclose(small._forward_full(x), wide._forward_full(x), atol=1e-6)
+    wide._forward_full(x).square().sum().backward()
+    assert float(wide.proj1.weight.detach()[:, 4:].abs().max()) == 0.0 and float(wide.proj1.weight.grad[:, 4:].abs().max()) > 0
