@@ -54,7 +54,7 @@ def unsupported_share(vertices: np.ndarray, faces: np.ndarray, points: np.ndarra
         return 0.0
     t = tree(points[::max(1, len(points) // SAMPLE)])
     tri = vertices[faces[::max(1, len(faces) // SAMPLE)]]
-    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    area = trimesh.triangles.area(tri)
     spacing = spacing_of(knn(t, t.data[::2], k=min(4, t.n), workers=1)[0][:, 1:])
     far = ~within(t, tri.mean(axis=1), max(FAR_VOXELS * voxel, FAR_SPACINGS * spacing), workers=1)
     total = float(area.sum())

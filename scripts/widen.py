@@ -34,7 +34,7 @@ def widen(src: FNO3d, width: int, seed: int = 0) -> FNO3d:
             t[:w0, :w0], t[w0:, :w0] = o, 0
         elif k.startswith("skip.") and k.endswith(".weight"):        # (out, in)
             t[:w0, :w0], t[:w0, w0:] = o, 0
-        elif k.startswith("skip.") and k.endswith(".bias") or k == "lift.bias":
+        elif (k.startswith("skip.") and k.endswith(".bias")) or k == "lift.bias":
             t[:w0], t[w0:] = o, 0
         elif k in ("lift.weight", "local.weight"):                   # (width, in): new rows read the inputs
             t[:w0] = o
