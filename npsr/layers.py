@@ -146,15 +146,15 @@ class SpectralConv3d(nn.Module):
         self.modes = max(modes, high_modes)  # the frequencies the transforms keep
         scale = 1.0 / (in_channels * out_channels)
         # stored as real (..., 2) so safetensors and every optimiser handle it
-        self.weight = nn.Parameter(scale * torch.rand(in_channels, out_channels, 2 * modes, 2 * modes, modes, 2))
+        self.weight = nn.Parameter(torch.rand(in_channels, out_channels, 2 * modes, 2 * modes, modes, 2).mul_(scale))
         if high_modes:
             big = high_modes
             # the output factor starts at zero, so a layer with high modes starts as the same layer without
-            self.factor_in = nn.Parameter(torch.randn(in_channels, rank, 2) / math.sqrt(2 * in_channels))
+            self.factor_in = nn.Parameter(torch.randn(in_channels, rank, 2).div_(math.sqrt(2 * in_channels)))
             self.factor_out = nn.Parameter(torch.zeros(out_channels, rank, 2))
-            self.factor_x = nn.Parameter(torch.randn(2 * big, rank, 2) / 2)
-            self.factor_y = nn.Parameter(torch.randn(2 * big, rank, 2) / 2)
-            self.factor_z = nn.Parameter(torch.randn(big, rank, 2) / 2)
+            self.factor_x = nn.Parameter(torch.randn(2 * big, rank, 2).div_(2))
+            self.factor_y = nn.Parameter(torch.randn(2 * big, rank, 2).div_(2))
+            self.factor_z = nn.Parameter(torch.randn(big, rank, 2).div_(2))
 
     def complex_weight(self) -> torch.Tensor:
         """The whole weight as complex (Ci, Co, 2M, 2M, M), M = ``self.modes``: the full m box,

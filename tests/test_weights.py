@@ -82,3 +82,22 @@ def test_widened_weights_compute_the_same_and_can_grow(tmp_path):
     assert torch.allclose(small._forward_full(x), wide._forward_full(x), atol=1e-6)
     wide._forward_full(x).square().sum().backward()
     assert float(wide.proj1.weight.detach()[:, 4:].abs().max()) == 0.0 and float(wide.proj1.weight.grad[:, 4:].abs().max()) > 0
+
+
+def test_checking_a_config_loads_no_compiler():
+    """Checking a weights file's config builds its model on the meta device. A tensor-and-scalar
+    product there runs PyTorch's Python meta kernels, which import torch._dynamo (over a second, on
+    every load): the layers' initialisations stay in place so that the check costs milliseconds."""
+    import subprocess
+    import sys
+    code = (
+        "import sys, torch\n"
+        "from npsr.model import FNOConfig\n"
+        "from npsr.weights import read_config\n"
+        "before = set(sys.modules)\n"
+        "read_config()\n"
+        "for cfg in (FNOConfig(high_modes=12, rank=4), FNOConfig(residual=True), FNOConfig(cloud=True, local=True, cloud_gate=True)):\n"
+        "    cfg.parameter_count()\n"
+        "print(sorted(m for m in set(sys.modules) - before if m.startswith('torch._dynamo')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out
