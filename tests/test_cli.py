@@ -126,7 +126,7 @@ def _bad_commands(d):
     return [
         ("unknown output format", ["reconstruct", c, "-o", str(d / "x.xyz")], "unknown output format"),
         ("output overwrites the input", ["reconstruct", str(d / "c.ply"), "-o", str(d / "c.ply")], "input"),
-        ("output is a folder", ["reconstruct", c, "-o", str(d / "run")], "is a folder"),
+        ("output is a directory", ["reconstruct", c, "-o", str(d / "run")], "is a directory"),
         ("output folder missing", ["reconstruct", c, "-o", str(d / "no" / "dir" / "m.ply")], "folder"),
         ("training config not JSON", ["train", "--config", str(d / "bad.json")], "config"),
         ("unknown --set key", ["train", "--set", "nope=1"], "nope"),

@@ -82,7 +82,7 @@ def check_output(path: str | Path, inputs: tuple[str | Path, ...] = ()) -> Path:
     """Validate an output path before any work: known extension, writable (``check_writable``), not an input."""
     path = Path(path)
     if path.is_dir():
-        raise NpsrError(f"output {path} is a folder; name a mesh file in it, such as {path / 'mesh.ply'}")
+        raise NpsrError(f"output {path} is a directory; name a mesh file in it, such as {path / 'mesh.ply'}")
     if _ext(path) not in MESH_FORMATS:
         raise NpsrError(f"unknown output format {_ext(path) or '(none)'!r} for {path}; expected one of {', '.join(MESH_FORMATS)}")
     for i in inputs:
