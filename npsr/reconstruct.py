@@ -95,12 +95,14 @@ class GridMethod:
         progress("field")
         return self.field(p, n, resolution, neighbours=neighbours)
 
-    def _prepare(self, points, normals, resolution: int, progress: Callable[[str], None] = quiet
-                 ) -> tuple[UnitBox, torch.Tensor, torch.Tensor, np.ndarray | None]:
+    def _prepare(self, points, normals, resolution: int, progress: Callable[[str], None] = quiet,
+                 fix_orientation: bool | None = None) -> tuple[UnitBox, torch.Tensor, torch.Tensor, np.ndarray | None]:
         """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
         on the device, and the (N, K) ``knn.neighbours`` of the points before denoising (None when no
-        stage needs them); a cloud denser than the ``resolution`` grid can use is merged (``merge``)."""
-        p64, n64 = check_cloud(*cloud_of(points, normals, fix_orientation=self.fix_orientation))
+        stage needs them); a cloud denser than the ``resolution`` grid can use is merged (``merge``).
+        ``fix_orientation``: None for the method's own setting."""
+        fix = self.fix_orientation if fix_orientation is None else fix_orientation
+        p64, n64 = check_cloud(*cloud_of(points, normals, fix_orientation=fix))
         box = UnitBox.fit(p64, self.extent)
         pb, n64 = merge_dense(box.forward(p64), n64, resolution)
         if len(pb) < len(p64):
@@ -108,8 +110,8 @@ class GridMethod:
         p = torch.as_tensor(pb, dtype=torch.float32, device=self.device)
         # one neighbour query for the orientation check, the denoising, the area weights and the cloud channels
         idx = (shared_neighbours(p.cpu().double().numpy(), self.area_k, at_least=PART_K + 1)
-               if self.fix_orientation or self.denoise > 0 or self.area_k else None)
-        if self.fix_orientation:
+               if fix or self.denoise > 0 or self.area_k else None)
+        if fix:
             n64, flipped, total = fix_inverted(p64, n64, neighbours=idx)
             if flipped:
                 warnings.warn(f"the normals of {flipped} of {total} connected parts pointed inwards and were "
@@ -152,13 +154,15 @@ class GridMethod:
         return common if common == torch.float64 else torch.float32
 
     def reconstruct(self, points, normals=None, resolution: int = RESOLUTION, threshold: str = THRESHOLDS[0],
-                    progress: Callable[[str], None] | None = None, trim: float | None = None) -> trimesh.Trimesh:
+                    progress: Callable[[str], None] | None = None, trim: float | None = None,
+                    fix_orientation: bool | None = None) -> trimesh.Trimesh:
         """Watertight mesh of an oriented cloud, in the input's coordinates.
 
         ``points`` is an (N, 3) array with (N, 3) ``normals``, or a ``trimesh.Trimesh`` (sampled by
         area), a ``trimesh.PointCloud`` or an Open3D ``PointCloud`` with normals (``io.cloud_of``).
-        Parts whose normals point inwards are flipped with a warning unless ``fix_orientation``
-        is False.
+        Parts whose normals point inwards, and mesh bodies wound inside-out, are flipped with a
+        warning unless ``fix_orientation`` is False (default None: the method's own
+        ``fix_orientation`` attribute, True unless set).
 
         ``threshold``: where to cut the field (``extract.threshold``): "points" (default: through the
         input points), "otsu" (the paper), "iso" or "mean".
@@ -175,13 +179,15 @@ class GridMethod:
             check_number("trim", trim, 0.0, low_open=True)
         if threshold not in THRESHOLDS:
             raise NpsrError(f"threshold must be one of {', '.join(THRESHOLDS)}, got {threshold!r}")
+        if fix_orientation is not None and not isinstance(fix_orientation, bool):
+            raise NpsrError(f"fix_orientation must be True, False or None, got {fix_orientation!r}")
         with limited_threads(self.threads):
-            return self._reconstruct(points, normals, r, threshold, progress, trim)
+            return self._reconstruct(points, normals, r, threshold, progress, trim, fix_orientation)
 
     def _reconstruct(self, points, normals, r: int, threshold: str, progress: Callable[[str], None],
-                     trim: float | None = None) -> trimesh.Trimesh:
+                     trim: float | None = None, fix_orientation: bool | None = None) -> trimesh.Trimesh:
         progress("normals")
-        box, p, n, idx = self._prepare(points, normals, r, progress)
+        box, p, n, idx = self._prepare(points, normals, r, progress, fix_orientation)
         with torch.inference_mode():
             field = self._solve(p, n, r, progress, idx)[0].float().cpu().numpy()
         progress("mesh")

@@ -194,3 +194,28 @@ def test_reconstruct_takes_a_trimesh_scene_and_an_open3d_mesh(sphere_mesh):
                                          o3d.utility.Vector3iVector(sphere_mesh.faces))
     mesh = DPSR().reconstruct(o3d_mesh, resolution=16)
     assert mesh.is_watertight and np.allclose(mesh.bounds.mean(axis=0), 0, atol=0.05)
+
+
+def test_fix_orientation_is_an_argument_of_reconstruct(sphere_mesh):
+    """The warning's `fix_orientation=False` works as written: a call's argument overrides the
+    method's attribute, for a mesh wound inside-out and for inward normals alike."""
+    import warnings
+    inside_out = sphere_mesh.copy()
+    inside_out.invert()
+    p, n = sphere_cloud(500)
+    dpsr = DPSR()
+    for given in ((inside_out,), (p, -n)):
+        with pytest.warns(UserWarning, match="fix_orientation=False"):
+            fixed = dpsr.reconstruct(*given, resolution=16)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message=".*fix_orientation")  # the open-cloud warning may come
+            kept = dpsr.reconstruct(*given, resolution=16, fix_orientation=False)
+        # kept inwards, the normals make a surface round the outside too (the box, or a second sheet)
+        assert fixed.area == pytest.approx(4 * np.pi * np.linalg.norm(given[0] if len(given) == 2 else
+                                                                     given[0].vertices, axis=1).mean() ** 2, rel=0.1)
+        assert kept.area > 1.5 * fixed.area
+    dpsr.fix_orientation = False
+    with pytest.warns(UserWarning, match="fix_orientation=False"):
+        dpsr.reconstruct(p, -n, resolution=16, fix_orientation=True)
+    with pytest.raises(NpsrError, match="fix_orientation must be True, False or None"):
+        dpsr.reconstruct(p, n, resolution=16, fix_orientation="no")
