@@ -3,7 +3,8 @@
 lifting (Linear) -> 4 Fourier blocks -> projection (Linear, GELU, Linear).
 With ``local`` the lifting also reads each field channel's slope |grad f| and curvature
 (the 7-point Laplacian), in voxel units: what the pointwise layers need to place a ramp a
-fixed number of voxels wide, and what 8 global modes cannot resolve.
+fixed number of voxels wide, and what 8 global modes cannot resolve. With ``local_grid`` the
+units on finer grids are that grid's voxels, so a finer grid shows the network the scale it knows.
 A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the last.
 With ``residual`` the projection is a correction to the classical solution: the output is
 ``0.5 + a * chi + projection``, where chi is the DPSR input channel (unit RMS, 0 at the
@@ -57,6 +58,7 @@ class FNOConfig:
     local: bool = False             # the lifting also reads the field channels' slope and curvature
     local_dpsr: bool = False        # ... of the DPSR channel only
     local_blur: int = 0             # passes of a [1, 2, 1] / 4 filter per axis on the other field channels first
+    local_grid: int = 0             # > 0: on finer grids, slope, curvature and blur in the voxels of this grid (0: per voxel)
     cloud: bool = False             # two constant channels after the coordinates: the cloud's noise and spacing (features.cloud_stats)
     cloud_gate: bool = False        # ... which also scale the local layer per cloud and channel (needs cloud and local)
 
@@ -68,7 +70,7 @@ class FNOConfig:
             "sigma_noise": ("float", 0.0, 100.0), "area_k": ("int", 0, 64), "area_far": ("float", 0.0, 1e6), "block": ("str", ("fourier", "conv3d")),
             "extent": ("float", 0.1, 1.0), "residual": ("bool",), "high_modes": ("int", 0, 64),
             "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",),
-            "local_blur": ("int", 0, 8), "cloud": ("bool",), "cloud_gate": ("bool",)}
+            "local_blur": ("int", 0, 8), "local_grid": ("int", 0, 4096), "cloud": ("bool",), "cloud_gate": ("bool",)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -80,6 +82,8 @@ class FNOConfig:
             raise NpsrError("local_dpsr needs local and the DPSR channel")
         if self.local_blur and not (self.local and not self.local_dpsr and self.field_channels > int(self.has_dpsr)):
             raise NpsrError("local_blur needs local and a field channel besides the DPSR one (not local_dpsr)")
+        if self.local_grid and not self.local:
+            raise NpsrError("local_grid needs local")
         if self.cloud_gate and not (self.cloud and self.local):
             raise NpsrError("cloud_gate needs cloud and local")
         if self.high_modes and (self.high_modes <= self.modes or self.rank < 1 or self.block != "fourier"):
@@ -177,15 +181,23 @@ class FNO3d(nn.Module):
                 raise ValueError("residual needs the DPSR channel (dpsr_channel or input_kind 'indicator')")
             self.res_scale = nn.Parameter(torch.tensor(0.5))
 
+    def _local_unit(self, n: int) -> float:
+        """Voxels of an n-voxel grid per unit of the local features: n / ``local_grid`` on grids
+        finer than it, else 1 (per voxel)."""
+        return n / self.cfg.local_grid if self.cfg.local_grid and n > self.cfg.local_grid else 1.0
+
     @staticmethod
-    def _slope_and_curvature(fp: torch.Tensor) -> torch.Tensor:
+    def _slope_and_curvature(fp: torch.Tensor, unit: float = 1.0) -> torch.Tensor:
         """(B, F, X+2, Y+2, Z+2) fields with a one-voxel border -> (B, 2F, X, Y, Z): |grad f| by
-        central differences, then the 7-point Laplacian, per voxel."""
+        central differences, then the 7-point Laplacian, per ``unit`` voxels (slope x unit,
+        curvature x unit²)."""
         c = fp[:, :, 1:-1, 1:-1, 1:-1]
         ends = [(fp[:, :, 2:, 1:-1, 1:-1], fp[:, :, :-2, 1:-1, 1:-1]), (fp[:, :, 1:-1, 2:, 1:-1], fp[:, :, 1:-1, :-2, 1:-1]),
                 (fp[:, :, 1:-1, 1:-1, 2:], fp[:, :, 1:-1, 1:-1, :-2])]
         slope = torch.sqrt(sum(((hi - lo) * 0.5) ** 2 for hi, lo in ends))
         curvature = sum(hi + lo for hi, lo in ends) - 6.0 * c
+        if unit != 1.0:
+            slope, curvature = slope * unit, curvature * (unit * unit)
         return torch.cat([slope, curvature], dim=1)
 
     def _local_weight(self, x: torch.Tensor) -> torch.Tensor:
@@ -200,7 +212,7 @@ class FNO3d(nn.Module):
     def _local(self, fields: torch.Tensor, add: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
         """``add`` (B, width, X, Y, Z) plus the ``local`` layer of the padded fields' slope and curvature
         (``weight``: the layer's (B, width, 2F) weight, default the layer's own for every cloud)."""
-        f = self._slope_and_curvature(fields)
+        f = self._slope_and_curvature(fields, self._local_unit(add.shape[-1]))
         b = f.shape[0]
         weight = self.local.weight.expand(b, -1, -1) if weight is None else weight
         return add.reshape(b, add.shape[1], -1).baddbmm(weight,
@@ -220,11 +232,13 @@ class FNO3d(nn.Module):
 
     def _padded_fields(self, x: torch.Tensor) -> torch.Tensor:
         """The field channels of (B, C, X, Y, Z) ``x`` that ``local`` reads, the channels before the
-        DPSR one blurred ``local_blur`` times, with their border voxels repeated once."""
+        DPSR one blurred ``local_blur`` times (times unit², ``_local_unit``: the same blur in box units),
+        with their border voxels repeated once."""
         f = x[:, self.cfg.local_channels]
         if self.cfg.local_blur:
             k = self.cfg.field_channels - int(self.cfg.has_dpsr)
-            f = torch.cat([self._blur(f[:, :k], self.cfg.local_blur), f[:, k:]], dim=1)
+            passes = max(1, round(self.cfg.local_blur * self._local_unit(x.shape[-1]) ** 2))
+            f = torch.cat([self._blur(f[:, :k], passes), f[:, k:]], dim=1)
         return torch.nn.functional.pad(f, (1,) * 6, mode="replicate")
 
     def _add_residual(self, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -270,7 +284,7 @@ class FNO3d(nn.Module):
             xp = self._padded_fields(x)
             wl = self._local_weight(x)
             for s in range(s_count):
-                f = self._slope_and_curvature(xp[:, :, s * step:(s + 1) * step + 2])
+                f = self._slope_and_curvature(xp[:, :, s * step:(s + 1) * step + 2], self._local_unit(nz))
                 v[s].view(b, w, -1).baddbmm_(wl, f.reshape(b, f.shape[1], -1))
             del xp
         tmp = x.new_empty(b, w, step, ny, nz)

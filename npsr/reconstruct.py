@@ -29,7 +29,7 @@ from .io import cloud_of
 from .orientation import PART_K, fix_inverted
 from .poisson import dpsr
 from .progress import quiet
-from .refine import refine_vertices
+from .refine import REACH_FLOOR, refine_vertices
 from .threads import limited_threads
 from .trim import OPEN_SHARE, open_mesh, unsupported_share
 from .weights import load_model
@@ -198,7 +198,7 @@ class GridMethod:
             raise NpsrError(f"no surface found: {e}") from None
         p64 = p32.astype(np.float64)
         if self.refine:
-            mesh = refine_vertices(mesh, p64, n32.astype(np.float64), 1.0 / r, neighbours=idx)
+            mesh = refine_vertices(mesh, p64, n32.astype(np.float64), max(1.0 / r, REACH_FLOOR), neighbours=idx)
         if trim is not None:
             mesh = open_mesh(mesh, p64, 1.0 / r, trim)
             if not len(mesh.faces):

@@ -15,6 +15,9 @@ the mean offset: noisy points; the scatter of a vertex with few points is blende
 median one, ``PRIOR`` pseudo-points of it), and where the evidence is thin (W / (W + ``EVIDENCE``),
 W the sum of the weights), then clamped to ``CLAMP`` voxels. A vertex with no such point stays where it is.
 The faces are kept, so the mesh stays watertight. The same step serves every field method.
+On grids finer than 128³ the object pipeline scales these constants by a 128³ voxel
+(``REACH_FLOOR``), not by its own: the points' tangent planes are as far apart as on the grid
+the constants were chosen at (docs/design.md, "Grids finer than 128³").
 
 Shapes: vertices (V, 3) and points (N, 3) in box units, normals (N, 3) unit; float64 arrays in
 and out (torch inside, for its threaded gathers).
@@ -30,6 +33,7 @@ from .knn import gather_rows, knn, tree
 RADIUS = 3.0      # voxels: the points that count lie within this of the vertex
 WIDTH = 1.5       # voxels: the Gaussian width of their weights
 CLAMP = 1.0       # voxels: the largest move
+REACH_FLOOR = 1 / 128  # box units: the least voxel that the object pipeline scales the constants by (on finer grids)
 EVIDENCE = 1.0    # the weight at which a vertex takes half its move
 SHRINK = 16.0     # the Wiener factor's weight on the squared standard error of the mean offset
 PRIOR = 2.0       # pseudo-points of the mesh's typical scatter in each vertex's own

@@ -45,7 +45,8 @@ def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", 
     path.write_text(text)
 
 
-SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far")  # what --smoothing may set: inputs, not tensors
+SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far", "local_grid")  # what --smoothing may set: inputs, not tensors
+INT_FIELDS = ("area_k", "local_grid")
 
 
 def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool = False) -> None:
@@ -54,7 +55,7 @@ def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool 
 
     ``smoothing`` (``key=value`` of ``SMOOTHING_FIELDS``) sets the rasteriser smoothing the shipped
     model runs with, where it differs from the one it was trained with; the card records both
-    (``inference_smoothing``) and ``note`` says why.
+    (``inference_smoothing``, added to what it recorded before) and ``note`` says why.
     """
     from dataclasses import replace
     out = shipped_weights_path("scene") if scene else default_weights_path()
@@ -66,13 +67,16 @@ def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool 
         bad = set(pairs) - set(SMOOTHING_FIELDS)
         if bad:
             raise SystemExit(f"--smoothing sets only {', '.join(SMOOTHING_FIELDS)}, not {', '.join(sorted(bad))}")
-        values = {k: int(v) if k == "area_k" else float(v) for k, v in pairs.items()}
+        values = {k: int(v) if k in INT_FIELDS else float(v) for k, v in pairs.items()}
         cfg = replace(model.cfg, **values)
         tuned = type(model)(cfg)
         tuned.load_state_dict(model.state_dict())
         model = tuned
-        card["inference_smoothing"] = {"set": values, "trained_with": {k: card["recipe"]["model"][k] for k in values},
-                                       "why": note}
+        before = card.get("inference_smoothing", {})
+        card["inference_smoothing"] = {"set": {**before.get("set", {}), **values},
+                                       "trained_with": {**before.get("trained_with", {}),
+                                                        **{k: card["recipe"]["model"][k] for k in values}},
+                                       "why": "; ".join(w for w in (before.get("why", ""), note) if w)}
     card["model"] = model.cfg.to_dict()  # fields added since the card was written included
     card["smoothing"] = ("sigma = max({sigma!r}, {sigma_voxels:g} voxel, {sigma_noise:g} x estimated noise) in box units "
                          "(npsr.features.smoothing)".format(**card["model"]))

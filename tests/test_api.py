@@ -3,7 +3,7 @@ import pytest
 import torch
 import trimesh
 
-from npsr import DPSR, NpsrError, Reconstructor
+from npsr import DPSR, NpsrError, OpenCloudWarning, Reconstructor
 from npsr.model import FNO3d, FNOConfig
 
 from conftest import sphere_cloud
@@ -207,10 +207,12 @@ def test_fix_orientation_is_an_argument_of_reconstruct(sphere_mesh):
     for given in ((inside_out,), (p, -n)):
         with pytest.warns(UserWarning, match="fix_orientation=False"):
             fixed = dpsr.reconstruct(*given, resolution=16)
-        with warnings.catch_warnings():
-            warnings.filterwarnings("error", message=".*fix_orientation")  # the open-cloud warning may come
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
             kept = dpsr.reconstruct(*given, resolution=16, fix_orientation=False)
-        # kept inwards, the normals make a surface round the outside too (the box, or a second sheet)
+        # kept inwards, the normals make a surface round the outside too (the box, or a second sheet),
+        # which the open-cloud warning names; no repair is reported
+        assert [w.category for w in caught] == [OpenCloudWarning], [str(w.message) for w in caught]
         assert fixed.area == pytest.approx(4 * np.pi * np.linalg.norm(given[0] if len(given) == 2 else
                                                                      given[0].vertices, axis=1).mean() ** 2, rel=0.1)
         assert kept.area > 1.5 * fixed.area

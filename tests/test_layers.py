@@ -331,3 +331,44 @@ def test_cloud_gate_scales_the_local_layer_per_cloud_and_the_slab_path_agrees(tm
         assert torch.allclose(net(xs), full, atol=1e-5 * full.abs().max().item())
     with pytest.raises(NpsrError, match="cloud_gate"):
         FNOConfig(local=True, cloud_gate=True)
+
+
+def test_local_grid_reads_finer_grids_in_its_own_voxels():
+    """``local_grid`` g: on an n > g grid the slope is read per n / g voxels (x n / g), the
+    curvature per (n / g)² and the divergence blurred (n / g)² times as often, so that a smooth field
+    reads the same at n as at g; at n <= g nothing changes. The slab path agrees; refused without local."""
+    from scipy.ndimage import convolve1d
+
+    from npsr.errors import NpsrError
+    torch.manual_seed(15)
+    plain = FNOConfig(width=4, modes=2, proj_hidden=4, dropout=0.0, local=True, local_blur=1)
+    cfg = FNOConfig(**{**plain.to_dict(), "local_grid": 8})
+    net, ref_net = FNO3d(cfg).double().eval(), FNO3d(plain).double().eval()
+    ref_net.load_state_dict(net.state_dict())
+    small = torch.randn(1, cfg.in_channels, 8, 8, 8, dtype=torch.float64)
+    with torch.no_grad():
+        assert torch.equal(net._forward_full(small), ref_net._forward_full(small))  # n = g: per voxel
+    x = torch.randn(1, cfg.in_channels, 16, 16, 16, dtype=torch.float64)
+    blurred = x[0, 0].numpy()
+    for _ in range(4):  # 1 pass x (16 / 8)²
+        for axis in range(3):
+            blurred = convolve1d(blurred, [0.25, 0.5, 0.25], axis=axis, mode="nearest")
+    fields = net._padded_fields(x)
+    assert np.allclose(fields[0, 0, 1:-1, 1:-1, 1:-1].numpy(), blurred, atol=1e-12)
+    per_voxel = FNO3d._slope_and_curvature(fields)
+    assert torch.allclose(FNO3d._slope_and_curvature(fields, 2.0), torch.cat([2 * per_voxel[:, :2], 4 * per_voxel[:, 2:]], 1))
+    # a smooth field's slope and curvature agree across grids: sin(2 pi x) sampled at 8 and at 16 voxels
+    def wave(n):
+        t = (torch.arange(n, dtype=torch.float64) + 0.5) / n
+        f = torch.sin(2 * np.pi * t)[:, None, None].expand(n, n, n)
+        return torch.nn.functional.pad(f[None, None], (1,) * 6, mode="replicate")
+    coarse = FNO3d._slope_and_curvature(wave(8))[0, :, 2, 4, 4]
+    fine = FNO3d._slope_and_curvature(wave(16), net._local_unit(16))[0, :, 4:6, 8, 8].mean(dim=1)
+    assert torch.allclose(coarse, fine, rtol=0.15), (coarse, fine)
+    with torch.no_grad():
+        full = net._forward_full(x)
+        assert not torch.allclose(full, ref_net._forward_full(x))
+    with torch.inference_mode():
+        assert torch.allclose(net(x), full, atol=1e-9 * full.abs().max().item())
+    with pytest.raises(NpsrError, match="local_grid needs local"):
+        FNOConfig(local_grid=8)
