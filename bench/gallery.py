@@ -148,7 +148,7 @@ def main() -> None:
             f"(`python bench/gallery.py --out {a.out}" + (f" --meshes {' '.join(a.meshes)}" if a.meshes else "")
             + (f" --weights {a.weights}" if a.weights else "")
             + (f" --methods {' '.join(a.methods)}" if a.methods != list(COLUMNS) else "") + (f" --compare {a.compare}" if a.compare else "")
-            + (" --unrefined" if a.unrefined else "")
+            + (" --unrefined" if a.unrefined else "") + (f" --resolution {a.resolution}" if a.resolution != 128 else "")
             + (f" --size {a.size}" if a.size != 256 else "") + (f" --zoom {a.zoom:g}" if a.zoom != 1 else "")
             + (f" --clean {' '.join(map(str, a.clean))}" if a.clean != [25000] else "")
             + (f" --noise {' '.join(f'{s:g}' for s in a.noise)}" if a.noise != [0.005] else "")
