@@ -21,6 +21,7 @@ import torch
 
 from npsr.data import read_mesh_list
 from npsr.denoise import DENOISE_ITERATIONS
+from npsr.model import FNOConfig
 from npsr.shapes import WALLED_SEED0
 from npsr.train import TrainConfig
 from npsr.weights import default_weights_path, load_model, read_metadata, save_model, shipped_weights_path
@@ -46,7 +47,6 @@ def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", 
 
 
 SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far", "local_grid")  # what --smoothing may set: inputs, not tensors
-INT_FIELDS = ("area_k", "local_grid")
 
 
 def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool = False) -> None:
@@ -67,7 +67,7 @@ def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool 
         bad = set(pairs) - set(SMOOTHING_FIELDS)
         if bad:
             raise SystemExit(f"--smoothing sets only {', '.join(SMOOTHING_FIELDS)}, not {', '.join(sorted(bad))}")
-        values = {k: int(v) if k in INT_FIELDS else float(v) for k, v in pairs.items()}
+        values = {k: int(v) if FNOConfig.SPEC[k][0] == "int" else float(v) for k, v in pairs.items()}  # the field's own type
         cfg = replace(model.cfg, **values)
         tuned = type(model)(cfg)
         tuned.load_state_dict(model.state_dict())
