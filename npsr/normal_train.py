@@ -27,6 +27,7 @@ from .data import generated_mesh
 from .checks import check_fields
 from .errors import NpsrError
 from .grid import DEFAULT_EXTENT
+from .io import hold_folder
 from .normal_model import PatchNet, PatchNetConfig, make_patches
 from .sampling import poisson_disk_sample
 from .shapes import WALLED_SEED0
@@ -180,7 +181,7 @@ def train(cfg: NormalTrainConfig) -> Path:
     cfg.check()
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    lock = hold_folder(out, "out")  # held to the end: a second run into this folder is refused
     train_seeds, val_seeds = seeds(cfg)
     t0 = time.time()
     x, y = dataset(train_seeds, cfg)
@@ -216,6 +217,9 @@ def train(cfg: NormalTrainConfig) -> Path:
                                                     "card": card(cfg, train_seeds, val_seeds)})}
                 atomic_save_file({k: v.detach().clone() for k, v in model.state_dict().items()},
                                  out / "normals.safetensors", meta)
+    log.close()
+    if lock is not None:
+        lock.close()
     return out / "normals.safetensors"
 
 

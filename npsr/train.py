@@ -22,7 +22,7 @@ from .denoise import denoise
 from .errors import NpsrError
 from .extract import extract_mesh
 from .features import make_inputs, shared_neighbours
-from .io import check_folder, temp_name_glob, write_atomic
+from .io import check_folder, hold_folder, temp_name_glob, write_atomic
 from .metrics import compare_points, sample_surface
 from .model import FNO3d, FNOConfig
 from .occupancy import narrow_thin
@@ -636,6 +636,17 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                         "a training mesh")
     if val_names and cfg.on_scenes:
         raise NpsrError("val_meshes validates shape models, not scene models")
+    lock = hold_folder(out, "out") if rank == 0 else None  # one writer: two runs in one folder would mix their files
+    try:
+        return _fit(cfg, out, rank, world, mesh_names, val_names, resume, stop_at)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[str], val_names: list[str],
+         resume: bool, stop_at: int | None) -> Path:
+    """The training loop of ``train``, once its checks have passed and it holds ``out``."""
     model = FNO3d(cfg.model)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
@@ -646,7 +657,6 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         _init_from(model, cfg.init)
     writer = rank == 0  # one process writes checkpoints, weights and the log
     if writer:
-        out.mkdir(parents=True, exist_ok=True)
         for name in RUN_FILES:  # temporary files of this run's own writes that a kill interrupted
             for stale in out.glob(temp_name_glob(name)):
                 stale.unlink(missing_ok=True)

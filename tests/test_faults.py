@@ -518,6 +518,26 @@ def test_training_into_an_existing_folder_keeps_files_it_did_not_make(tmp_path, 
     assert (out / "model.safetensors").exists()
 
 
+def test_a_second_run_into_a_busy_out_folder_is_refused_before_any_work(tmp_path, train_cache, capsys):
+    cfg = _cfg(tmp_path, "run", train_cache, steps=1)
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from npsr.io import hold_folder; "
+                               "f = hold_folder(sys.argv[1], 'out'); print('held', flush=True); time.sleep(60)",
+                               str(tmp_path / "run")], stdout=subprocess.PIPE, text=True, env=ENV)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        from dataclasses import asdict
+        (tmp_path / "c.json").write_text(json.dumps(asdict(cfg)))
+        assert main(["train", "--config", str(tmp_path / "c.json")]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"out {tmp_path / 'run'} is in use by another run (pid {holder.pid})" in err, err
+        assert [q.name for q in (tmp_path / "run").iterdir()] == [".npsr.lock"]  # nothing of the run was written
+    finally:
+        holder.kill()
+        holder.wait()
+    train(cfg)  # a killed holder leaves no stale lock
+    assert (tmp_path / "run" / "model.safetensors").exists()
+
+
 def test_a_non_finite_loss_stops_training_with_the_step_named(tmp_path, train_cache, monkeypatch, capsys):
     import torch
     import npsr.train as tr

@@ -16,7 +16,7 @@ re-exports their public names.
 """
 from __future__ import annotations
 
-from .atomic import TMP_TAG, check_folder, check_writable, temp_name_glob, write_atomic
+from .atomic import TMP_TAG, check_folder, check_writable, hold_folder, temp_name_glob, write_atomic
 from .base import CloudFile
 from .clouds import (CLOUD_FORMATS, LAS_SENSOR, NORMAL_NAMES, NPZ_ARRAYS, check_input, cloud_of, mesh_cloud, read_cloud,
                      read_cloud_file, transfer_colors, write_las)
@@ -28,4 +28,5 @@ from .voxels import VOXEL_FORMATS, read_voxels
 __all__ = ["CLOUD_FORMATS", "MESH_FORMATS", "VOXEL_FORMATS", "NORMAL_NAMES", "NPZ_ARRAYS", "LZF_MAX_RATIO",
            "FLOAT32_FORMATS", "FLOAT32_TOLERANCE", "TMP_TAG", "CloudFile", "read_cloud", "read_cloud_file", "cloud_of",
            "mesh_cloud", "transfer_colors", "read_mesh", "mesh_bytes", "write_mesh", "write_cloud_ply", "write_las", "LAS_SENSOR", "to_open3d",
-           "check_float32_room", "check_input", "check_output", "check_folder", "check_writable", "temp_name_glob", "write_atomic", "read_voxels"]
+           "check_float32_room", "check_input", "check_output", "check_folder", "check_writable", "hold_folder",
+           "temp_name_glob", "write_atomic", "read_voxels"]

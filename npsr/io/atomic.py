@@ -2,7 +2,8 @@
 (``.NAME.npsr-XXXXXXXX.tmp``, ``TMP_TAG`` / ``temp_name_glob``), flushes it to disk and renames it
 into place, so a reader sees the old file or the whole new one; ``check_writable`` refuses, before
 any work, a path that could not be written, and ``check_folder`` a folder that a file stands in the
-way of. Depends on no other ``npsr.io`` module.
+way of; ``hold_folder`` keeps a second run from writing into a folder a run is writing. Depends on
+no other ``npsr.io`` module.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import os
 import stat
 import tempfile
 from pathlib import Path
+from typing import IO
 
 from ..errors import NpsrError
 
@@ -59,6 +61,40 @@ def check_folder(path: str | Path, what: str = "folder") -> Path:
                 raise NpsrError(f"{what} {path} is not a folder" + ("" if p == path else f": {p} is a file"))
             break
     return path
+
+
+LOCK_NAME = ".npsr.lock"  # the file ``hold_folder`` locks, inside the folder
+
+
+def hold_folder(path: str | Path, what: str = "folder") -> IO[str] | None:
+    """Make the folder ``path`` and take its lock (an advisory ``flock`` on ``LOCK_NAME`` in it,
+    which the system drops when the process ends, so a killed run leaves no stale lock), or refuse
+    if another process holds it. Returns the open lock file: keep it while writing, close it after.
+    None where the platform has no ``fcntl`` (Windows): there the folder is made but not locked."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        Path(path).mkdir(parents=True, exist_ok=True)
+        return None
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        f = open(path / LOCK_NAME, "a+")
+    except OSError as e:
+        raise NpsrError(f"cannot use {what} {path}: {e.strerror}") from None
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        pid = f.read().strip()
+        f.close()
+        raise NpsrError(f"{what} {path} is in use by another run{f' (pid {pid})' if pid else ''}: wait for it "
+                        f"to end or give this run another {what}") from None
+    f.seek(0)
+    f.truncate()
+    f.write(str(os.getpid()))
+    f.flush()
+    return f
 
 
 def _umask() -> int:
