@@ -80,6 +80,17 @@ class BallPivoting:
         return out
 
 
+class Truth:
+    """The true mesh itself, scored like a method: what a perfect reconstruction reads, the floor of
+    the metrics (two independent samplings of one surface are not at distance 0). It reconstructs
+    nothing: ``npsr.evaluate`` puts each shape's own mesh in its place."""
+
+    name = "truth"
+
+    def reconstruct(self, points, normals=None, resolution: int = 128, threshold: str = "points") -> trimesh.Trimesh:
+        raise NpsrError("the truth method has no input to read: only evaluate and bench score it, against itself")
+
+
 class Unoriented:
     """A method given x y z only: the normals passed in are dropped and estimated by npsr
     (``orientation.oriented_normals``: orientation by virtual views, directions by ``estimator``)."""

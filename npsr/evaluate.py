@@ -231,6 +231,7 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
     """Score ``methods`` on every usable shape of ``folder`` (at most ``limit`` shapes scored);
     rows go to ``out/results.csv`` (resumable), the means to ``out/summary.md``."""
     from .checks import check_resolution
+    from .baselines import Truth
     from .methods import check_method, check_weights_read, make_method
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     for r in resolutions:  # a bad grid would score every shape as a failure
@@ -274,7 +275,7 @@ def run_evaluation(folder, out, resolutions=(64, 128), weights=None, limit: int 
                         try:
                             with warnings.catch_warnings():  # its holes are the condition: the closed mesh is scored
                                 warnings.simplefilter("ignore", OpenCloudWarning)
-                                mesh = impl[method].reconstruct(pts, nrm, res)
+                                mesh = gt if isinstance(impl[method], Truth) else impl[method].reconstruct(pts, nrm, res)
                         except NpsrError:
                             mesh = None
                         dt = time.perf_counter() - t

@@ -3,7 +3,8 @@
 Every method is a ``Method``: ``reconstruct(points, normals, resolution) -> trimesh.Trimesh``.
 The grid methods (npsr, DPSR) are also ``FieldMethod``s: a differentiable ``occupancy`` and the
 window ``field`` that scenes blend. The ``*_unoriented`` and ``o3d_recipe`` methods ignore the
-given normals: they are what a user with x y z only gets. Importing this module is cheap (the
+given normals: they are what a user with x y z only gets. ``truth`` is each shape's own mesh, which
+evaluate and bench score as the floor of the metrics. Importing this module is cheap (the
 numerical stack loads on use). To add a method: a class with these members, a line in
 ``METHODS`` and one in ``make_method``.
 """
@@ -73,6 +74,7 @@ METHODS = {
     "npsr_unoriented_pca": "npsr_unoriented with the PCA directions in place of the learned estimator's",
     "dpsr_unoriented": "dpsr_denoise on the same estimated normals",
     "o3d_recipe": "Open3D's recipe for x y z only: estimate_normals, orient_normals_consistent_tangent_plane, spsr",
+    "truth": "the true mesh itself: the metrics' floor (its two samplings are not at distance 0)",
 }
 
 
@@ -111,7 +113,7 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
     Checked first by ``check_method``: an unknown name or a missing Open3D fails here, not on the first shape.
     """
     check_method(name)
-    from .baselines import BallPivoting, Open3DRecipe, ScreenedPoisson, Unoriented
+    from .baselines import BallPivoting, Open3DRecipe, ScreenedPoisson, Truth, Unoriented
     from .denoise import DENOISE_ITERATIONS
     from .features import AREA_K
     from .reconstruct import DPSR, Reconstructor
@@ -132,6 +134,7 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
         "npsr_unoriented_pca": lambda: Unoriented(Reconstructor.load(weights), "npsr_unoriented_pca", estimator="pca"),
         "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K), "dpsr_unoriented"),
         "o3d_recipe": lambda: Open3DRecipe(),
+        "truth": lambda: Truth(),
     }
     method = factories[name]()
     method.name = name  # e.g. dpsr_denoise is a DPSR named for its row

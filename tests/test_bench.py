@@ -208,3 +208,29 @@ def test_conditions_with_holes_and_uneven_density(tmp_path, capsys):
         capsys.readouterr()
         assert main(["bench", str(data), "--out", str(out), "--points", "400", *bad]) == 2
         assert bad[0] in capsys.readouterr().err
+
+
+def test_truth_scores_the_floor_of_the_metrics(tmp_path, capsys):
+    """The truth row is each shape's own mesh scored as a reconstruction: the same in every
+    condition, the score of two samplings of one surface, and better than any method's."""
+    from npsr.evaluate import load_shape
+    from npsr.metrics import compare_meshes
+    data = _folder(tmp_path / "shapes")
+    out = tmp_path / "bench"
+    assert main(["bench", str(data), "--out", str(out), "--points", "300", "--noise", "0", "0.01",
+                 "--resolution", "16", "--method", "dpsr", "truth"]) == 0
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    truth = {(r["shape"], r["condition"]): r for r in rows if r["method"] == "truth"}
+    assert len(truth) == 4
+    for (shape, cond), r in truth.items():
+        gt = load_shape(data / shape)
+        floor = compare_meshes(gt, gt)
+        assert float(r["chamfer_l1"]) == pytest.approx(floor.chamfer_l1, abs=1e-6) and floor.chamfer_l1 > 0
+        assert float(r["normal_consistency"]) > 0.99 and r["watertight"] == "True"
+        dpsr = next(x for x in rows if (x["shape"], x["condition"], x["method"]) == (shape, cond, "dpsr"))
+        assert float(dpsr["chamfer_l1"]) > float(r["chamfer_l1"])
+    assert "| truth |" in (out / "table2.md").read_text()
+    from npsr.methods import make_method
+    from npsr.errors import NpsrError
+    with pytest.raises(NpsrError, match="only evaluate and bench"):
+        make_method("truth").reconstruct(np.zeros((10, 3)), np.ones((10, 3)))
