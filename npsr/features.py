@@ -24,6 +24,7 @@ from .normals import estimate_noise
 from .poisson import divergence_and_dpsr, dpsr
 from .grid import grid_centers
 from .denoise import DENOISE_K
+from .discs import SPACING_K, disc_radius, tangent_discs
 from .knn import gather_rows, knn, neighbours as knn_neighbours
 from .rasterize import _batch, normal_field, rasterize
 
@@ -118,6 +119,25 @@ def area_weighted(points: torch.Tensor, normals: torch.Tensor, k: int, neighbour
     return normals * w.reshape(points.shape[:-1]).unsqueeze(-1).to(normals)
 
 
+def splatted(points: torch.Tensor, normals: torch.Tensor, area_k: int, area_far: float = AREA_STRAY,
+             disc: float = 0.0, neighbours: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """What the rasteriser splats for (B, N, 3) or (N, 3) box-unit points with unit normals: the
+    points, or with ``disc`` > 0 their tangent discs (``discs.tangent_discs``, radius ``disc`` x
+    each point's spacing; (B, N * (RING + 1), 3)), and the normals weighted by their points' areas
+    (``area_weighted``; ``area_k``, ``area_far``), shared among each disc. ``neighbours``: for a
+    single cloud, its ``knn.neighbours``."""
+    values = area_weighted(points, normals, area_k, neighbours, area_far)
+    if not disc:
+        return points, values
+    flat = lambda a: a.reshape(-1, *a.shape[-2:])
+    if neighbours is not None and flat(points).shape[0] != 1:
+        raise ValueError("neighbours are for a single cloud")
+    out = [tangent_discs(p, v, u, disc_radius(p, disc, neighbours))
+           for p, v, u in zip(flat(points), flat(values), flat(normals))]
+    shape = (*points.shape[:-2], -1, 3)
+    return torch.stack([p for p, _ in out]).reshape(shape), torch.stack([v for _, v in out]).reshape(shape)
+
+
 def smoothing(points: torch.Tensor | np.ndarray, n: int, sigma: float, sigma_voxels: float = 0.0,
               sigma_noise: float = 0.0) -> float:
     """Rasteriser smoothing in box units for one (N, 3) box-unit cloud (tensor or array) at grid size ``n``."""
@@ -131,7 +151,6 @@ def smoothing(points: torch.Tensor | np.ndarray, n: int, sigma: float, sigma_vox
 
 
 CLOUD_UNIT = 1 / 64    # box units per unit of the cloud channels: the voxel of the training grid
-SPACING_K = 4          # the spacing is the median distance to this many-th nearest neighbour
 CLOUD_SAMPLE = 1000    # ... and both figures read at most this many points (a fixed random subset)
 
 
@@ -182,9 +201,9 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
         (B, cfg.in_channels, n, n, n), channels-first.
     """
     points, normals = _batch(points, normals)
-    normals = area_weighted(points, normals, cfg.area_k, neighbours, cfg.area_far)
     sig = [cloud_sigma(p, n, cfg) for p in points]
     stats = [cloud_stats(p, neighbours) for p in points] if cfg.cloud else None
+    points, normals = splatted(points, normals, cfg.area_k, cfg.area_far, cfg.disc, neighbours)
     if len(set(sig)) > 1:  # one grid per cloud when their smoothings differ
         return torch.cat([_inputs(points[i:i + 1], normals[i:i + 1], n, cfg, s, noise, generator,
                                   stats and stats[i:i + 1]) for i, s in enumerate(sig)])

@@ -65,7 +65,7 @@ class FieldMethod(Method, Protocol):
 METHODS = {
     "npsr": "the shipped FNO (or --weights), 3 passes of denoising",
     "dpsr": "the classical spectral Poisson solver at Shape As Points' smoothing",
-    "dpsr_denoise": "dpsr given npsr's denoising and area weights",
+    "dpsr_denoise": "dpsr given npsr's denoising, area weights and tangent discs",
     "dpsr_twin": "dpsr given npsr's denoising and the smoothing rule of npsr's weights (--weights)",
     "spsr": "Open3D screened Poisson, depth log2(resolution) (npsr[open3d])",
     "spsr_trim0.05": "spsr with vertices below the 5 % density quantile dropped (open)",
@@ -105,6 +105,11 @@ def check_method(name: str) -> None:
             raise NpsrError(f"method {name} needs Open3D: pip install 'npsr[open3d]' ({why})") from None
 
 
+def _splats(cfg) -> dict:
+    """What dpsr_denoise takes from the npsr weights' config: the area weights' stray rule and the tangent discs."""
+    return {"area_far": cfg.area_far, "disc": cfg.disc}
+
+
 def make_method(name: str, weights=None, device=None, denoise: int | None = None, model: str = "object") -> Method:
     """The method object called ``name`` (a key of ``METHODS``); ``weights`` (default: the shipped
     ``model``, "object" or "scene") and ``device`` for the npsr ones; ``denoise`` passes for npsr and
@@ -122,9 +127,10 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
     factories = {
         "npsr": lambda: Reconstructor.load(weights, device, passes, model),
         "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0, refine=False),  # Shape As Points as published
-        # the stray rule of the model's area weights too (the scene model keeps far points: a scan's density falls with range)
-        "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K,
-                                     area_far=read_config(weights or shipped_weights_path(model)).area_far),
+        # the stray rule of the model's area weights and its tangent discs too (the scene model keeps far
+        # points: a scan's density falls with range)
+        "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K, **_splats(read_config(weights or
+                                                                                              shipped_weights_path(model)))),
         # DPSR on exactly the field npsr's weights read: their smoothing rule and extent, npsr's denoising
         "dpsr_twin": lambda: DPSR.like(read_config(weights), device or "cpu", DENOISE_ITERATIONS),
         "spsr": lambda: ScreenedPoisson(),
@@ -132,7 +138,9 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
         "bpa": lambda: BallPivoting(),
         "npsr_unoriented": lambda: Unoriented(Reconstructor.load(weights), "npsr_unoriented"),
         "npsr_unoriented_pca": lambda: Unoriented(Reconstructor.load(weights), "npsr_unoriented_pca", estimator="pca"),
-        "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K), "dpsr_unoriented"),
+        "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K,
+                                                   **_splats(read_config(weights or shipped_weights_path(model)))),
+                                              "dpsr_unoriented"),
         "o3d_recipe": lambda: Open3DRecipe(),
         "truth": lambda: Truth(),
     }

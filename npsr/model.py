@@ -50,6 +50,7 @@ class FNOConfig:
     sigma_noise: float = 0.0        # ... at least this multiple of the cloud's estimated noise (box units)
     area_k: int = 0                 # > 0: each normal weighs the area its point stands for (features.point_areas, k neighbours)
     area_far: float = 9.0           # ... and a point whose area is over this x the median is a stray (0: no such test)
+    disc: float = 0.0               # > 0: each point splats as a disc of its tangent plane, this x its spacing (npsr.discs)
     block: str = "fourier"          # "fourier" (paper) or "conv3d" (3x3x3 periodic convolutions, Table 6)
     extent: float = DEFAULT_EXTENT  # longest edge of the cloud inside the unit box (0.1 to 1)
     residual: bool = False          # output 0.5 + a * (DPSR channel) + network: the network learns a correction
@@ -67,7 +68,8 @@ class FNOConfig:
             "dropout": ("float", 0.0, 0.99), "proj_hidden": ("int", 1, 4096),
             "input_kind": ("str", ("divergence", "normals", "indicator")), "dpsr_channel": ("bool",),
             "coords": ("bool",), "sigma": ("float", 0.0, 0.25), "sigma_voxels": ("float", 0.0, 64.0),
-            "sigma_noise": ("float", 0.0, 100.0), "area_k": ("int", 0, 64), "area_far": ("float", 0.0, 1e6), "block": ("str", ("fourier", "conv3d")),
+            "sigma_noise": ("float", 0.0, 100.0), "area_k": ("int", 0, 64), "area_far": ("float", 0.0, 1e6),
+            "disc": ("float", 0.0, 4.0), "block": ("str", ("fourier", "conv3d")),
             "extent": ("float", 0.1, 1.0), "residual": ("bool",), "high_modes": ("int", 0, 64),
             "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",),
             "local_blur": ("int", 0, 8), "local_grid": ("int", 0, 4096), "cloud": ("bool",), "cloud_gate": ("bool",)}

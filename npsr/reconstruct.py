@@ -21,7 +21,8 @@ from .defaults import RESOLUTION, THRESHOLDS
 from .denoise import DENOISE_ITERATIONS, denoise
 from .errors import NpsrError, OpenCloudWarning
 from .extract import extract_mesh
-from .features import AREA_STRAY, area_weighted, make_inputs, shared_neighbours, smoothing
+from .discs import RING, disc_radius, tangent_discs
+from .features import AREA_STRAY, make_inputs, shared_neighbours, smoothing, splatted
 from .model import FNO3d
 from .grid import UnitBox, normalize_torch
 from .merge import merge_dense
@@ -64,6 +65,7 @@ class GridMethod:
     threads: int | str | None = "auto"  # torch threads for reconstruct ("auto": threads.free_cores; None: untouched)
     area_k: int = 0  # > 0: normals weighted by their points' areas from this many neighbours (features.point_areas)
     refine: bool = True  # move the mesh's vertices onto the points' tangent planes (refine.refine_vertices)
+    disc: float = 0.0  # > 0: the field and the refinement read tangent discs of this x each point's spacing (npsr.discs)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
               neighbours: np.ndarray | None = None) -> torch.Tensor:
@@ -198,7 +200,12 @@ class GridMethod:
             raise NpsrError(f"no surface found: {e}") from None
         p64 = p32.astype(np.float64)
         if self.refine:
-            mesh = refine_vertices(mesh, p64, n32.astype(np.float64), max(1.0 / r, REACH_FLOOR), neighbours=idx)
+            rp, rn, near = p64, n32.astype(np.float64), idx
+            if self.disc:  # the planes of the discs: a vertex between sparse points has planes to go to
+                n64 = torch.as_tensor(rn)
+                tp, _ = tangent_discs(torch.as_tensor(p64), n64, n64, disc_radius(torch.as_tensor(p64), self.disc, idx))
+                rp, rn, near = tp.numpy(), np.tile(rn, (RING + 1, 1)), None
+            mesh = refine_vertices(mesh, rp, rn, max(1.0 / r, REACH_FLOOR), neighbours=near)
         if trim is not None:
             mesh = open_mesh(mesh, p64, 1.0 / r, trim)
             if not len(mesh.faces):
@@ -224,6 +231,7 @@ class Reconstructor(GridMethod):
         self.sigma, self.sigma_voxels, self.sigma_noise = model.cfg.sigma, model.cfg.sigma_voxels, model.cfg.sigma_noise
         self.denoise = denoise
         self.area_k = model.cfg.area_k
+        self.disc = model.cfg.disc
 
     @classmethod
     def load(cls, weights: str | Path | None = None, device: str | torch.device | None = None,
@@ -270,8 +278,9 @@ class DPSR(GridMethod):
 
     def __init__(self, sigma: float = 0.0, extent: float = 0.8, device: str | torch.device = "cpu",
                  sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0, denoise: int = 0, area_k: int = 0,
-                 area_far: float = AREA_STRAY, refine: bool = True):
+                 area_far: float = AREA_STRAY, refine: bool = True, disc: float = 0.0):
         self.sigma, self.sigma_voxels, self.sigma_noise = sigma, sigma_voxels, sigma_noise
+        self.disc = disc  # > 0: tangent discs of this x each point's spacing (npsr.discs), as a model may ask
         self.refine = refine  # False: the vertices where marching cubes puts them (Shape As Points' own output)
         self.area_k = area_k  # > 0: normals weighted by their points' areas (features.point_areas), as a model may ask
         self.area_far = area_far  # ... and their stray rule (features.point_areas' far)
@@ -283,12 +292,13 @@ class DPSR(GridMethod):
     def like(cls, cfg, device: str | torch.device = "cpu", denoise: int = 0) -> "DPSR":
         """The solver on exactly the field a model with config ``cfg`` reads (same smoothing rule),
         after ``denoise`` passes of denoising."""
-        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise, denoise, cfg.area_k, cfg.area_far)
+        return cls(cfg.sigma, cfg.extent, device, cfg.sigma_voxels, cfg.sigma_noise, denoise, cfg.area_k, cfg.area_far,
+                   disc=cfg.disc)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
               neighbours: np.ndarray | None = None) -> torch.Tensor:
-        return dpsr(p, area_weighted(p, n, self.area_k, neighbours, self.area_far), resolution,
-                    self.cloud_sigma(p, resolution) if sigma is None else sigma)
+        sigma = self.cloud_sigma(p, resolution) if sigma is None else sigma
+        return dpsr(*splatted(p, n, self.area_k, self.area_far, self.disc, neighbours), resolution, sigma)
 
     def level(self, field: np.ndarray, threshold: str) -> float | None:
         return 0.0  # the indicator is shifted so that the input points sit on its 0 level

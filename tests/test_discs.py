@@ -1,0 +1,80 @@
+"""Tangent discs (npsr.discs): against a slow reference, their gradients, and what they do to a sparse box."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from npsr.discs import RING, SPACING_K, disc_radius, tangent_discs
+from npsr.features import area_weighted, splatted
+from npsr.knn import neighbours as knn_neighbours
+
+
+def _cloud(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    nrm = p / np.linalg.norm(p, axis=1, keepdims=True)
+    return torch.tensor(0.3 * nrm), torch.tensor(nrm)
+
+
+def test_each_disc_lies_in_its_tangent_plane_and_shares_its_value():
+    p, n = _cloud()
+    r = disc_radius(p, 0.5)
+    v = torch.rand(len(p), 3, dtype=torch.float64)
+    q, w = tangent_discs(p, v, n * 2.0, r)  # the normals' length does not matter
+    assert q.shape == (len(p) * (RING + 1), 3) and w.shape == q.shape
+    assert torch.equal(q[:len(p)], p)
+    for j in range(1, RING + 1):
+        d = q[j * len(p):(j + 1) * len(p)] - p
+        assert torch.allclose((d * n).sum(1), torch.zeros(len(p), dtype=d.dtype), atol=1e-12)  # in the plane
+        assert torch.allclose(d.norm(dim=1), r, rtol=1e-12)                                     # on the circle
+    assert torch.allclose(w.view(RING + 1, len(p), 3).sum(0), v, rtol=1e-12)                    # the value is shared
+    ring = q[len(p):].view(RING, len(p), 3) - p
+    assert torch.allclose(ring.sum(0), torch.zeros_like(p), atol=1e-12)                        # centred on the point
+
+
+def test_the_radius_is_the_spacing_against_a_brute_force_reference():
+    p, _ = _cloud(200, seed=1)
+    d = torch.cdist(p, p).sort(dim=1).values[:, SPACING_K]  # 0 is the point itself
+    assert torch.allclose(disc_radius(p, 0.5), 0.5 * d, rtol=1e-9)
+    idx = knn_neighbours(p.numpy(), 17)
+    moved = p + 1e-4 * torch.randn(p.shape, generator=torch.Generator().manual_seed(0), dtype=p.dtype)
+    ref = torch.cdist(moved, moved).sort(dim=1).values[:, SPACING_K]
+    assert torch.allclose(disc_radius(moved, 1.0, idx), ref, rtol=1e-9)  # neighbours from before a small move
+    assert disc_radius(p[:SPACING_K], 0.5).eq(0).all()                   # too few points: no discs
+
+
+def test_discs_are_differentiable_in_points_normals_and_values():
+    p, n = _cloud(40)
+    p, n = p.clone().requires_grad_(), n.clone().requires_grad_()
+    v = torch.rand(40, 3, dtype=torch.float64, requires_grad=True)
+    r = disc_radius(p, 0.5)
+    torch.autograd.gradcheck(lambda a, b, c: tangent_discs(a, c, b, r), (p, n, v))
+
+
+def test_splatted_without_discs_is_the_area_weighted_cloud_and_batches_match_single_clouds():
+    p, n = _cloud(120)
+    q, w = splatted(p, n, 8)
+    assert torch.equal(q, p) and torch.equal(w, area_weighted(p, n, 8))
+    p2, n2 = _cloud(120, seed=3)
+    qb, wb = splatted(torch.stack([p, p2]), torch.stack([n, n2]), 8, disc=0.5)
+    for i, (a, b) in enumerate(((p, n), (p2, n2))):
+        qs, ws = splatted(a, b, 8, disc=0.5)
+        assert torch.equal(qb[i], qs) and torch.equal(wb[i], ws)
+    with pytest.raises(ValueError, match="single cloud"):
+        splatted(torch.stack([p, p2]), torch.stack([n, n2]), 8, disc=0.5, neighbours=knn_neighbours(p.numpy(), 17))
+
+
+def test_discs_make_a_sparse_box_flatter_and_closer():
+    """A box from 400 points: DPSR on discs is nearer the truth, and its faces flatter, than on dots."""
+    from npsr.metrics import compare_meshes
+    from npsr.reconstruct import DPSR
+    box = trimesh.creation.box((0.8, 0.6, 0.5))
+    p, face = trimesh.sample.sample_surface_even(box, 400, seed=0)
+    n = box.face_normals[face]
+    scores = {}
+    for disc in (0.0, 0.5):
+        mesh = DPSR(denoise=3, area_k=8, disc=disc).reconstruct(p, n, 64)
+        s = compare_meshes(mesh, box, samples=50_000)
+        scores[disc] = (s.chamfer_l1, s.normal_consistency)
+    assert scores[0.5][0] < 0.9 * scores[0.0][0], scores
+    assert scores[0.5][1] > scores[0.0][1], scores
