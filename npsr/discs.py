@@ -6,8 +6,8 @@ thin wall as lace. Each point p with unit normal n stands for the patch of surfa
 here it becomes ``RING`` points on a circle of radius r in the plane through p normal to n, plus p
 itself, each carrying 1 / (``RING`` + 1) of its value (its area-weighted normal). The radius is
 ``scale`` times the point's spacing, the distance to its ``SPACING_K``-th nearest neighbour, so a
-dense cloud's discs are smaller than a voxel and change nothing that matters, and a sparse cloud's
-fill the gaps between its points. The ring of point i starts at angle i x the golden angle, so that
+sparse cloud's discs fill the gaps between its points; a disc narrower than the rasteriser's
+smoothing stays a dot (radius 0), so a dense cloud's field is as before. The ring of point i starts at angle i x the golden angle, so that
 neighbouring rings do not line up (deterministic: no random numbers).
 
 The rasteriser's field and the refinement's tangent planes read the discs; the denoising, the area
@@ -31,11 +31,14 @@ SPACING_K = 4                             # a point's spacing: the distance to t
 GOLDEN = math.pi * (3.0 - math.sqrt(5.0))  # radians between the rings of consecutive points
 
 
-def disc_radius(points: torch.Tensor, scale: float, neighbours: np.ndarray | None = None) -> torch.Tensor:
+def disc_radius(points: torch.Tensor, scale: float, neighbours: np.ndarray | None = None,
+                floor: float = 0.0) -> torch.Tensor:
     """(N,) radius, box units, of the discs of the (N, 3) points: ``scale`` times the distance to
-    each point's ``SPACING_K``-th nearest neighbour. ``neighbours``: (N, > SPACING_K) ranked
-    ``knn.neighbours`` of these points or of the same points before a small move (denoising), read
-    in place of a query of their own. Detached, in the points' dtype and device."""
+    each point's ``SPACING_K``-th nearest neighbour, and 0 (a dot) where that is under ``floor``
+    (a disc narrower than the rasteriser's smoothing adds nothing to the field). ``neighbours``:
+    (N, > SPACING_K) ranked ``knn.neighbours`` of these points or of the same points before a
+    small move (denoising), read in place of a query of their own. Detached, in the points' dtype
+    and device."""
     p = points.detach()
     if len(p) <= SPACING_K:
         return p.new_zeros(len(p))
@@ -47,14 +50,25 @@ def disc_radius(points: torch.Tensor, scale: float, neighbours: np.ndarray | Non
             raise ValueError(f"neighbours must be ({len(p)}, > {SPACING_K}) indices, got {tuple(np.shape(neighbours))}")
         # ranked before the denoising moved the points a little: rank again by the distances now
         d = (p[idx] - p[:, None]).norm(dim=2).sort(dim=1).values[:, SPACING_K - 1]
-    return (scale * d).to(p)
+    r = (scale * d).to(p)
+    return torch.where(r < floor, torch.zeros_like(r), r)
+
+
+def disc_planes(points: np.ndarray, normals: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tangent planes the refinement reads: the (N, 3) points with their (N, 3) unit normals,
+    then the ring points of those whose (N,) radius is positive, with their point's normal
+    ((N + RING x M, 3) each, M the points with a disc). float64 arrays."""
+    keep = radius > 0
+    p, n = torch.as_tensor(points[keep]), torch.as_tensor(normals[keep])
+    q, _ = tangent_discs(p, n, n, torch.as_tensor(radius[keep]))
+    return np.concatenate([points, q[len(p):].numpy()]), np.concatenate([normals, np.tile(normals[keep], (RING, 1))])
 
 
 def tangent_discs(points: torch.Tensor, values: torch.Tensor, normals: torch.Tensor, radius: torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """The disc points of (N, 3) ``points`` with unit (N, 3) ``normals`` and (N,) ``radius``, and
     the (N, C) ``values`` of each point shared among its disc: ((N * (RING + 1), 3) points,
-    (N * (RING + 1), C) values)."""
+    (N * (RING + 1), C) values). A point of radius 0 stays where it is, seven times."""
     u = normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-12)
     axis = torch.zeros_like(u)
     use_y = u[:, 0].detach().abs() > 0.9           # any direction not along the normal

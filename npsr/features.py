@@ -120,10 +120,12 @@ def area_weighted(points: torch.Tensor, normals: torch.Tensor, k: int, neighbour
 
 
 def splatted(points: torch.Tensor, normals: torch.Tensor, area_k: int, area_far: float = AREA_STRAY,
-             disc: float = 0.0, neighbours: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+             disc: float = 0.0, neighbours: np.ndarray | None = None, sigma: float | list[float] = 0.0
+             ) -> tuple[torch.Tensor, torch.Tensor]:
     """What the rasteriser splats for (B, N, 3) or (N, 3) box-unit points with unit normals: the
     points, or with ``disc`` > 0 their tangent discs (``discs.tangent_discs``, radius ``disc`` x
-    each point's spacing; (B, N * (RING + 1), 3)), and the normals weighted by their points' areas
+    each point's spacing, a dot where that is under the cloud's smoothing ``sigma``, box units,
+    one or one per cloud; (B, N * (RING + 1), 3)), and the normals weighted by their points' areas
     (``area_weighted``; ``area_k``, ``area_far``), shared among each disc. ``neighbours``: for a
     single cloud, its ``knn.neighbours``."""
     values = area_weighted(points, normals, area_k, neighbours, area_far)
@@ -132,8 +134,9 @@ def splatted(points: torch.Tensor, normals: torch.Tensor, area_k: int, area_far:
     flat = lambda a: a.reshape(-1, *a.shape[-2:])
     if neighbours is not None and flat(points).shape[0] != 1:
         raise ValueError("neighbours are for a single cloud")
-    out = [tangent_discs(p, v, u, disc_radius(p, disc, neighbours))
-           for p, v, u in zip(flat(points), flat(values), flat(normals))]
+    floors = sigma if isinstance(sigma, (list, tuple)) else [sigma] * flat(points).shape[0]
+    out = [tangent_discs(p, v, u, disc_radius(p, disc, neighbours, s))
+           for p, v, u, s in zip(flat(points), flat(values), flat(normals), floors)]
     shape = (*points.shape[:-2], -1, 3)
     return torch.stack([p for p, _ in out]).reshape(shape), torch.stack([v for _, v in out]).reshape(shape)
 
@@ -203,7 +206,7 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
     points, normals = _batch(points, normals)
     sig = [cloud_sigma(p, n, cfg) for p in points]
     stats = [cloud_stats(p, neighbours) for p in points] if cfg.cloud else None
-    points, normals = splatted(points, normals, cfg.area_k, cfg.area_far, cfg.disc, neighbours)
+    points, normals = splatted(points, normals, cfg.area_k, cfg.area_far, cfg.disc, neighbours, sig)
     if len(set(sig)) > 1:  # one grid per cloud when their smoothings differ
         return torch.cat([_inputs(points[i:i + 1], normals[i:i + 1], n, cfg, s, noise, generator,
                                   stats and stats[i:i + 1]) for i, s in enumerate(sig)])

@@ -21,7 +21,7 @@ from .defaults import RESOLUTION, THRESHOLDS
 from .denoise import DENOISE_ITERATIONS, denoise
 from .errors import NpsrError, OpenCloudWarning
 from .extract import extract_mesh
-from .discs import RING, disc_radius, tangent_discs
+from .discs import disc_planes, disc_radius
 from .features import AREA_STRAY, make_inputs, shared_neighbours, smoothing, splatted
 from .model import FNO3d
 from .grid import UnitBox, normalize_torch
@@ -202,9 +202,9 @@ class GridMethod:
         if self.refine:
             rp, rn, near = p64, n32.astype(np.float64), idx
             if self.disc:  # the planes of the discs: a vertex between sparse points has planes to go to
-                n64 = torch.as_tensor(rn)
-                tp, _ = tangent_discs(torch.as_tensor(p64), n64, n64, disc_radius(torch.as_tensor(p64), self.disc, idx))
-                rp, rn, near = tp.numpy(), np.tile(rn, (RING + 1, 1)), None
+                radius = disc_radius(torch.as_tensor(p64), self.disc, idx, self.cloud_sigma(p, r)).numpy()
+                if radius.any():
+                    rp, rn, near = *disc_planes(p64, rn, radius), None
             mesh = refine_vertices(mesh, rp, rn, max(1.0 / r, REACH_FLOOR), neighbours=near)
         if trim is not None:
             mesh = open_mesh(mesh, p64, 1.0 / r, trim)
@@ -298,7 +298,7 @@ class DPSR(GridMethod):
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
               neighbours: np.ndarray | None = None) -> torch.Tensor:
         sigma = self.cloud_sigma(p, resolution) if sigma is None else sigma
-        return dpsr(*splatted(p, n, self.area_k, self.area_far, self.disc, neighbours), resolution, sigma)
+        return dpsr(*splatted(p, n, self.area_k, self.area_far, self.disc, neighbours, sigma), resolution, sigma)
 
     def level(self, field: np.ndarray, threshold: str) -> float | None:
         return 0.0  # the indicator is shifted so that the input points sit on its 0 level

@@ -46,7 +46,8 @@ def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", 
     path.write_text(text)
 
 
-SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far", "local_grid")  # what --smoothing may set: inputs, not tensors
+# what --smoothing may set: inputs, not tensors
+SMOOTHING_FIELDS = ("sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far", "local_grid", "disc")
 
 
 def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool = False) -> None:

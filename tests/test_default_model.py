@@ -80,6 +80,6 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     assert all(recipe["model"][k] == v for k, v in card["recipe"]["model"].items())
     # the shipped model runs with the smoothing it was trained with, except where the card sets another
     changed = card.get("inference_smoothing", {}).get("set", {})
-    assert set(changed) <= {"sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far", "local_grid"}  # inputs, not tensors
+    assert set(changed) <= {"sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far", "local_grid", "disc"}  # inputs, not tensors
     assert card["recipe"]["model"] | changed == card["model"] | {"residual": False}
     assert all(card["inference_smoothing"]["trained_with"][k] == card["recipe"]["model"][k] for k in changed)

@@ -78,3 +78,19 @@ def test_discs_make_a_sparse_box_flatter_and_closer():
         scores[disc] = (s.chamfer_l1, s.normal_consistency)
     assert scores[0.5][0] < 0.9 * scores[0.0][0], scores
     assert scores[0.5][1] > scores[0.0][1], scores
+
+
+def test_discs_narrower_than_the_smoothing_stay_dots():
+    from npsr.discs import disc_planes
+    p, n = _cloud(300)
+    r = disc_radius(p, 0.5)
+    floor = float(r.median())
+    rf = disc_radius(p, 0.5, floor=floor)
+    dots = r < floor
+    assert dots.any() and (rf[dots] == 0).all() and torch.equal(rf[~dots], r[~dots])
+    q, _ = tangent_discs(p, n, n, rf)
+    for j in range(1, RING + 1):
+        assert torch.equal(q[j * len(p):(j + 1) * len(p)][dots], p[dots])
+    planes, normals = disc_planes(p.numpy(), n.numpy(), rf.numpy())
+    assert len(planes) == len(normals) == len(p) + RING * int((~dots).sum())
+    assert np.array_equal(planes[:len(p)], p.numpy()) and np.allclose(np.linalg.norm(normals, axis=1), 1)
