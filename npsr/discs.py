@@ -10,8 +10,9 @@ sparse cloud's discs fill the gaps between its points; a disc narrower than the 
 smoothing stays a dot (radius 0), so a dense cloud's field is as before. The ring of point i starts at angle i x the golden angle, so that
 neighbouring rings do not line up (deterministic: no random numbers).
 
-The rasteriser's field and the refinement's tangent planes read the discs; the denoising, the area
-weights and the level read the points themselves (docs/design.md, "Tangent discs").
+The rasteriser's field reads the discs, and the refinement measures a vertex's distance to each
+point's disc (``refine.vertex_moves``); the denoising, the area weights and the level read the
+points themselves (docs/design.md, "Tangent discs").
 
 Shapes: (N, 3) points, values and normals in box units -> (N * (RING + 1), 3) of each, the
 points first, then ring point j of every point; differentiable in points, values and normals
@@ -52,16 +53,6 @@ def disc_radius(points: torch.Tensor, scale: float, neighbours: np.ndarray | Non
         d = (p[idx] - p[:, None]).norm(dim=2).sort(dim=1).values[:, SPACING_K - 1]
     r = (scale * d).to(p)
     return torch.where(r < floor, torch.zeros_like(r), r)
-
-
-def disc_planes(points: np.ndarray, normals: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The tangent planes the refinement reads: the (N, 3) points with their (N, 3) unit normals,
-    then the ring points of those whose (N,) radius is positive, with their point's normal
-    ((N + RING x M, 3) each, M the points with a disc). float64 arrays."""
-    keep = radius > 0
-    p, n = torch.as_tensor(points[keep]), torch.as_tensor(normals[keep])
-    q, _ = tangent_discs(p, n, n, torch.as_tensor(radius[keep]))
-    return np.concatenate([points, q[len(p):].numpy()]), np.concatenate([normals, np.tile(normals[keep], (RING, 1))])
 
 
 def tangent_discs(points: torch.Tensor, values: torch.Tensor, normals: torch.Tensor, radius: torch.Tensor

@@ -21,7 +21,7 @@ from .defaults import RESOLUTION, THRESHOLDS
 from .denoise import DENOISE_ITERATIONS, denoise
 from .errors import NpsrError, OpenCloudWarning
 from .extract import extract_mesh
-from .discs import disc_planes, disc_radius
+from .discs import disc_radius
 from .features import AREA_STRAY, make_inputs, shared_neighbours, smoothing, splatted
 from .model import FNO3d
 from .grid import UnitBox, normalize_torch
@@ -200,12 +200,10 @@ class GridMethod:
             raise NpsrError(f"no surface found: {e}") from None
         p64 = p32.astype(np.float64)
         if self.refine:
-            rp, rn, near = p64, n32.astype(np.float64), idx
-            if self.disc:  # the planes of the discs: a vertex between sparse points has planes to go to
-                radius = disc_radius(torch.as_tensor(p64), self.disc, idx, self.cloud_sigma(p, r)).numpy()
-                if radius.any():
-                    rp, rn, near = *disc_planes(p64, rn, radius), None
-            mesh = refine_vertices(mesh, rp, rn, max(1.0 / r, REACH_FLOOR), neighbours=near)
+            # with discs, the vertex's distance to a point is to its disc: between sparse points, planes within reach
+            radius = disc_radius(torch.as_tensor(p64), self.disc, idx, self.cloud_sigma(p, r)).numpy() if self.disc else None
+            mesh = refine_vertices(mesh, p64, n32.astype(np.float64), max(1.0 / r, REACH_FLOOR), neighbours=idx,
+                                   radius=radius)
         if trim is not None:
             mesh = open_mesh(mesh, p64, 1.0 / r, trim)
             if not len(mesh.faces):

@@ -43,15 +43,15 @@ AGREE = 0.5       # cos of the largest angle between a point's normal and the ve
 CHUNK = 1 << 16   # vertices per query (memory: CHUNK x NEIGHBOURS x 3 floats a few times over)
 
 
-def _candidates(t, v: np.ndarray, voxel: float, neighbours: torch.Tensor | None
+def _candidates(t, v: np.ndarray, voxel: float, neighbours: torch.Tensor | None, reach: float = 0.0
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(distances, indices, vertex minus point), (V, K) and (V, K, 3), of the points that may count
-    for each of the (V, 3) vertices: its ``NEIGHBOURS`` nearest within ``RADIUS`` voxels (a query of
-    the tree ``t``), or the ``neighbours`` row of its nearest point (a nearest-point query). A point
-    farther than ``RADIUS`` voxels reads distance inf (index and difference: any point's)."""
+    for each of the (V, 3) vertices: its ``NEIGHBOURS`` nearest within ``RADIUS`` voxels plus
+    ``reach`` (a query of the tree ``t``), or the ``neighbours`` row of its nearest point (a
+    nearest-point query). A point farther than that reads distance inf (index and difference: any point's)."""
     n = t.n
     if neighbours is None:
-        d, j = knn(t, v, k=min(NEIGHBOURS, n), max_distance=RADIUS * voxel)
+        d, j = knn(t, v, k=min(NEIGHBOURS, n), max_distance=RADIUS * voxel + reach)
         d, j = torch.as_tensor(d.reshape(len(v), -1)), torch.as_tensor(j.reshape(len(v), -1)).clamp_max(n - 1)
         return d, j, torch.as_tensor(v)[:, None] - gather_rows(torch.as_tensor(t.data), j)
     _, near = knn(t, v, k=1, max_distance=RADIUS * voxel)
@@ -64,12 +64,15 @@ def _candidates(t, v: np.ndarray, voxel: float, neighbours: torch.Tensor | None
 
 
 def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.ndarray, normals: np.ndarray,
-                 voxel: float, neighbours: np.ndarray | None = None) -> np.ndarray:
+                 voxel: float, neighbours: np.ndarray | None = None, radius: np.ndarray | None = None) -> np.ndarray:
     """(V, 3) displacements of the (V, 3) vertices (with unit ``vertex_normals``) onto the tangent
     planes of the (N, 3) points with unit ``normals``; ``voxel`` is the grid spacing, same units.
     ``neighbours``: (N, K) indices of each point's K nearest (``knn.neighbours``, of these points or
     of the same points before a small move); then the points that count for a vertex are its nearest
     point's neighbours within ``RADIUS`` voxels, in place of a ``NEIGHBOURS``-nearest query.
+    ``radius``: (N,) the points' tangent discs (``npsr.discs``; 0: a dot); a vertex's distance to
+    a point is then its distance to the point's disc, so a vertex between sparse points reaches
+    their planes, and each point still counts once (``neighbours`` is not read then).
     float64 throughout, on the CPU."""
     if neighbours is not None and (np.ndim(neighbours) != 2 or len(neighbours) != len(points)):
         raise ValueError(f"neighbours must be ({len(points)}, K) indices, got {np.shape(neighbours)}")
@@ -77,14 +80,21 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
         return np.zeros((0, 3))
     t = tree(np.asarray(points, np.float64))
     nrm = torch.as_tensor(np.asarray(normals, np.float64))
-    graph = None if neighbours is None else torch.as_tensor(np.asarray(neighbours), dtype=torch.int64)
+    discs = None if radius is None or not np.any(radius) else torch.as_tensor(np.asarray(radius, np.float64))
+    graph = None if neighbours is None or discs is not None else torch.as_tensor(np.asarray(neighbours), dtype=torch.int64)
     vertices = np.asarray(vertices, np.float64)
     VN = torch.as_tensor(np.asarray(vertex_normals, np.float64))
     parts = []
     for s in range(0, len(vertices), CHUNK):
         vn = VN[s:s + CHUNK]
-        d, j, diff = _candidates(t, vertices[s:s + CHUNK], voxel, graph)
+        d, j, diff = _candidates(t, vertices[s:s + CHUNK], voxel, graph, 0.0 if discs is None else float(discs.max()))
         nj = gather_rows(nrm, j)                                            # (v, k, 3)
+        if discs is not None:  # the distance to each point's disc: the part across its plane, past its rim
+            across = torch.einsum("vkc,vkc->vk", nj, diff)
+            along = (torch.einsum("vkc,vkc->vk", diff, diff) - across * across).clamp_min(0.0).sqrt()
+            rim = (along - discs[j]).clamp_min(0.0)
+            d = torch.where(torch.isinf(d), d, (rim * rim + across * across).sqrt())
+            d[d > RADIUS * voxel] = float("inf")
         w = torch.exp(-torch.square(d * (1.0 / (WIDTH * voxel))))          # a missing point weighs 0
         w *= torch.einsum("vkc,vc->vk", nj, vn) > AGREE
         W = w.sum(dim=1)
@@ -110,14 +120,15 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
 
 
 def refine_vertices(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, voxel: float,
-                    neighbours: np.ndarray | None = None) -> trimesh.Trimesh:
+                    neighbours: np.ndarray | None = None, radius: np.ndarray | None = None) -> trimesh.Trimesh:
     """``mesh`` with its vertices moved onto the tangent planes of the (N, 3) ``points`` with unit
-    ``normals`` (``vertex_moves``, ``neighbours`` as there); the faces are unchanged. ``voxel``: the grid spacing."""
+    ``normals`` (``vertex_moves``, ``neighbours`` and the discs' ``radius`` as there); the faces are
+    unchanged. ``voxel``: the grid spacing."""
     if not len(mesh.vertices) or not len(points):
         return mesh
     v = np.asarray(mesh.vertices, dtype=np.float64)
     moved = v + vertex_moves(v, face_weighted_normals(v, mesh.faces), np.asarray(points, np.float64),
-                             np.asarray(normals, np.float64), voxel, neighbours)
+                             np.asarray(normals, np.float64), voxel, neighbours, radius)
     return trimesh.Trimesh(moved, mesh.faces, process=False)
 
 

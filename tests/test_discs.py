@@ -81,7 +81,6 @@ def test_discs_make_a_sparse_box_flatter_and_closer():
 
 
 def test_discs_narrower_than_the_smoothing_stay_dots():
-    from npsr.discs import disc_planes
     p, n = _cloud(300)
     r = disc_radius(p, 0.5)
     floor = float(r.median())
@@ -91,6 +90,18 @@ def test_discs_narrower_than_the_smoothing_stay_dots():
     q, _ = tangent_discs(p, n, n, rf)
     for j in range(1, RING + 1):
         assert torch.equal(q[j * len(p):(j + 1) * len(p)][dots], p[dots])
-    planes, normals = disc_planes(p.numpy(), n.numpy(), rf.numpy())
-    assert len(planes) == len(normals) == len(p) + RING * int((~dots).sum())
-    assert np.array_equal(planes[:len(p)], p.numpy()) and np.allclose(np.linalg.norm(normals, axis=1), 1)
+
+
+def test_the_refinement_reaches_a_vertex_over_a_disc_but_not_past_its_rim():
+    """One point at the origin, normal +z, a disc 5 voxels across; vertices 4 voxels along its plane,
+    0.3 voxel above it, are beyond the refinement's 3-voxel radius from the point but on its disc."""
+    from npsr.refine import vertex_moves
+    voxel = 1.0
+    pts, nrm = np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]])
+    v = np.array([[4.0, 0.0, 0.3], [0.0, 4.0, -0.3], [9.0, 0.0, 0.3]])
+    vn = np.tile([0.0, 0.0, 1.0], (3, 1))
+    assert np.array_equal(vertex_moves(v, vn, pts, nrm, voxel), np.zeros((3, 3)))      # a dot: out of reach
+    moved = vertex_moves(v, vn, pts, nrm, voxel, radius=np.array([5.0]))
+    assert moved[0, 2] < 0 < moved[1, 2] and np.allclose(moved[:2, :2], 0)              # towards the plane
+    assert np.array_equal(moved[2], np.zeros(3))                                        # 4 voxels past the rim
+    assert np.array_equal(vertex_moves(v, vn, pts, nrm, voxel, radius=np.zeros(1)), np.zeros((3, 3)))
