@@ -14,9 +14,9 @@ The rasteriser's field reads the discs, and the refinement measures a vertex's d
 point's disc (``refine.vertex_moves``); the denoising, the area weights and the level read the
 points themselves (docs/design.md, "Tangent discs").
 
-Shapes: (N, 3) points, values and normals in box units -> (N * (RING + 1), 3) of each, the
-points first, then ring point j of every point; differentiable in points, values and normals
-(the radius is detached).
+Shapes: (N, 3) points, values and normals in box units -> (N + RING x M, 3) of each, M the points
+with a disc: the points first, then ring point j of each of those; differentiable in points,
+values and normals (the radius is detached).
 """
 from __future__ import annotations
 
@@ -38,7 +38,8 @@ def disc_radius(points: torch.Tensor, scale: float, neighbours: np.ndarray | Non
     each point's ``SPACING_K``-th nearest neighbour, and 0 (a dot) where that is under ``floor``
     (a disc narrower than the rasteriser's smoothing adds nothing to the field). ``neighbours``:
     (N, > SPACING_K) ranked ``knn.neighbours`` of these points or of the same points before a
-    small move (denoising), read in place of a query of their own. Detached, in the points' dtype
+    small move (denoising): the distance to the neighbour ranked ``SPACING_K``-th there, in place
+    of a query of their own. Detached, in the points' dtype
     and device."""
     p = points.detach()
     if len(p) <= SPACING_K:
@@ -46,11 +47,11 @@ def disc_radius(points: torch.Tensor, scale: float, neighbours: np.ndarray | Non
     if neighbours is None:
         d = torch.as_tensor(knn(p.cpu().double().numpy(), k=SPACING_K + 1)[0][:, SPACING_K])
     else:
-        idx = torch.as_tensor(np.asarray(neighbours)[:, 1:], dtype=torch.int64, device=p.device)
-        if idx.dim() != 2 or len(idx) != len(p) or idx.shape[1] < SPACING_K:
+        if np.ndim(neighbours) != 2 or len(neighbours) != len(p) or np.shape(neighbours)[1] <= SPACING_K:
             raise ValueError(f"neighbours must be ({len(p)}, > {SPACING_K}) indices, got {tuple(np.shape(neighbours))}")
-        # ranked before the denoising moved the points a little: rank again by the distances now
-        d = (p[idx] - p[:, None]).norm(dim=2).sort(dim=1).values[:, SPACING_K - 1]
+        # the neighbour ranked SPACING_K-th before the denoising moved the points a little (one gather)
+        far = torch.as_tensor(np.asarray(neighbours)[:, SPACING_K], dtype=torch.int64, device=p.device)
+        d = (p[far] - p).norm(dim=1)
     r = (scale * d).to(p)
     return torch.where(r < floor, torch.zeros_like(r), r)
 
@@ -58,9 +59,12 @@ def disc_radius(points: torch.Tensor, scale: float, neighbours: np.ndarray | Non
 def tangent_discs(points: torch.Tensor, values: torch.Tensor, normals: torch.Tensor, radius: torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """The disc points of (N, 3) ``points`` with unit (N, 3) ``normals`` and (N,) ``radius``, and
-    the (N, C) ``values`` of each point shared among its disc: ((N * (RING + 1), 3) points,
-    (N * (RING + 1), C) values). A point of radius 0 stays where it is, seven times."""
-    u = normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    the (N, C) ``values`` of each point shared among its disc: ((N + RING x M, 3) points, (N + RING
+    x M, C) values), the points first, then ring point j of each of the M points whose radius is
+    positive. A point of radius 0 is a dot: it keeps its whole value and gets no ring."""
+    keep = (radius > 0).detach()
+    idx = keep.nonzero()[:, 0]
+    u = normals[idx] / normals[idx].norm(dim=1, keepdim=True).clamp_min(1e-12)
     axis = torch.zeros_like(u)
     use_y = u[:, 0].detach().abs() > 0.9           # any direction not along the normal
     axis[:, 0] = (~use_y).to(u.dtype)
@@ -68,9 +72,11 @@ def tangent_discs(points: torch.Tensor, values: torch.Tensor, normals: torch.Ten
     t1 = torch.linalg.cross(u, axis)
     t1 = t1 / t1.norm(dim=1, keepdim=True).clamp_min(1e-12)
     t2 = torch.linalg.cross(u, t1)
-    start = torch.arange(len(points), device=points.device, dtype=points.dtype) * GOLDEN
-    r = radius.to(points)[:, None]
-    ring = [points + r * (torch.cos(start + 2 * math.pi * j / RING)[:, None] * t1
+    start = idx.to(points.dtype) * GOLDEN
+    r = radius[idx].to(points)[:, None]
+    centre = points[idx]
+    ring = [centre + r * (torch.cos(start + 2 * math.pi * j / RING)[:, None] * t1
                           + torch.sin(start + 2 * math.pi * j / RING)[:, None] * t2) for j in range(RING)]
-    share = values / (RING + 1)
-    return torch.cat([points, *ring]), share.repeat(RING + 1, 1)
+    share = values[idx] / (RING + 1)
+    own = torch.where(keep[:, None], values / (RING + 1), values)
+    return torch.cat([points, *ring]), torch.cat([own, share.repeat(RING, 1)])

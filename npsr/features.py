@@ -125,9 +125,10 @@ def splatted(points: torch.Tensor, normals: torch.Tensor, area_k: int, area_far:
     """What the rasteriser splats for (B, N, 3) or (N, 3) box-unit points with unit normals: the
     points, or with ``disc`` > 0 their tangent discs (``discs.tangent_discs``, radius ``disc`` x
     each point's spacing, a dot where that is under the cloud's smoothing ``sigma``, box units,
-    one or one per cloud; (B, N * (RING + 1), 3)), and the normals weighted by their points' areas
-    (``area_weighted``; ``area_k``, ``area_far``), shared among each disc. ``neighbours``: for a
-    single cloud, its ``knn.neighbours``."""
+    one or one per cloud; a batch's clouds padded to one length with points of value 0, which
+    splat nothing), and the normals weighted by their points' areas (``area_weighted``;
+    ``area_k``, ``area_far``), shared among each disc. ``neighbours``: for a single cloud, its
+    ``knn.neighbours``."""
     values = area_weighted(points, normals, area_k, neighbours, area_far)
     if not disc:
         return points, values
@@ -137,8 +138,12 @@ def splatted(points: torch.Tensor, normals: torch.Tensor, area_k: int, area_far:
     floors = sigma if isinstance(sigma, (list, tuple)) else [sigma] * flat(points).shape[0]
     out = [tangent_discs(p, v, u, disc_radius(p, disc, neighbours, s))
            for p, v, u, s in zip(flat(points), flat(values), flat(normals), floors)]
-    shape = (*points.shape[:-2], -1, 3)
-    return torch.stack([p for p, _ in out]).reshape(shape), torch.stack([v for _, v in out]).reshape(shape)
+    if points.dim() == 2:
+        return out[0]
+    size = max(len(p) for p, _ in out)  # clouds with fewer discs are padded with points of value 0
+    pad = lambda a, first: torch.cat([a, first.expand(size - len(a), -1)])
+    return (torch.stack([pad(p, p[:1]) for p, _ in out]).reshape(*points.shape[:-2], size, 3),
+            torch.stack([pad(v, torch.zeros_like(v[:1])) for _, v in out]).reshape(*points.shape[:-2], size, 3))
 
 
 def smoothing(points: torch.Tensor | np.ndarray, n: int, sigma: float, sigma_voxels: float = 0.0,

@@ -54,12 +54,12 @@ def _candidates(t, v: np.ndarray, voxel: float, neighbours: torch.Tensor | None,
         d, j = knn(t, v, k=min(NEIGHBOURS, n), max_distance=RADIUS * voxel + reach)
         d, j = torch.as_tensor(d.reshape(len(v), -1)), torch.as_tensor(j.reshape(len(v), -1)).clamp_max(n - 1)
         return d, j, torch.as_tensor(v)[:, None] - gather_rows(torch.as_tensor(t.data), j)
-    _, near = knn(t, v, k=1, max_distance=RADIUS * voxel)
+    _, near = knn(t, v, k=1, max_distance=RADIUS * voxel + reach)
     near = torch.as_tensor(near)
     j = gather_rows(neighbours, near.clamp_max(n - 1))                           # (V, K)
     diff = torch.as_tensor(v)[:, None] - gather_rows(torch.as_tensor(t.data), j)
     d = torch.einsum("vkc,vkc->vk", diff, diff).sqrt()
-    d[(d > RADIUS * voxel) | (near == n)[:, None]] = float("inf")
+    d[(d > RADIUS * voxel + reach) | (near == n)[:, None]] = float("inf")
     return d, j, diff
 
 
@@ -72,7 +72,7 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
     point's neighbours within ``RADIUS`` voxels, in place of a ``NEIGHBOURS``-nearest query.
     ``radius``: (N,) the points' tangent discs (``npsr.discs``; 0: a dot); a vertex's distance to
     a point is then its distance to the point's disc, so a vertex between sparse points reaches
-    their planes, and each point still counts once (``neighbours`` is not read then).
+    their planes, and each point still counts once.
     float64 throughout, on the CPU."""
     if neighbours is not None and (np.ndim(neighbours) != 2 or len(neighbours) != len(points)):
         raise ValueError(f"neighbours must be ({len(points)}, K) indices, got {np.shape(neighbours)}")
@@ -81,7 +81,7 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
     t = tree(np.asarray(points, np.float64))
     nrm = torch.as_tensor(np.asarray(normals, np.float64))
     discs = None if radius is None or not np.any(radius) else torch.as_tensor(np.asarray(radius, np.float64))
-    graph = None if neighbours is None or discs is not None else torch.as_tensor(np.asarray(neighbours), dtype=torch.int64)
+    graph = None if neighbours is None else torch.as_tensor(np.asarray(neighbours), dtype=torch.int64)
     vertices = np.asarray(vertices, np.float64)
     VN = torch.as_tensor(np.asarray(vertex_normals, np.float64))
     parts = []

@@ -37,9 +37,12 @@ def test_the_radius_is_the_spacing_against_a_brute_force_reference():
     d = torch.cdist(p, p).sort(dim=1).values[:, SPACING_K]  # 0 is the point itself
     assert torch.allclose(disc_radius(p, 0.5), 0.5 * d, rtol=1e-9)
     idx = knn_neighbours(p.numpy(), 17)
+    assert torch.allclose(disc_radius(p, 0.5, idx), 0.5 * d, rtol=1e-9)
     moved = p + 1e-4 * torch.randn(p.shape, generator=torch.Generator().manual_seed(0), dtype=p.dtype)
+    ranked = torch.as_tensor(idx[:, SPACING_K], dtype=torch.int64)      # ranked before a small move
+    assert torch.allclose(disc_radius(moved, 1.0, idx), (moved[ranked] - moved).norm(dim=1), rtol=1e-12)
     ref = torch.cdist(moved, moved).sort(dim=1).values[:, SPACING_K]
-    assert torch.allclose(disc_radius(moved, 1.0, idx), ref, rtol=1e-9)  # neighbours from before a small move
+    assert torch.allclose(disc_radius(moved, 1.0, idx), ref, rtol=0.05)
     assert disc_radius(p[:SPACING_K], 0.5).eq(0).all()                   # too few points: no discs
 
 
@@ -87,9 +90,21 @@ def test_discs_narrower_than_the_smoothing_stay_dots():
     rf = disc_radius(p, 0.5, floor=floor)
     dots = r < floor
     assert dots.any() and (rf[dots] == 0).all() and torch.equal(rf[~dots], r[~dots])
-    q, _ = tangent_discs(p, n, n, rf)
-    for j in range(1, RING + 1):
-        assert torch.equal(q[j * len(p):(j + 1) * len(p)][dots], p[dots])
+    v = torch.rand(len(p), 3, dtype=torch.float64)
+    q, w = tangent_discs(p, v, n, rf)
+    m = int((~dots).sum())
+    assert q.shape == w.shape == (len(p) + RING * m, 3) and torch.equal(q[:len(p)], p)
+    assert torch.equal(w[:len(p)][dots], v[dots])                                   # a dot keeps its value
+    assert torch.allclose(w[:len(p)][~dots] + w[len(p):].view(RING, m, 3).sum(0), v[~dots], rtol=1e-12)
+    full, _ = tangent_discs(p, v, n, r)                                             # the same discs, all of them
+    assert torch.equal(q[len(p):].view(RING, m, 3), full[len(p):].view(RING, len(p), 3)[:, ~dots])
+    # a batch of clouds with different numbers of discs: each padded with points of value 0
+    p2, n2 = _cloud(300, seed=5)
+    qb, wb = splatted(torch.stack([p, p2]), torch.stack([n, n2]), 8, disc=0.5, sigma=[floor, 0.0])
+    for i, (a, b, s) in enumerate(((p, n, floor), (p2, n2, 0.0))):
+        qs, ws = splatted(a, b, 8, disc=0.5, sigma=s)
+        assert torch.equal(qb[i, :len(qs)], qs) and torch.equal(wb[i, :len(ws)], ws)
+        assert (wb[i, len(ws):] == 0).all()
 
 
 def test_the_refinement_reaches_a_vertex_over_a_disc_but_not_past_its_rim():
