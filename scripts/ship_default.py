@@ -86,6 +86,9 @@ def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool 
         card["smoothing"] += (f"; each normal weighted by its point's area from its {card['model']['area_k']} nearest "
                               "neighbours (npsr.features.point_areas; a point off its neighbours' planes"
                               + (f" or over {far:g} times the median area" if far else "") + " weighs as a typical one)")
+    if card["model"].get("disc"):
+        card["smoothing"] += (f"; each point splatted as a disc of its tangent plane, {card['model']['disc']:g} x its spacing "
+                              "in radius (npsr.discs), a dot where that is under sigma")
     _write(model, card, out, scene)
 
 
@@ -107,7 +110,7 @@ def main() -> None:
     ap.add_argument("--init-note", default="", help="how the init weights of a fine-tuning run were trained")
     ap.add_argument("--smoothing", nargs="+", default=[], metavar="KEY=VALUE",
                     help="with --recard: the rasteriser settings the shipped model runs with (sigma, sigma_voxels, "
-                         "sigma_noise, area_k, area_far)")
+                         "sigma_noise, area_k, area_far, local_grid, disc)")
     ap.add_argument("--why", default="", help="with --smoothing: why it differs from the training's (for the card)")
     ap.add_argument("--scene", action="store_true", help="the run trained on scene windows: ship it as the scene model")
     ap.add_argument("--machine", default=f"{platform.machine()} CPU, {torch.get_num_threads()} threads, no GPU")
