@@ -67,10 +67,12 @@ LOCK_NAME = ".npsr.lock"  # the file ``hold_folder`` locks, inside the folder
 
 
 def hold_folder(path: str | Path, what: str = "folder") -> IO[str] | None:
-    """Make the folder ``path`` and take its lock (an advisory ``flock`` on ``LOCK_NAME`` in it,
-    which the system drops when the process ends, so a killed run leaves no stale lock), or refuse
-    if another process holds it. Returns the open lock file: keep it while writing, close it after.
-    None where the platform has no ``fcntl`` (Windows): there the folder is made but not locked."""
+    """Make the folder ``path`` and take its lock (an advisory POSIX lock, ``lockf``, on ``LOCK_NAME``
+    in it), or refuse if another process holds it. The system drops the lock when the process ends,
+    so a killed run leaves no stale lock, and a POSIX lock belongs to the process, so the workers it
+    forks (the training's data loader) do not hold it on after a kill. Returns the open lock file:
+    keep it while writing, close it after. None where the platform has no ``fcntl`` (Windows): there
+    the folder is made but not locked."""
     try:
         import fcntl
     except ImportError:  # pragma: no cover - Windows
@@ -83,7 +85,7 @@ def hold_folder(path: str | Path, what: str = "folder") -> IO[str] | None:
     except OSError as e:
         raise NpsrError(f"cannot use {what} {path}: {e.strerror}") from None
     try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         f.seek(0)
         pid = f.read().strip()
