@@ -229,7 +229,11 @@ class Reconstructor(GridMethod):
         self.sigma, self.sigma_voxels, self.sigma_noise = model.cfg.sigma, model.cfg.sigma_voxels, model.cfg.sigma_noise
         self.denoise = denoise
         self.area_k = model.cfg.area_k
-        self.disc = model.cfg.disc
+
+    @property
+    def disc(self) -> float:
+        """The tangent discs' scale of the field this model reads (``cfg.disc``), for the refinement too."""
+        return self.cfg.disc
 
     @classmethod
     def load(cls, weights: str | Path | None = None, device: str | torch.device | None = None,

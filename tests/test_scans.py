@@ -249,7 +249,10 @@ def test_area_weights_and_the_scene_model_on_a_scanned_street():
 
 def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
     """A room that no model trained on, scanned from inside: the scene model's trimmed mesh is
-    nearer the truth, both ways, than the object model's, and refining its vertices brings it nearer."""
+    nearer the truth, both ways, than the object model's, and refining its vertices brings it nearer.
+    Both fields read the points as dots, as both models were trained (the object model's tangent
+    discs, npsr.discs, are a classical step the scene model does not take)."""
+    from dataclasses import replace
     import torch
     from npsr.orientation import oriented_normals
     from npsr.reconstruct import Reconstructor
@@ -264,6 +267,7 @@ def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
 
     def cd(model, refine):
         method = Reconstructor.load(model=model)
+        method.cfg = replace(method.cfg, disc=0.0)
         method.refine = refine
         mesh = reconstruct_scene(method, points, normals, 0.08, trim=3.0, progress=False)
         return scene_scores(mesh, truth, seen, kind)["cd_l1"]
