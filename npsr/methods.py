@@ -105,8 +105,11 @@ def check_method(name: str) -> None:
             raise NpsrError(f"method {name} needs Open3D: pip install 'npsr[open3d]' ({why})") from None
 
 
-def _splats(cfg) -> dict:
-    """What dpsr_denoise takes from the npsr weights' config: the area weights' stray rule and the tangent discs."""
+def _splats(weights, model: str) -> dict:
+    """What dpsr_denoise and dpsr_unoriented take from the npsr weights' config (``weights``, default
+    the shipped ``model``): the area weights' stray rule and the tangent discs."""
+    from .weights import read_config, shipped_weights_path
+    cfg = read_config(weights or shipped_weights_path(model))
     return {"area_far": cfg.area_far, "disc": cfg.disc}
 
 
@@ -122,15 +125,14 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
     from .denoise import DENOISE_ITERATIONS
     from .features import AREA_K
     from .reconstruct import DPSR, Reconstructor
-    from .weights import read_config, shipped_weights_path
+    from .weights import read_config
     passes = DENOISE_ITERATIONS if denoise is None else denoise
     factories = {
         "npsr": lambda: Reconstructor.load(weights, device, passes, model),
         "dpsr": lambda: DPSR(device=device or "cpu", denoise=denoise or 0, refine=False),  # Shape As Points as published
         # the stray rule of the model's area weights and its tangent discs too (the scene model keeps far
         # points: a scan's density falls with range)
-        "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K, **_splats(read_config(weights or
-                                                                                              shipped_weights_path(model)))),
+        "dpsr_denoise": lambda: DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K, **_splats(weights, model)),
         # DPSR on exactly the field npsr's weights read: their smoothing rule and extent, npsr's denoising
         "dpsr_twin": lambda: DPSR.like(read_config(weights), device or "cpu", DENOISE_ITERATIONS),
         "spsr": lambda: ScreenedPoisson(),
@@ -138,8 +140,7 @@ def make_method(name: str, weights=None, device=None, denoise: int | None = None
         "bpa": lambda: BallPivoting(),
         "npsr_unoriented": lambda: Unoriented(Reconstructor.load(weights), "npsr_unoriented"),
         "npsr_unoriented_pca": lambda: Unoriented(Reconstructor.load(weights), "npsr_unoriented_pca", estimator="pca"),
-        "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K,
-                                                   **_splats(read_config(weights or shipped_weights_path(model)))),
+        "dpsr_unoriented": lambda: Unoriented(DPSR(denoise=DENOISE_ITERATIONS, area_k=AREA_K, **_splats(weights, model)),
                                               "dpsr_unoriented"),
         "o3d_recipe": lambda: Open3DRecipe(),
         "truth": lambda: Truth(),
