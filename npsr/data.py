@@ -25,7 +25,7 @@ from .grid import DEFAULT_EXTENT, centers, fit_bounds
 from .io import write_atomic
 from .occupancy import mesh_from_field, mesh_sdf_grid, occupancy_from_mesh, occupancy_from_sdf, ramp
 from .sampling import poisson_disk_sample, uniform_sample
-from .shapes import WALLED_SEED0, random_shape, random_walled_shape
+from .shapes import random_spec
 
 SURFACE_POINTS = 50_000
 
@@ -54,7 +54,7 @@ def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int
     """
     rng = np.random.default_rng(seed)
     for _ in range(20):
-        spec = random_walled_shape(rng) if seed >= WALLED_SEED0 else random_shape(rng)
+        spec = random_spec(seed, rng)
         # surface by marching cubes on the SDF over [-1, 1]^3
         field = -spec.sdf(centers(mc_resolution) * 2.0).reshape((mc_resolution,) * 3)
         if (field > 0).mean() < 0.002:

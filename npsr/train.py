@@ -28,7 +28,7 @@ from .model import FNO3d, FNOConfig
 from .occupancy import narrow_thin
 from .ranks import rank_and_world
 from .sampling import VIEW_DISTANCE, corrupt, occlude, random_viewpoints, uneven_keep
-from .shapes import WALLED_SEED0
+from .shapes import CAD_SEED0, WALLED_SEED0
 from .weights import atomic_save_file, load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
@@ -52,6 +52,7 @@ class TrainConfig:
     cache: str = "cache"
     shapes: int = 320            # generated training shapes (seeds 0 .. shapes-1)
     walled: int = 160            # thin-walled training parts besides them (seeds shapes.WALLED_SEED0 ..)
+    cad: int = 0                 # machined parts besides them (seeds shapes.CAD_SEED0 ..)
     val_shapes: int = 8          # held-back generated shapes (seeds VAL_SEED0 ..)
     seed: int = 41
     steps: int = 900
@@ -104,7 +105,7 @@ class TrainConfig:
     init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
 
     SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
-            "walled": ("int", 0, 10 ** 7),
+            "walled": ("int", 0, 10 ** 7), "cad": ("int", 0, 10 ** 7),
             "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
             "resolution": ("int", 8, 4096), "fine_resolution": ("int", 0, 4096), "fine_every": ("int", 1, 10 ** 6),
             "fine_batch": ("int", 1, 4096), "fine_shapes": ("int", 1, 10 ** 7),
@@ -551,7 +552,7 @@ def _trim_log(path: Path, step: int) -> None:
 
 def fine_seeds(cfg: TrainConfig) -> list[int]:
     """The ``fine_shapes`` training seeds that also get a target at ``fine_resolution``: the first
-    generated and thin-walled seeds, in the proportion of ``shapes`` to ``walled``."""
+    generated and thin-walled seeds, in the proportion of ``shapes`` to ``walled`` (no machined parts)."""
     k = min(cfg.fine_shapes, cfg.shapes + cfg.walled)
     walled = round(k * cfg.walled / (cfg.shapes + cfg.walled))
     return [*range(k - walled), *range(WALLED_SEED0, WALLED_SEED0 + walled)]
@@ -665,7 +666,8 @@ def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[st
         train_recs, val_recs = _scene_records(cfg)
     else:
         res = cache_resolutions(cfg)
-        seeds = [*range(cfg.shapes), *range(WALLED_SEED0, WALLED_SEED0 + cfg.walled)]
+        seeds = [*range(cfg.shapes), *range(WALLED_SEED0, WALLED_SEED0 + cfg.walled),
+                 *range(CAD_SEED0, CAD_SEED0 + cfg.cad)]
         train_recs = load_records(prepare_generated(cfg.cache, seeds, res, cfg.workers, cfg.surface_points,
                                                     cfg.target_width))
         val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,

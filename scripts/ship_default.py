@@ -22,7 +22,7 @@ import torch
 from npsr.data import read_mesh_list
 from npsr.denoise import DENOISE_ITERATIONS
 from npsr.model import FNOConfig
-from npsr.shapes import WALLED_SEED0
+from npsr.shapes import CAD_SEED0, WALLED_SEED0
 from npsr.train import TrainConfig
 from npsr.weights import default_weights_path, load_model, read_metadata, save_model, shipped_weights_path
 
@@ -130,6 +130,9 @@ def main() -> None:
             + (f"; and {cfg['walled']} thin-walled parts (npsr.shapes.random_walled_shape, seeds {WALLED_SEED0}.."
                f"{WALLED_SEED0 + cfg['walled'] - 1}): shells of boxes, cylinders and spheres, mostly open on one side, "
                "some ribbed" if cfg.get("walled") else "")
+            + (f"; and {cfg['cad']} machined parts (npsr.shapes.random_cad_shape, seeds {CAD_SEED0}.."
+               f"{CAD_SEED0 + cfg['cad'] - 1}): sharp blocks, cylinders and prisms with bosses, holes, pockets, "
+               "steps and chamfers" if cfg.get("cad") else "")
             + (f"; and, for {cfg['mesh_share']:.0%} of the samples, the {len(meshes)} closed third-party meshes of "
                f"{cfg['meshes']} (training.meshes, each with its licence)" if meshes else "; no third-party meshes"))
     if a.scene:

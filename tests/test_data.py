@@ -24,6 +24,22 @@ def test_generated_record_is_consistent():
     assert (occ[inside] == 1).all() and 0.01 < occ.mean() < 0.6
 
 
+def test_machined_parts_are_closed_sharp_and_consistent():
+    from npsr.shapes import CAD_SEED0
+    for seed in (CAD_SEED0, CAD_SEED0 + 1, CAD_SEED0 + 5):
+        mesh, sdf, desc = generated_mesh(seed)
+        assert mesh.is_watertight and desc.split("+")[0] in ("block", "cylinder", "prism")
+        p, n = poisson_disk_sample(mesh, 3000, np.random.default_rng(0), smooth_normals=False)
+        assert np.median(np.abs(sdf(p))) < 0.003
+        assert (sdf(p + 0.01 * n) > sdf(p - 0.01 * n)).mean() > 0.97   # normals point outwards
+    # a plain prism (seed CAD_SEED0 + 6): flat faces, so most face normals repeat a few directions
+    mesh, _, desc = generated_mesh(CAD_SEED0 + 6)
+    assert desc == "prism"
+    _, n = poisson_disk_sample(mesh, 3000, np.random.default_rng(0), smooth_normals=False)
+    dirs = np.unique(np.round(n, 1), axis=0, return_counts=True)[1]
+    assert np.sort(dirs)[::-1][:12].sum() > 0.8 * len(n)
+
+
 def test_generated_shapes_are_deterministic_and_varied():
     a, b, c = generated_record(5, (32,), 500), generated_record(5, (32,), 500), generated_record(6, (32,), 500)
     assert np.array_equal(a["points"], b["points"]) and np.array_equal(a["occ32"], b["occ32"])
