@@ -5,6 +5,9 @@ With ``local`` the lifting also reads each field channel's slope |grad f| and cu
 (the 7-point Laplacian), in voxel units: what the pointwise layers need to place a ramp a
 fixed number of voxels wide, and what 8 global modes cannot resolve. With ``local_grid`` the
 units on finer grids are that grid's voxels, so a finer grid shows the network the scale it knows.
+With ``local_wide`` S it also reads them after Gaussian blurs of 2, 4, .. 2^S voxels, computed on
+the grid halved and interpolated back: the scale of a sparse cloud's spacing, between what one voxel's
+neighbours and the 8 global modes show.
 A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the last.
 With ``residual`` the projection is a correction to the classical solution: the output is
 ``0.5 + a * chi + projection``, where chi is the DPSR input channel (unit RMS, 0 at the
@@ -60,6 +63,7 @@ class FNOConfig:
     local_dpsr: bool = False        # ... of the DPSR channel only
     local_blur: int = 0             # passes of a [1, 2, 1] / 4 filter per axis on the other field channels first
     local_grid: int = 0             # > 0: on finer grids, slope, curvature and blur in the voxels of this grid (0: per voxel)
+    local_wide: int = 0             # the local features also after blurs of 2, 4, .. 2^local_wide voxels (a second layer)
     cloud: bool = False             # two constant channels after the coordinates: the cloud's noise and spacing (features.cloud_stats)
     cloud_gate: bool = False        # ... which also scale the local layer per cloud and channel (needs cloud and local)
 
@@ -72,7 +76,8 @@ class FNOConfig:
             "disc": ("float", 0.0, 4.0), "block": ("str", ("fourier", "conv3d")),
             "extent": ("float", 0.1, 1.0), "residual": ("bool",), "high_modes": ("int", 0, 64),
             "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",),
-            "local_blur": ("int", 0, 8), "local_grid": ("int", 0, 4096), "cloud": ("bool",), "cloud_gate": ("bool",)}
+            "local_blur": ("int", 0, 8), "local_grid": ("int", 0, 4096), "local_wide": ("int", 0, 3), "cloud": ("bool",),
+            "cloud_gate": ("bool",)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -86,6 +91,8 @@ class FNOConfig:
             raise NpsrError("local_blur needs local and a field channel besides the DPSR one (not local_dpsr)")
         if self.local_grid and not self.local:
             raise NpsrError("local_grid needs local")
+        if self.local_wide and not self.local:
+            raise NpsrError("local_wide needs local")
         if self.cloud_gate and not (self.cloud and self.local):
             raise NpsrError("cloud_gate needs cloud and local")
         if self.high_modes and (self.high_modes <= self.modes or self.rank < 1 or self.block != "fourier"):
@@ -161,6 +168,8 @@ class FNO3d(nn.Module):
         if cfg.local:
             c = cfg.local_channels
             self.local = nn.Linear(2 * (c.stop - c.start), w, bias=False)
+        if cfg.local_wide:
+            self.local_wide = nn.Linear(2 * (c.stop - c.start) * cfg.local_wide, w, bias=False)
         if cfg.cloud_gate:
             self.gate = nn.Linear(CLOUD_CHANNELS, w)
             nn.init.zeros_(self.gate.weight)
@@ -243,6 +252,36 @@ class FNO3d(nn.Module):
             f = torch.cat([self._blur(f[:, :k], passes), f[:, k:]], dim=1)
         return torch.nn.functional.pad(f, (1,) * 6, mode="replicate")
 
+    def _wide_fields(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 2F x local_wide, X/2, Y/2, Z/2): the slope and curvature (per voxel of ``x``'s grid, or of
+        ``local_grid``'s, as ``_local``) of the ``local`` channels of (B, C, X, Y, Z) ``x`` after Gaussian
+        blurs of 2, 4, .. voxels, on the grid halved by a mean of 2 x 2 x 2 voxels. A blur of s voxels
+        is 2 (s / 2)^2 passes of ``_blur`` on the halved grid (each pass a variance of a half voxel
+        there). ``_wide_at`` brings them back to the full grid."""
+        unit = self._local_unit(x.shape[-1])
+        c = torch.nn.functional.avg_pool3d(x[:, self.cfg.local_channels], 2)
+        out, done = [], 0
+        for k in range(self.cfg.local_wide):
+            passes = max(1, round(2 * (2 ** k * unit) ** 2))  # a blur of 2^(k+1) unit voxels = 2^k halved ones
+            c = self._blur(c, passes - done)
+            done = passes
+            # the halved grid's slope and curvature per voxel of the full grid: x 1/2 and x 1/4, times unit
+            out.append(self._slope_and_curvature(torch.nn.functional.pad(c, (1,) * 6, mode="replicate"), 0.5 * unit))
+        return torch.cat(out, dim=1)
+
+    @staticmethod
+    def _wide_at(g: torch.Tensor, lo: int, hi: int, n: int) -> torch.Tensor:
+        """Rows lo..hi - 1 along x of the trilinear doubling of the halved-grid features ``g`` (B, K,
+        n/2, Y/2, Z/2) to (B, K, n, Y, Z): the rows of the whole doubling (align_corners False), from
+        the block of ``g`` that they read plus one row each side."""
+        a, b = max(0, lo // 2 - 1), min(g.shape[2], (hi + 1) // 2 + 1)
+        up = torch.nn.functional.interpolate(g[:, :, a:b], scale_factor=2, mode="trilinear", align_corners=False)
+        if a == 0 and b == g.shape[2]:
+            return up[:, :, lo:hi]
+        # a block's first and last doubled rows clamp at its own edge: only rows the whole grid's
+        # doubling also computes from these coarse rows are kept (lo - 2a >= 1 unless a == 0)
+        return up[:, :, lo - 2 * a:hi - 2 * a]
+
     def _add_residual(self, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """(B, X, Y, Z) projection + 0.5 + a * (B, X, Y, Z) DPSR channel of ``x`` (the same slab)."""
         return out + (0.5 + self.res_scale * x[:, self.cfg.dpsr_index])
@@ -257,6 +296,9 @@ class FNO3d(nn.Module):
         v = pointwise(self.lift, x)
         if self.cfg.local:
             v = self._local(self._padded_fields(x), v, self._local_weight(x))
+        if self.cfg.local_wide:
+            g = self._wide_at(self._wide_fields(x), 0, x.shape[2], x.shape[2])
+            v = v + torch.einsum("wk,bkxyz->bwxyz", self.local_wide.weight, g)
         for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
             v = self.act(pointwise(skip, v, add=spec(v)))
             if i < len(self.spectral) - 1:
@@ -289,6 +331,13 @@ class FNO3d(nn.Module):
                 f = self._slope_and_curvature(xp[:, :, s * step:(s + 1) * step + 2], self._local_unit(nz))
                 v[s].view(b, w, -1).baddbmm_(wl, f.reshape(b, f.shape[1], -1))
             del xp
+        if self.cfg.local_wide:
+            g = self._wide_fields(x)
+            ww = self.local_wide.weight.expand(b, -1, -1)
+            for s in range(s_count):
+                f = self._wide_at(g, s * step, (s + 1) * step, nx)
+                v[s].view(b, w, -1).baddbmm_(ww, f.reshape(b, f.shape[1], -1))
+            del g
         tmp = x.new_empty(b, w, step, ny, nz)
         for spec, skip in zip(self.spectral, self.skip):
             fwd, inv = spec.z_matrices(nz, x.dtype, x.device)

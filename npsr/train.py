@@ -564,10 +564,10 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
 
 
 ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
-                "high_modes", "rank", "local", "local_dpsr", "local_blur", "cloud", "cloud_gate")
+                "high_modes", "rank", "local", "local_dpsr", "local_blur", "local_wide", "cloud", "cloud_gate")
 # config fields that weights may grow into, each with the switch that must be off in the weights (their new terms start at zero)
 GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local", "local_blur": "local",
-            "cloud": "cloud", "cloud_gate": "cloud_gate"}
+            "local_wide": "local_wide", "cloud": "cloud", "cloud_gate": "cloud_gate"}
 
 
 def _init_from(model: FNO3d, path: str) -> None:
@@ -586,11 +586,13 @@ def _init_from(model: FNO3d, path: str) -> None:
         w = state["lift.weight"]
         state["lift.weight"] = torch.cat([w, w.new_zeros(w.shape[0], model.lift.in_features - w.shape[1])], dim=1)
     missing, unexpected = model.load_state_dict(state, strict=False)
-    if unexpected or any(".factor_" not in k and k not in ("local.weight", "gate.weight", "gate.bias") for k in missing):
+    if unexpected or any(".factor_" not in k and k not in ("local.weight", "local_wide.weight", "gate.weight", "gate.bias")
+                         for k in missing):
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
-    if "local.weight" in missing:
-        with torch.no_grad():
-            model.local.weight.zero_()
+    for name in ("local.weight", "local_wide.weight"):
+        if name in missing:
+            with torch.no_grad():
+                model.get_parameter(name).zero_()
 
 
 def _scene_records(cfg: TrainConfig):

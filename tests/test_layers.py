@@ -372,3 +372,52 @@ def test_local_grid_reads_finer_grids_in_its_own_voxels():
         assert torch.allclose(net(x), full, atol=1e-9 * full.abs().max().item())
     with pytest.raises(NpsrError, match="local_grid needs local"):
         FNOConfig(local_grid=8)
+
+
+@pytest.mark.parametrize("shape,slab", [((1, 16, 8, 8), 64), ((2, 8, 8, 16), 1), ((1, 16, 16, 8), 1 << 15)])
+def test_local_wide_reads_blurred_slopes_and_the_slab_path_agrees(shape, slab, monkeypatch):
+    """``local_wide`` S: the local channels' slope and curvature after blurs of 2 .. 2^S voxels on the
+    halved grid, doubled back by trilinear interpolation; any slab of the doubling equals those rows
+    of the whole doubling (odd slab edges too), and the slab pass is the plain one."""
+    import npsr.model
+    from npsr.errors import NpsrError
+    torch.manual_seed(21)
+    cfg = FNOConfig(width=5, modes=2, proj_hidden=4, dropout=0.0, local=True, local_blur=1, local_wide=2)
+    net = FNO3d(cfg).double().eval()
+    torch.nn.init.normal_(net.local_wide.weight)
+    x = torch.randn(shape[0], cfg.in_channels, *shape[1:], dtype=torch.float64)
+    g = net._wide_fields(x)
+    assert g.shape == (shape[0], 2 * 2 * 2, shape[1] // 2, shape[2] // 2, shape[3] // 2)
+    whole = torch.nn.functional.interpolate(g, scale_factor=2, mode="trilinear", align_corners=False)
+    for lo, hi in [(0, 1), (1, 4), (3, 8), (5, 7), (shape[1] - 3, shape[1])]:
+        assert torch.allclose(FNO3d._wide_at(g, lo, hi, shape[1]), whole[:, :, lo:hi], atol=1e-12)
+    # the first scale is a Gaussian of 2 voxels: 2 passes of [1, 2, 1] / 4 on the halved grid
+    c = torch.nn.functional.avg_pool3d(x[:, cfg.local_channels], 2)
+    ref = FNO3d._slope_and_curvature(torch.nn.functional.pad(FNO3d._blur(c, 2), (1,) * 6, mode="replicate"), 0.5)
+    assert torch.allclose(g[:, :4], ref, atol=1e-12)
+    with torch.no_grad():
+        full = net._forward_full(x)
+        plain = FNO3d(FNOConfig(**{**cfg.to_dict(), "local_wide": 0})).double().eval()
+        plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("local_wide")})
+        assert not torch.allclose(full, plain._forward_full(x))
+    monkeypatch.setattr(npsr.model, "SLAB_VOXELS", slab)
+    with torch.inference_mode():
+        assert torch.allclose(net(x), full, atol=1e-9 * full.abs().max().item())
+    with pytest.raises(NpsrError, match="local_wide needs local"):
+        FNOConfig(local_wide=1)
+
+
+def test_weights_without_local_wide_start_a_wide_model_as_the_same_function(tmp_path):
+    """train.init: the wide layer starts at zero, so the grown model computes the old one's field."""
+    from npsr.train import _init_from
+    from npsr.weights import save_model
+    torch.manual_seed(22)
+    base = FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True)
+    plain = FNO3d(base).eval()
+    save_model(plain, tmp_path / "plain.safetensors")
+    grown = FNO3d(FNOConfig(**{**base.to_dict(), "local_wide": 1})).eval()
+    _init_from(grown, str(tmp_path / "plain.safetensors"))
+    x = torch.randn(1, grown.cfg.in_channels, 12, 10, 8)
+    with torch.inference_mode():
+        assert torch.equal(grown.local_wide.weight, torch.zeros_like(grown.local_wide.weight))
+        assert torch.allclose(grown(x), plain(x), atol=1e-6)
