@@ -70,13 +70,33 @@ def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int
     return mesh, sdf_box, spec.description
 
 
+def sdf_normals(sdf, points: np.ndarray, step: float = 1e-4) -> np.ndarray:
+    """(M, 3) unit gradients of ``sdf`` at (M, 3) points, by central differences ``step`` apart."""
+    g = np.stack([sdf(points + step * e) - sdf(points - step * e) for e in np.eye(3)], axis=1)
+    return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+
+
+def onto_surface(sdf, points: np.ndarray, steps: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) points moved onto the zero level of ``sdf`` (``steps`` Newton steps along its gradient)
+    and their (M, 3) unit normals there, the gradient's: a marching-cubes sample with the true
+    surface's position and its sharp normals at edges, as a mesh sampled with face normals has."""
+    p = np.asarray(points, dtype=np.float64)
+    for _ in range(steps):
+        p = p - sdf(p)[:, None] * sdf_normals(sdf, p)
+    return p, sdf_normals(sdf, p)
+
+
 def generated_record(seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS, extent: float = DEFAULT_EXTENT,
-                     mc_resolution: int = 128, width: float = 0.0) -> dict[str, np.ndarray]:
+                     mc_resolution: int = 128, width: float = 0.0, exact: bool = False) -> dict[str, np.ndarray]:
     """One procedural shape as a training record, deterministic in ``seed``; the occupancy is a ramp
-    ``width`` box units wide (0: one voxel of each grid, ``occupancy_from_sdf``)."""
+    ``width`` box units wide (0: one voxel of each grid, ``occupancy_from_sdf``). The samples lie on
+    the marching-cubes surface with its interpolated normals, or with ``exact`` on the SDF's own
+    surface with its gradient (``onto_surface``)."""
     mesh, sdf_box, _ = generated_mesh(seed, extent, mc_resolution)
     rng = np.random.default_rng([seed, 1])
     pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
+    if exact:
+        pts, nrm = onto_surface(sdf_box, pts)
     return _record(pts, nrm, lambda n: occupancy_from_sdf(sdf_box, n, width), resolutions)
 
 
@@ -115,10 +135,10 @@ def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int =
 
 
 def _write_generated(args) -> str:
-    path, seed, resolutions, points, width = args
+    path, seed, resolutions, points, width, exact = args
     if not os.path.exists(path):
         buf = io.BytesIO()
-        np.savez(buf, **generated_record(seed, resolutions, points, width=width))
+        np.savez(buf, **generated_record(seed, resolutions, points, width=width, exact=exact))
         write_atomic(path, buf.getvalue())
     return path
 
@@ -144,13 +164,13 @@ def _make_missing(write, jobs: list[tuple], workers: int, desc: str, unit: str) 
 
 
 def prepare_generated(cache: str | Path, seeds: Sequence[int], resolutions=(32, 64), workers: int = 2,
-                      points: int = SURFACE_POINTS, width: float = 0.0) -> list[Path]:
+                      points: int = SURFACE_POINTS, width: float = 0.0, exact: bool = False) -> list[Path]:
     """Make (or reuse) the cached records of generated shapes with the given seeds (occupancy ramp
-    ``width`` box units wide, 0: one voxel)."""
+    ``width`` box units wide, 0: one voxel; ``exact``: samples on the SDF's surface, ``generated_record``)."""
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
-    tag = _cache_tag(resolutions, points, width)
-    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points, width) for s in seeds]
+    tag = _cache_tag(resolutions, points, width) + ("_exact" if exact else "")
+    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points, width, exact) for s in seeds]
     return _make_missing(_write_generated, jobs, workers, "preparing shapes", "shape")
 
 

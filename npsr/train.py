@@ -53,6 +53,7 @@ class TrainConfig:
     shapes: int = 320            # generated training shapes (seeds 0 .. shapes-1)
     walled: int = 160            # thin-walled training parts besides them (seeds shapes.WALLED_SEED0 ..)
     cad: int = 0                 # machined parts besides them (seeds shapes.CAD_SEED0 ..)
+    exact_surface: bool = False  # generated samples on the SDF's surface with its normals (data.onto_surface)
     val_shapes: int = 8          # held-back generated shapes (seeds VAL_SEED0 ..)
     seed: int = 41
     steps: int = 900
@@ -105,7 +106,7 @@ class TrainConfig:
     init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
 
     SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
-            "walled": ("int", 0, 10 ** 7), "cad": ("int", 0, 10 ** 7),
+            "walled": ("int", 0, 10 ** 7), "cad": ("int", 0, 10 ** 7), "exact_surface": ("bool",),
             "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
             "resolution": ("int", 8, 4096), "fine_resolution": ("int", 0, 4096), "fine_every": ("int", 1, 10 ** 6),
             "fine_batch": ("int", 1, 4096), "fine_shapes": ("int", 1, 10 ** 7),
@@ -671,9 +672,9 @@ def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[st
         seeds = [*range(cfg.shapes), *range(WALLED_SEED0, WALLED_SEED0 + cfg.walled),
                  *range(CAD_SEED0, CAD_SEED0 + cfg.cad)]
         train_recs = load_records(prepare_generated(cfg.cache, seeds, res, cfg.workers, cfg.surface_points,
-                                                    cfg.target_width))
+                                                    cfg.target_width, cfg.exact_surface))
         val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
-                                                  cfg.workers, cfg.surface_points, cfg.target_width))
+                                                  cfg.workers, cfg.surface_points, cfg.target_width, cfg.exact_surface))
         if val_names:
             val_mesh_recs = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, val_names, res, cfg.workers,
                                                         cfg.surface_points, cfg.target_width))
@@ -682,7 +683,8 @@ def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[st
                                                     cfg.surface_points, cfg.target_width))
         if cfg.fine_resolution:
             fine_recs = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), sorted({*res, cfg.fine_resolution}),
-                                                       cfg.workers, cfg.surface_points, cfg.fine_target_width))
+                                                       cfg.workers, cfg.surface_points, cfg.fine_target_width,
+                                                       cfg.exact_surface))
     if writer:
         write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
         _trim_log(out / "log.jsonl", start)

@@ -40,6 +40,22 @@ def test_machined_parts_are_closed_sharp_and_consistent():
     assert np.sort(dirs)[::-1][:12].sum() > 0.8 * len(n)
 
 
+def test_onto_surface_gives_the_true_surface_and_sharp_normals_at_edges():
+    from npsr.data import onto_surface
+    from npsr.shapes import box
+    sdf = box(np.array([0.3, 0.2, 0.1]))
+    # marching cubes cuts a convex edge inwards: surface samples moved a little into the solid
+    q = trimesh.creation.box(extents=(0.6, 0.4, 0.2)).sample(2000, seed=0)
+    q = q * (1 - np.random.default_rng(0).uniform(0.001, 0.05, (len(q), 1)))
+    p, n = onto_surface(sdf, q)
+    assert np.abs(sdf(p)).max() < 1e-6
+    assert np.abs(n).max(axis=1).min() > 1 - 1e-6      # every normal is a face's, also at edges and corners
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+    rec = generated_record(3, resolutions=(32,), points=2000, exact=True)
+    mesh, sdf3, _ = generated_mesh(3)
+    assert np.abs(sdf3(rec["points"].astype(np.float64))).max() < 1e-4
+
+
 def test_generated_shapes_are_deterministic_and_varied():
     a, b, c = generated_record(5, (32,), 500), generated_record(5, (32,), 500), generated_record(6, (32,), 500)
     assert np.array_equal(a["points"], b["points"]) and np.array_equal(a["occ32"], b["occ32"])
