@@ -143,10 +143,11 @@ def _write_generated(args) -> str:
     return path
 
 
-def _cache_tag(resolutions, points: int, width: float) -> str:
-    """The part of a cached record's name that says how it was made: grids, samples, ramp width."""
+def _cache_tag(resolutions, points: int, width: float, exact: bool = False) -> str:
+    """The part of a cached record's name that says how it was made: grids, samples, ramp width, and
+    samples on the SDF's own surface (``generated_record``'s ``exact``)."""
     tag = "-".join(str(r) for r in resolutions) + ("" if points == SURFACE_POINTS else f"_p{points}")
-    return tag + (f"_w{width:g}" if width > 0 else "")
+    return tag + (f"_w{width:g}" if width > 0 else "") + ("_exact" if exact else "")
 
 
 def _make_missing(write, jobs: list[tuple], workers: int, desc: str, unit: str) -> list[Path]:
@@ -169,7 +170,7 @@ def prepare_generated(cache: str | Path, seeds: Sequence[int], resolutions=(32, 
     ``width`` box units wide, 0: one voxel; ``exact``: samples on the SDF's surface, ``generated_record``)."""
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
-    tag = _cache_tag(resolutions, points, width) + ("_exact" if exact else "")
+    tag = _cache_tag(resolutions, points, width, exact)
     jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points, width, exact) for s in seeds]
     return _make_missing(_write_generated, jobs, workers, "preparing shapes", "shape")
 

@@ -270,16 +270,14 @@ class FNO3d(nn.Module):
         return torch.cat(out, dim=1)
 
     @staticmethod
-    def _wide_at(g: torch.Tensor, lo: int, hi: int, n: int) -> torch.Tensor:
+    def _wide_at(g: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
         """Rows lo..hi - 1 along x of the trilinear doubling of the halved-grid features ``g`` (B, K,
-        n/2, Y/2, Z/2) to (B, K, n, Y, Z): the rows of the whole doubling (align_corners False), from
+        X/2, Y/2, Z/2) to (B, K, X, Y, Z): the rows of the whole doubling (align_corners False), from
         the block of ``g`` that they read plus one row each side."""
         a, b = max(0, lo // 2 - 1), min(g.shape[2], (hi + 1) // 2 + 1)
         up = torch.nn.functional.interpolate(g[:, :, a:b], scale_factor=2, mode="trilinear", align_corners=False)
-        if a == 0 and b == g.shape[2]:
-            return up[:, :, lo:hi]
-        # a block's first and last doubled rows clamp at its own edge: only rows the whole grid's
-        # doubling also computes from these coarse rows are kept (lo - 2a >= 1 unless a == 0)
+        # a block's first and last doubled rows clamp at its own edge, unless that is the grid's: the
+        # rows kept are at least one in from them (lo - 2a >= 1 unless a == 0, and likewise at b)
         return up[:, :, lo - 2 * a:hi - 2 * a]
 
     def _add_residual(self, out: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -297,7 +295,7 @@ class FNO3d(nn.Module):
         if self.cfg.local:
             v = self._local(self._padded_fields(x), v, self._local_weight(x))
         if self.cfg.local_wide:
-            g = self._wide_at(self._wide_fields(x), 0, x.shape[2], x.shape[2])
+            g = self._wide_at(self._wide_fields(x), 0, x.shape[2])
             v = v + torch.einsum("wk,bkxyz->bwxyz", self.local_wide.weight, g)
         for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
             v = self.act(pointwise(skip, v, add=spec(v)))
@@ -335,7 +333,7 @@ class FNO3d(nn.Module):
             g = self._wide_fields(x)
             ww = self.local_wide.weight.expand(b, -1, -1)
             for s in range(s_count):
-                f = self._wide_at(g, s * step, (s + 1) * step, nx)
+                f = self._wide_at(g, s * step, (s + 1) * step)
                 v[s].view(b, w, -1).baddbmm_(ww, f.reshape(b, f.shape[1], -1))
             del g
         tmp = x.new_empty(b, w, step, ny, nz)

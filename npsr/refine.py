@@ -81,13 +81,14 @@ def vertex_moves(vertices: np.ndarray, vertex_normals: np.ndarray, points: np.nd
     t = tree(np.asarray(points, np.float64))
     nrm = torch.as_tensor(np.asarray(normals, np.float64))
     discs = None if radius is None or not np.any(radius) else torch.as_tensor(np.asarray(radius, np.float64))
+    reach = 0.0 if discs is None else float(discs.max())  # a disc's rim may be nearer than its centre by this
     graph = None if neighbours is None else torch.as_tensor(np.asarray(neighbours), dtype=torch.int64)
     vertices = np.asarray(vertices, np.float64)
     VN = torch.as_tensor(np.asarray(vertex_normals, np.float64))
     parts = []
     for s in range(0, len(vertices), CHUNK):
         vn = VN[s:s + CHUNK]
-        d, j, diff = _candidates(t, vertices[s:s + CHUNK], voxel, graph, 0.0 if discs is None else float(discs.max()))
+        d, j, diff = _candidates(t, vertices[s:s + CHUNK], voxel, graph, reach)
         nj = gather_rows(nrm, j)                                            # (v, k, 3)
         if discs is not None:  # the distance to each point's disc: the part across its plane, past its rim
             across = torch.einsum("vkc,vkc->vk", nj, diff)

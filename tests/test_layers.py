@@ -390,7 +390,7 @@ def test_local_wide_reads_blurred_slopes_and_the_slab_path_agrees(shape, slab, m
     assert g.shape == (shape[0], 2 * 2 * 2, shape[1] // 2, shape[2] // 2, shape[3] // 2)
     whole = torch.nn.functional.interpolate(g, scale_factor=2, mode="trilinear", align_corners=False)
     for lo, hi in [(0, 1), (1, 4), (3, 8), (5, 7), (shape[1] - 3, shape[1])]:
-        assert torch.allclose(FNO3d._wide_at(g, lo, hi, shape[1]), whole[:, :, lo:hi], atol=1e-12)
+        assert torch.allclose(FNO3d._wide_at(g, lo, hi), whole[:, :, lo:hi], atol=1e-12)
     # the first scale is a Gaussian of 2 voxels: 2 passes of [1, 2, 1] / 4 on the halved grid
     c = torch.nn.functional.avg_pool3d(x[:, cfg.local_channels], 2)
     ref = FNO3d._slope_and_curvature(torch.nn.functional.pad(FNO3d._blur(c, 2), (1,) * 6, mode="replicate"), 0.5)
