@@ -9,6 +9,8 @@ With ``local_wide`` S it also reads them after Gaussian blurs of 2, 4, .. 2^S vo
 the grid halved and interpolated back: the scale of a sparse cloud's spacing, between what one voxel's
 neighbours and the 8 global modes show.
 A block is ``GELU(SpectralConv3d(v) + W v + b)``, with dropout after all but the last.
+With ``conv_blocks`` K the last K blocks also add a learned 3x3x3 convolution (per voxel, the
+border voxels repeated): local kernels beside the global ones.
 With ``residual`` the projection is a correction to the classical solution: the output is
 ``0.5 + a * chi + projection``, where chi is the DPSR input channel (unit RMS, 0 at the
 points) and ``a`` a learned scalar, so a finer grid keeps the finer detail of the classical
@@ -66,6 +68,7 @@ class FNOConfig:
     local_wide: int = 0             # the local features also after blurs of 2, 4, .. 2^local_wide voxels (a second layer)
     cloud: bool = False             # two constant channels after the coordinates: the cloud's noise and spacing (features.cloud_stats)
     cloud_gate: bool = False        # ... which also scale the local layer per cloud and channel (needs cloud and local)
+    conv_blocks: int = 0            # the last this many Fourier blocks also add a learned 3x3x3 convolution (0: none)
 
     # the bounds of every field (checks.check_fields): a value outside them is an NpsrError naming it
     SPEC = {"width": ("int", 1, 1024), "modes": ("int", 1, 64), "blocks": ("int", 1, 32),
@@ -77,7 +80,7 @@ class FNOConfig:
             "extent": ("float", 0.1, 1.0), "residual": ("bool",), "high_modes": ("int", 0, 64),
             "rank": ("int", 0, 4096), "local": ("bool",), "local_dpsr": ("bool",),
             "local_blur": ("int", 0, 8), "local_grid": ("int", 0, 4096), "local_wide": ("int", 0, 3), "cloud": ("bool",),
-            "cloud_gate": ("bool",)}
+            "cloud_gate": ("bool",), "conv_blocks": ("int", 0, 32)}
 
     def __post_init__(self) -> None:
         check_fields(self, self.SPEC)
@@ -95,6 +98,8 @@ class FNOConfig:
             raise NpsrError("local_wide needs local")
         if self.cloud_gate and not (self.cloud and self.local):
             raise NpsrError("cloud_gate needs cloud and local")
+        if self.conv_blocks > self.blocks or (self.conv_blocks and self.block != "fourier"):
+            raise NpsrError(f"conv_blocks ({self.conv_blocks}) must be at most blocks ({self.blocks}), with block 'fourier'")
         if self.high_modes and (self.high_modes <= self.modes or self.rank < 1 or self.block != "fourier"):
             raise NpsrError(f"high_modes ({self.high_modes}) must exceed modes ({self.modes}), with rank >= 1 and "
                             "block 'fourier'")
@@ -183,6 +188,10 @@ class FNO3d(nn.Module):
         else:
             raise ValueError(f"unknown block {cfg.block!r}")
         self.skip = nn.ModuleList(nn.Linear(w, w) for _ in range(cfg.blocks))
+        if cfg.conv_blocks:  # zero at the start: weights without them start the same function
+            self.conv = nn.ModuleList(nn.Conv3d(w, w, 3, bias=False) for _ in range(cfg.conv_blocks))
+            for c in self.conv:
+                nn.init.zeros_(c.weight)
         self.drop = nn.Dropout(cfg.dropout)
         self.proj1 = nn.Linear(w, cfg.proj_hidden)
         self.proj2 = nn.Linear(cfg.proj_hidden, 1)
@@ -285,7 +294,7 @@ class FNO3d(nn.Module):
         return out + (0.5 + self.res_scale * x[:, self.cfg.dpsr_index])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.training or torch.is_grad_enabled() or self.cfg.block != "fourier":
+        if self.training or torch.is_grad_enabled() or self.cfg.block != "fourier" or self.cfg.conv_blocks:
             return self._forward_full(x)
         return self._forward_slabs(x)
 
@@ -297,8 +306,12 @@ class FNO3d(nn.Module):
         if self.cfg.local_wide:
             g = self._wide_at(self._wide_fields(x), 0, x.shape[2])
             v = v + torch.einsum("wk,bkxyz->bwxyz", self.local_wide.weight, g)
+        first_conv = self.cfg.blocks - self.cfg.conv_blocks
         for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
-            v = self.act(pointwise(skip, v, add=spec(v)))
+            s = spec(v)
+            if i >= first_conv:  # a learned 3x3x3 stencil, each border voxel read again past the edge
+                s = s + self.conv[i - first_conv](torch.nn.functional.pad(v, (1,) * 6, mode="replicate"))
+            v = self.act(pointwise(skip, v, add=s))
             if i < len(self.spectral) - 1:
                 v = self.drop(v)
         out = pointwise(self.proj2, self.act(pointwise(self.proj1, v)))[:, 0]

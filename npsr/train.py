@@ -565,10 +565,10 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
 
 
 ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
-                "high_modes", "rank", "local", "local_dpsr", "local_blur", "local_wide", "cloud", "cloud_gate")
+                "high_modes", "rank", "local", "local_dpsr", "local_blur", "local_wide", "cloud", "cloud_gate", "conv_blocks")
 # config fields that weights may grow into, each with the switch that must be off in the weights (their new terms start at zero)
 GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local", "local_blur": "local",
-            "local_wide": "local_wide", "cloud": "cloud", "cloud_gate": "cloud_gate"}
+            "local_wide": "local_wide", "cloud": "cloud", "cloud_gate": "cloud_gate", "conv_blocks": "conv_blocks"}
 
 
 def _init_from(model: FNO3d, path: str) -> None:
@@ -587,10 +587,10 @@ def _init_from(model: FNO3d, path: str) -> None:
         w = state["lift.weight"]
         state["lift.weight"] = torch.cat([w, w.new_zeros(w.shape[0], model.lift.in_features - w.shape[1])], dim=1)
     missing, unexpected = model.load_state_dict(state, strict=False)
-    if unexpected or any(".factor_" not in k and k not in ("local.weight", "local_wide.weight", "gate.weight", "gate.bias")
-                         for k in missing):
+    if unexpected or any(".factor_" not in k and not k.startswith("conv.")
+                         and k not in ("local.weight", "local_wide.weight", "gate.weight", "gate.bias") for k in missing):
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
-    for name in ("local.weight", "local_wide.weight"):
+    for name in ("local.weight", "local_wide.weight", *(k for k in missing if k.startswith("conv."))):
         if name in missing:
             with torch.no_grad():
                 model.get_parameter(name).zero_()

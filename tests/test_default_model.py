@@ -74,7 +74,8 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     recipe = TrainConfig().recipe()
     # a field added after the card was written reads as its default, as load_model reads a model config
     added = set(recipe) - set(card["recipe"]) | {f"model.{k}" for k in set(recipe["model"]) - set(card["recipe"]["model"])}
-    assert added <= {"cad", "exact_surface", "model.cloud", "model.cloud_gate", "model.disc", "model.local_wide"}  # 0 or off
+    assert added <= {"cad", "exact_surface", "model.cloud", "model.cloud_gate", "model.conv_blocks", "model.disc",
+                     "model.local_wide"}  # 0 or off
     assert recipe == TrainConfig.from_dict(card["recipe"]).recipe()
     assert all(recipe[k] == v for k, v in card["recipe"].items() if k != "model")
     assert all(recipe["model"][k] == v for k, v in card["recipe"]["model"].items())

@@ -421,3 +421,45 @@ def test_weights_without_local_wide_start_a_wide_model_as_the_same_function(tmp_
     with torch.inference_mode():
         assert torch.equal(grown.local_wide.weight, torch.zeros_like(grown.local_wide.weight))
         assert torch.allclose(grown(x), plain(x), atol=1e-6)
+
+
+def test_conv_blocks_add_a_learned_stencil_and_grow_from_weights_without_them(tmp_path):
+    """``conv_blocks``: the last K blocks add a 3x3x3 convolution of the block's input with its border
+    voxels repeated (checked against a direct sum over the 27 offsets); weights without them start
+    the grown model as the same function, with the convolutions at zero."""
+    from npsr.errors import NpsrError
+    from npsr.train import _init_from
+    from npsr.weights import save_model
+    torch.manual_seed(23)
+    base = FNOConfig(width=3, modes=2, proj_hidden=4, dropout=0.0, blocks=2)
+    plain = FNO3d(base).eval()
+    save_model(plain, tmp_path / "plain.safetensors")
+    grown = FNO3d(FNOConfig(**{**base.to_dict(), "conv_blocks": 1})).eval()
+    _init_from(grown, str(tmp_path / "plain.safetensors"))
+    x = torch.randn(1, grown.cfg.in_channels, 7, 6, 5)
+    with torch.inference_mode():
+        assert torch.equal(grown.conv[0].weight, torch.zeros_like(grown.conv[0].weight))
+        assert torch.allclose(grown(x), plain(x), atol=1e-6)
+    net = grown.double()
+    torch.nn.init.normal_(net.conv[0].weight)
+    xd = x.double()
+    with torch.no_grad():  # the reference: the blocks by hand, the stencil as a sum over offsets
+        v = torch.einsum("oc,bcxyz->boxyz", net.lift.weight, xd) + net.lift.bias.view(1, -1, 1, 1, 1)
+        for i in range(2):
+            s = net.spectral[i](v)
+            if i == 1:
+                vp = torch.nn.functional.pad(v, (1,) * 6, mode="replicate")
+                k = net.conv[0].weight
+                for a in range(3):
+                    for b in range(3):
+                        for c in range(3):
+                            s = s + torch.einsum("oc,bcxyz->boxyz", k[:, :, a, b, c],
+                                                 vp[:, :, a:a + 7, b:b + 6, c:c + 5])
+            v = torch.nn.functional.gelu(s + torch.einsum("oc,bcxyz->boxyz", net.skip[i].weight, v)
+                                         + net.skip[i].bias.view(1, -1, 1, 1, 1))
+        h = torch.nn.functional.gelu(torch.einsum("oc,bcxyz->boxyz", net.proj1.weight, v)
+                                     + net.proj1.bias.view(1, -1, 1, 1, 1))
+        ref = (torch.einsum("oc,bcxyz->boxyz", net.proj2.weight, h) + net.proj2.bias.view(1, -1, 1, 1, 1))[:, 0]
+        assert torch.allclose(net(xd), ref, atol=1e-10)
+    with pytest.raises(NpsrError, match="conv_blocks"):
+        FNOConfig(blocks=2, conv_blocks=3)
