@@ -590,7 +590,7 @@ def _init_from(model: FNO3d, path: str) -> None:
     if unexpected or any(".factor_" not in k and not k.startswith("conv.")
                          and k not in ("local.weight", "local_wide.weight", "gate.weight", "gate.bias") for k in missing):
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
-    for name in ("local.weight", "local_wide.weight", *(k for k in missing if k.startswith("conv."))):
+    for name in ("local.weight", "local_wide.weight"):  # the conv_blocks' stencils start at zero already
         if name in missing:
             with torch.no_grad():
                 model.get_parameter(name).zero_()

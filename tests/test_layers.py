@@ -407,16 +407,21 @@ def test_local_wide_reads_blurred_slopes_and_the_slab_path_agrees(shape, slab, m
         FNOConfig(local_wide=1)
 
 
-def test_weights_without_local_wide_start_a_wide_model_as_the_same_function(tmp_path):
-    """train.init: the wide layer starts at zero, so the grown model computes the old one's field."""
+def _grown(tmp_path, base: FNOConfig, **change) -> tuple[FNO3d, FNO3d]:
+    """(a model of ``base``, a model of ``base`` with ``change`` started from its saved weights by train.init)."""
     from npsr.train import _init_from
     from npsr.weights import save_model
-    torch.manual_seed(22)
-    base = FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True)
     plain = FNO3d(base).eval()
     save_model(plain, tmp_path / "plain.safetensors")
-    grown = FNO3d(FNOConfig(**{**base.to_dict(), "local_wide": 1})).eval()
+    grown = FNO3d(FNOConfig(**{**base.to_dict(), **change})).eval()
     _init_from(grown, str(tmp_path / "plain.safetensors"))
+    return plain, grown
+
+
+def test_weights_without_local_wide_start_a_wide_model_as_the_same_function(tmp_path):
+    """train.init: the wide layer starts at zero, so the grown model computes the old one's field."""
+    torch.manual_seed(22)
+    plain, grown = _grown(tmp_path, FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True), local_wide=1)
     x = torch.randn(1, grown.cfg.in_channels, 12, 10, 8)
     with torch.inference_mode():
         assert torch.equal(grown.local_wide.weight, torch.zeros_like(grown.local_wide.weight))
@@ -428,14 +433,8 @@ def test_conv_blocks_add_a_learned_stencil_and_grow_from_weights_without_them(tm
     voxels repeated (checked against a direct sum over the 27 offsets); weights without them start
     the grown model as the same function, with the convolutions at zero."""
     from npsr.errors import NpsrError
-    from npsr.train import _init_from
-    from npsr.weights import save_model
     torch.manual_seed(23)
-    base = FNOConfig(width=3, modes=2, proj_hidden=4, dropout=0.0, blocks=2)
-    plain = FNO3d(base).eval()
-    save_model(plain, tmp_path / "plain.safetensors")
-    grown = FNO3d(FNOConfig(**{**base.to_dict(), "conv_blocks": 1})).eval()
-    _init_from(grown, str(tmp_path / "plain.safetensors"))
+    plain, grown = _grown(tmp_path, FNOConfig(width=3, modes=2, proj_hidden=4, dropout=0.0, blocks=2), conv_blocks=1)
     x = torch.randn(1, grown.cfg.in_channels, 7, 6, 5)
     with torch.inference_mode():
         assert torch.equal(grown.conv[0].weight, torch.zeros_like(grown.conv[0].weight))
