@@ -24,8 +24,8 @@ from timing import busy_core
 
 def main() -> None:
     from npsr import Reconstructor
-    from npsr.data import generated_mesh
-    from npsr.sampling import poisson_disk_sample
+    from npsr.training.data import generated_mesh
+    from npsr.synthetic.sampling import poisson_disk_sample
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=25000)

@@ -15,8 +15,8 @@ import time
 import numpy as np
 
 from npsr.io import write_las
-from npsr.scanner import spin_lidar, street_path
-from npsr.worlds import city_block
+from npsr.synthetic.scanner import spin_lidar, street_path
+from npsr.synthetic.worlds import city_block
 
 
 def main() -> None:

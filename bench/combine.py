@@ -42,11 +42,11 @@ import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, a
 import torch
 import torch.nn.functional as F
 
-from npsr.bench import conditions
-from npsr.evaluate import append_row, case_seed, make_input, open_results, summarise, usable_shapes, write_report
-from npsr.extract import threshold
-from npsr.features import make_inputs
-from npsr.metrics import compare_meshes
+from npsr.evaluation.bench import conditions
+from npsr.evaluation.evaluate import append_row, case_seed, make_input, open_results, summarise, usable_shapes, write_report
+from npsr.meshing.extract import threshold
+from npsr.models.features import make_inputs
+from npsr.evaluation.metrics import compare_meshes
 from npsr.reconstruct import Reconstructor
 
 VARIANTS = ("npsr_twogrid", "npsr_lowblend", "npsr_hybrid", "npsr_flip2", "npsr_flip8")
@@ -99,7 +99,7 @@ class Combined(Reconstructor):
 def gallery(out: Path, meshes: list[str], variants: list[str], resolution: int, size: int = 224) -> None:
     """The picture grid and the smoothness table described in the module docstring."""
     from gallery import draw_grid, made_shapes
-    from npsr.evaluate import Condition
+    from npsr.evaluation.evaluate import Condition
     from npsr.io import write_atomic
     from npsr.reconstruct import DPSR
     conds = (Condition("25000_clean", 25000, 0.0, 0.0), Condition("3000_noise0.005", 3000, 0.005, 0.0),

@@ -23,13 +23,13 @@ from pathlib import Path
 import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
 import numpy as np
 import trimesh
-import npsr.normals as nm
-from npsr.evaluate import Condition, case_seed, load_shape, make_input
+import npsr.normals.estimate as nm
+from npsr.evaluation.evaluate import Condition, case_seed, load_shape, make_input
 from npsr.io import write_atomic
-from npsr.metrics import compare_meshes
-from npsr.orientation import fix_inverted, oriented_normals
+from npsr.evaluation.metrics import compare_meshes
+from npsr.normals.orientation import fix_inverted, oriented_normals
 from npsr.reconstruct import Reconstructor
-from npsr.render import render_mesh, strip_png, z_up_view
+from npsr.evaluation.render import render_mesh, strip_png, z_up_view
 
 
 def cut(mesh: trimesh.Trimesh, axis: int) -> trimesh.Trimesh:

@@ -8,8 +8,8 @@ with face normals, as ``npsr bench`` makes them) and, with ``--views K`` and ``-
 points seen from K sensors and 3 000 points whose density falls R times across the shape; ``--noise S``
 puts rows of 3 000 points with noise S (each S given) in place of the noise-0.005 row.
 Columns: npsr, dpsr_denoise, spsr (or the ``--methods`` given), the truth; with ``--unrefined`` also npsr and dpsr_denoise with
-their vertices where marching cubes put them (``refine`` off, ``npsr.refine``).
-The renderer is the project's flat-shaded one (``npsr.render``), so terraces and ripples show.
+their vertices where marching cubes put them (``refine`` off, ``npsr.meshing.refine``).
+The renderer is the project's flat-shaded one (``npsr.evaluation.render``), so terraces and ripples show.
 
 ``smoothness.md`` gives the median angle (degrees) between each output face's normal and the
 true normal at the nearest point of the true surface, for every row and method.
@@ -26,11 +26,11 @@ import trimesh
 from PIL import Image, ImageDraw
 from scipy.spatial import cKDTree
 
-from npsr.evaluate import Condition, case_seed, load_shape, make_input
+from npsr.evaluation.evaluate import Condition, case_seed, load_shape, make_input
 from npsr.io import write_atomic
 from npsr.methods import METHODS, make_method
-from npsr.grid import to_unit_cube
-from npsr.render import render_mesh
+from npsr.field.grid import to_unit_cube
+from npsr.evaluation.render import render_mesh
 
 COLUMNS = ("npsr", "dpsr_denoise", "spsr")
 

@@ -4,7 +4,7 @@
 
 Each resolution runs in a fresh process (peak RSS of that process, ru_maxrss), on a generated
 shape (seed 7) sampled with 25 000 Poisson-disk points, and is scored against the true shape
-with npsr.metrics. The memory estimate that the guard checks is printed beside the measurement.
+with npsr.evaluation.metrics. The memory estimate that the guard checks is printed beside the measurement.
 """
 from __future__ import annotations
 
@@ -19,11 +19,11 @@ import json, resource, sys, time
 import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, as the CLI does)
 import numpy as np, torch
 from npsr import Reconstructor
-from npsr.checks import estimate_bytes
-from npsr.data import generated_mesh
-from npsr.metrics import compare_meshes
-from npsr.grid import to_unit_cube
-from npsr.sampling import poisson_disk_sample
+from npsr.common.checks import estimate_bytes
+from npsr.training.data import generated_mesh
+from npsr.evaluation.metrics import compare_meshes
+from npsr.field.grid import to_unit_cube
+from npsr.synthetic.sampling import poisson_disk_sample
 r = int(sys.argv[1])
 gt, _, _ = generated_mesh(7)
 p, n = poisson_disk_sample(gt, 25000, np.random.default_rng(0))

@@ -33,8 +33,8 @@ def _times(rec, spsr, p, n, res: int, repeats: int) -> dict[str, float]:
 
 def main() -> None:
     from npsr import Reconstructor
-    from npsr.baselines import ScreenedPoisson
-    from npsr.evaluate import Condition, case_seed, load_shape, make_input
+    from npsr.methods.baselines import ScreenedPoisson
+    from npsr.evaluation.evaluate import Condition, case_seed, load_shape, make_input
     from npsr.io import write_atomic
 
     ap = argparse.ArgumentParser()

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from npsr.evaluate import Condition, case_seed, make_input, usable_shapes
+from npsr.evaluation.evaluate import Condition, case_seed, make_input, usable_shapes
 from npsr.io import write_atomic
 from npsr.reconstruct import DPSR, Reconstructor
 

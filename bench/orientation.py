@@ -27,15 +27,15 @@ from pathlib import Path
 
 import numpy as np
 
-from npsr.data import generated_mesh
-from npsr.evaluate import Condition, case_seed, make_input, usable_shapes
+from npsr.training.data import generated_mesh
+from npsr.evaluation.evaluate import Condition, case_seed, make_input, usable_shapes
 from npsr.io import write_atomic
-from npsr.knn import knn, nearest
-from npsr.metrics import winding_numbers
-from npsr.defaults import ORIENT_METHODS
-from npsr.orientation import fix_inverted, oriented_normals
-from npsr.sampling import uniform_sample
-from npsr.threads import limited_threads
+from npsr.common.knn import knn, nearest
+from npsr.evaluation.metrics import winding_numbers
+from npsr.common.defaults import ORIENT_METHODS
+from npsr.normals.orientation import fix_inverted, oriented_normals
+from npsr.synthetic.sampling import uniform_sample
+from npsr.common.threads import limited_threads
 from timing import busy_core, median_seconds
 
 CONDITIONS = (Condition("3000_clean", 3000, 0.0, 0.0), Condition("3000_noise0.005", 3000, 0.005, 0.0),

@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 
 from npsr.io import read_cloud_file, write_atomic
-from npsr.render import render_mesh, render_points, strip_png, z_up_view
+from npsr.evaluation.render import render_mesh, render_points, strip_png, z_up_view
 
 SCANS = [  # name, voxel size, extra options, view (None: z up)
     ("room_scan1", 0.05, ["--viewpoint", "0,0,0"], None),

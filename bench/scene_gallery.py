@@ -4,8 +4,8 @@ truth, one PNG per scene.
 
     python bench/scene_gallery.py --out docs/scenes [--scene-weights W] [--count 2]
 
-The scenes are the first test streets and rooms of ``npsr.scene_bench`` (seeds from
-``scene_data.TEST_SCENE_SEED0``, never trained on), made with that bench's methods and settings
+The scenes are the first test streets and rooms of ``npsr.evaluation.scenes`` (seeds from
+``scans.TEST_SCENE_SEED0``, never trained on), made with that bench's methods and settings
 (windows of its voxel size, ``trim`` 3; screened Poisson with density trimming). Rooms are drawn
 without their ceiling (what lies within 0.3 m of the highest point is left out) so that the
 inside shows; streets from above at 50 degrees. The truth is the true surface sampled densely
@@ -20,10 +20,10 @@ import numpy as np
 
 from npsr.io import write_atomic
 from npsr.methods import make_method
-from npsr.orientation import oriented_normals
-from npsr.render import render_mesh, render_points, strip_png, z_up_view
-from npsr.scene_bench import SCENE_KINDS, make_test_scene, observed_surface, scene_runner
-from npsr.scene_data import TEST_SCENE_SEED0
+from npsr.normals.orientation import oriented_normals
+from npsr.evaluation.render import render_mesh, render_points, strip_png, z_up_view
+from npsr.evaluation.scenes import SCENE_KINDS, make_test_scene, observed_surface, scene_runner
+from npsr.synthetic.scans import TEST_SCENE_SEED0
 
 SIZE = 480
 

@@ -3,22 +3,22 @@
     python bench/scenes.py --scenes 10                    # streets -> docs/scenes.md
     python bench/scenes.py --kind room --scenes 10        # rooms -> docs/rooms.md
 
-``npsr bench --scenes KIND`` (``npsr.scene_bench``) with more rows: npsr's object model and its
+``npsr bench --scenes KIND`` (``npsr.evaluation.scenes``) with more rows: npsr's object model and its
 shipped scene model, a candidate scene model (``--scene-weights``, if given), DPSR alone and DPSR
 given npsr's denoising (its classical twin), all in windows with ``trim`` 3, and Open3D's
 screened Poisson with density trimming (the Open3D recipe: vertices below the 5 % density quantile
-dropped). The scenes, settings and scores are those of ``npsr.scene_bench``.
+dropped). The scenes, settings and scores are those of ``npsr.evaluation.scenes``.
 """
 from __future__ import annotations
 
 import argparse
 
-from npsr.baselines import ScreenedPoisson
-from npsr.denoise import DENOISE_ITERATIONS
+from npsr.methods.baselines import ScreenedPoisson
+from npsr.field.denoise import DENOISE_ITERATIONS
 from npsr.io import write_atomic
 from npsr.reconstruct import DPSR, Reconstructor
-from npsr.scene_bench import SCENE_KINDS, run_scene_bench, scene_table
-from npsr.scene_data import TEST_SCENE_SEED0
+from npsr.evaluation.scenes import SCENE_KINDS, run_scene_bench, scene_table
+from npsr.synthetic.scans import TEST_SCENE_SEED0
 
 
 def main() -> None:

@@ -22,12 +22,12 @@ from timing import median_seconds
 
 def main() -> None:
     from npsr import Reconstructor
-    from npsr.denoise import denoise
-    from npsr.data import generated_mesh
-    from npsr.extract import extract_mesh, threshold
-    from npsr.features import make_inputs
-    from npsr.grid import UnitBox
-    from npsr.sampling import poisson_disk_sample
+    from npsr.field.denoise import denoise
+    from npsr.training.data import generated_mesh
+    from npsr.meshing.extract import extract_mesh, threshold
+    from npsr.models.features import make_inputs
+    from npsr.field.grid import UnitBox
+    from npsr.synthetic.sampling import poisson_disk_sample
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=25000)
@@ -44,7 +44,7 @@ def main() -> None:
     pt = torch.as_tensor(box.forward(p), dtype=torch.float32)
     nt = torch.as_tensor(n, dtype=torch.float32)
     try:
-        from npsr.baselines import ScreenedPoisson
+        from npsr.methods.baselines import ScreenedPoisson
         spsr = ScreenedPoisson()
     except Exception:  # Open3D missing
         spsr = None

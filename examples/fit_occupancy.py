@@ -14,9 +14,9 @@ import numpy as np
 import torch
 
 from npsr import Reconstructor
-from npsr.data import generated_mesh
-from npsr.metrics import volume_iou
-from npsr.occupancy import occupancy_from_sdf
+from npsr.training.data import generated_mesh
+from npsr.evaluation.metrics import volume_iou
+from npsr.synthetic.occupancy import occupancy_from_sdf
 
 
 def fit(target_seed: int = 3, points: int = 1000, resolution: int = 32, steps: int = 100, lr: float = 0.01,

@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from typing import TYPE_CHECKING
 
-from .errors import NpsrError, OpenCloudWarning
+from npsr.errors import NpsrError, OpenCloudWarning
 
 # Large torch tensors on transparent huge pages: each fresh grid buffer otherwise costs one page
 # fault per 4 KiB (docs/design.md, "Huge pages"). Torch reads this once, at its first allocation,
@@ -27,15 +27,15 @@ from .errors import NpsrError, OpenCloudWarning
 os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 if TYPE_CHECKING:
-    from .model import FNO3d, FNOConfig
-    from .orientation import oriented_normals
-    from .reconstruct import DPSR, Reconstructor
+    from npsr.models.fno import FNO3d, FNOConfig
+    from npsr.normals.orientation import oriented_normals
+    from npsr.reconstruct import DPSR, Reconstructor
 
 __version__ = "0.1.0"
 __all__ = ["Reconstructor", "DPSR", "FNO3d", "FNOConfig", "NpsrError", "OpenCloudWarning", "oriented_normals", "__version__"]
 
-_LAZY = {"Reconstructor": "reconstruct", "DPSR": "reconstruct", "FNO3d": "model", "FNOConfig": "model",
-         "oriented_normals": "orientation"}
+_LAZY = {"Reconstructor": "reconstruct", "DPSR": "reconstruct", "FNO3d": "models.fno", "FNOConfig": "models.fno",
+         "oriented_normals": "normals.orientation"}
 
 
 def __getattr__(name: str):

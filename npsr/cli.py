@@ -12,9 +12,9 @@ import sys
 import time
 from pathlib import Path
 
-from .defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, THRESHOLDS, WINDOW
-from .errors import NpsrError
-from .methods import GRID_METHODS, METHODS
+from npsr.common.defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, THRESHOLDS, WINDOW
+from npsr.errors import NpsrError
+from npsr.methods import GRID_METHODS, METHODS
 
 
 def _thread_count(text: str) -> int | str:
@@ -50,7 +50,7 @@ ESTIMATE_OPTIONS = {"k": (NORMAL_K, "sets the neighbours of"), "orient": (ORIENT
 
 def _check_options(a: argparse.Namespace) -> None:
     """Every value of ``reconstruct`` checked before any work, each error naming its flag."""
-    from .checks import check_count, check_number, check_resolution, memory_budget
+    from npsr.common.checks import check_count, check_number, check_resolution, memory_budget
     scene = a.voxel_size is not None
     for name, (_, why) in (GRID_OPTIONS if scene else WINDOW_OPTIONS).items():
         if getattr(a, name) is not None:  # given, but not read on this path
@@ -99,9 +99,9 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "
     """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by
     ``--orient`` (``orientation.oriented_normals``)."""
     import numpy as np
-    from .checks import check_cloud
-    from .normals import plausible_viewpoint
-    from .orientation import oriented_normals
+    from npsr.common.checks import check_cloud
+    from npsr.normals.estimate import plausible_viewpoint
+    from npsr.normals.orientation import oriented_normals
     p = cloud.points
     check_cloud(p, np.ones_like(p))  # shape, count, finiteness of the points
     view = _viewpoint(viewpoint)
@@ -111,8 +111,8 @@ def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "
 
 
 def _reconstruct(a: argparse.Namespace) -> int:
-    from .io import check_input, check_output, read_cloud_file, write_mesh
-    from .progress import Stages, expected_seconds, show_progress
+    from npsr.io import check_input, check_output, read_cloud_file, write_mesh
+    from npsr.common.progress import Stages, expected_seconds, show_progress
     _check_options(a)
     check_input(a.input)  # before the model loads: a missing file is refused at once
     out = check_output(a.output, inputs=(a.input, *([a.weights] if a.weights else [])))  # the weights are an input too
@@ -127,7 +127,7 @@ def _reconstruct(a: argparse.Namespace) -> int:
         stage("read")
         cloud = read_cloud_file(a.input, a.samples, fix_orientation=not a.keep_orientation, max_memory=a.max_memory)
         if a.voxel_size is not None:
-            from .windows import plan_windows
+            from npsr.scenes.windows import plan_windows
             plan = plan_windows(cloud.points, a.voxel_size, a.window, a.overlap, budget=a.max_memory)
             show = show_progress(a.progress, plan.seconds)
             if show:
@@ -149,7 +149,7 @@ def _model(a: argparse.Namespace) -> str:
 
 def _method(a: argparse.Namespace):
     """The method the options ask for, set up as they say."""
-    from .methods import make_method
+    from npsr.methods import make_method
     method = make_method(a.method, a.weights, a.device, a.denoise, model=_model(a))
     method.threads = a.threads
     method.max_memory = a.max_memory
@@ -163,8 +163,8 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
     """Estimate normals if asked, reconstruct (one grid or windows), carry colours:
     (mesh, the points used, seconds of the reconstruction, a description of the grid)."""
     import numpy as np
-    from .io import check_float32_room
-    from .ranks import rank_and_world
+    from npsr.io import check_float32_room
+    from npsr.common.ranks import rank_and_world
     if a.voxel_size is None:
         method.check_grid(a.resolution, points=len(cloud.points))
     points, normals = cloud.points, cloud.normals
@@ -178,7 +178,7 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
                                     estimator=a.estimator)
     t = time.perf_counter()
     if a.voxel_size is not None:
-        from .scene import reconstruct_scene
+        from npsr.scenes.sliding import reconstruct_scene
         mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show,
                                  plan=plan)
         grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
@@ -193,22 +193,22 @@ def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, pla
     if a.method == "npsr":
         grid += f", weights {a.weights}" if a.weights else f", the {_model(a)} model"
     if cloud.colors is not None:
-        from .io import transfer_colors
+        from npsr.io import transfer_colors
         mesh = transfer_colors(mesh, points, cloud.colors)
     return mesh, points, dt, grid
 
 
 def _demo(a: argparse.Namespace) -> int:
     import numpy as np
-    from .data import generated_mesh
-    from .io import write_atomic, write_mesh
-    from .metrics import compare_meshes
-    from .grid import to_unit_cube
-    from .reconstruct import Reconstructor
-    from .render import side_by_side
-    from .sampling import poisson_disk_sample
-    from .checks import check_count, check_resolution
-    from .io import check_folder, check_writable
+    from npsr.training.data import generated_mesh
+    from npsr.io import write_atomic, write_mesh
+    from npsr.evaluation.metrics import compare_meshes
+    from npsr.field.grid import to_unit_cube
+    from npsr.reconstruct import Reconstructor
+    from npsr.evaluation.render import side_by_side
+    from npsr.synthetic.sampling import poisson_disk_sample
+    from npsr.common.checks import check_count, check_resolution
+    from npsr.io import check_folder, check_writable
     check_count("--seed", a.seed, 0, 2 ** 32 - 1)
     check_count("--points", a.points, 10, 10 ** 7)
     check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, points=a.points, name="--resolution")
@@ -250,7 +250,7 @@ def _demo(a: argparse.Namespace) -> int:
 
 
 def _train(a: argparse.Namespace) -> int:
-    from .train import TrainConfig, train
+    from npsr.training.train import TrainConfig, train
     cfg = TrainConfig()
     if a.config:
         try:
@@ -277,11 +277,12 @@ def _once_each(a: argparse.Namespace, names: tuple[str, ...]) -> None:
 
 
 def _evaluate(a: argparse.Namespace) -> int:
-    from .checks import check_count, check_resolution
-    from .evaluate import run_evaluation
+    from npsr.common.checks import check_count
+    from npsr.evaluation.evaluate import run_evaluation
+    from npsr.models.fno import check_model_grid
     _once_each(a, ("method", "resolution"))
     for r in a.resolution:
-        check_resolution(r, name="--resolution")
+        check_model_grid(r, name="--resolution")
     if a.limit is not None:
         check_count("--limit", a.limit, 1)
     run_evaluation(a.folder, a.out, resolutions=a.resolution, weights=a.weights, limit=a.limit, methods=a.method)
@@ -289,20 +290,21 @@ def _evaluate(a: argparse.Namespace) -> int:
 
 
 def _bench(a: argparse.Namespace) -> int:
-    from .bench import run_bench
-    from .checks import check_count, check_number, check_resolution
+    from npsr.evaluation.bench import run_bench
+    from npsr.common.checks import check_count, check_number
+    from npsr.models.fno import check_model_grid
     if (a.folder is None) == (a.scenes is None):
         raise NpsrError("give a FOLDER of meshes, or --scenes street|room for generated scenes (not both)")
     _once_each(a, ("method",) if a.scenes is not None else ("method", "resolution", "points", "noise", "outliers",
                                                              "views", "density"))
     if a.scenes is not None:
-        from .methods import SCENE_METHODS, check_method
+        from npsr.methods import SCENE_METHODS, check_method
         for m in a.method:
             check_method(m)
             if m not in SCENE_METHODS:
                 raise NpsrError(f"--method {m} does not run on scenes; use {', '.join(SCENE_METHODS)}")
         count = check_count("--limit", 10 if a.limit is None else a.limit, 1)
-        from .scene_bench import run_scene_bench, scene_table
+        from npsr.evaluation.scenes import run_scene_bench, scene_table
         print(scene_table(run_scene_bench(a.scenes, count, a.out, a.method, a.weights), a.scenes))
         return 0
     for p in a.points:  # each value checked before any shape is read, the error naming its flag
@@ -315,7 +317,7 @@ def _bench(a: argparse.Namespace) -> int:
     for d in a.density:
         check_number("--density", d, 1.0, 1000.0)
     for r in a.resolution:
-        check_resolution(r, name="--resolution")
+        check_model_grid(r, name="--resolution")
     if a.limit is not None:
         check_count("--limit", a.limit, 1)
     run_bench(a.folder, a.out, a.points, a.noise, a.outliers, a.resolution, a.method, a.weights, a.limit, a.views, a.density)
@@ -323,7 +325,7 @@ def _bench(a: argparse.Namespace) -> int:
 
 
 def _ablate(a: argparse.Namespace) -> int:
-    from .ablate import run_ablations
+    from npsr.training.ablate import run_ablations
     if a.steps < 1:
         raise NpsrError(f"--steps must be at least 1, got {a.steps}")
     try:
@@ -342,7 +344,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="npsr", description="Neural Poisson Surface Reconstruction: oriented points -> watertight mesh.")
-    from . import __version__
+    from npsr import __version__
     ap.add_argument("--version", action="version", version=f"npsr {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 

@@ -16,24 +16,24 @@ import numpy as np
 import torch
 import trimesh
 
-from .checks import check_cloud, check_number, check_resolution
-from .defaults import RESOLUTION, THRESHOLDS
-from .denoise import DENOISE_ITERATIONS, denoise
-from .errors import NpsrError, OpenCloudWarning
-from .extract import extract_mesh
-from .discs import disc_radius
-from .features import AREA_STRAY, make_inputs, shared_neighbours, smoothing, splatted
-from .model import FNO3d
-from .grid import UnitBox, normalize_torch
-from .merge import merge_dense
-from .io import cloud_of
-from .orientation import PART_K, fix_inverted
-from .poisson import dpsr
-from .progress import quiet
-from .refine import REACH_FLOOR, refine_vertices
-from .threads import limited_threads
-from .trim import OPEN_SHARE, open_mesh, unsupported_share
-from .weights import load_model
+from npsr.common.checks import check_cloud, check_number, check_resolution
+from npsr.common.defaults import RESOLUTION, THRESHOLDS
+from npsr.field.denoise import DENOISE_ITERATIONS, denoise
+from npsr.errors import NpsrError, OpenCloudWarning
+from npsr.meshing.extract import extract_mesh
+from npsr.field.discs import disc_radius
+from npsr.models.features import AREA_STRAY, make_inputs, shared_neighbours, smoothing, splatted
+from npsr.models.fno import FNO3d
+from npsr.field.grid import UnitBox, normalize_torch
+from npsr.field.merge import merge_dense
+from npsr.io import cloud_of
+from npsr.normals.orientation import PART_K, fix_inverted
+from npsr.field.poisson import dpsr
+from npsr.common.progress import quiet
+from npsr.meshing.refine import REACH_FLOOR, refine_vertices
+from npsr.common.threads import limited_threads
+from npsr.meshing.trim import OPEN_SHARE, open_mesh, unsupported_share
+from npsr.models.weights import load_model
 
 
 def _device(device) -> torch.device:
@@ -65,7 +65,7 @@ class GridMethod:
     threads: int | str | None = "auto"  # torch threads for reconstruct ("auto": threads.free_cores; None: untouched)
     area_k: int = 0  # > 0: normals weighted by their points' areas from this many neighbours (features.point_areas)
     refine: bool = True  # move the mesh's vertices onto the points' tangent planes (refine.refine_vertices)
-    disc: float = 0.0  # > 0: the field and the refinement read tangent discs of this x each point's spacing (npsr.discs)
+    disc: float = 0.0  # > 0: the field and the refinement read tangent discs of this x each point's spacing (npsr.field.discs)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
               neighbours: np.ndarray | None = None) -> torch.Tensor:
@@ -173,7 +173,7 @@ class GridMethod:
         "network", "mesh"; ``progress.Stages`` draws them).
 
         ``trim``: drop the faces farther than this many voxels from every point, for an open surface
-        (``npsr.trim``); the mesh then carries the vertex attribute ``point_distance`` (voxels).
+        (``npsr.meshing.trim``); the mesh then carries the vertex attribute ``point_distance`` (voxels).
         """
         progress = quiet if progress is None else progress
         r = self._check_resolution(resolution, points=_point_count(points))
@@ -242,7 +242,7 @@ class Reconstructor(GridMethod):
         ``scene.reconstruct_scene``) onto a device (default: CUDA if present). ``denoise``: passes
         of ``denoise.denoise`` (points moved along their normals) before the field; 0 feeds the
         cloud as it is."""
-        from .weights import shipped_weights_path
+        from npsr.models.weights import shipped_weights_path
         d = _device(device)
         return cls(load_model(weights if weights is not None else shipped_weights_path(model), d), d, denoise)
 
@@ -282,7 +282,7 @@ class DPSR(GridMethod):
                  sigma_voxels: float = SAP_SIGMA_VOXELS, sigma_noise: float = 0.0, denoise: int = 0, area_k: int = 0,
                  area_far: float = AREA_STRAY, refine: bool = True, disc: float = 0.0):
         self.sigma, self.sigma_voxels, self.sigma_noise = sigma, sigma_voxels, sigma_noise
-        self.disc = disc  # > 0: tangent discs of this x each point's spacing (npsr.discs), as a model may ask
+        self.disc = disc  # > 0: tangent discs of this x each point's spacing (npsr.field.discs), as a model may ask
         self.refine = refine  # False: the vertices where marching cubes puts them (Shape As Points' own output)
         self.area_k = area_k  # > 0: normals weighted by their points' areas (features.point_areas), as a model may ask
         self.area_far = area_far  # ... and their stray rule (features.point_areas' far)

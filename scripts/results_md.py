@@ -56,7 +56,7 @@ def main() -> None:
              f"Machine: {cpu}, {os.cpu_count()} cores (torch's default threads), no GPU; torch {torch.__version__}.\n",
              "Data: the first 40 meshes of the project's development folder (../shared/data/meshes: CAD and ABC parts, "
              "libigl/gpytoolbox test shapes) that load as watertight, in file order, none used in training; held-out "
-             "generated shapes for the ablations. Metrics: npsr.metrics (unit box, 100 000 samples per surface, raw "
+             "generated shapes for the ablations. Metrics: npsr.evaluation.metrics (unit box, 100 000 samples per surface, raw "
              "Chamfer-L1, F-score at 1 %, normal consistency).\n",
              "Commands:\n", "```", *a.commands, "```\n"]
     if a.steps:

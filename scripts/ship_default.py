@@ -19,12 +19,13 @@ from pathlib import Path
 
 import torch
 
-from npsr.data import read_mesh_list
-from npsr.denoise import DENOISE_ITERATIONS
-from npsr.model import FNOConfig
-from npsr.shapes import CAD_SEED0, WALLED_SEED0
-from npsr.train import TrainConfig
-from npsr.weights import default_weights_path, load_model, read_metadata, save_model, shipped_weights_path
+from npsr.training.data import read_mesh_list
+from npsr.field.denoise import DENOISE_ITERATIONS
+from npsr.models.fno import FNOConfig
+from npsr.synthetic.shapes import CAD_SEED0, WALLED_SEED0
+from npsr.training.train import TrainConfig
+from npsr.common.tensorfile import read_metadata
+from npsr.models.weights import default_weights_path, load_model, save_model, shipped_weights_path
 
 
 def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", card_json: str = "MODEL_CARD.json") -> None:
@@ -80,15 +81,15 @@ def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool 
                                        "why": "; ".join(w for w in (before.get("why", ""), note) if w)}
     card["model"] = model.cfg.to_dict()  # fields added since the card was written included
     card["smoothing"] = ("sigma = max({sigma!r}, {sigma_voxels:g} voxel, {sigma_noise:g} x estimated noise) in box units "
-                         "(npsr.features.smoothing)".format(**card["model"]))
+                         "(npsr.models.features.smoothing)".format(**card["model"]))
     if card["model"].get("area_k"):
         far = card["model"].get("area_far", 9.0)
         card["smoothing"] += (f"; each normal weighted by its point's area from its {card['model']['area_k']} nearest "
-                              "neighbours (npsr.features.point_areas; a point off its neighbours' planes"
+                              "neighbours (npsr.models.features.point_areas; a point off its neighbours' planes"
                               + (f" or over {far:g} times the median area" if far else "") + " weighs as a typical one)")
     if card["model"].get("disc"):
         card["smoothing"] += (f"; each point splatted as a disc of its tangent plane, {card['model']['disc']:g} x its spacing "
-                              "in radius (npsr.discs), a dot where that is under sigma")
+                              "in radius (npsr.field.discs), a dot where that is under sigma")
     _write(model, card, out, scene)
 
 
@@ -124,13 +125,14 @@ def main() -> None:
     t0 = rows[0]["time"]
     wall = sum(max(0.0, b["time"] - a_["time"]) for a_, b in zip(rows, rows[1:]) if b["time"] - a_["time"] < 600)
     meshes = read_mesh_list(cfg["meshes"]) if cfg.get("meshes") else []
-    data = (f"procedurally generated shapes{'' if meshes else ' only'} (npsr.shapes, seeds 0..{cfg['shapes'] - 1}): unions and differences of "
+    data = (f"procedurally generated shapes{'' if meshes else ' only'} (npsr.synthetic.shapes, seeds 0..{cfg['shapes'] - 1}): "
+            "unions and differences of "
             "spheres, ellipsoids, rounded boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs; "
             "random rotations, scales and the 48 symmetries of the cube"
-            + (f"; and {cfg['walled']} thin-walled parts (npsr.shapes.random_walled_shape, seeds {WALLED_SEED0}.."
+            + (f"; and {cfg['walled']} thin-walled parts (npsr.synthetic.shapes.random_walled_shape, seeds {WALLED_SEED0}.."
                f"{WALLED_SEED0 + cfg['walled'] - 1}): shells of boxes, cylinders and spheres, mostly open on one side, "
                "some ribbed" if cfg.get("walled") else "")
-            + (f"; and {cfg['cad']} machined parts (npsr.shapes.random_cad_shape, seeds {CAD_SEED0}.."
+            + (f"; and {cfg['cad']} machined parts (npsr.synthetic.shapes.random_cad_shape, seeds {CAD_SEED0}.."
                f"{CAD_SEED0 + cfg['cad'] - 1}): sharp blocks, cylinders and prisms with bosses, holes, pockets, "
                "steps and chamfers" if cfg.get("cad") else "")
             + (f"; and, for {cfg['mesh_share']:.0%} of the samples, the {len(meshes)} closed third-party meshes of "
@@ -141,7 +143,7 @@ def main() -> None:
         kinds += [f"generated furnished rooms (worlds.room seeds 0..{cfg['rooms'] - 1} scanned from inside by a "
                   f"tripod LiDAR and depth-camera views, scene_data.scan_room, voxels of {cfg['room_voxel_size']} m)"
                   ] if cfg.get("rooms") else []
-        data = (f"windows of virtual scans only (npsr.scene_data): {' and '.join(kinds)}, {cfg['scene_windows']} "
+        data = (f"windows of virtual scans only (npsr.training.scene_data): {' and '.join(kinds)}, {cfg['scene_windows']} "
                 f"windows of {cfg['resolution']}^3 voxels from each; targets: the occupancy of the solids; "
                 "symmetries that keep z up; no third-party data")
     card = {
@@ -182,7 +184,7 @@ def main() -> None:
         "model": cfg["model"],
         "recipe": TrainConfig.from_dict(cfg).recipe(),
         "smoothing": "sigma = max({sigma}, {sigma_voxels} voxel, {sigma_noise} x estimated noise) in box units "
-                     "(npsr.features.smoothing)".format(**{k: cfg["model"].get(k, 0) for k in ("sigma", "sigma_voxels", "sigma_noise")}),
+                     "(npsr.models.features.smoothing)".format(**{k: cfg["model"].get(k, 0) for k in ("sigma", "sigma_voxels", "sigma_noise")}),
     }
     _write(load_model(run / "model.safetensors"), card, shipped_weights_path("scene" if a.scene else "object"), a.scene)
 

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from npsr.evaluate import Condition, case_seed, load_shape, make_input
-from npsr.metrics import compare_meshes
-from npsr.grid import UnitBox
-from npsr.normals import estimate_noise
+from npsr.evaluation.evaluate import Condition, case_seed, load_shape, make_input
+from npsr.evaluation.metrics import compare_meshes
+from npsr.field.grid import UnitBox
+from npsr.normals.estimate import estimate_noise
 from npsr.reconstruct import Reconstructor
 
 CONDITIONS = [Condition("500_clean", 500), Condition("1000_clean", 1000), Condition("25000_clean", 25000),

@@ -16,8 +16,8 @@ import dataclasses
 
 import torch
 
-from npsr.model import FNO3d
-from npsr.weights import load_model, save_model
+from npsr.models.fno import FNO3d
+from npsr.models.weights import load_model, save_model
 
 
 def widen(src: FNO3d, width: int, seed: int = 0) -> FNO3d:

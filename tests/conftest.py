@@ -3,8 +3,8 @@ import pytest
 import torch
 import trimesh
 
-from npsr.model import FNO3d, FNOConfig
-from npsr.weights import save_model
+from npsr.models.fno import FNO3d, FNOConfig
+from npsr.models.weights import save_model
 
 
 def sphere_cloud(n=2000, r=0.3, seed=0):
@@ -32,8 +32,8 @@ def sphere_mesh():
 @pytest.fixture(scope="session")
 def train_cache(tmp_path_factory):
     """A cache of 3 training and 1 validation generated shapes, made once (training tests)."""
-    from npsr.data import prepare_generated
-    from npsr.train import VAL_SEED0
+    from npsr.training.data import prepare_generated
+    from npsr.training.train import VAL_SEED0
     cache = tmp_path_factory.mktemp("cache")
     prepare_generated(cache, range(3), [32, 64], 1, 4000)
     prepare_generated(cache, range(VAL_SEED0, VAL_SEED0 + 1), [32, 64], 1, 4000)

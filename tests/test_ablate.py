@@ -1,7 +1,7 @@
 """npsr ablate at toy scale: every variant trains, is scored, and lands in the table (on the 3 shapes
 of the shared training cache: no thin-walled parts, which would be made afresh)."""
-from npsr.ablate import matched_conv, run_ablations
-from npsr.model import FNO3d, FNOConfig
+from npsr.training.ablate import matched_conv, run_ablations
+from npsr.models.fno import FNO3d, FNOConfig
 
 
 def test_conv3d_variant_matches_the_parameter_count():

@@ -4,7 +4,7 @@ import torch
 import trimesh
 
 from npsr import DPSR, NpsrError, OpenCloudWarning, Reconstructor
-from npsr.model import FNO3d, FNOConfig
+from npsr.models.fno import FNO3d, FNOConfig
 
 from conftest import sphere_cloud
 
@@ -111,9 +111,9 @@ def test_every_registered_method_is_a_method():
 def test_dpsr_twin_reads_the_field_of_the_weights_it_is_given(tmp_path):
     """dpsr_twin takes the smoothing rule and extent of the npsr weights named, and npsr's denoising:
     its mesh is DPSR's at that smoothing, and other weights give another smoothing."""
-    from npsr.denoise import DENOISE_ITERATIONS
+    from npsr.field.denoise import DENOISE_ITERATIONS
     from npsr.methods import make_method
-    from npsr.weights import save_model
+    from npsr.models.weights import save_model
     w = tmp_path / "w.safetensors"
     save_model(FNO3d(FNOConfig(width=4, modes=2, proj_hidden=4, sigma=0.01, sigma_voxels=0.5)), w)
     twin = make_method("dpsr_twin", weights=w)
@@ -134,7 +134,7 @@ def test_library_errors_name_parameters_and_the_cli_names_flags():
 
     from npsr.cli import _flags
     from npsr.errors import NpsrError
-    from npsr.windows import plan_windows
+    from npsr.scenes.windows import plan_windows
     p = np.random.default_rng(0).uniform(0, 300.0, (2000, 3))
     with pytest.raises(NpsrError, match="`voxel_size` 0.01 is too small") as e:
         plan_windows(p, 0.01, 96, 32)

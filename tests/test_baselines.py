@@ -6,7 +6,7 @@ from conftest import sphere_cloud
 
 pytest.importorskip("open3d")
 
-from npsr.baselines import BallPivoting, ScreenedPoisson  # noqa: E402
+from npsr.methods.baselines import BallPivoting, ScreenedPoisson  # noqa: E402
 
 
 def test_screened_poisson_closes_a_sphere():

@@ -37,7 +37,7 @@ def test_bench_writes_tables_plots_and_resumes(tmp_path, capsys):
 
 
 def test_inverted_bodies_are_loaded_with_outward_normals(tmp_path):
-    from npsr.evaluate import load_watertight
+    from npsr.evaluation.evaluate import load_watertight
     a = trimesh.creation.icosphere(subdivisions=2, radius=0.3)
     b = trimesh.creation.icosphere(subdivisions=2, radius=0.2)
     b.apply_translation([1.0, 0, 0])
@@ -98,7 +98,7 @@ def test_resume_drops_a_torn_last_line(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def limited_run(tmp_path_factory):
     """bench with --limit 2 over 3 candidates (the first not watertight): (output folder, the progress bars)."""
-    import npsr.evaluate
+    import npsr.evaluation.evaluate
     from tqdm import tqdm
     bars = []
 
@@ -113,7 +113,7 @@ def limited_run(tmp_path_factory):
     trimesh.creation.cylinder(radius=0.3, height=0.8).export(data / "c_cyl.stl")
     out = root / "bench"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(npsr.evaluate, "tqdm", Recorder)
+        mp.setattr(npsr.evaluation.evaluate, "tqdm", Recorder)
         assert main(["bench", str(data), "--out", str(out), "--points", "200", "400", "--resolution", "16", "32",
                      "--method", "dpsr", "--limit", "2"]) == 0
     return out, bars
@@ -166,7 +166,7 @@ def test_bench_on_generated_scenes_scores_in_metres(tmp_path, capsys):
 
 
 def test_make_input_returns_the_points_before_their_noise():
-    from npsr.evaluate import Condition, make_input
+    from npsr.evaluation.evaluate import Condition, make_input
     box = trimesh.creation.box((1.0, 0.6, 0.4))
     cond = Condition("500_noise0.01", 500, 0.01, 0.0)
     p, n = make_input(box, cond, 3)
@@ -182,8 +182,8 @@ def test_make_input_returns_the_points_before_their_noise():
 def test_conditions_with_holes_and_uneven_density(tmp_path, capsys):
     """--views keeps the points seen from that many sensors and --density thins along a direction:
     the condition still has its point count, drawn from the surface, and a far side left empty."""
-    from npsr.bench import conditions
-    from npsr.evaluate import make_input
+    from npsr.evaluation.bench import conditions
+    from npsr.evaluation.evaluate import make_input
     names = [c.name for c in conditions([3000], [0.0, 0.005], [0.0], [0, 2], [1.0, 10.0])]
     assert names[:4] == ["3000_clean", "3000_density10", "3000_views2", "3000_views2_density10"]
     assert names[-1] == "3000_noise0.005_views2_density10"
@@ -213,8 +213,8 @@ def test_conditions_with_holes_and_uneven_density(tmp_path, capsys):
 def test_truth_scores_the_floor_of_the_metrics(tmp_path, capsys):
     """The truth row is each shape's own mesh scored as a reconstruction: the same in every
     condition, the score of two samplings of one surface, and better than any method's."""
-    from npsr.evaluate import load_shape
-    from npsr.metrics import compare_meshes
+    from npsr.evaluation.evaluate import load_shape
+    from npsr.evaluation.metrics import compare_meshes
     data = _folder(tmp_path / "shapes")
     out = tmp_path / "bench"
     assert main(["bench", str(data), "--out", str(out), "--points", "300", "--noise", "0", "0.01",

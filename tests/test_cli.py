@@ -107,7 +107,7 @@ def _pickle_weights(d):
 def _mismatched_weights(d):
     import json
     from safetensors.torch import save_file
-    from npsr.model import FNO3d, FNOConfig
+    from npsr.models.fno import FNO3d, FNOConfig
     sd = FNO3d(FNOConfig(width=4, modes=2, proj_hidden=4)).state_dict()
     meta = {"npsr_format": "npsr-fno-1", "npsr_config": json.dumps(FNOConfig(width=8, modes=2, proj_hidden=4).to_dict())}
     save_file({k: v.contiguous() for k, v in sd.items()}, str(d / "mismatch.safetensors"), metadata=meta)
@@ -205,7 +205,7 @@ def test_progress_names_the_stages_only_when_asked_or_on_a_terminal(tmp_path, go
 def test_auto_progress_follows_the_expected_time():
     import io
 
-    from npsr.progress import expected_seconds, show_progress
+    from npsr.common.progress import expected_seconds, show_progress
 
     class Tty(io.StringIO):
         def isatty(self):

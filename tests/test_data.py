@@ -1,11 +1,11 @@
 import numpy as np
 import trimesh
 
-from npsr.data import generated_mesh, generated_record
-from npsr.extract import extract_mesh, threshold
-from npsr.grid import centers
-from npsr.occupancy import mesh_from_field, occupancy_from_mesh, winding_numbers
-from npsr.sampling import corrupt, poisson_disk_sample
+from npsr.training.data import generated_mesh, generated_record
+from npsr.meshing.extract import extract_mesh, threshold
+from npsr.field.grid import centers
+from npsr.synthetic.occupancy import mesh_from_field, occupancy_from_mesh, winding_numbers
+from npsr.synthetic.sampling import corrupt, poisson_disk_sample
 
 
 def test_generated_record_is_consistent():
@@ -25,7 +25,7 @@ def test_generated_record_is_consistent():
 
 
 def test_machined_parts_are_closed_sharp_and_consistent():
-    from npsr.shapes import CAD_SEED0
+    from npsr.synthetic.shapes import CAD_SEED0
     for seed in (CAD_SEED0, CAD_SEED0 + 1, CAD_SEED0 + 5):
         mesh, sdf, desc = generated_mesh(seed)
         assert mesh.is_watertight and desc.split("+")[0] in ("block", "cylinder", "prism")
@@ -41,8 +41,8 @@ def test_machined_parts_are_closed_sharp_and_consistent():
 
 
 def test_onto_surface_gives_the_true_surface_and_sharp_normals_at_edges():
-    from npsr.data import onto_surface
-    from npsr.shapes import box
+    from npsr.training.data import onto_surface
+    from npsr.synthetic.shapes import box
     sdf = box(np.array([0.3, 0.2, 0.1]))
     # marching cubes cuts a convex edge inwards: surface samples moved a little into the solid
     q = trimesh.creation.box(extents=(0.6, 0.4, 0.2)).sample(2000, seed=0)
@@ -116,7 +116,7 @@ def test_voxel_files_to_records(tmp_path):
     from trimesh.exchange.binvox import export_binvox
     from trimesh.voxel import VoxelGrid
 
-    from npsr.data import voxel_record
+    from npsr.training.data import voxel_record
     from npsr.io import read_voxels
     r = 24
     c = np.arange(r) - (r - 1) / 2
@@ -136,7 +136,7 @@ def test_voxel_files_to_records(tmp_path):
 
 
 def test_mesh_file_record(sphere_mesh):
-    from npsr.data import mesh_record
+    from npsr.training.data import mesh_record
     rec = mesh_record(sphere_mesh, seed=0, resolutions=(16,), points=2000)
     assert rec["points"].shape == (2000, 3) and np.abs(np.linalg.norm(rec["points"], axis=1) - 0.4).max() < 0.01
     occ = rec["occ16"] / 255.0
@@ -149,7 +149,7 @@ def _box_sdf(q, half):
 
 
 def test_triangle_distances_match_a_box_sdf():
-    from npsr.occupancy import triangle_distances
+    from npsr.synthetic.occupancy import triangle_distances
     half = np.array([0.25, 0.2, 0.15])
     box = trimesh.creation.box(2 * half)
     q = np.random.default_rng(0).uniform(-0.5, 0.5, (3000, 3))
@@ -159,8 +159,8 @@ def test_triangle_distances_match_a_box_sdf():
 def test_a_closed_mesh_record_has_the_ramp_of_its_sdf():
     """A mesh file's target is the same one-voxel ramp as a generated shape's, from its exact signed
     distance, and its samples carry face normals."""
-    from npsr.data import mesh_record
-    from npsr.occupancy import ramp
+    from npsr.training.data import mesh_record
+    from npsr.synthetic.occupancy import ramp
     box = trimesh.creation.box((1.0, 0.8, 0.5))  # into the box frame: longest edge 0.8
     rec = mesh_record(box, seed=0, resolutions=(16, 32), points=2000)
     half = np.array([0.4, 0.32, 0.2])
@@ -173,7 +173,7 @@ def test_a_closed_mesh_record_has_the_ramp_of_its_sdf():
 
 def test_mesh_sdf_signs_a_cavity_as_outside():
     """Far from the surface each region takes one winding number: a closed cavity reads outside."""
-    from npsr.occupancy import mesh_sdf_grid
+    from npsr.synthetic.occupancy import mesh_sdf_grid
     outer, inner = trimesh.creation.icosphere(3, radius=0.4), trimesh.creation.icosphere(3, radius=0.2)
     inner.invert()
     d = mesh_sdf_grid(trimesh.util.concatenate([outer, inner]), 32)
@@ -182,9 +182,9 @@ def test_mesh_sdf_signs_a_cavity_as_outside():
 
 
 def test_occupancy_ramp_width_is_in_box_units():
-    from npsr.grid import centers
-    from npsr.occupancy import occupancy_from_sdf
-    from npsr.shapes import sphere
+    from npsr.field.grid import centers
+    from npsr.synthetic.occupancy import occupancy_from_sdf
+    from npsr.synthetic.shapes import sphere
     for n in (32, 64):
         occ = occupancy_from_sdf(sphere(0.3), n, width=0.05).ravel()
         d = np.linalg.norm(centers(n), axis=1) - 0.3
@@ -197,7 +197,7 @@ def test_occupancy_ramp_width_is_in_box_units():
 
 def test_surface_weight_weights_the_ramp():
     import torch
-    from npsr.train import _loss
+    from npsr.training.train import _loss
     target = torch.tensor([0.0, 0.5, 1.0])
     pred = torch.tensor([0.1, 0.6, 0.9])
     assert torch.isclose(_loss(pred, target, 0.0), torch.tensor(0.01))
@@ -208,7 +208,7 @@ def test_the_training_mesh_list_never_holds_a_tuning_mesh():
     """configs/train_meshes.txt and docs/tuning_split.txt share no file, and every line names a
     licence that lets the trained weights be redistributed."""
     from pathlib import Path
-    from npsr.data import read_mesh_list
+    from npsr.training.data import read_mesh_list
     root = Path(__file__).resolve().parent.parent
     listed = read_mesh_list(root / "configs" / "train_meshes.txt")
     tuning = {line.strip() for line in (root / "docs" / "tuning_split.txt").read_text().splitlines()}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from npsr.train import TrainConfig, train
+from npsr.training.train import TrainConfig, train
 
 
 def _cfg(tmp_path, out, cache):

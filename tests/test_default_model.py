@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 
 from npsr import DPSR, Reconstructor
-from npsr.data import generated_mesh
-from npsr.metrics import compare_meshes
-from npsr.sampling import corrupt, poisson_disk_sample
-from npsr.train import VAL_SEED0
-from npsr.weights import default_weights_path, read_metadata
+from npsr.training.data import generated_mesh
+from npsr.evaluation.metrics import compare_meshes
+from npsr.synthetic.sampling import corrupt, poisson_disk_sample
+from npsr.training.train import VAL_SEED0
+from npsr.common.tensorfile import read_metadata
+from npsr.models.weights import default_weights_path
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +69,9 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     defaults equal the recipe recorded in the card inside the weights file."""
     import json
 
-    from npsr.train import TrainConfig
-    from npsr.weights import default_weights_path, read_metadata
+    from npsr.training.train import TrainConfig
+    from npsr.common.tensorfile import read_metadata
+    from npsr.models.weights import default_weights_path
     card = json.loads(read_metadata(default_weights_path())["npsr_card"])
     recipe = TrainConfig().recipe()
     # a field added after the card was written reads as its default, as load_model reads a model config

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from npsr.denoise import denoise
+from npsr.field.denoise import denoise
 
 
 def _sphere(n, seed, r=0.3):

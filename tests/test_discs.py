@@ -1,12 +1,12 @@
-"""Tangent discs (npsr.discs): against a slow reference, their gradients, and what they do to a sparse box."""
+"""Tangent discs (npsr.field.discs): against a slow reference, their gradients, and what they do to a sparse box."""
 import numpy as np
 import pytest
 import torch
 import trimesh
 
-from npsr.discs import RING, SPACING_K, disc_radius, tangent_discs
-from npsr.features import area_weighted, splatted
-from npsr.knn import neighbours as knn_neighbours
+from npsr.field.discs import RING, SPACING_K, disc_radius, tangent_discs
+from npsr.models.features import area_weighted, splatted
+from npsr.common.knn import neighbours as knn_neighbours
 
 
 def _cloud(n=300, seed=0):
@@ -69,7 +69,7 @@ def test_splatted_without_discs_is_the_area_weighted_cloud_and_batches_match_sin
 
 def test_discs_make_a_sparse_box_flatter_and_closer():
     """A box from 400 points: DPSR on discs is nearer the truth, and its faces flatter, than on dots."""
-    from npsr.metrics import compare_meshes
+    from npsr.evaluation.metrics import compare_meshes
     from npsr.reconstruct import DPSR
     box = trimesh.creation.box((0.8, 0.6, 0.5))
     p, face = trimesh.sample.sample_surface_even(box, 400, seed=0)
@@ -110,7 +110,7 @@ def test_discs_narrower_than_the_smoothing_stay_dots():
 def test_the_refinement_reaches_a_vertex_over_a_disc_but_not_past_its_rim():
     """One point at the origin, normal +z, a disc 5 voxels across; vertices 4 voxels along its plane,
     0.3 voxel above it, are beyond the refinement's 3-voxel radius from the point but on its disc."""
-    from npsr.refine import vertex_moves
+    from npsr.meshing.refine import vertex_moves
     voxel = 1.0
     pts, nrm = np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]])
     v = np.array([[4.0, 0.0, 0.3], [0.0, 4.0, -0.3], [9.0, 0.0, 0.3]])

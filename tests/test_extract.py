@@ -1,10 +1,10 @@
-"""Levels and meshes (npsr.extract) against direct computations on analytic fields."""
+"""Levels and meshes (npsr.meshing.extract) against direct computations on analytic fields."""
 import numpy as np
 import pytest
 from skimage.filters import threshold_otsu
 
-from npsr.extract import extract_mesh, threshold
-from npsr.grid import centers
+from npsr.meshing.extract import extract_mesh, threshold
+from npsr.field.grid import centers
 
 
 def _ball(n=48, r=0.3, width=2.0):
@@ -54,9 +54,9 @@ def test_constant_and_non_finite_fields_are_refused():
 def test_the_band_test_is_a_radius_query_over_the_band_voxels(voxels):
     """``_near_band`` (lookups around each point) against the slow reference: a KD-tree of every band
     voxel centre, on a thin shell, with points on it, off it, far out and outside the grid."""
-    from npsr.extract import _near_band
-    from npsr.grid import index_to_box
-    from npsr.knn import within
+    from npsr.meshing.extract import _near_band
+    from npsr.field.grid import index_to_box
+    from npsr.common.knn import within
     rng = np.random.default_rng(3)
     n = 32
     r = np.linalg.norm(centers(n), axis=-1).reshape(n, n, n)

@@ -13,7 +13,7 @@ from safetensors.numpy import load_file
 
 from npsr.cli import main
 from npsr.io import write_atomic, write_cloud_ply
-from npsr.train import TrainConfig, train
+from npsr.training.train import TrainConfig, train
 
 from conftest import sphere_cloud
 
@@ -124,7 +124,7 @@ def test_a_full_disk_is_a_clear_error_and_replaces_nothing(tmp_path, monkeypatch
     write_cloud_ply(p, n, src)
     out = tmp_path / "out.ply"
     write_atomic(out, b"old mesh")
-    monkeypatch.setattr("npsr.io.atomic.os.fsync", _no_space)
+    monkeypatch.setattr("npsr.common.atomic.os.fsync", _no_space)
     code = main(["reconstruct", str(src), "-o", str(out), "--resolution", "16", "--method", "dpsr"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "no space left" in err[0], err
@@ -138,7 +138,7 @@ def test_a_full_disk_stops_training_with_a_clear_message(tmp_path, train_cache, 
     cfg_file = tmp_path / "full.json"
     from dataclasses import asdict
     cfg_file.write_text(json.dumps(asdict(cfg)))
-    monkeypatch.setattr("npsr.io.atomic.os.fsync", _no_space)
+    monkeypatch.setattr("npsr.common.atomic.os.fsync", _no_space)
     code = main(["train", "--config", str(cfg_file)])
     err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("npsr:")]
     assert code == 2 and len(err) == 1 and "no space left" in err[0], err
@@ -153,7 +153,7 @@ def _weights_with(d, name, change=None, tensors=None, meta=None):
     """A copy of a tiny model's weights file with its config changed, or its tensors replaced."""
     import torch
     from safetensors.torch import save_file
-    from npsr.model import FNO3d, FNOConfig
+    from npsr.models.fno import FNO3d, FNOConfig
     torch.manual_seed(0)
     cfg = FNOConfig(width=4, modes=2, proj_hidden=4, dropout=0.0).to_dict()
     sd = {k: v.contiguous() for k, v in FNO3d(FNOConfig(**cfg)).state_dict().items()}
@@ -197,8 +197,8 @@ def _checkpoint(d, name, width=4, modes=2, step=3, edit=None, nan=False):
     """A real training checkpoint of a tiny model (``train.save_checkpoint``), its metadata edited."""
     import torch
     from safetensors.torch import load_file, save_file
-    from npsr.model import FNO3d
-    from npsr.train import save_checkpoint
+    from npsr.models.fno import FNO3d
+    from npsr.training.train import save_checkpoint
     out = d / name
     out.mkdir()
     cfg = TrainConfig(out=str(out), cache=str(d / "cache")).override(
@@ -209,7 +209,7 @@ def _checkpoint(d, name, width=4, modes=2, step=3, edit=None, nan=False):
     opt.step()
     save_checkpoint(out, model, opt, step, cfg)
     if edit or nan:
-        from npsr.weights import read_metadata
+        from npsr.common.tensorfile import read_metadata
         meta = json.loads(read_metadata(out / "ckpt.safetensors")["npsr_ckpt"])
         t = load_file(str(out / "ckpt.safetensors"))
         if nan:
@@ -540,7 +540,7 @@ def test_a_second_run_into_a_busy_out_folder_is_refused_before_any_work(tmp_path
 
 def test_a_non_finite_loss_stops_training_with_the_step_named(tmp_path, train_cache, monkeypatch, capsys):
     import torch
-    import npsr.train as tr
+    import npsr.training.train as tr
     cfg = _cfg(tmp_path, "nan", train_cache, steps=4)
     from dataclasses import asdict
     (tmp_path / "c.json").write_text(json.dumps(asdict(cfg)))
@@ -627,7 +627,7 @@ def test_a_full_tmpdir_during_the_windows_is_a_clear_error(tmp_path, tiny_weight
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
     (tmp_path / "tmp").mkdir()
     np.savez(tmp_path / "c.npz", **dict(zip(("points", "normals"), sphere_cloud(2000))))
-    monkeypatch.setattr("npsr.scene.np.save", _no_space)
+    monkeypatch.setattr("npsr.scenes.sliding.np.save", _no_space)
     code = main(["reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "m.ply"), "--voxel-size", "0.02",
                  "--window", "32", "--overlap", "8", "--weights", str(tiny_weights)])
     err = [line for line in capsys.readouterr().err.replace("\r", "\n").splitlines() if line.startswith("npsr:")]

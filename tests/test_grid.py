@@ -1,10 +1,10 @@
-"""The grid and box convention (npsr.grid) and the kNN helper (npsr.knn), against direct formulas."""
+"""The grid and box convention (npsr.field.grid) and the kNN helper (npsr.common.knn), against direct formulas."""
 import numpy as np
 import torch
 
-from npsr.grid import (UnitBox, box_to_index, cell_centres, centers, fit_bounds, grid_centers, index_to_box,
+from npsr.field.grid import (UnitBox, box_to_index, cell_centres, centers, fit_bounds, grid_centers, index_to_box,
                        normalize_torch, to_unit_cube)
-from npsr.knn import knn, nearest, neighbours, pairs_within, tree, within
+from npsr.common.knn import knn, nearest, neighbours, pairs_within, tree, within
 
 
 def test_centres_agree_and_invert():

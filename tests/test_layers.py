@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from npsr.layers import SpectralConv3d, spectral_conv_reference
-from npsr.model import FNO3d, FNOConfig
+from npsr.models.layers import SpectralConv3d, spectral_conv_reference
+from npsr.models.fno import FNO3d, FNOConfig
 
 
 @pytest.mark.parametrize("shape,modes", [((2, 12, 10, 8), 3), ((1, 6, 6, 6), 3), ((1, 16, 16, 16), 8), ((1, 8, 12, 9), 4)])
@@ -90,14 +90,14 @@ def test_channels_first_model_matches_a_channels_last_reference():
                                                        ((2, 10, 12, 8), 96, False, True), ((1, 12, 8, 6), 1, False, True)])
 def test_slab_inference_path_matches_the_autograd_path(shape, slab, residual, local, monkeypatch):
     """The in-place, slab-by-slab inference pass is the same function as the plain pass."""
-    import npsr.model
+    import npsr.models.fno
     torch.manual_seed(4)
     cfg = FNOConfig(width=6, modes=3, proj_hidden=5, dropout=0.0, residual=residual, local=local)
     net = FNO3d(cfg).eval()
     x = torch.randn(shape[0], cfg.in_channels, *shape[1:])
     with torch.no_grad():
         full = net._forward_full(x)
-    monkeypatch.setattr(npsr.model, "SLAB_VOXELS", slab)
+    monkeypatch.setattr(npsr.models.fno, "SLAB_VOXELS", slab)
     with torch.inference_mode():
         fast = net(x)
     assert fast.shape == full.shape
@@ -171,8 +171,8 @@ def test_a_new_high_mode_layer_starts_as_the_layer_without():
 def test_high_mode_model_slab_path_and_init_from_plain_weights(tmp_path):
     """The inference path equals the autograd path with high modes, and plain weights start a
     high-mode model that computes the same function (train.init)."""
-    from npsr.train import _init_from
-    from npsr.weights import save_model
+    from npsr.training.train import _init_from
+    from npsr.models.weights import save_model
     torch.manual_seed(10)
     plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0)).eval()
     save_model(plain, tmp_path / "plain.safetensors")
@@ -218,8 +218,8 @@ def test_local_lifting_reads_each_field_channels_slope_and_curvature():
 
 def test_weights_without_local_start_a_local_model_as_the_same_function(tmp_path):
     """train.init: the new convolution starts at zero, so the grown model computes the old one's field."""
-    from npsr.train import _init_from
-    from npsr.weights import save_model
+    from npsr.training.train import _init_from
+    from npsr.models.weights import save_model
     torch.manual_seed(12)
     plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0)).eval()
     save_model(plain, tmp_path / "plain.safetensors")
@@ -283,8 +283,8 @@ def test_local_blur_smooths_the_divergence_before_its_slope_and_keeps_the_dpsr_c
 def test_weights_without_cloud_channels_start_a_cloud_model_as_the_same_function(tmp_path):
     """train.init: the lifting's columns of the two cloud channels start at zero, so the grown model
     computes the old one's field whatever those channels hold; the field channels stay where they were."""
-    from npsr.train import _init_from
-    from npsr.weights import save_model
+    from npsr.training.train import _init_from
+    from npsr.models.weights import save_model
     torch.manual_seed(14)
     plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True)).eval()
     save_model(plain, tmp_path / "plain.safetensors")
@@ -304,9 +304,9 @@ def test_cloud_gate_scales_the_local_layer_per_cloud_and_the_slab_path_agrees(tm
     each cloud's two constant channels; it starts at zero (the grown model is the old function), and
     the inference path equals the autograd path with a gate that differs between two clouds."""
     from npsr.errors import NpsrError
-    from npsr.model import GATE_GAIN
-    from npsr.train import _init_from
-    from npsr.weights import save_model
+    from npsr.models.fno import GATE_GAIN
+    from npsr.training.train import _init_from
+    from npsr.models.weights import save_model
     torch.manual_seed(15)
     plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True)).eval()
     with torch.no_grad():
@@ -379,7 +379,7 @@ def test_local_wide_reads_blurred_slopes_and_the_slab_path_agrees(shape, slab, m
     """``local_wide`` S: the local channels' slope and curvature after blurs of 2 .. 2^S voxels on the
     halved grid, doubled back by trilinear interpolation; any slab of the doubling equals those rows
     of the whole doubling (odd slab edges too), and the slab pass is the plain one."""
-    import npsr.model
+    import npsr.models.fno
     from npsr.errors import NpsrError
     torch.manual_seed(21)
     cfg = FNOConfig(width=5, modes=2, proj_hidden=4, dropout=0.0, local=True, local_blur=1, local_wide=2)
@@ -400,7 +400,7 @@ def test_local_wide_reads_blurred_slopes_and_the_slab_path_agrees(shape, slab, m
         plain = FNO3d(FNOConfig(**{**cfg.to_dict(), "local_wide": 0})).double().eval()
         plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("local_wide")})
         assert not torch.allclose(full, plain._forward_full(x))
-    monkeypatch.setattr(npsr.model, "SLAB_VOXELS", slab)
+    monkeypatch.setattr(npsr.models.fno, "SLAB_VOXELS", slab)
     with torch.inference_mode():
         assert torch.allclose(net(x), full, atol=1e-9 * full.abs().max().item())
     with pytest.raises(NpsrError, match="local_wide needs local"):
@@ -409,8 +409,8 @@ def test_local_wide_reads_blurred_slopes_and_the_slab_path_agrees(shape, slab, m
 
 def _grown(tmp_path, base: FNOConfig, **change) -> tuple[FNO3d, FNO3d]:
     """(a model of ``base``, a model of ``base`` with ``change`` started from its saved weights by train.init)."""
-    from npsr.train import _init_from
-    from npsr.weights import save_model
+    from npsr.training.train import _init_from
+    from npsr.models.weights import save_model
     plain = FNO3d(base).eval()
     save_model(plain, tmp_path / "plain.safetensors")
     grown = FNO3d(FNOConfig(**{**base.to_dict(), **change})).eval()

@@ -1,7 +1,7 @@
-"""Merging dense clouds (npsr.merge) against a slow per-cell reference."""
+"""Merging dense clouds (npsr.field.merge) against a slow per-cell reference."""
 import numpy as np
 
-from npsr import merge
+from npsr.field import merge
 
 
 def _slow(points, normals, n):

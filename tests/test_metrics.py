@@ -1,7 +1,7 @@
 import numpy as np
 import trimesh
 
-from npsr.metrics import WORST_CHAMFER, compare_meshes, compare_points, volume_iou, winding_numbers
+from npsr.evaluation.metrics import WORST_CHAMFER, compare_meshes, compare_points, volume_iou, winding_numbers
 
 
 def test_concentric_spheres_known_distance():

@@ -7,9 +7,9 @@ import torch
 import trimesh
 
 from npsr.errors import NpsrError
-from npsr.normal_model import PatchNet, PatchNetConfig, learned_normals, load_normal_model, make_patches
-from npsr.normals import estimate_normals
-from npsr.sampling import poisson_disk_sample
+from npsr.normals.learned import PatchNet, PatchNetConfig, learned_normals, load_normal_model, make_patches
+from npsr.normals.estimate import estimate_normals
+from npsr.synthetic.sampling import poisson_disk_sample
 
 
 def _angles(a, b):
@@ -61,7 +61,7 @@ def test_turning_the_cloud_turns_the_normals():
 
 
 def test_oriented_normals_take_the_learned_directions_with_their_signs():
-    from npsr.orientation import oriented_normals
+    from npsr.normals.orientation import oriented_normals
     p, truth = _noisy_box()
     learned = oriented_normals(p, 16)
     pca = oriented_normals(p, 16, estimator="pca")
@@ -98,14 +98,14 @@ def test_bad_weights_files_are_refused(tmp_path):
 
 
 def test_a_tiny_training_run_writes_a_loadable_model(tmp_path):
-    from npsr.normal_train import NormalTrainConfig, train
+    from npsr.training.normals import NormalTrainConfig, train
     cfg = NormalTrainConfig(out=str(tmp_path / "run"), cache=str(tmp_path / "cache"), shapes=2, walled=1, val_shapes=2,
                             clouds=1, patches=200, points_min=600, points_max=800, steps=40, batch=64, workers=1,
                             threads=1, model=PatchNetConfig(width=8, head=16))
     path = train(cfg)
     model = load_normal_model(path)
     assert model.cfg == cfg.model
-    meta = json.loads(__import__("npsr.weights", fromlist=["read_metadata"]).read_metadata(path)["npsr_normals"])
+    meta = json.loads(__import__("npsr.common.tensorfile", fromlist=["read_metadata"]).read_metadata(path)["npsr_normals"])
     assert meta["recipe"]["shapes"] == 2 and meta["val"]["loss"] <= 1
     assert len(list((tmp_path / "cache").glob("normals_*.safetensors"))) == 2    # the patches are kept ...
     assert train(cfg) == path                                                      # ... and read back
@@ -121,7 +121,7 @@ def test_a_tiny_training_run_writes_a_loadable_model(tmp_path):
     (["--head", "33"], "head must be even"),
 ])
 def test_bad_training_options_exit_2_before_any_work(tmp_path, capsys, args, message):
-    from npsr.normal_train import main
+    from npsr.training.normals import main
     with pytest.raises(SystemExit) as e:
         main(["--out", str(tmp_path / "run"), *args])
     assert e.value.code == 2 and message in capsys.readouterr().err
@@ -151,11 +151,11 @@ def test_the_cli_takes_the_estimator(tmp_path, capsys):
 
 
 def test_the_training_defaults_are_the_shipped_recipe():
-    """`python -m npsr.normal_train` with no --set retrains the shipped weights' recipe."""
+    """`python -m npsr.training.normals` with no --set retrains the shipped weights' recipe."""
     from dataclasses import asdict
-    from npsr.normal_train import NormalTrainConfig
-    from npsr.normal_model import SHIPPED
-    from npsr.weights import read_metadata
+    from npsr.training.normals import NormalTrainConfig
+    from npsr.normals.learned import SHIPPED
+    from npsr.common.tensorfile import read_metadata
     from importlib import resources
     meta = json.loads(read_metadata(resources.files("npsr") / "weights" / SHIPPED)["npsr_normals"])
     run = ("workers", "threads")

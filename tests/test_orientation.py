@@ -6,9 +6,9 @@ import trimesh
 from npsr.errors import OpenCloudWarning
 from npsr.cli import main
 from npsr.io import cloud_of, read_cloud, read_mesh
-from npsr.metrics import compare_meshes
-from npsr.grid import to_unit_cube
-from npsr.orientation import fix_inverted, fix_inverted_bodies, inside_hull
+from npsr.evaluation.metrics import compare_meshes
+from npsr.field.grid import to_unit_cube
+from npsr.normals.orientation import fix_inverted, fix_inverted_bodies, inside_hull
 from npsr.reconstruct import DPSR, Reconstructor
 
 
@@ -219,7 +219,7 @@ def test_viewpoint_inside_an_object_falls_back_to_orient(tmp_path, capsys):
 def test_thin_plate_is_repaired_by_the_border_check():
     plate = trimesh.creation.box((0.8, 0.8, 0.02))
     p, n = _samples(plate, 3000)
-    from npsr.orientation import outward_scores, parts
+    from npsr.normals.orientation import outward_scores, parts
     assert abs(outward_scores(p, -n, parts(p))[0]) < 0.2  # too thin for the flux to decide
     fixed, flipped, _ = fix_inverted(p, -n)
     assert flipped == 1 and np.array_equal(fixed, n)
@@ -227,7 +227,7 @@ def test_thin_plate_is_repaired_by_the_border_check():
 
 
 def test_an_open_terrain_sheet_is_not_flipped_by_the_border_check():
-    from npsr.orientation import border_reads_inside
+    from npsr.normals.orientation import border_reads_inside
     g = np.random.default_rng(0).uniform(-0.5, 0.5, (4000, 2))
     z = 0.05 * np.sin(6 * g[:, 0]) * np.cos(5 * g[:, 1])
     sheet = np.c_[g, z]
@@ -239,9 +239,9 @@ def test_an_open_terrain_sheet_is_not_flipped_by_the_border_check():
 def _tray():
     """An open box with walls 0.03 thick (marching cubes of its SDF): the case that defeats
     propagation, since both sides of a wall share neighbourhoods."""
-    from npsr.grid import centers
-    from npsr.occupancy import mesh_from_field
-    from npsr.shapes import box, difference, transformed
+    from npsr.field.grid import centers
+    from npsr.synthetic.occupancy import mesh_from_field
+    from npsr.synthetic.shapes import box, difference, transformed
     inner = transformed(box(np.array([0.37, 0.27, 0.3])), np.eye(3), np.array([0.0, 0.0, 0.13]))
     tray = difference(box(np.array([0.4, 0.3, 0.2])), inner)
     r = 96
@@ -249,7 +249,7 @@ def _tray():
 
 
 def _wrong_share(p, n, orient):
-    from npsr.orientation import oriented_normals
+    from npsr.normals.orientation import oriented_normals
     est = fix_inverted(p, oriented_normals(p, 16, orient=orient))[0]
     return float((np.einsum("ni,ni->n", est, n) < 0).mean())
 
@@ -266,7 +266,7 @@ def test_views_orient_a_thin_walled_tray():
 @pytest.mark.parametrize("copies", ["exact", "jittered"])
 def test_views_orient_a_cloud_saved_twice(copies):
     """Twins made the point spacing 0 (normals left unsigned) or tiny (an image too big to allocate)."""
-    from npsr.orientation import oriented_normals
+    from npsr.normals.orientation import oriented_normals
     p, n = _samples(trimesh.creation.icosphere(3, radius=0.5), 2000)
     twin = p if copies == "exact" else p + 1e-9
     o = oriented_normals(np.r_[p, twin], 16)
@@ -274,8 +274,8 @@ def test_views_orient_a_cloud_saved_twice(copies):
 
 
 def test_point_spacing_passes_over_twins():
-    from npsr.knn import neighbours
-    from npsr.normals import point_spacing
+    from npsr.common.knn import neighbours
+    from npsr.normals.estimate import point_spacing
     p, _ = _samples(trimesh.creation.icosphere(3, radius=0.5), 2000)
     alone = point_spacing(p, neighbours(p, 16))
     assert alone > 0
@@ -284,7 +284,7 @@ def test_point_spacing_passes_over_twins():
 
 
 def test_views_of_a_dense_cluster_beside_a_far_point():
-    from npsr.normals import orient_by_views
+    from npsr.normals.estimate import orient_by_views
     p, n = _samples(trimesh.creation.icosphere(3, radius=0.5), 2000)
     far = np.r_[p * 1e-4, [[1.0, 1.0, 1.0]]]
     assert orient_by_views(far, np.r_[n, [[1.0, 0.0, 0.0]]], 16).shape == (2001, 3)
@@ -292,7 +292,7 @@ def test_views_of_a_dense_cluster_beside_a_far_point():
 
 def test_view_votes_do_not_depend_on_the_order_of_the_points():
     """view_votes sorts the points into cells for speed; every point gets its own votes back."""
-    from npsr.normals import estimate_normals, view_votes
+    from npsr.normals.estimate import estimate_normals, view_votes
     p, _ = _samples(_tray(), 3000, seed=2)
     n = estimate_normals(p, 16)
     perm = np.random.default_rng(0).permutation(len(p))
@@ -303,7 +303,7 @@ def test_view_votes_do_not_depend_on_the_order_of_the_points():
 
 def test_views_against_a_slow_reference_of_the_hidden_test():
     """view_votes against a plain loop over points and views on a small cloud."""
-    from npsr.normals import HIDE_OFFSET, HIDE_RADIUS, MIN_COS, estimate_normals, view_directions, view_votes
+    from npsr.normals.estimate import HIDE_OFFSET, HIDE_RADIUS, MIN_COS, estimate_normals, view_directions, view_votes
     p, _ = _samples(_tray(), 400, seed=1)
     n = estimate_normals(p, 16)
     h = 0.05
@@ -347,8 +347,8 @@ def test_unseen_cavity_walls_are_signed_by_their_winding(monkeypatch):
     """At 3 000 points the plates are under a point spacing thick: views glimpse the inner walls
     through the gaps of the outer sheet and vote both ways, and the spread points them all out
     (a cavity of winding number 2). The unseen-wall check turns them into the cavity."""
-    import npsr.normals as nm
-    from npsr.sampling import poisson_disk_sample
+    import npsr.normals.estimate as nm
+    from npsr.synthetic.sampling import poisson_disk_sample
     p, n = poisson_disk_sample(_hollow_box(), 3000, np.random.default_rng(0), smooth_normals=False)
     idx = nm.knn_neighbours(p, 16)
     pca = nm.estimate_normals(p, 16, neighbours=idx)
@@ -364,7 +364,7 @@ def test_tree_signs_against_a_slow_walk():
     """_tree_signs' pointer doubling against a plain breadth-first walk that multiplies the signs."""
     from collections import deque
     from scipy.sparse import coo_matrix
-    from npsr.normals import _tree_signs
+    from npsr.normals.estimate import _tree_signs
     rng = np.random.default_rng(3)
     m = 300
     truth = rng.choice([-1.0, 1.0], m)
@@ -416,8 +416,8 @@ def test_sharpened_normals_keep_a_box_edges_and_leave_a_sphere_alone():
     """Next to an edge a PCA plane straddles two faces; sharpening takes a neighbour's plane inside
     one face (70 % of a box's points within 5 degrees of their face before, 95 % after), with the
     signs of the oriented normals given, and changes nothing on a smooth sphere."""
-    from npsr.normals import estimate_normals, sharpen_normals
-    from npsr.sampling import poisson_disk_sample
+    from npsr.normals.estimate import estimate_normals, sharpen_normals
+    from npsr.synthetic.sampling import poisson_disk_sample
     box = trimesh.creation.box((1.0, 0.6, 0.4))
     p, truth = poisson_disk_sample(box, 3000, np.random.default_rng(0), smooth_normals=False)
     pca = estimate_normals(p, 16)
@@ -426,7 +426,7 @@ def test_sharpened_normals_keep_a_box_edges_and_leave_a_sphere_alone():
     assert (_face_angles(pca, truth) < 5).mean() < 0.75
     assert (_face_angles(sharp, truth) < 5).mean() > 0.93
     assert (np.einsum("ni,ni->n", sharp, pca) >= 0).all()
-    from npsr.orientation import oriented_normals
+    from npsr.normals.orientation import oriented_normals
     assert (_face_angles(oriented_normals(p, 16), truth) < 5).mean() > 0.93  # x y z alone: signed and sharp
     sphere = trimesh.creation.icosphere(4, 0.5)
     q, qn = poisson_disk_sample(sphere, 3000, np.random.default_rng(1), smooth_normals=False)

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from npsr.poisson import dpsr
-from npsr.grid import grid_centers
-from npsr.rasterize import rasterize, sample_grid, splat
+from npsr.field.poisson import dpsr
+from npsr.field.grid import grid_centers
+from npsr.field.rasterize import rasterize, sample_grid, splat
 
 from conftest import sphere_cloud
 
@@ -69,7 +69,7 @@ def test_point_areas_match_a_slow_reference_and_follow_the_density():
     tangent planes), averaged over those neighbours, clipped about the median, mean 1. A cloud
     twice as dense on one side: its sparse side's points stand for about twice the area. Two sheets
     of a thin wall do not count each other. Outliers weigh as typical points."""
-    from npsr.features import AREA_CLIP, AREA_OFF, AREA_STRAY, point_areas
+    from npsr.models.features import AREA_CLIP, AREA_OFF, AREA_STRAY, point_areas
     rng = np.random.default_rng(0)
     p = rng.uniform(-0.5, 0.5, (400, 3))
     n = rng.standard_normal((400, 3))
@@ -130,8 +130,8 @@ def test_point_areas_reuse_a_neighbour_graph():
     """Given the graph of the same points (more columns than needed, shuffled past the first),
     ``point_areas`` reads as with its own query; given the graph of the points before a small move
     along their normals (what denoising does), it reads as a query of the moved points would."""
-    from npsr.features import area_weighted, point_areas
-    from npsr.knn import neighbours
+    from npsr.models.features import area_weighted, point_areas
+    from npsr.common.knn import neighbours
     rng = np.random.default_rng(1)
     u, v = rng.uniform(0, 2 * np.pi, 3000), np.arccos(rng.uniform(-1, 1, 3000))
     n = np.c_[np.sin(v) * np.cos(u), np.sin(v) * np.sin(u), np.cos(v)]
@@ -152,9 +152,9 @@ def test_area_weights_level_an_unevenly_sampled_sphere():
     """A sphere sampled ten times as densely on one side: unweighted, the sparse side's divergence is
     weaker and the mesh cut at one level is off there; weighted by area it is round again."""
     import trimesh
-    from npsr.metrics import compare_meshes
+    from npsr.evaluation.metrics import compare_meshes
     from npsr.reconstruct import DPSR
-    from npsr.sampling import uneven_keep, uniform_sample
+    from npsr.synthetic.sampling import uneven_keep, uniform_sample
     ball = trimesh.creation.icosphere(4, radius=0.5)
     rng = np.random.default_rng(3)
     p, n = uniform_sample(ball, 30000, rng)

@@ -1,12 +1,12 @@
-"""Vertices onto the points' tangent planes (npsr.refine): against a slow reference, and what it must do."""
+"""Vertices onto the points' tangent planes (npsr.meshing.refine): against a slow reference, and what it must do."""
 import numpy as np
 import pytest
 import trimesh
 
 from npsr import DPSR
-from npsr import refine as R
-from npsr.knn import neighbours
-from npsr.refine import refine_vertices, vertex_moves
+from npsr.meshing import refine as R
+from npsr.common.knn import neighbours
+from npsr.meshing.refine import refine_vertices, vertex_moves
 
 from conftest import sphere_cloud
 

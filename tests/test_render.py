@@ -2,7 +2,7 @@
 import numpy as np
 import trimesh
 
-from npsr.render import render_mesh, render_points, side_by_side, z_up_view
+from npsr.evaluation.render import render_mesh, render_points, side_by_side, z_up_view
 
 
 def test_z_up_view_is_a_rotation_with_z_up_on_screen():

@@ -1,9 +1,9 @@
-"""The scan corruptions of npsr.sampling: hidden point removal against the exact visible cap of a
+"""The scan corruptions of npsr.synthetic.sampling: hidden point removal against the exact visible cap of a
 sphere, occlusion from several sensors, and thinning whose density falls by a given ratio."""
 import numpy as np
 import trimesh
 
-from npsr.sampling import occlude, random_viewpoints, uneven_keep, uniform_sample, visible_from
+from npsr.synthetic.sampling import occlude, random_viewpoints, uneven_keep, uniform_sample, visible_from
 
 
 def _sphere(count=20000, seed=0):

@@ -10,7 +10,7 @@ from npsr import NpsrError
 from npsr.cli import main
 from npsr.io import read_cloud_file
 from npsr.io.pcd import _lzf_decompress
-from npsr.normals import estimate_normals, orient_normals
+from npsr.normals.estimate import estimate_normals, orient_normals
 
 from conftest import sphere_cloud
 
@@ -92,8 +92,8 @@ def test_propagation_orients_a_plane_with_a_bump_upwards():
 
 
 def _three_shapes(count):
-    from npsr.data import generated_mesh
-    from npsr.sampling import poisson_disk_sample
+    from npsr.training.data import generated_mesh
+    from npsr.synthetic.sampling import poisson_disk_sample
     parts = []
     for i, off in enumerate([(0, 0, 0), (1.1, 0, 0), (0.4, 1.0, 0.2)]):
         m, _, _ = generated_mesh(i + 1)
@@ -107,7 +107,7 @@ def test_windows_match_one_grid_and_leave_no_seams():
     borders) and lies within a voxel of the single-grid mesh of the same scene (same voxel size and
     smoothing)."""
     from npsr import Reconstructor
-    from npsr.scene import reconstruct_scene
+    from npsr.scenes.sliding import reconstruct_scene
     p, n = _three_shapes(12000)
     rec = Reconstructor.load()
     s = 0.04                                                       # the scene is about 50 voxels across
@@ -147,7 +147,7 @@ def test_cli_scan_with_estimated_normals_and_windows(tmp_path):
 def test_scenes_take_any_field_method_from_the_registry():
     """The classical solver runs in windows through the same registry: a closed mesh near the shapes."""
     from npsr.methods import FieldMethod, make_method
-    from npsr.scene import reconstruct_scene
+    from npsr.scenes.sliding import reconstruct_scene
     p, n = _three_shapes(6000)
     dpsr = make_method("dpsr")
     assert isinstance(dpsr, FieldMethod)
@@ -164,7 +164,7 @@ def test_a_millimetre_cloud_with_a_metre_voxel_is_refused_before_the_model_loads
     import sys
 
     from npsr.io import write_cloud_ply
-    from npsr.windows import spacing
+    from npsr.scenes.windows import spacing
     p, n = _three_shapes(20000)
     p = p * 300.0                                                  # millimetres
     src = tmp_path / "mm.ply"
@@ -219,14 +219,14 @@ def test_area_weights_and_the_scene_model_on_a_scanned_street():
     from dataclasses import replace
 
     import torch
-    from npsr.knn import knn
-    from npsr.model import FNO3d
-    from npsr.orientation import oriented_normals
+    from npsr.common.knn import knn
+    from npsr.models.fno import FNO3d
+    from npsr.normals.orientation import oriented_normals
     from npsr.reconstruct import Reconstructor
-    from npsr.scanner import spin_lidar, street_path
-    from npsr.scene import reconstruct_scene
-    from npsr.scene_data import TEST_SCENE_SEED0
-    from npsr.worlds import city_block
+    from npsr.synthetic.scanner import spin_lidar, street_path
+    from npsr.scenes.sliding import reconstruct_scene
+    from npsr.synthetic.scans import TEST_SCENE_SEED0
+    from npsr.synthetic.worlds import city_block
     torch.set_num_threads(2)
     world = city_block(TEST_SCENE_SEED0 + 50, 16.0)
     rng = np.random.default_rng(0)
@@ -251,13 +251,13 @@ def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
     """A room that no model trained on, scanned from inside: the scene model's trimmed mesh is
     nearer the truth, both ways, than the object model's, and refining its vertices brings it nearer.
     Both fields read the points as dots, as both models were trained (the object model's tangent
-    discs, npsr.discs, are a classical step the scene model does not take)."""
+    discs, npsr.field.discs, are a classical step the scene model does not take)."""
     from dataclasses import replace
     import torch
-    from npsr.orientation import oriented_normals
+    from npsr.normals.orientation import oriented_normals
     from npsr.reconstruct import Reconstructor
-    from npsr.scene import reconstruct_scene
-    from npsr.scene_bench import SCENE_KINDS, make_test_scene, observed_surface, scene_scores
+    from npsr.scenes.sliding import reconstruct_scene
+    from npsr.evaluation.scenes import SCENE_KINDS, make_test_scene, observed_surface, scene_scores
     torch.set_num_threads(2)
     _, points, sensors, (truth, _) = make_test_scene("room", 1_000_050)
     points, sensors = points[::2], sensors[::2]
@@ -273,4 +273,4 @@ def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
         return scene_scores(mesh, truth, seen, kind)["cd_l1"]
     plain = {model: cd(model, False) for model in ("object", "scene")}  # the models' own fields
     assert plain["scene"] < 0.9 * plain["object"], plain
-    assert cd("scene", True) < 0.8 * plain["scene"]  # the vertices onto the scan's tangent planes (npsr.refine)
+    assert cd("scene", True) < 0.8 * plain["scene"]  # the vertices onto the scan's tangent planes (npsr.meshing.refine)

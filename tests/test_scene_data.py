@@ -1,13 +1,14 @@
-"""Training windows of scanned streets and rooms (npsr.scene_data) and training on them."""
+"""Training windows of scanned streets and rooms (npsr.training.scene_data) and training on them."""
 import json
 
 import numpy as np
 import torch
 
-from npsr.features import smoothing
-from npsr.rasterize import sample_grid
-from npsr.scene_data import scan_room, scene_windows
-from npsr.worlds import city_block
+from npsr.models.features import smoothing
+from npsr.field.rasterize import sample_grid
+from npsr.synthetic.scans import scan_room
+from npsr.training.scene_data import scene_windows
+from npsr.synthetic.worlds import city_block
 
 
 def test_a_cropped_world_has_the_same_inside_within_its_box():
@@ -52,7 +53,7 @@ def test_scene_windows_put_the_scan_on_the_boundary_of_their_occupancy():
 
 
 def test_training_on_scene_windows_runs_and_validates(tmp_path):
-    from npsr.train import TrainConfig, train
+    from npsr.training.train import TrainConfig, train
     cfg = TrainConfig.from_dict({"out": str(tmp_path / "run"), "cache": str(tmp_path / "cache"), "scenes": 1,
                                  "rooms": 1, "room_voxel_size": 0.2, "scene_windows": 2, "val_shapes": 1, "steps": 2, "batch": 2, "resolution": 16,
                                  "voxel_size": 0.6, "val_every": 2, "threads": 1, "workers": 1,

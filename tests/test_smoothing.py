@@ -5,9 +5,9 @@ from scipy.spatial import cKDTree
 import pytest
 import torch
 
-from npsr.features import cloud_sigma, make_inputs, smoothing
-from npsr.model import FNOConfig
-from npsr.normals import estimate_noise
+from npsr.models.features import cloud_sigma, make_inputs, smoothing
+from npsr.models.fno import FNOConfig
+from npsr.normals.estimate import estimate_noise
 from npsr.reconstruct import DPSR
 
 from conftest import sphere_cloud
@@ -81,13 +81,13 @@ def test_dpsr_baseline_reads_the_models_field():
     d = DPSR.like(cfg)
     p, n = sphere_cloud(2000, r=0.3)
     pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
-    from npsr.poisson import dpsr
+    from npsr.field.poisson import dpsr
     assert torch.allclose(d.field(pt, nt, 32), dpsr(pt, nt, 32, cloud_sigma(pt, 32, cfg)))
 
 
 def test_points_threshold_puts_the_surface_through_the_points_and_ignores_outliers():
-    from npsr.extract import extract_mesh, threshold
-    from npsr.grid import grid_centers
+    from npsr.meshing.extract import extract_mesh, threshold
+    from npsr.field.grid import grid_centers
     g = grid_centers(48).numpy()
     occ = np.clip(0.5 + (0.3 - np.linalg.norm(g, axis=-1)) / 0.1, 0, 1).astype(np.float32)  # 0.5 at r = 0.3
     on, _ = sphere_cloud(2000, r=0.32)                      # the points say r = 0.32: occ 0.3 there
@@ -103,8 +103,8 @@ def test_points_threshold_puts_the_surface_through_the_points_and_ignores_outlie
 
 
 def test_points_threshold_is_not_pulled_by_noise_where_the_field_saturates_on_one_side():
-    from npsr.extract import extract_mesh
-    from npsr.grid import grid_centers
+    from npsr.meshing.extract import extract_mesh
+    from npsr.field.grid import grid_centers
     g = grid_centers(64).numpy()
     d = 0.3 - np.linalg.norm(g, axis=-1)                    # > 0 inside the sphere r = 0.3
     occ = np.where(d > 0, np.clip(0.5 + d / 0.01, 0, 1), np.clip(0.5 + d / 0.08, 0, 1)).astype(np.float32)
@@ -118,8 +118,8 @@ def test_points_threshold_is_not_pulled_by_noise_where_the_field_saturates_on_on
 def test_points_threshold_is_not_set_by_the_fields_response_at_each_point():
     """Sparse points on a fine grid: the field dips at each point's own splat (as the network's
     does at 1 000 points and 128^3) and is 0.5 between them; the level must follow the surface."""
-    from npsr.extract import extract_mesh, threshold
-    from npsr.grid import grid_centers
+    from npsr.meshing.extract import extract_mesh, threshold
+    from npsr.field.grid import grid_centers
     n = 96
     g = grid_centers(n).numpy()
     on, _ = sphere_cloud(600, r=0.3)                         # about 7 voxels apart
@@ -133,8 +133,8 @@ def test_points_threshold_is_not_set_by_the_fields_response_at_each_point():
 
 def test_points_threshold_with_normals_corrects_the_sagitta_of_sparse_points_on_a_curved_surface():
     """Midpoints of chords lie inside a sphere; the Hermite midpoints (with the normals) lie on it."""
-    from npsr.extract import extract_mesh
-    from npsr.grid import grid_centers
+    from npsr.meshing.extract import extract_mesh
+    from npsr.field.grid import grid_centers
     g = grid_centers(64).numpy()
     occ = np.clip(0.5 + (0.3 - np.linalg.norm(g, axis=-1)) / 0.05, 0, 1).astype(np.float32)
     on, nrm = sphere_cloud(300, r=0.3)                        # about 0.06 apart: a sagitta of about 0.002
@@ -145,7 +145,7 @@ def test_points_threshold_with_normals_corrects_the_sagitta_of_sparse_points_on_
 
 
 def test_indicator_input_is_the_classical_solution_alone():
-    from npsr.poisson import dpsr
+    from npsr.field.poisson import dpsr
     p, n = sphere_cloud(3000, r=0.3)
     pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
     cfg = FNOConfig(input_kind="indicator", dpsr_channel=False, sigma=0.0, sigma_voxels=0.5)
@@ -162,8 +162,8 @@ def test_cloud_channels_hold_the_noise_and_spacing_of_each_cloud():
     import numpy as np
     import torch
     import trimesh
-    from npsr.features import cloud_stats, make_inputs
-    from npsr.model import FNOConfig
+    from npsr.models.features import cloud_stats, make_inputs
+    from npsr.models.fno import FNOConfig
     sphere = trimesh.creation.icosphere(4, radius=0.35)
     cloud = lambda n, s: trimesh.sample.sample_surface(sphere, n, seed=1)[0] + np.random.default_rng(2).normal(0, s, (n, 3))
     clean, noisy, dense = cloud_stats(cloud(3000, 0.0)), cloud_stats(cloud(3000, 0.005)), cloud_stats(cloud(12000, 0.0))

@@ -1,4 +1,4 @@
-"""Thread counts under load (npsr.threads)."""
+"""Thread counts under load (npsr.common.threads)."""
 import os
 import subprocess
 import sys
@@ -7,7 +7,7 @@ import time
 import pytest
 import torch
 
-from npsr import threads
+from npsr.common import threads
 from npsr.errors import NpsrError
 
 

@@ -2,8 +2,8 @@ import json
 
 import pytest
 
-from npsr.train import TrainConfig, train
-from npsr.weights import load_model
+from npsr.training.train import TrainConfig, train
+from npsr.models.weights import load_model
 
 
 def tiny_cfg(tmp_path, out, cache):
@@ -69,8 +69,8 @@ def test_surface_terms_read_the_level_and_the_gradient_at_true_samples():
     shifted by 0.1 reads level 0.01. Gradients reach the prediction."""
     import numpy as np
     import torch
-    from npsr.grid import grid_centers
-    from npsr.train import surface_terms
+    from npsr.field.grid import grid_centers
+    from npsr.training.train import surface_terms
     n = 32
     r = grid_centers(n).norm(dim=-1)
     occ = (0.5 - (r - 0.3) * n / 2).clamp(0, 1)[None].requires_grad_(True)  # a ramp 2 voxels wide
@@ -115,9 +115,9 @@ def test_every_shipped_config_is_a_valid_recipe():
 def test_fine_grid_steps_train_at_the_inference_grid(tmp_path, train_cache):
     """With ``fine_resolution``, every ``fine_every``-th step is a batch of ``fine_batch`` at that grid, drawn
     from the ``fine_shapes`` shapes that have a target there; validation reports both grids."""
-    from npsr.train import fine_seeds, make_batch
-    from npsr.data import load_records, prepare_generated
-    from npsr.shapes import WALLED_SEED0
+    from npsr.training.train import fine_seeds, make_batch
+    from npsr.training.data import load_records, prepare_generated
+    from npsr.synthetic.shapes import WALLED_SEED0
     cfg = tiny_cfg(tmp_path, "fine", train_cache).override(
         ["fine_resolution=40", "fine_every=2", "fine_batch=1", "fine_shapes=2", "steps=4", "val_every=4"])
     assert [cfg.grid(s) for s in range(4)] == [(32, 2), (40, 1), (32, 2), (40, 1)]
@@ -136,8 +136,8 @@ def test_fine_grid_steps_train_at_the_inference_grid(tmp_path, train_cache):
 def test_the_fine_grid_has_its_own_ramp_width(tmp_path, train_cache):
     """``fine_target_width`` sets the ramp of the fine grid's targets only: its shapes are cached with
     that width, and a fine batch's ramp is wider than the one-voxel ramp of the same shape."""
-    from npsr.data import load_records, prepare_generated
-    from npsr.train import fine_seeds, make_batch
+    from npsr.training.data import load_records, prepare_generated
+    from npsr.training.train import fine_seeds, make_batch
     cfg = tiny_cfg(tmp_path, "wide", train_cache).override(
         ["fine_resolution=40", "fine_shapes=1", "steps=2", "val_every=100", "fine_target_width=0.1"])
     train(cfg)
@@ -153,9 +153,9 @@ def test_training_meshes_are_drawn_at_their_share(tmp_path, train_cache):
     come together, and a run trains on them."""
     import numpy as np
     import trimesh
-    from npsr.data import load_records, prepare_meshes, read_mesh_list
+    from npsr.training.data import load_records, prepare_meshes, read_mesh_list
     from npsr.errors import NpsrError
-    from npsr.train import make_batch
+    from npsr.training.train import make_batch
     trimesh.creation.box((1.0, 0.6, 0.4)).export(tmp_path / "slab.stl")
     (tmp_path / "list.txt").write_text("# a comment\nslab.stl MIT\n")
     assert read_mesh_list(tmp_path / "list.txt") == [("slab.stl", "MIT")]
@@ -191,9 +191,9 @@ def test_gross_errors_add_outliers_and_a_flipped_patch(tmp_path, train_cache):
     batches are exactly those of the recipe without them."""
     import numpy as np
     import torch
-    from npsr.data import load_records
+    from npsr.training.data import load_records
     from npsr.errors import NpsrError
-    from npsr.train import FLIP_PATCH_RADIUS, OUTLIER_BOX, _gross_errors, make_batch
+    from npsr.training.train import FLIP_PATCH_RADIUS, OUTLIER_BOX, _gross_errors, make_batch
     shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
     cfg = tiny_cfg(tmp_path, "gross", train_cache).override(["batch=4"])
     off = make_batch(shapes, cfg, 3)
@@ -229,8 +229,8 @@ def test_heavy_noise_draws_above_the_noise_range(tmp_path, train_cache, monkeypa
     """``heavy_noise_prob`` gives that share of the noisy samples a noise std drawn from
     (``noise_max``, ``heavy_noise_max``); at 0 the batches are exactly those of the recipe without it."""
     import torch
-    import npsr.train as T
-    from npsr.data import load_records
+    import npsr.training.train as T
+    from npsr.training.data import load_records
     from npsr.errors import NpsrError
     shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
     cfg = tiny_cfg(tmp_path, "heavy", train_cache).override(["batch=4", "clean_prob=0"])
@@ -261,8 +261,8 @@ def test_holes_and_uneven_density_thin_each_cloud(tmp_path, train_cache):
     both off the batches are exactly as before."""
     import numpy as np
     import torch
-    from npsr.data import load_records
-    from npsr.train import make_batch
+    from npsr.training.data import load_records
+    from npsr.training.train import make_batch
     shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
     cfg = tiny_cfg(tmp_path, "cover", train_cache).override(["batch=4"])
     off = make_batch(shapes, cfg, 5)
@@ -286,7 +286,7 @@ def test_real_mesh_validation_keeps_the_best_weights(tmp_path, train_cache):
     ``mesh_score`` so far are ``best.safetensors``, and a training mesh may not be a validation mesh."""
     import trimesh
     from npsr.errors import NpsrError
-    from npsr.train import MESH_VAL, mesh_score
+    from npsr.training.train import MESH_VAL, mesh_score
     trimesh.creation.box((1.0, 0.6, 0.4)).export(tmp_path / "slab.stl")
     trimesh.creation.icosphere(2).export(tmp_path / "ball.stl")
     (tmp_path / "val.txt").write_text("slab.stl\nball.stl\n")

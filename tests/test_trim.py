@@ -1,4 +1,4 @@
-"""Open surfaces (npsr.trim): a room scanned from inside comes out without slabs behind its walls."""
+"""Open surfaces (npsr.meshing.trim): a room scanned from inside comes out without slabs behind its walls."""
 import numpy as np
 import pytest
 import trimesh
@@ -6,7 +6,7 @@ import trimesh
 from npsr.errors import OpenCloudWarning
 
 from npsr.methods import make_method
-from npsr.trim import point_distance
+from npsr.meshing.trim import point_distance
 
 
 def _room(count=20000, seed=0):
@@ -59,10 +59,10 @@ def test_trim_from_the_command_line_writes_point_distance(tmp_path):
 def test_trimmed_windows_leave_no_cap_under_a_scanned_floor():
     """Where the meshed blocks end, a closed mesh is capped; trimmed, the cap lies beyond the trim
     and goes with it: nothing is left under the floor of a room scanned from inside."""
-    from npsr.orientation import oriented_normals
+    from npsr.normals.orientation import oriented_normals
     from npsr.reconstruct import DPSR
-    from npsr.scene import reconstruct_scene
-    from npsr.scene_data import scan_room
+    from npsr.scenes.sliding import reconstruct_scene
+    from npsr.synthetic.scans import scan_room
     _, p, s = scan_room(0)
     p, s = p[::4], s[::4]
     n = oriented_normals(p, 16, viewpoint=s, scene=True)
@@ -85,7 +85,7 @@ def test_an_open_cloud_is_warned_of_and_a_closed_one_is_not():
     so and names the trim. A whole sphere, sparse or saved twice over, and a trimmed mesh get none."""
     import warnings
 
-    from npsr.trim import unsupported_share
+    from npsr.meshing.trim import unsupported_share
     dpsr = make_method("dpsr")
     p, n = _sphere(4000)
     half = p[:, 2] > 0

@@ -1,4 +1,4 @@
-"""Weights files (npsr.weights): round trips, metadata, and refusals before any tensor is read."""
+"""Weights files (npsr.models.weights): round trips, metadata, and refusals before any tensor is read."""
 import json
 
 import pytest
@@ -6,8 +6,9 @@ import torch
 from safetensors.torch import save_file
 
 from npsr.errors import NpsrError
-from npsr.model import FNO3d, FNOConfig
-from npsr.weights import load_model, read_config, read_metadata, save_model
+from npsr.models.fno import FNO3d, FNOConfig
+from npsr.common.tensorfile import read_metadata
+from npsr.models.weights import load_model, read_config, save_model
 
 
 def _tiny():
@@ -92,8 +93,8 @@ def test_checking_a_config_loads_no_compiler():
     import sys
     code = (
         "import sys, torch\n"
-        "from npsr.model import FNOConfig\n"
-        "from npsr.weights import read_config\n"
+        "from npsr.models.fno import FNOConfig\n"
+        "from npsr.models.weights import read_config\n"
         "before = set(sys.modules)\n"
         "read_config()\n"
         "for cfg in (FNOConfig(high_modes=12, rank=4), FNOConfig(residual=True), FNOConfig(cloud=True, local=True, cloud_gate=True)):\n"

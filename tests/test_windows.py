@@ -1,11 +1,11 @@
-"""The window plan's counting helpers (npsr.windows) against slow references."""
+"""The window plan's counting helpers (npsr.scenes.windows) against slow references."""
 import itertools
 
 import numpy as np
 import pytest
 
-import npsr.windows as windows
-from npsr.windows import densest_window, unique_cells
+import npsr.scenes.windows as windows
+from npsr.scenes.windows import densest_window, unique_cells
 
 
 def _densest_reference(g, stride, half, window):
@@ -47,7 +47,7 @@ def test_unique_cells_is_numpys_unique_of_rows(cells):
 
 def test_spacing_looks_past_repeated_points():
     """A scan that lists every point twice has the spacing of its distinct points, not 0."""
-    from npsr.windows import spacing
+    from npsr.scenes.windows import spacing
     g = np.stack(np.meshgrid(*[np.arange(20.0)] * 2, [0.0], indexing="ij"), -1).reshape(-1, 3) * 0.5
     assert spacing(g) == pytest.approx(0.5)
     assert spacing(np.concatenate([g, g, g])) == pytest.approx(0.5)

@@ -1,8 +1,8 @@
 """Generated worlds and virtual scanners: exact ray hits against a slow marching reference."""
 import numpy as np
 
-from npsr.scanner import depth_camera, spin_lidar, street_path
-from npsr.worlds import city_block, room
+from npsr.synthetic.scanner import depth_camera, spin_lidar, street_path
+from npsr.synthetic.worlds import city_block, room
 
 
 def _march(world, origin, dirs, max_range, step=0.01):

@@ -16,14 +16,14 @@ re-exports their public names.
 """
 from __future__ import annotations
 
-from .atomic import TMP_TAG, check_folder, check_writable, hold_folder, temp_name_glob, write_atomic
-from .base import CloudFile
-from .clouds import (CLOUD_FORMATS, LAS_SENSOR, NORMAL_NAMES, NPZ_ARRAYS, check_input, cloud_of, mesh_cloud, read_cloud,
+from npsr.common.atomic import TMP_TAG, check_folder, check_writable, hold_folder, temp_name_glob, write_atomic
+from npsr.io.base import CloudFile
+from npsr.io.clouds import (CLOUD_FORMATS, LAS_SENSOR, NORMAL_NAMES, NPZ_ARRAYS, check_input, cloud_of, mesh_cloud, read_cloud,
                      read_cloud_file, transfer_colors, write_las)
-from .meshes import (FLOAT32_FORMATS, FLOAT32_TOLERANCE, MESH_FORMATS, check_float32_room, check_output, mesh_bytes,
+from npsr.io.meshes import (FLOAT32_FORMATS, FLOAT32_TOLERANCE, MESH_FORMATS, check_float32_room, check_output, mesh_bytes,
                      read_mesh, to_open3d, write_cloud_ply, write_mesh)
-from .pcd import LZF_MAX_RATIO
-from .voxels import VOXEL_FORMATS, read_voxels
+from npsr.io.pcd import LZF_MAX_RATIO
+from npsr.io.voxels import VOXEL_FORMATS, read_voxels
 
 __all__ = ["CLOUD_FORMATS", "MESH_FORMATS", "VOXEL_FORMATS", "NORMAL_NAMES", "NPZ_ARRAYS", "LZF_MAX_RATIO",
            "FLOAT32_FORMATS", "FLOAT32_TOLERANCE", "TMP_TAG", "CloudFile", "read_cloud", "read_cloud_file", "cloud_of",

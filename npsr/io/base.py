@@ -1,4 +1,4 @@
-"""What the format modules share: ``_ext``, the lower-case extension that picks a path's format,
+"""What the format modules share: ``extension_of``, the lower-case extension that picks a path's format,
 and ``CloudFile``, what every cloud reader returns ((N, 3) float64 points, with normals, a sensor
 position and RGB colours where the file has them).
 """
@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 
-def _ext(path: Path) -> str:
+def extension_of(path: Path) -> str:
     return path.suffix.lower()
 
 

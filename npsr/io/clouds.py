@@ -14,13 +14,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import NpsrError
-from .atomic import write_atomic
-from ..defaults import MESH_SAMPLES
-from .base import CloudFile, _ext
-from .meshes import _check_faces, _load_mesh_like
-from .pcd import _read_pcd
-from .text import TEXT_FORMATS, read_text_cloud
+from npsr.errors import NpsrError
+from npsr.common.atomic import write_atomic
+from npsr.common.defaults import MESH_SAMPLES
+from npsr.io.base import CloudFile, extension_of
+from npsr.io.meshes import check_faces, load_mesh_like
+from npsr.io.pcd import read_pcd
+from npsr.io.text import TEXT_FORMATS, read_text_cloud
 
 if TYPE_CHECKING:
     import trimesh
@@ -70,7 +70,7 @@ def transfer_colors(mesh: trimesh.Trimesh, points: np.ndarray, colors: np.ndarra
     Args: mesh (in the points' units), (N, 3) points, (N, 3) uint8 colours. Returns the mesh.
     """
     import trimesh
-    from ..knn import nearest
+    from npsr.common.knn import nearest
     idx = nearest(np.asarray(points, dtype=np.float64), np.asarray(mesh.vertices, dtype=np.float64))
     rgba = np.concatenate([colors[idx], np.full((len(idx), 1), 255, np.uint8)], axis=1)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=rgba)
@@ -113,13 +113,13 @@ def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool) -> tup
     if isinstance(geom, trimesh.Scene):
         geom = _scene_geometry(geom, str(path))
     if isinstance(geom, trimesh.Trimesh):
-        _check_faces(geom, str(path))
+        check_faces(geom, str(path))
     if isinstance(geom, trimesh.Trimesh) and len(geom.faces) and geom.area > 0:
         return mesh_cloud(geom, samples, fix_orientation, str(path))
     if isinstance(geom, (trimesh.PointCloud, trimesh.Trimesh)):
         pts = np.asarray(geom.vertices, dtype=np.float64)
         nrm = _ply_normals(geom)
-        if nrm is None and _ext(path) == ".obj":
+        if nrm is None and extension_of(path) == ".obj":
             nrm = _obj_normals(path, len(pts))
         return pts, nrm
     raise NpsrError(f"{path} holds no points")
@@ -132,11 +132,11 @@ def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientati
     Bodies whose faces are wound inconsistently are made consistent, and closed bodies wound
     inside-out are inverted, first, each with a warning, unless ``fix_orientation`` is False. Face indices out of range are an NpsrError.
     """
-    from ..orientation import fix_inverted_bodies
-    from ..sampling import sample_mesh_input
+    from npsr.normals.orientation import fix_inverted_bodies
+    from npsr.synthetic.sampling import sample_mesh_input
     if samples < 1:
         raise NpsrError(f"mesh samples must be at least 1, got {samples}")
-    _check_faces(mesh, name)
+    check_faces(mesh, name)
     if not np.isfinite(np.asarray(mesh.vertices)).all():
         raise NpsrError(f"{name} has vertices with NaN or inf")
     if fix_orientation:
@@ -200,10 +200,10 @@ def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientati
     """
     path = Path(path)
     check_input(path)
-    ext = _ext(path)
+    ext = extension_of(path)
     claim = lambda count: _check_claim(path, count, max_memory)
     if ext == ".pcd":
-        c = _read_pcd(path, claim)
+        c = read_pcd(path, claim)
     elif ext == ".bin":
         claim(path.stat().st_size // 16)
         c = _read_kitti(path)
@@ -230,7 +230,7 @@ def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientati
 
 def _check_claim(path: Path, count: int, budget: float | None) -> None:
     """Refuse a file whose header claims more points than the memory budget holds."""
-    from ..checks import POINT_BYTES, check_memory
+    from npsr.common.checks import POINT_BYTES, check_memory
     check_memory(POINT_BYTES * count, f"{path} claims {count} points, which", budget,
                  "use a smaller cloud, or a larger `max_memory` if the memory is there")
 
@@ -274,7 +274,7 @@ def check_input(path: str | Path) -> None:
         raise NpsrError(f"input file not found: {path}")
     if not path.is_file():
         raise NpsrError(f"input is not a file: {path}")
-    ext = _ext(path)
+    ext = extension_of(path)
     if ext not in CLOUD_FORMATS:
         raise NpsrError(f"unknown input format {ext or '(none)'!r} for {path}; expected one of {', '.join(CLOUD_FORMATS)}")
     if path.stat().st_size == 0:
@@ -297,7 +297,7 @@ def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> Cl
         if a.shape[1] == 3:
             return CloudFile(a.astype(np.float64))
         return CloudFile(a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64))
-    geom = _load_mesh_like(path)
+    geom = load_mesh_like(path)
     p, n = _from_geometry(geom, path, samples, fix_orientation)
     return CloudFile(p, n, colors=_ply_colors(geom, len(p)) if ext == ".ply" else None)
 

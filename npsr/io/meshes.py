@@ -13,9 +13,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import NpsrError
-from .atomic import check_writable, write_atomic
-from .base import _ext
+from npsr.errors import NpsrError
+from npsr.common.atomic import check_writable, write_atomic
+from npsr.io.base import extension_of
 
 if TYPE_CHECKING:
     import trimesh
@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 MESH_FORMATS = (".ply", ".obj", ".stl", ".off", ".glb")
 
 
-def _load_mesh_like(path: Path):
+def load_mesh_like(path: Path):
     """What trimesh reads from ``path`` (a Trimesh, PointCloud or Scene). An OBJ whose keywords
     are followed by tabs (``v<TAB>x y z``), which trimesh reads as empty, is read again with the
     tabs as spaces."""
@@ -40,7 +40,7 @@ def _load_mesh_like(path: Path):
         raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed file'}") from None
 
 
-def _check_faces(mesh: trimesh.Trimesh, name: str) -> None:
+def check_faces(mesh: trimesh.Trimesh, name: str) -> None:
     """Face indices out of range are an NpsrError (trimesh would index past its vertices)."""
     faces = np.asarray(mesh.faces)
     if faces.size and (faces.min() < 0 or faces.max() >= len(mesh.vertices)):
@@ -54,13 +54,13 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
     path = Path(path)
     if not path.is_file():
         raise NpsrError(f"mesh file not found: {path}")
-    geom = _load_mesh_like(path)
+    geom = load_mesh_like(path)
     if isinstance(geom, trimesh.Scene):
         parts = [g for g in geom.dump() if isinstance(g, trimesh.Trimesh)]
         geom = trimesh.util.concatenate(parts) if parts else None
     if not isinstance(geom, trimesh.Trimesh) or len(geom.faces) == 0:
         raise NpsrError(f"{path} holds no triangle mesh")
-    _check_faces(geom, str(path))
+    check_faces(geom, str(path))
     return geom
 
 
@@ -83,8 +83,8 @@ def check_output(path: str | Path, inputs: tuple[str | Path, ...] = ()) -> Path:
     path = Path(path)
     if path.is_dir():
         raise NpsrError(f"output {path} is a directory; name a mesh file in it, such as {path / 'mesh.ply'}")
-    if _ext(path) not in MESH_FORMATS:
-        raise NpsrError(f"unknown output format {_ext(path) or '(none)'!r} for {path}; expected one of {', '.join(MESH_FORMATS)}")
+    if extension_of(path) not in MESH_FORMATS:
+        raise NpsrError(f"unknown output format {extension_of(path) or '(none)'!r} for {path}; expected one of {', '.join(MESH_FORMATS)}")
     for i in inputs:
         if Path(i).exists() and path.exists() and os.path.samefile(i, path):
             raise NpsrError(f"output {path} is the input file; refusing to overwrite an input")
@@ -125,9 +125,9 @@ def _float32_refusal(path: Path, far: float, moved: float, scale: float) -> None
     (the mesh's median edge); ``far``: the largest coordinate."""
     if not moved <= FLOAT32_TOLERANCE * scale:
         share = f"{moved / scale:.0%}" if scale > 0 else "all"
-        raise NpsrError(f"{_ext(path)[1:].upper()} stores float32 coordinates, which would move vertices of this mesh "
+        raise NpsrError(f"{extension_of(path)[1:].upper()} stores float32 coordinates, which would move vertices of this mesh "
                         f"({far:.3g} from the origin) by up to {moved:.3g}, {share} of its median edge: write .ply, "
-                        ".obj or .off (float64)" + (", or .glb (float32 about the mesh's centre)" if _ext(path) == ".stl"
+                        ".obj or .off (float64)" + (", or .glb (float32 about the mesh's centre)" if extension_of(path) == ".stl"
                                                     else "") + ", or move the cloud nearer the origin")
 
 
@@ -135,7 +135,7 @@ def check_float32_room(path: str | Path, points: np.ndarray, edge: float) -> Non
     """Before the work: refuse an STL output for a cloud so far from the origin that float32 would
     distort a mesh of edges about ``edge`` long (input units); the written mesh is checked exactly."""
     path = Path(path)
-    if _ext(path) == ".stl" and len(points):
+    if extension_of(path) == ".stl" and len(points):
         far = float(np.abs(points).max())
         _float32_refusal(path, far, far * 2.0 ** -24, edge)
 
@@ -182,7 +182,7 @@ def mesh_bytes(mesh: trimesh.Trimesh, ext: str, path: Path | None = None) -> byt
 def write_mesh(mesh: trimesh.Trimesh, path: str | Path) -> None:
     """Export by extension (``mesh_bytes``: PLY binary float64, OBJ, STL binary, OFF, GLB), atomically."""
     path = check_output(path)
-    write_atomic(path, mesh_bytes(mesh, _ext(path), path))
+    write_atomic(path, mesh_bytes(mesh, extension_of(path), path))
 
 
 def write_cloud_ply(points: np.ndarray, normals: np.ndarray, path: str | Path) -> None:

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import NpsrError
-from .base import CloudFile
+from npsr.errors import NpsrError
+from npsr.io.base import CloudFile
 
 
 def _lzf_decompress(src: bytes, size: int) -> bytes:
@@ -75,7 +75,7 @@ def _pcd_header(data: bytes, path: Path) -> tuple[dict[str, list[str]], int]:
 LZF_MAX_RATIO = 88  # an LZF back reference of 3 bytes makes at most 264 bytes
 
 
-def _read_pcd(path: Path, claim=lambda count: None) -> CloudFile:
+def read_pcd(path: Path, claim=lambda count: None) -> CloudFile:
     """A PCD file; the point count of its header is checked (``claim``) before the data is decoded."""
     import struct
     data = path.read_bytes()

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import NpsrError
-from .base import CloudFile
+from npsr.errors import NpsrError
+from npsr.io.base import CloudFile
 
 TEXT_FORMATS = (".xyz", ".xyzn", ".xyzrgb", ".pts", ".txt", ".csv", ".asc")
 SNIFF_LINES = 64

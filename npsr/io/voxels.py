@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import NpsrError
-from .base import _ext
+from npsr.errors import NpsrError
+from npsr.io.base import extension_of
 
 
 VOXEL_FORMATS = (".binvox", ".mat", ".npz", ".npy")
@@ -24,7 +24,7 @@ def read_voxels(path: str | Path) -> list[np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise NpsrError(f"voxel file not found: {path}")
-    ext = _ext(path)
+    ext = extension_of(path)
     try:
         if ext == ".binvox":
             from trimesh.exchange.binvox import load_binvox

@@ -1,0 +1,253 @@
+"""Scenes too large for one grid: sliding windows (paper 4.5).
+
+The scene is cut into cubic blocks of ``stride = window - overlap`` voxels of a chosen
+size (input units). Every block that has points within ``overlap / 2`` voxels of it gets
+a window: the block plus ``overlap / 2`` voxels on each side, ``window`` voxels a side,
+reconstructed by the model on its own grid. Occupancies are blended across overlaps
+with weights that ramp linearly from 0 to 1 over the shared voxels (the ramps of two
+neighbours sum to 1), and each block is meshed by marching cubes on the blended field,
+one voxel past its far faces, so that neighbouring blocks meet on identical vertices
+which are then merged: one seamless mesh. Windows are written to a temporary folder as
+they are made, so memory is bounded by a window and a block, not by the scene.
+
+Shapes: points and normals (N, 3) in input units; window fields (W, W, W) float32.
+"""
+from __future__ import annotations
+
+import io
+import itertools
+import math
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from skimage import measure
+from tqdm import tqdm
+
+from npsr.common.checks import check_cloud, check_number
+from npsr.common.defaults import OVERLAP, WINDOW
+from npsr.field.denoise import denoise
+from npsr.errors import NpsrError
+from npsr.meshing.extract import threshold
+from npsr.field.grid import cell_centres
+from npsr.common.knn import tree, within
+from npsr.methods import FieldMethod
+from npsr.common.ranks import barrier, rank_and_world, share
+from npsr.meshing.refine import face_weighted_normals, vertex_moves
+from npsr.common.threads import limited_threads
+from npsr.meshing.trim import compact, point_distance, trim_faces
+from npsr.scenes.windows import WINDOW_POINTS, WindowPlan, plan_windows, unique_cells
+
+
+REACH = 2  # voxels
+TRIM_MARGIN = 2  # voxels
+def _save_window(path: Path, field: np.ndarray, count: int) -> None:
+    """One window's field into the temporary folder; a full disk is an NpsrError.
+
+    The array is serialised in memory and written with a plain ``write``: numpy writes a real file
+    through ``ndarray.tofile``, whose C code turns an exception raised by a signal handler during
+    the write (the CLI's SIGTERM) into an unrelated TypeError."""
+    buf = io.BytesIO()
+    try:
+        np.save(buf, field)
+        path.write_bytes(buf.getbuffer())
+    except OSError as e:
+        raise NpsrError(f"cannot write the windows to the temporary folder {path.parent.parent} ({e.strerror or e}; "
+                        f"{count} windows of {field.nbytes / 2**20:.1f} MiB): free some space there, or set TMPDIR "
+                        "to a folder with more") from None
+
+
+@contextmanager
+def _scratch(rank: int) -> Iterator[str]:
+    """The temporary folder of the windows: made (and removed) by rank 0, named to the other ranks,
+    which must share its file system (one machine, or TMPDIR on a shared disk)."""
+    if rank > 0:
+        yield str(share(None))
+        return
+    with tempfile.TemporaryDirectory(prefix="npsr_scene_") as tmp:
+        yield str(share(tmp))
+
+
+def _ramp(u: np.ndarray, window: int, half: int) -> np.ndarray:
+    """Blend weight along one axis at window-local voxel index u (0 outside the window)."""
+    w = np.minimum(u + 0.5, window - u - 0.5) / (2 * half)
+    return np.clip(w, 0.0, 1.0) * ((u >= 0) & (u < window))
+
+
+def scene_voxels(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """The scene's voxel frame: ((3,) origin, (N, 3) points in global voxel units). Global voxel g
+    has its centre at origin + (g + 0.5) S, with a margin of 2 voxels below the lowest point."""
+    origin = points.min(axis=0) - 2 * voxel_size
+    return origin, (points - origin) / voxel_size
+
+
+def window_points(g: np.ndarray, lo: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (N, 3) global-voxel points ``g`` in the box units of the window of ``window`` voxels whose
+    first global voxel is ``lo`` (its centre at 0, its edge 1), and the (N,) mask of those inside it."""
+    box = (g - lo) / window - 0.5
+    return box, (np.abs(box) < 0.5).all(axis=1)
+
+
+def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = WINDOW, overlap: int = OVERLAP,
+                      sigma_voxels: float | None = None, level: float | None = None,
+                      trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None
+                      ) -> trimesh.Trimesh | None:
+    """Mesh of a large oriented cloud from overlapping windows of one model.
+
+    Under ``torchrun`` the ranks share the windows (each makes every world-th one, on its own
+    ``LOCAL_RANK`` GPU where there are GPUs), and rank 0 meshes them: the mesh is the same, byte
+    for byte, as one process's. Rank 0 returns it and the other ranks return None.
+
+    Args:
+        method: a ``methods.FieldMethod`` (npsr's ``Reconstructor``, or ``DPSR``).
+        points, normals: (N, 3) arrays, input units.
+        voxel_size: edge of a voxel, input units.
+        window: voxels per window edge (a multiple of 8).
+        overlap: voxels shared by neighbouring windows (even, 2 .. window / 2).
+        sigma_voxels: rasteriser smoothing in voxels (default: the model's rule, on the whole cloud).
+        level: occupancy level of the surface (default: Otsu over all windows).
+        trim: if given, drop the faces farther than this many voxels from every input point (the
+            caps that close the mesh where the data ends, e.g. behind the walls of a room).
+        plan: ``windows.plan_windows`` of these same points and settings, if already made (its
+            checks are then not run again).
+    Returns:
+        A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given; None
+        on the ranks other than 0 under torchrun.
+    """
+    raw, n = check_cloud(points, normals)
+    if plan is None:  # the CLI has made it before loading the model
+        plan_windows(raw, voxel_size, window, overlap, budget=method.max_memory)
+    if trim is not None:
+        check_number("`trim`", trim, 0.0, low_open=True)
+    half, stride = overlap // 2, window - overlap
+    method.check_grid(window, points=len(raw), name="`window`")
+    # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
+    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
+    origin, g = scene_voxels(p, voxel_size)
+    del p  # the windows read g
+    # a block is meshed when a point lies within REACH voxels of it: the surface stays that close;
+    # trimmed, farther (TRIM_MARGIN voxels past the trim), so that the caps where the meshed blocks
+    # end lie beyond the trim and go with it
+    reach = min(REACH if trim is None else max(REACH, math.ceil(trim) + TRIM_MARGIN), half)
+    # (the reach and the stride are whole voxels, so the occupied voxels decide it: floor((g + r) / s)
+    # = floor((floor(g) + r) / s) for integers r and s > 0)
+    cells = unique_cells(np.floor(g).astype(np.int64))
+    active: set[tuple[int, int, int]] = set()
+    for d in itertools.product((-1, 0, 1), repeat=3):
+        active.update(map(tuple, unique_cells((cells + np.array(d) * reach) // stride)))
+    # windows only for blocks that hold points: a window with points only in its margin would guess
+    # at the scene beyond them; the other meshed blocks take their field from neighbours' margins
+    windows = set(map(tuple, unique_cells(cells // stride)))
+    del cells
+    window_list = sorted(windows)
+    # one smoothing for every window (seams need the same field on both sides): the model's rule
+    # applied to the whole cloud, in window box units
+    sig = method.cloud_sigma(g / window, window) if sigma_voxels is None else sigma_voxels / window
+    rank, world = rank_and_world()
+    with _scratch(rank) as tmp, limited_threads(method.threads):
+        # under torchrun each rank makes every world-th window; rank 0 then meshes them all
+        with tqdm(window_list[rank::world], desc="windows", unit="window", disable=not progress or rank > 0) as bar:
+            for b in bar:
+                lo = np.array(b) * stride - half           # the window's first global voxel
+                box, inside = window_points(g, lo, window)
+                if inside.sum() < WINDOW_POINTS:
+                    field = np.zeros((window,) * 3, np.float32)
+                else:
+                    pt = torch.as_tensor(box[inside], dtype=torch.float32, device=method.device)
+                    nt = torch.as_tensor(n[inside], dtype=torch.float32, device=method.device)
+                    with torch.inference_mode():
+                        field = method.field(pt, nt, window, sig)[0].float().cpu().numpy()
+                _save_window(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field, len(window_list))
+        barrier()
+        if rank > 0:
+            return None
+        if level is None:
+            pooled = np.concatenate([np.load(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", mmap_mode="r")
+                                     [half:-half:4, half:-half:4, half:-half:4].ravel() for b in window_list])
+            level = method.level(pooled, "otsu")
+            level = threshold(pooled) if level is None else level
+        # One global field: blended in meshed blocks, "outside" in every other block. Meshing the
+        # meshed blocks and their neighbours with it tiles space, so the mesh is closed everywhere.
+        low = level - 1.0
+        todo = sorted({tuple(np.add(b, d)) for b in active for d in itertools.product((-1, 0, 1), repeat=3)})
+        verts, faces, count = [], [], 0
+        for b in tqdm(todo, desc="meshing", unit="block", disable=not progress):
+            start = np.array(b) * stride
+            acc = np.zeros((stride + 1,) * 3, np.float64)
+            wsum = np.zeros_like(acc)
+            for nb in sorted(itertools.product(*[(c - 1, c, c + 1) for c in b])):
+                if nb not in windows:
+                    continue
+                u0 = start - (np.array(nb) * stride - half)   # block start in the neighbour's window
+                axes = [_ramp(u0[a] + np.arange(stride + 1), window, half) for a in range(3)]
+                if not all(ax.any() for ax in axes):
+                    continue
+                f = np.load(Path(tmp) / f"{nb[0]}_{nb[1]}_{nb[2]}.npy", mmap_mode="r")
+                sl = [slice(max(0, u0[a]), min(window, u0[a] + stride + 1)) for a in range(3)]
+                dst = [slice(s.start - u0[a], s.stop - u0[a]) for a, s in enumerate(sl)]
+                w = axes[0][dst[0], None, None] * axes[1][None, dst[1], None] * axes[2][None, None, dst[2]]
+                acc[tuple(dst)] += w * f[tuple(sl)]
+                wsum[tuple(dst)] += w
+            # where no window reaches (beyond the neighbours' margins) the scene is empty: outside
+            field = np.where(wsum > 0, acc / np.maximum(wsum, 1e-12), low)
+            # the last sample along an axis belongs to the next block: outside where that block is not meshed
+            for corner in itertools.product((0, 1), repeat=3):
+                if tuple(np.add(b, corner)) not in active:
+                    sl = tuple(slice(stride, None) if c else slice(0, stride) for c in corner)
+                    field[sl] = low
+            field = field.astype(np.float32)
+            if not field.min() < level < field.max():
+                continue
+            v, fc, _, _ = measure.marching_cubes(field, level=level, method="lewiner")
+            verts.append(v.astype(np.float64) + start)
+            faces.append(fc[:, ::-1] + count)
+            count += len(v)
+    if not verts:
+        raise NpsrError("no surface found in any window")
+    v, f = np.concatenate(verts), np.concatenate(faces)
+    v, f = _merge_block_faces(v, f, stride)
+    g -= 0.5                                                   # the denoised points in vertex units
+    v, f = _drop_unsupported(v, f, g)
+    if getattr(method, "refine", False):                       # onto the points' tangent planes (npsr.meshing.refine)
+        v = v + vertex_moves(v, face_weighted_normals(v, f), g, n, 1.0)
+    del g
+    support = tree((raw - origin) / voxel_size - 0.5)          # the raw points, in global voxel units
+    if trim is not None:
+        v, f, _ = trim_faces(v, f, support, 1.0, trim)
+    if not len(f):
+        raise NpsrError("no surface found near the points")
+    mesh = trimesh.Trimesh(vertices=cell_centres(v, origin, voxel_size), faces=f, process=False)
+    mesh.vertex_attributes["point_distance"] = point_distance(v, support, 1.0).astype(np.float32)
+    return mesh
+
+
+def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop closed pieces that no input point comes within REACH voxels of.
+
+    A window whose points sit in one corner can answer with a blob where it has no data; such a
+    blob is a piece of its own, away from every point. (Voxel units: vertex i sits at v[i].)
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    _, label = connected_components(coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])),
+                                               shape=(len(v), len(v))), directed=False)
+    near = within(pts, v, REACH + 1.0)
+    keep_label = np.zeros(label.max() + 1, bool)
+    keep_label[label[near]] = True
+    return compact(v, f[keep_label[label[f[:, 0]]]])[:2]
+
+
+def _merge_block_faces(v: np.ndarray, f: np.ndarray, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the vertices that neighbouring blocks both made on their shared faces (exactly equal)."""
+    on_face = (np.mod(v, stride) == 0).any(axis=1)
+    idx = np.flatnonzero(on_face)
+    _, first, inverse = np.unique(v[idx], axis=0, return_index=True, return_inverse=True)
+    remap = np.arange(len(v), dtype=f.dtype if len(v) < 2 ** 31 else np.int64)
+    remap[idx] = idx[first][inverse.ravel()]
+    f = remap[f]
+    return compact(v, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])])[:2]

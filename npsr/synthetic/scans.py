@@ -1,0 +1,56 @@
+"""Generated scenes, scanned: streets along their road by a spinning LiDAR, rooms from inside.
+
+Seeds: training scenes from ``TRAIN_SCENE_SEED0``, held-back ones from ``VAL_SCENE_SEED0``, and the
+test scenes of ``npsr bench --scenes`` from ``TEST_SCENE_SEED0``, which nothing trains on.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+TRAIN_SCENE_SEED0 = 0
+VAL_SCENE_SEED0 = 500_000
+TEST_SCENE_SEED0 = 1_000_000
+SCENE_SIZE = 40.0        # metres, the edge of a block
+SCAN_POSITIONS = 10      # scanner positions along the street
+KINDS = ("street", "room")
+
+
+def scan_room(seed: int):
+    """(world, (M, 3) points, (M, 3) sensor positions) of room ``seed`` scanned from inside, metres.
+
+    A tripod LiDAR (96 beams from 60 degrees down to 75 up) stands in the room with probability
+    0.7, and 2 to 6 depth-camera views look from head height at random points of the room; every
+    sensor stands in the air of the room, away from the walls.
+    """
+    from npsr.synthetic.scanner import depth_camera, spin_lidar
+    from npsr.synthetic.worlds import room
+    world = room(seed)
+    rng = np.random.default_rng([seed, 4])
+    lo, hi = world.bounds[0] + [1.3, 1.3, 0.5], world.bounds[1] - [1.3, 1.3, 0.5]  # the interior, 0.3 m from the walls
+
+    def free_position(z0: float, z1: float) -> np.ndarray:
+        for _ in range(100):
+            q = np.r_[rng.uniform(lo[:2], hi[:2]), rng.uniform(z0, z1)]
+            if not world.inside(q[None])[0]:
+                return q
+        raise RuntimeError(f"room {seed} has no free sensor position")  # furniture never fills a room
+
+    parts = []
+    if rng.random() < 0.7:
+        parts.append(spin_lidar(world, free_position(1.0, 1.7)[None], rng, beams=96, elevation=(-60.0, 75.0),
+                                azimuths=1200, max_range=20.0, noise=0.004, noise_share=0.0005, dropout=0.03))
+    for _ in range(int(rng.integers(2, 7))):
+        o = free_position(1.2, 1.8)
+        target = np.r_[rng.uniform(lo[:2] - 1, hi[:2] + 1), rng.uniform(0.0, hi[2])]
+        parts.append(depth_camera(world, o, target, rng))
+    return world, np.concatenate([p for p, _ in parts]), np.concatenate([s for _, s in parts])
+
+
+def scan_scene(seed: int, size: float = SCENE_SIZE, positions: int = SCAN_POSITIONS):
+    """(world, (M, 3) points, (M, 3) sensor positions) of street scene ``seed``, metres."""
+    from npsr.synthetic.scanner import spin_lidar, street_path
+    from npsr.synthetic.worlds import city_block
+    world = city_block(seed, size)
+    rng = np.random.default_rng([seed, 1])
+    points, sensors = spin_lidar(world, street_path(world, positions), rng)
+    return world, points, sensors

@@ -1,0 +1,1 @@
+"""Training: the object model, the scene model's windows, the learned normal estimator and the ablations."""
