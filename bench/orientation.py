@@ -163,7 +163,7 @@ def main() -> None:
             lines.append(f"| {count} | {state} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)
     lines += ["", "What these shares leave out, the cases no method can sign, and the ideas measured and not adopted "
-              "are in docs/orientation_notes.md (written by hand; this file is rewritten by the bench)."]
+              "are in the experiments log (experiments/, the sections from docs/orientation_notes.md; this file is rewritten by the bench)."]
     text = "\n".join(lines) + "\n"
     write_atomic(a.out, text.encode())
     print(text)
