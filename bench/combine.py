@@ -23,9 +23,9 @@ one change in the field it cuts, at the grid n (128 above):
 
 Rows go to ``OUT/results.csv`` in ``npsr bench``'s format (shapes and seeds as it picks them), so
 ``npsr bench`` rows for npsr and dpsr_denoise in the same folder give the comparison; the means are
-written to ``OUT/summary.md``. docs/results.md ("Combining grids at inference") has the figures.
+written to ``OUT/summary.md``. experiments/2026-12-17.md ("Combining grids at inference") has the figures.
 
-    python bench/combine.py --gallery docs/combine --meshes ../shared/data/meshes/cad/fuze.obj ...
+    python bench/combine.py --gallery runs/combine --meshes ../shared/data/meshes/cad/fuze.obj ...
 
 draws the sphere, torus and box of ``bench/gallery.py`` and the given meshes at 25 000 clean points
 and 3 000 with noise 0.005 and 0.025, as npsr / the variants / dpsr_denoise / the truth, into

@@ -1,6 +1,6 @@
 """Cut-away pictures of one mesh rebuilt from x y z: is the inside right, and not only the outside?
 
-    python bench/cutaway.py ../shared/data/meshes/cad/box.STL --points 3000 --out docs/cutaway_box.png
+    python bench/cutaway.py ../shared/data/meshes/cad/box.STL --points 3000 --out runs/cutaway_box.png
 
 The mesh is loaded into the unit box as ``npsr bench`` loads it and sampled as the bench samples
 it (the same seed for the same name and condition). Each column is cut by the plane through the

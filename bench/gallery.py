@@ -1,6 +1,6 @@
 """Pictures and a smoothness figure: npsr beside DPSR (same denoising), screened Poisson and the truth.
 
-    python bench/gallery.py --out docs/gallery [--meshes A.stl B.obj ...] [--weights W] [--resolution 128]
+    python bench/gallery.py --out runs/gallery [--meshes A.stl B.obj ...] [--weights W] [--resolution 128]
 
 Rows: a sphere, a torus and a box (made here), then each mesh given with ``--meshes``; each at
 25 000 clean points (or the counts given with ``--clean``), at 3 000 points with noise 0.005 (unit-box units, Poisson-disk samples
@@ -97,7 +97,7 @@ def draw_grid(shapes: dict[str, trimesh.Trimesh], conditions, methods: dict, res
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--out", default="docs/gallery")
+    ap.add_argument("--out", default="runs/gallery")
     ap.add_argument("--meshes", nargs="*", default=[])
     ap.add_argument("--weights")
     ap.add_argument("--methods", nargs="+", choices=sorted(METHODS), default=list(COLUMNS), metavar="NAME",

@@ -1,6 +1,6 @@
 """High-resolution objects: time and peak memory of one reconstruction per resolution.
 
-    python bench/highres.py --resolution 128 256 512 --out docs/highres.md
+    python bench/highres.py --resolution 128 256 512 --out runs/highres.md
 
 Each resolution runs in a fresh process (peak RSS of that process, ru_maxrss), on a generated
 shape (seed 7) sampled with 25 000 Poisson-disk points, and is scored against the true shape
@@ -48,7 +48,7 @@ print(json.dumps({"resolution": r, "seconds": dt, "peak_rss_mib": peak / 1024, "
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--resolution", type=int, nargs="+", default=[128, 256, 512])
-    ap.add_argument("--out", default="docs/highres.md")
+    ap.add_argument("--out", default="runs/highres.md")
     a = ap.parse_args()
     rows = []
     for r in a.resolution:

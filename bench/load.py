@@ -1,7 +1,7 @@
 """Time under load, as users run it: npsr against screened Poisson on real clouds, idle and beside a
 competing CPU-bound process, in one run.
 
-    python bench/load.py ../shared/data/meshes --meshes cad/fuze.obj abc/abc4.stl cad/ballA.off --out docs/speed/load.md
+    python bench/load.py ../shared/data/meshes --meshes cad/fuze.obj abc/abc4.stl cad/ballA.off --out runs/load.md
 
 Each mesh gives 25 000 points (Poisson-disk, face normals, as ``npsr bench`` samples them). For each
 cloud, in the same run: npsr's ``reconstruct`` at 128³ with ``threads="auto"`` (the default) and with
@@ -43,7 +43,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=25000)
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--out", default="docs/speed/load.md")
+    ap.add_argument("--out", default="runs/load.md")
     a = ap.parse_args()
     rec, spsr = Reconstructor.load(device="cpu"), ScreenedPoisson()
     cond = Condition(f"{a.points}_clean", a.points, 0.0, 0.0)

@@ -1,6 +1,6 @@
 """Negated normals: does every mesh come back the same when all its normals are negated?
 
-    python bench/negated.py ../shared/data/meshes --limit 40 --out docs/negated.md
+    python bench/negated.py ../shared/data/meshes --limit 40 --out runs/negated.md
 
 For each of the first ``--limit`` watertight meshes (as ``npsr bench`` picks them), 3 000 points
 with their true normals and with the same normals negated are reconstructed by npsr and by DPSR at
@@ -26,7 +26,7 @@ def main() -> None:
     ap.add_argument("folder")
     ap.add_argument("--limit", type=int, default=40)
     ap.add_argument("--resolution", type=int, default=128)
-    ap.add_argument("--out", default="docs/negated.md")
+    ap.add_argument("--out", default="runs/negated.md")
     a = ap.parse_args()
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     folder = Path(a.folder)

@@ -1,7 +1,7 @@
 """How the time grows: against the point count and against the resolution, for npsr, DPSR (with
 npsr's denoising) and Open3D's screened Poisson, in one run.
 
-    python bench/scaling.py --out docs/speed
+    python bench/scaling.py --out runs/speed
 
 Clouds are Poisson-disk samples (face normals) of generated shape 7 (a point count above the samples
 drawn is reached by uniform area sampling). Points: 1k .. 2M at 128³ (screened Poisson at depth 7);
@@ -52,7 +52,7 @@ def main() -> None:
     from npsr.methods import make_method
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", default="docs/speed")
+    ap.add_argument("--out", default="runs/speed")
     ap.add_argument("--points", type=int, nargs="+", default=list(POINTS))
     ap.add_argument("--resolution", type=int, nargs="+", default=list(RESOLUTIONS))
     a = ap.parse_args()

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Meshes from the PCL scans of the project's data (room scans, table scene, terrain tiles), with the
 # wall time and peak RSS of each `npsr reconstruct` process (GNU time). Writes a Markdown table:
-#     bash bench/scans.sh ../shared/data/scans/pcl OUT_DIR > docs/scans.md
+#     bash bench/scans.sh ../shared/data/scans/pcl OUT_DIR > runs/scans.md
 set -euo pipefail
 src=${1:?folder of .pcd scans}
 out=${2:-scan_meshes}

@@ -1,7 +1,7 @@
 """Scenes with ground truth, for docs: generated streets or rooms, scanned, reconstructed in windows.
 
     python bench/scenes.py --scenes 10                    # streets -> docs/scenes.md
-    python bench/scenes.py --kind room --scenes 10        # rooms -> docs/rooms.md
+    python bench/scenes.py --kind room --scenes 10        # rooms -> runs/rooms.md
 
 ``npsr bench --scenes KIND`` (``npsr.evaluation.scenes``) with more rows: npsr's object model and its
 shipped scene model, a candidate scene model (``--scene-weights``, if given), DPSR alone and DPSR
@@ -27,7 +27,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=10)
     ap.add_argument("--scene-weights", help="a candidate scene model's weights: one more row")
     ap.add_argument("--work", default="runs/scene_bench", help="folder for the CSV")
-    ap.add_argument("--out", help="default: docs/scenes.md for streets, docs/rooms.md for rooms")
+    ap.add_argument("--out", help="default: docs/scenes.md for streets, runs/rooms.md for rooms")
     a = ap.parse_args()
     k = SCENE_KINDS[a.kind]
     rows = {"npsr, object model (windows)": Reconstructor.load(model="object"),
@@ -49,7 +49,7 @@ def main() -> None:
             f"{k.tau:g} m; the observed surface is the true surface within {k.observed:g} m of a scan point. Screened "
             "Poisson runs at the octree depth whose cells are at most the voxel size.\n\n")
     text = head + scene_table(result, a.kind)
-    write_atomic(a.out or ("docs/scenes.md" if a.kind == "street" else "docs/rooms.md"), text.encode())
+    write_atomic(a.out or ("docs/scenes.md" if a.kind == "street" else "runs/rooms.md"), text.encode())
     print(text)
 
 

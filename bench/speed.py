@@ -1,6 +1,6 @@
 """Per-stage timing of npsr beside Open3D screened Poisson, on one cloud, in one run.
 
-    python bench/speed.py --points 25000 --resolution 32 64 128 256 --repeats 5 --out docs/speed
+    python bench/speed.py --points 25000 --resolution 32 64 128 256 --repeats 5 --out runs/speed
 
 Stages: denoising along the normals (the model's passes), rasterise (splat + spectral divergence
 + DPSR channel), FNO, the threshold through the points (the default; with the normals),
@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=25000)
     ap.add_argument("--resolution", type=int, nargs="+", default=[32, 64, 128, 256])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--out", default="docs/speed")
+    ap.add_argument("--out", default="runs/speed")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

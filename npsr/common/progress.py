@@ -11,7 +11,7 @@ import sys
 STAGES = ("read", "normals", "denoise", "field", "network", "mesh", "write")
 SHOW_AFTER_S = 2.0  # auto mode shows the line for runs expected to take longer
 # the cost model: a constant, a term in the grid's voxel count and terms in the point count
-# (fitted to bench/speed.py on the 2-core development machine; see docs/speed)
+# (fitted to bench/speed.py on the 2-core development machine; see experiments/2026-12-17.md)
 _BASE_S, _VOXEL_S, _POINT_S, _ESTIMATE_POINT_S = 0.2, 3.6e-7, 6e-6, 3.6e-5
 
 

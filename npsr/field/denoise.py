@@ -13,7 +13,7 @@ shrink; the normal term keeps neighbours across a sharp edge or a thin wall out 
 and the median (not the mean) keeps points on their own face where two parallel faces lie
 within reach of each other (a step, a pocket's floor under its rim). Units are those of the
 points (the filter is scale-free). Only the positions move. Why the model needs it, and what
-it gains, are in docs/design.md ("Denoising before the field") and docs/results.md.
+it gains, are in docs/design.md ("Denoising before the field") and experiments/.
 """
 from __future__ import annotations
 

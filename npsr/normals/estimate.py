@@ -462,7 +462,7 @@ def _winding_fields(points: np.ndarray, normals: np.ndarray, neighbours: np.ndar
 
     Each normal is weighted by its point's share of the surface (the area of the disc to its k-th
     neighbour over the neighbours on its own sheet), so a closed outward surface reads -1 inside
-    (the negated indicator: docs/orientation_notes.md says why the sign is kept). The field is
+    (the negated indicator: experiments/2026-12-22.md says why the sign is kept). The field is
     linear in the normals, up to a constant (``_stray`` takes the border as 0).
     """
     import torch

@@ -1,7 +1,7 @@
 """A learned normal estimator: a small PointNet on each point's neighbourhood.
 
 PCA fits one plane to a point's k nearest neighbours, so under position noise and beside sharp
-edges its direction is off by tens of degrees (docs/orientation_notes.md). ``PatchNet`` reads the
+edges its direction is off by tens of degrees (experiments/2026-12-21.md). ``PatchNet`` reads the
 same neighbourhood and predicts the direction of the surface normal, with a prior learned from the
 project's generated shapes (``npsr.training.normals``): flat faces meeting at edges, thin walls, curved
 parts, with and without noise.
