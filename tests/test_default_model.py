@@ -69,6 +69,7 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     defaults equal the recipe recorded in the card inside the weights file."""
     import json
 
+    from npsr.models.fno import RETIRED
     from npsr.training.train import TrainConfig
     from npsr.common.tensorfile import read_metadata
     from npsr.models.weights import default_weights_path
@@ -76,11 +77,12 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     recipe = TrainConfig().recipe()
     # a field added after the card was written reads as its default, as load_model reads a model config
     added = set(recipe) - set(card["recipe"]) | {f"model.{k}" for k in set(recipe["model"]) - set(card["recipe"]["model"])}
-    assert added <= {"cad", "exact_surface", "model.cloud", "model.cloud_gate", "model.conv_blocks", "model.disc",
-                     "model.local_wide"}  # 0 or off
+    assert added <= {"cad", "exact_surface", "model.disc"}  # 0 or off
     assert recipe == TrainConfig.from_dict(card["recipe"]).recipe()
     assert all(recipe[k] == v for k, v in card["recipe"].items() if k != "model")
-    assert all(recipe["model"][k] == v for k, v in card["recipe"]["model"].items())
+    # the card names switches retired since, each at the value this version runs (fno.RETIRED)
+    assert {k: v for k, v in card["recipe"]["model"].items() if k in RETIRED}.items() <= RETIRED.items()
+    assert all(recipe["model"][k] == v for k, v in card["recipe"]["model"].items() if k not in RETIRED)
     # the shipped model runs with the smoothing it was trained with, except where the card sets another
     changed = card.get("inference_smoothing", {}).get("set", {})
     assert set(changed) <= {"sigma", "sigma_voxels", "sigma_noise", "area_k", "area_far", "local_grid", "disc"}  # inputs, not tensors

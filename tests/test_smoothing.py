@@ -142,39 +142,3 @@ def test_points_threshold_with_normals_corrects_the_sagitta_of_sparse_points_on_
     hermite = np.median(np.linalg.norm(extract_mesh(occ, method="points", points=on, normals=nrm).vertices, axis=1))
     assert 0.3 - plain > 0.0015
     assert abs(hermite - 0.3) < 0.0005
-
-
-def test_indicator_input_is_the_classical_solution_alone():
-    from npsr.field.poisson import dpsr
-    p, n = sphere_cloud(3000, r=0.3)
-    pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
-    cfg = FNOConfig(input_kind="indicator", dpsr_channel=False, sigma=0.0, sigma_voxels=0.5)
-    x = make_inputs(pt, nt, 32, cfg)
-    assert x.shape == (1, cfg.in_channels, 32, 32, 32) and cfg.in_channels == 4
-    assert torch.allclose(x[0, 0], dpsr(pt, nt, 32, 0.5 / 32)[0])
-    assert torch.allclose(x[0, 1:], make_inputs(pt, nt, 32, FNOConfig(sigma=0.0, sigma_voxels=0.5))[0, 2:])  # coordinates
-
-
-def test_cloud_channels_hold_the_noise_and_spacing_of_each_cloud():
-    """``cloud``: two channels after the coordinates, constant over the grid, equal to
-    ``features.cloud_stats`` of each cloud of a batch; the estimate grows with the noise, and
-    the log2 spacing falls by about one per four times the points (a surface)."""
-    import numpy as np
-    import torch
-    import trimesh
-    from npsr.models.features import cloud_stats, make_inputs
-    from npsr.models.fno import FNOConfig
-    sphere = trimesh.creation.icosphere(4, radius=0.35)
-    cloud = lambda n, s: trimesh.sample.sample_surface(sphere, n, seed=1)[0] + np.random.default_rng(2).normal(0, s, (n, 3))
-    clean, noisy, dense = cloud_stats(cloud(3000, 0.0)), cloud_stats(cloud(3000, 0.005)), cloud_stats(cloud(12000, 0.0))
-    assert clean[0] < 0.05 < 0.2 < noisy[0] < 0.4          # 0.005 box is 0.32 of a 64th
-    assert 0.8 < clean[1] - dense[1] < 1.2
-    cfg = FNOConfig(cloud=True)
-    p = torch.as_tensor(np.stack([cloud(3000, 0.0), cloud(3000, 0.005)]), dtype=torch.float32)
-    n = torch.nn.functional.normalize(p, dim=-1)
-    x = make_inputs(p, n, 16, cfg)
-    assert x.shape == (2, cfg.in_channels, 16, 16, 16) and cfg.in_channels == 7
-    for b, want in enumerate((clean, noisy)):
-        got = torch.tensor(cloud_stats(p[b]))
-        assert torch.allclose(got, torch.tensor(want), rtol=1e-3, atol=1e-4)
-        assert torch.equal(x[b, 5:], got.float()[:, None, None, None].expand(2, 16, 16, 16))

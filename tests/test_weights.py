@@ -64,27 +64,6 @@ def test_read_config_checks_the_header_without_the_tensors(tmp_path):
             read(tmp_path / "bad.safetensors")
 
 
-def test_widened_weights_compute_the_same_and_can_grow(tmp_path):
-    """scripts/widen.py: more channels, the same output; the new channels' outgoing weights start at
-    zero but get gradients, so training grows them."""
-    import subprocess
-    import sys
-    from pathlib import Path
-    torch.manual_seed(0)
-    small = FNO3d(FNOConfig(width=4, modes=2, proj_hidden=4, local=True, local_blur=1))
-    save_model(small, tmp_path / "w4.safetensors")
-    script = Path(__file__).resolve().parents[1] / "scripts" / "widen.py"
-    r = subprocess.run([sys.executable, str(script), "--width", "6", "--weights", str(tmp_path / "w4.safetensors"),
-                        "--out", str(tmp_path / "w6.safetensors")], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    wide = load_model(tmp_path / "w6.safetensors")
-    assert wide.cfg.width == 6 and wide.cfg.local
-    x = torch.randn(2, small.cfg.in_channels, 8, 8, 8)
-    assert torch.allclose(small._forward_full(x), wide._forward_full(x), atol=1e-6)
-    wide._forward_full(x).square().sum().backward()
-    assert float(wide.proj1.weight.detach()[:, 4:].abs().max()) == 0.0 and float(wide.proj1.weight.grad[:, 4:].abs().max()) > 0
-
-
 def test_checking_a_config_loads_no_compiler():
     """Checking a weights file's config builds its model on the meta device. A tensor-and-scalar
     product there runs PyTorch's Python meta kernels, which import torch._dynamo (over a second, on
@@ -97,7 +76,7 @@ def test_checking_a_config_loads_no_compiler():
         "from npsr.models.weights import read_config\n"
         "before = set(sys.modules)\n"
         "read_config()\n"
-        "for cfg in (FNOConfig(high_modes=12, rank=4), FNOConfig(residual=True), FNOConfig(cloud=True, local=True, cloud_gate=True)):\n"
+        "for cfg in (FNOConfig(local=True, local_blur=2), FNOConfig(block='conv3d'), FNOConfig(input_kind='normals')):\n"
         "    cfg.parameter_count()\n"
         "print(sorted(m for m in set(sys.modules) - before if m.startswith('torch._dynamo')))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

@@ -21,7 +21,7 @@ import torch
 
 from npsr.models.fno import FNOConfig
 from npsr.normals.estimate import estimate_noise
-from npsr.field.poisson import divergence_and_dpsr, dpsr
+from npsr.field.poisson import divergence_and_dpsr
 from npsr.field.grid import grid_centers
 from npsr.field.denoise import DENOISE_K
 from npsr.field.discs import SPACING_K, disc_radius, tangent_discs
@@ -158,32 +158,9 @@ def smoothing(points: torch.Tensor | np.ndarray, n: int, sigma: float, sigma_vox
     return s
 
 
-CLOUD_UNIT = 1 / 64    # box units per unit of the cloud channels: the voxel of the training grid
-CLOUD_SAMPLE = 1000    # ... and both figures read at most this many points (a fixed random subset)
-
-
-def cloud_stats(points: torch.Tensor | np.ndarray, neighbours: np.ndarray | None = None) -> tuple[float, float]:
-    """(noise, log2 spacing) of one (N, 3) box-unit cloud, in ``CLOUD_UNIT``s, the values of the
-    ``cloud`` channels: ``estimate_noise`` on ``CLOUD_SAMPLE`` points, and the median over them of
-    the distance to the ``SPACING_K``-th nearest neighbour. ``neighbours``: (N, > SPACING_K)
-    ``knn.neighbours`` of these points or of the same points before a small move (denoising), read
-    in place of a query of their own. Detached; deterministic (fixed subsets)."""
-    p = _float64(points)
-    if len(p) <= SPACING_K or not np.isfinite(p).all():
-        raise ValueError(f"the cloud channels need more than {SPACING_K} finite points")
-    rows = np.sort(np.random.default_rng(0).choice(len(p), CLOUD_SAMPLE, replace=False)) if len(p) > CLOUD_SAMPLE \
-        else np.arange(len(p))
-    if neighbours is None:
-        d = knn(p, p[rows], k=SPACING_K + 1)[0][:, -1]
-    else:
-        d = np.sort(np.linalg.norm(p[np.asarray(neighbours)[rows]] - p[rows, None], axis=2), axis=1)[:, SPACING_K]
-    spacing = float(np.median(d))
-    return estimate_noise(p, sample=CLOUD_SAMPLE) / CLOUD_UNIT, float(np.log2(max(spacing, 1e-9) / CLOUD_UNIT))
-
-
 def shared_neighbours(points: np.ndarray, area_k: int, at_least: int = 0) -> np.ndarray:
     """(N, K) ``knn.neighbours`` of the (N, 3) points, the one query that the denoising, the area
-    weights (``area_k``) and the cloud channels share: K = max(DENOISE_K, 2 area_k + 1,
+    weights (``area_k``) and the tangent discs' spacing share: K = max(DENOISE_K, 2 area_k + 1,
     SPACING_K + 1, ``at_least``)."""
     return knn_neighbours(points, max(DENOISE_K, 2 * area_k + 1, SPACING_K + 1, at_least))
 
@@ -204,22 +181,20 @@ def make_inputs(points: torch.Tensor, normals: torch.Tensor, n: int, cfg: FNOCon
         noise: Gaussian noise, as a fraction of the mean absolute value of each field
             channel (paper: 0.05 while training, 0 at inference).
         neighbours: for a single cloud, its ``knn.neighbours`` for the area weights (``point_areas``)
-            and the cloud channels (``cloud_stats``).
+            and the tangent discs (``splatted``).
     Returns:
         (B, cfg.in_channels, n, n, n), channels-first.
     """
     points, normals = as_batch(points, normals)
     sig = [cloud_sigma(p, n, cfg) for p in points]
-    stats = [cloud_stats(p, neighbours) for p in points] if cfg.cloud else None
     points, normals = splatted(points, normals, cfg.area_k, cfg.area_far, cfg.disc, neighbours, sig)
     if len(set(sig)) > 1:  # one grid per cloud when their smoothings differ
-        return torch.cat([_inputs(points[i:i + 1], normals[i:i + 1], n, cfg, s, noise, generator,
-                                  stats and stats[i:i + 1]) for i, s in enumerate(sig)])
-    return _inputs(points, normals, n, cfg, sig[0], noise, generator, stats)
+        return torch.cat([_inputs(points[i:i + 1], normals[i:i + 1], n, cfg, s, noise, generator)
+                          for i, s in enumerate(sig)])
+    return _inputs(points, normals, n, cfg, sig[0], noise, generator)
 
 
-def _inputs(points, normals, n: int, cfg: FNOConfig, sigma: float, noise: float, generator,
-            stats: list[tuple[float, float]] | None) -> torch.Tensor:
+def _inputs(points, normals, n: int, cfg: FNOConfig, sigma: float, noise: float, generator) -> torch.Tensor:
     chans: list[torch.Tensor] = []
     if cfg.input_kind == "normals":
         chans += list(normal_field(points, normals, n, sigma).unbind(1))
@@ -230,8 +205,6 @@ def _inputs(points, normals, n: int, cfg: FNOConfig, sigma: float, noise: float,
             chans += list(divergence_and_dpsr(points, normals, n, sigma))
         else:
             chans.append(rasterize(points, normals, n, sigma))
-    elif cfg.input_kind == "indicator":  # the classical solution alone: smooth even where the points are noisy
-        chans.append(dpsr(points, normals, n, sigma))
     else:
         raise ValueError(f"unknown input_kind {cfg.input_kind!r}")
     if noise > 0:
@@ -241,7 +214,4 @@ def _inputs(points, normals, n: int, cfg: FNOConfig, sigma: float, noise: float,
     if cfg.coords:
         g = grid_centers(n, x.device, x.dtype).permute(3, 0, 1, 2).expand(x.shape[0], 3, n, n, n)
         x = torch.cat([x, g], dim=1)
-    if stats is not None:
-        c = torch.tensor(stats, dtype=x.dtype, device=x.device)  # (B, 2)
-        x = torch.cat([x, c[:, :, None, None, None].expand(-1, -1, n, n, n)], dim=1)
     return x

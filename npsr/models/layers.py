@@ -11,8 +11,6 @@ by a real matrix product with the ``m`` kept DFT rows (cheaper than a full FFT w
 ``m`` is small, and no zero-filled half spectrum on the way back); y is then FFT'd on
 those modes only, x on the kept y modes only; the inverse runs the same way, so no
 full-size spectrum is ever built.
-With ``high_modes`` M the layer also mixes frequencies up to M by a low-rank (CP) weight
-over the whole M box, added to the full m box (docs/design.md, "High modes").
 ``spectral_conv_reference`` is the plain version (full rfftn, zero-filled spectrum)
 used by the tests.
 
@@ -20,8 +18,6 @@ Frequencies are integers in cycles per box, so a weight acts on the same physica
 frequency at every grid size: the layer is resolution agnostic.
 """
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import nn
@@ -131,47 +127,14 @@ class SpectralConv3d(nn.Module):
         in_channels, out_channels: channel counts.
         modes: m, frequencies kept per axis with a full complex matrix each (+-m on x and y,
             0..m-1 on z).
-        high_modes: M > m, or 0: frequencies up to +-M (0..M-1 on z) are also mixed, by a
-            low-rank weight over the whole M box, ``sum_r a[i,r] b[o,r] fx[x,r] fy[y,r] fz[z,r]``
-            (a CP factorisation, complex), added to the full weight of the m box.
-        rank: r, the rank of that factorisation (needed when high_modes is set).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, modes: int, high_modes: int = 0, rank: int = 0):
+    def __init__(self, in_channels: int, out_channels: int, modes: int):
         super().__init__()
-        if high_modes and (high_modes <= modes or rank < 1):
-            raise ValueError(f"high_modes ({high_modes}) must exceed modes ({modes}) and need a rank >= 1 (got {rank})")
-        self.in_channels, self.out_channels = in_channels, out_channels
-        self.full_modes, self.high_modes, self.rank = modes, high_modes, rank
-        self.modes = max(modes, high_modes)  # the frequencies the transforms keep
+        self.in_channels, self.out_channels, self.modes = in_channels, out_channels, modes
         scale = 1.0 / (in_channels * out_channels)
         # stored as real (..., 2) so safetensors and every optimiser handle it
         self.weight = nn.Parameter(torch.rand(in_channels, out_channels, 2 * modes, 2 * modes, modes, 2).mul_(scale))
-        if high_modes:
-            big = high_modes
-            # the output factor starts at zero, so a layer with high modes starts as the same layer without
-            self.factor_in = nn.Parameter(torch.randn(in_channels, rank, 2).div_(math.sqrt(2 * in_channels)))
-            self.factor_out = nn.Parameter(torch.zeros(out_channels, rank, 2))
-            self.factor_x = nn.Parameter(torch.randn(2 * big, rank, 2).div_(2))
-            self.factor_y = nn.Parameter(torch.randn(2 * big, rank, 2).div_(2))
-            self.factor_z = nn.Parameter(torch.randn(big, rank, 2).div_(2))
-
-    def complex_weight(self) -> torch.Tensor:
-        """The whole weight as complex (Ci, Co, 2M, 2M, M), M = ``self.modes``: the full m box,
-        zero-filled to the M box, plus the low-rank term."""
-        w = torch.view_as_complex(self.weight)
-        if not self.high_modes:
-            return w
-        m, big = self.full_modes, self.high_modes
-        f = [torch.view_as_complex(p) for p in (self.factor_in, self.factor_out, self.factor_x, self.factor_y,
-                                                    self.factor_z)]
-        a, b, fx, fy, fz = f
-        io = (a[:, None, :] * b[None, :, :]).reshape(-1, self.rank)                        # (Ci Co, r)
-        xyz = (fx[:, None, None, :] * fy[None, :, None, :] * fz[None, None, :, :]).reshape(-1, self.rank)
-        w_low = (io @ xyz.T).reshape(w.shape[0], w.shape[1], 2 * big, 2 * big, big)
-        full = _scatter_axis(_scatter_axis(w, 2, 2 * big), 3, 2 * big)               # the m box inside the M box
-        full = torch.cat([full, full.new_zeros(*full.shape[:4], big - m)], dim=4)
-        return full + w_low
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         nz = x.shape[-1]
@@ -204,25 +167,24 @@ class SpectralConv3d(nn.Module):
         """The real mixing blocks of the kept modes; cached while no gradient is wanted
         (until the weight changes), since building them costs more than a small grid's pass."""
         if torch.is_grad_enabled():
-            return _mode_matrices(_weights_for(self.complex_weight(), mx, my, mz))
+            return _mode_matrices(_weights_for(torch.view_as_complex(self.weight), mx, my, mz))
         key = (tuple((p._version, p.data_ptr()) for p in self.parameters()), mx, my, mz, self.weight.dtype,
                self.weight.device)
         cache = self.__dict__.get("_mode_cache")
         if cache is None or cache[0] != key:
             with torch.inference_mode(False), torch.no_grad():
-                m = _mode_matrices(_weights_for(self.complex_weight(), mx, my, mz))
+                m = _mode_matrices(_weights_for(torch.view_as_complex(self.weight), mx, my, mz))
             self.__dict__["_mode_cache"] = cache = (key, m)
         return cache[1]
 
     def extra_repr(self) -> str:
-        high = f", high_modes={self.high_modes}, rank={self.rank}" if self.high_modes else ""
-        return f"{self.in_channels}, {self.out_channels}, modes={self.full_modes}{high}"
+        return f"{self.in_channels}, {self.out_channels}, modes={self.modes}"
 
 
 def spectral_conv_reference(x: torch.Tensor, weight: torch.Tensor, modes: int) -> torch.Tensor:
     """Slow reference: full rfftn, four corners, full zero-filled spectrum. Same shapes as SpectralConv3d.
 
-    ``weight`` is real (Ci, Co, 2m, 2m, m, 2) or complex (``SpectralConv3d.complex_weight()``).
+    ``weight`` is real (Ci, Co, 2m, 2m, m, 2) or complex (Ci, Co, 2m, 2m, m).
     """
     b, ci, nx, ny, nz = x.shape
     w = weight if weight.is_complex() else torch.view_as_complex(weight)

@@ -24,7 +24,7 @@ from npsr.meshing.extract import extract_mesh
 from npsr.models.features import make_inputs, shared_neighbours
 from npsr.common.atomic import check_folder, hold_folder, temp_name_glob, write_atomic
 from npsr.evaluation.metrics import compare_points, sample_surface
-from npsr.models.fno import FNO3d, FNOConfig
+from npsr.models.fno import RETIRED, FNO3d, FNOConfig
 from npsr.synthetic.occupancy import narrow_thin
 from npsr.common.ranks import rank_and_world
 from npsr.synthetic.sampling import VIEW_DISTANCE, corrupt, occlude, random_viewpoints, uneven_keep
@@ -510,10 +510,11 @@ def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
         raise NpsrError(f"cannot resume from {path}: its metadata has no valid adam_steps; {again}")
     saved = meta.get("config", {}).get("model", {}) if isinstance(meta.get("config"), dict) else {}
     diff = [k for k in ARCHITECTURE if k in saved and saved[k] != getattr(model.cfg, k)]
+    diff += [k for k, inert in RETIRED.items() if k in saved and saved[k] != inert]  # this run has them at their inert value
     if diff:
         raise NpsrError(f"cannot resume from {path}: it was trained with " + ", ".join(
             f"model.{k}={saved[k]!r}" for k in diff) + " but this run has " + ", ".join(
-            f"model.{k}={getattr(model.cfg, k)!r}" for k in diff) + f"; use the same model settings, or {again}")
+            f"model.{k}={getattr(model.cfg, k, RETIRED.get(k))!r}" for k in diff) + f"; use the same model settings, or {again}")
     expected = model.state_dict()
     weights = {k[6:]: v for k, v in t.items() if k.startswith("model.")}
     wrong = [k for k in expected if k not in weights or tuple(weights[k].shape) != tuple(expected[k].shape)]
@@ -565,36 +566,27 @@ def cache_resolutions(cfg: TrainConfig) -> list[int]:
     return sorted({32, 64, cfg.resolution})
 
 
-ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "residual",
-                "high_modes", "rank", "local", "local_dpsr", "local_blur", "local_wide", "cloud", "cloud_gate", "conv_blocks")
-# config fields that weights may grow into, each with the switch that must be off in the weights (their new terms start at zero)
-GROWABLE = {"high_modes": "high_modes", "rank": "high_modes", "local": "local", "local_dpsr": "local", "local_blur": "local",
-            "local_wide": "local_wide", "cloud": "cloud", "cloud_gate": "cloud_gate", "conv_blocks": "conv_blocks"}
+ARCHITECTURE = ("width", "modes", "blocks", "proj_hidden", "input_kind", "dpsr_channel", "coords", "block", "local",
+                "local_blur")
+GROWABLE = ("local", "local_blur")  # what weights without ``local`` may grow into: the new layer starts at zero
 
 
 def _init_from(model: FNO3d, path: str) -> None:
     """Start from trained weights: the architecture must match; smoothing, dropout and extent may differ.
-    Weights without high modes may start a model with them, and weights without ``local`` a model
-    with it, and weights without the ``cloud`` channels or their ``cloud_gate`` a model with them
-    (``GROWABLE``: the new terms start at zero, so the new model starts as the old one)."""
+    Weights without ``local`` may start a model with it (``GROWABLE``: the new layer starts at zero, so
+    the new model starts as the old one)."""
     src = load_model(path if path != "default" else None)
-    grows = {k for k, switch in GROWABLE.items() if not getattr(src.cfg, switch)}
+    grows = GROWABLE if not src.cfg.local else ()
     diff = [k for k in ARCHITECTURE if getattr(src.cfg, k) != getattr(model.cfg, k) and k not in grows]
     if diff:
         raise NpsrError(f"init weights {path} differ from the model config in " + ", ".join(
             f"{k} ({getattr(src.cfg, k)} vs {getattr(model.cfg, k)})" for k in diff))
-    state = src.state_dict()
-    if model.cfg.cloud and not src.cfg.cloud:  # the lifting's columns of the new channels start at zero
-        w = state["lift.weight"]
-        state["lift.weight"] = torch.cat([w, w.new_zeros(w.shape[0], model.lift.in_features - w.shape[1])], dim=1)
-    missing, unexpected = model.load_state_dict(state, strict=False)
-    if unexpected or any(".factor_" not in k and not k.startswith("conv.")
-                         and k not in ("local.weight", "local_wide.weight", "gate.weight", "gate.bias") for k in missing):
+    missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
+    if unexpected or any(k != "local.weight" for k in missing):
         raise NpsrError(f"init weights {path} do not fit the model: missing {missing}, unexpected {unexpected}")
-    for name in ("local.weight", "local_wide.weight"):  # the conv_blocks' stencils start at zero already
-        if name in missing:
-            with torch.no_grad():
-                model.get_parameter(name).zero_()
+    if missing:
+        with torch.no_grad():
+            model.local.weight.zero_()
 
 
 def _scene_records(cfg: TrainConfig):

@@ -1,0 +1,91 @@
+"""Switches that did not ship are gone from the code (experiments/2026-12-25-retired.md): a config may
+still name one at its inert value (the shipped weights files do), and any other value is refused by name
+before any work."""
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from npsr.cli import main
+from npsr.common.tensorfile import read_metadata
+from npsr.errors import NpsrError
+from npsr.models.fno import RETIRED, FNO3d, FNOConfig
+from npsr.models.weights import load_model, read_config, save_model, shipped_weights_path
+from npsr.training.train import TrainConfig
+
+
+def test_the_shipped_weights_name_retired_switches_at_their_inert_values_and_load():
+    for model in ("object", "scene"):
+        path = shipped_weights_path(model)
+        raw = json.loads(read_metadata(path)["npsr_config"])
+        named = set(raw) & set(RETIRED)
+        assert named and all(raw[k] == RETIRED[k] for k in named), raw  # what makes this test one of the loader
+        cfg = read_config(path)
+        assert cfg.to_dict() == {k: v for k, v in raw.items() if k not in RETIRED} | {
+            k: v for k, v in FNOConfig().to_dict().items() if k not in raw}
+
+
+def _with_config(tmp_path, change: dict):
+    """A real weights file of a tiny model whose metadata config has ``change`` added."""
+    torch.manual_seed(0)
+    path = tmp_path / "m.safetensors"
+    save_model(FNO3d(FNOConfig(width=4, modes=2, proj_hidden=4)), path)
+    meta = read_metadata(path)
+    meta["npsr_config"] = json.dumps(json.loads(meta["npsr_config"]) | change)
+    out = tmp_path / "edited.safetensors"
+    save_file(load_file(str(path)), str(out), metadata=meta)
+    return out
+
+
+@pytest.mark.parametrize("key", sorted(RETIRED))
+def test_a_retired_switch_at_its_inert_value_loads(tmp_path, key):
+    model = load_model(_with_config(tmp_path, {key: RETIRED[key]}))
+    assert model.cfg == FNOConfig(width=4, modes=2, proj_hidden=4)
+
+
+@pytest.mark.parametrize("key,value", [("residual", True), ("high_modes", 12), ("rank", 4), ("local_dpsr", True),
+                                       ("local_wide", 2), ("cloud", True), ("cloud_gate", True), ("conv_blocks", 4),
+                                       ("cloud", 0), ("high_modes", False)])
+def test_a_retired_switch_at_any_other_value_is_refused_by_name(tmp_path, key, value):
+    path = _with_config(tmp_path, {key: value})
+    for read in (read_config, load_model):
+        with pytest.raises(NpsrError, match=f"{key} = {json.dumps(value)} is a retired switch") as e:
+            read(path)
+        assert "\n" not in str(e.value)
+
+
+def test_the_retired_indicator_input_is_refused_by_name(tmp_path):
+    with pytest.raises(NpsrError, match="input_kind must be one of divergence, normals, got 'indicator'"):
+        read_config(_with_config(tmp_path, {"input_kind": "indicator", "dpsr_channel": False}))
+
+
+def test_the_cli_refuses_such_weights_in_one_line_before_reading_the_cloud(tmp_path, capsys):
+    weights = _with_config(tmp_path, {"conv_blocks": 4})
+    cloud, out = tmp_path / "c.xyz", tmp_path / "out.ply"
+    cloud.write_text("".join(f"{i % 7} {i % 5} {i % 3} 0 0 1\n" for i in range(200)))
+    code = main(["reconstruct", str(cloud), "-o", str(out), "--weights", str(weights)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "conv_blocks = 4 is a retired switch" in err[0], err
+    assert not out.exists()
+
+
+def test_training_configs_and_checkpoints_refuse_a_retired_switch(tmp_path):
+    from npsr.training.train import load_checkpoint, save_checkpoint
+    assert TrainConfig.from_dict({"model": {"residual": False, "cloud": False}}).model == TrainConfig().model
+    with pytest.raises(NpsrError, match=r"^model\.local_wide = 2 is a retired switch"):
+        TrainConfig.from_dict({"model": {"local_wide": 2}})
+    cfg = TrainConfig(out=str(tmp_path)).override(["model.width=4", "model.modes=2", "model.proj_hidden=4"])
+    model = FNO3d(cfg.model)
+    opt = torch.optim.Adam(model.parameters())
+    save_checkpoint(tmp_path, model, opt, 1, cfg)
+    path = tmp_path / "ckpt.safetensors"
+    meta = read_metadata(path)
+    ckpt = json.loads(meta["npsr_ckpt"])
+    ckpt["config"]["model"] |= {"residual": False, "high_modes": 0}  # a checkpoint of the version before: resumes
+    save_file(load_file(str(path)), str(path), metadata=meta | {"npsr_ckpt": json.dumps(ckpt)})
+    assert load_checkpoint(tmp_path, FNO3d(cfg.model), torch.optim.Adam(model.parameters())) == 1
+    ckpt["config"]["model"]["residual"] = True
+    save_file(load_file(str(path)), str(path), metadata=meta | {"npsr_ckpt": json.dumps(ckpt)})
+    with pytest.raises(NpsrError, match="model.residual=True but this run has model.residual=False"):
+        load_checkpoint(tmp_path, FNO3d(cfg.model), torch.optim.Adam(model.parameters()))
