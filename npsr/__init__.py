@@ -29,12 +29,13 @@ os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 if TYPE_CHECKING:
     from npsr.models.fno import FNO3d, FNOConfig
     from npsr.normals.orientation import oriented_normals
+    from npsr.pipeline import reconstruct_file
     from npsr.reconstruct import DPSR, Reconstructor
 
 __version__ = "0.1.0"
-__all__ = ["Reconstructor", "DPSR", "FNO3d", "FNOConfig", "NpsrError", "OpenCloudWarning", "oriented_normals", "__version__"]
+__all__ = ["reconstruct_file", "Reconstructor", "DPSR", "FNO3d", "FNOConfig", "NpsrError", "OpenCloudWarning", "oriented_normals", "__version__"]
 
-_LAZY = {"Reconstructor": "reconstruct", "DPSR": "reconstruct", "FNO3d": "models.fno", "FNOConfig": "models.fno",
+_LAZY = {"reconstruct_file": "pipeline", "Reconstructor": "reconstruct", "DPSR": "reconstruct", "FNO3d": "models.fno", "FNOConfig": "models.fno",
          "oriented_normals": "normals.orientation"}
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import sys
 import time
@@ -25,177 +24,23 @@ def _thread_count(text: str) -> int | str:
 _thread_count.__name__ = "thread count"  # argparse names the type in its error
 
 
-def _viewpoint(text: str | None):
-    """--viewpoint X,Y,Z -> (3,) array, or None."""
-    import numpy as np
-    if not text:
-        return None
-    try:
-        view = np.array([float(v) for v in text.split(",")])
-    except ValueError:
-        view = np.zeros(0)
-    if view.shape != (3,) or not np.isfinite(view).all():
-        raise NpsrError(f"--viewpoint must be X,Y,Z (three numbers), got {text!r}")
-    return view
-
-
-# options of one grid and of windows (--voxel-size), with their defaults and why they do not apply on the other path
-GRID_OPTIONS = {"resolution": (RESOLUTION, "with --voxel-size each window is --window voxels"),
-                "threshold": (THRESHOLDS[0], "with --voxel-size one level is chosen over all the windows")}
-WINDOW_OPTIONS = {"window": (WINDOW, "it sizes the windows of a scene"), "overlap": (OVERLAP, "it is the overlap of a scene's windows")}
-# options of --estimate-normals, with their defaults: refused without it, as --viewpoint is
-ESTIMATE_OPTIONS = {"k": (NORMAL_K, "sets the neighbours of"), "orient": (ORIENT_METHODS[0], "orients"),
-                    "estimator": (NORMAL_ESTIMATORS[0], "sets the directions of")}
-
-
-def _check_options(a: argparse.Namespace) -> None:
-    """Every value of ``reconstruct`` checked before any work, each error naming its flag."""
-    from npsr.common.checks import check_count, check_number, check_resolution, memory_budget
-    scene = a.voxel_size is not None
-    for name, (_, why) in (GRID_OPTIONS if scene else WINDOW_OPTIONS).items():
-        if getattr(a, name) is not None:  # given, but not read on this path
-            raise NpsrError(f"--{name} does not apply: {why}; drop --{name}" if scene else
-                            f"--{name} does not apply without --voxel-size ({why}): add --voxel-size, or drop --{name}")
-    for name, (_, what) in ESTIMATE_OPTIONS.items():
-        if getattr(a, name) is not None and not a.estimate_normals:
-            raise NpsrError(f"--{name} {what} estimated normals: add --estimate-normals, or drop --{name}")
-    for name, (default, _) in (GRID_OPTIONS | WINDOW_OPTIONS | ESTIMATE_OPTIONS).items():
-        if getattr(a, name) is None:
-            setattr(a, name, default)
-    check_count("--samples", a.samples, 1, 10 ** 8)
-    check_count("--k", a.k, 3, 1000)
-    if a.threads != "auto":
-        check_count("--threads", a.threads, 1, 4096)
-    if a.denoise is not None:
-        if a.denoise < 0:
-            raise NpsrError(f"--denoise must be 0 or more passes, got {a.denoise}")
-        check_count("--denoise", a.denoise, 0, 100)
-    if a.max_memory is not None:
-        check_number("--max-memory", a.max_memory, 0.0, low_open=True)
-    memory_budget(a.max_memory)  # $NPSR_MEMORY_BUDGET too
-    if a.viewpoint and not a.estimate_normals:
-        raise NpsrError("--viewpoint orients estimated normals: add --estimate-normals")
-    _viewpoint(a.viewpoint)
-    if a.trim is not None:
-        check_number("--trim", a.trim, 0.0, low_open=True)
-    if a.weights and a.method != "npsr":
-        raise NpsrError(f"--weights are npsr's: --method {a.method} has none, so drop --weights")
-    if a.model and (a.weights or a.method != "npsr"):
-        raise NpsrError("--model chooses npsr's shipped weights: drop it with " + ("--weights" if a.weights else "--method dpsr"))
-    if a.voxel_size is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        raise NpsrError("torchrun shares the windows of a scene among its processes: add --voxel-size")
-    if a.voxel_size is None:
-        check_resolution(a.resolution, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--resolution")
-        return
-    check_number("--voxel-size", a.voxel_size, 0.0, low_open=True)
-    check_resolution(a.window, width=0, proj_hidden=0, in_channels=1, budget=a.max_memory, name="--window",
-                     suggest_windows=False)
-    check_count("--overlap", a.overlap, 2, a.window // 2)
-    if a.overlap % 2:
-        raise NpsrError(f"--overlap must be even, got {a.overlap}")
-
-
-def _estimate(cloud, viewpoint: str | None, k: int, scene: bool, orient: str = "views", estimator: str = "learned"):
-    """Normals by kNN PCA, oriented towards --viewpoint, else the file's sensor, else by
-    ``--orient`` (``orientation.oriented_normals``)."""
-    import numpy as np
-    from npsr.common.checks import check_cloud
-    from npsr.normals.estimate import plausible_viewpoint
-    from npsr.normals.orientation import oriented_normals
-    p = cloud.points
-    check_cloud(p, np.ones_like(p))  # shape, count, finiteness of the points
-    view = _viewpoint(viewpoint)
-    if view is None and cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
-        view = cloud.viewpoint
-    return p, oriented_normals(p, k, view, scene, orient=orient, estimator=estimator)
-
-
 def _reconstruct(a: argparse.Namespace) -> int:
-    from npsr.io import check_input, check_output, read_cloud_file, write_mesh
-    from npsr.common.progress import Stages, expected_seconds, show_progress
-    _check_options(a)
-    check_input(a.input)  # before the model loads: a missing file is refused at once
-    out = check_output(a.output, inputs=(a.input, *([a.weights] if a.weights else [])))  # the weights are an input too
-    method = plan = None
-    if a.voxel_size is None:  # a scene's model loads after its pre-flight, which needs the points
-        method = _method(a)
-        method.check_grid(a.resolution)
-    # before reading, the point count is guessed from the file's size (about 24 bytes a point)
-    guess = Path(a.input).stat().st_size // 24 if Path(a.input).is_file() else 0
-    show = show_progress(a.progress, expected_seconds(guess, a.resolution, a.estimate_normals))
-    with Stages(show and a.voxel_size is None) as stage:
-        stage("read")
-        cloud = read_cloud_file(a.input, a.samples, fix_orientation=not a.keep_orientation, max_memory=a.max_memory)
-        if a.voxel_size is not None:
-            from npsr.scenes.windows import plan_windows
-            plan = plan_windows(cloud.points, a.voxel_size, a.window, a.overlap, budget=a.max_memory)
-            show = show_progress(a.progress, plan.seconds)
-            if show:
-                print(f"npsr: {plan.describe()}", file=sys.stderr)
-        mesh, points, dt, grid = _run(a, method or _method(a), cloud, out, stage, show, plan)
-        if mesh is None:  # a rank other than 0 under torchrun: rank 0 merges the windows and writes
-            return 0
-        stage("write")
-        write_mesh(mesh, out)
-    print(f"{a.method}: {len(points)} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
-          f"watertight={mesh.is_watertight}, {grid}, {dt:.2f} s -> {out}")
+    """``npsr reconstruct``: the parsed flags handed to ``pipeline.reconstruct_file``, and one line of summary;
+    its time is the whole command's, from ``main``'s start (start-up, reading, normals and writing included)."""
+    from npsr.pipeline import reconstruct_file
+    mesh = reconstruct_file(a.input, a.output, resolution=a.resolution, voxel_size=a.voxel_size, window=a.window,
+                            overlap=a.overlap, method=a.method, model=a.model, weights=a.weights, device=a.device,
+                            threshold=a.threshold, denoise=a.denoise, estimate_normals=a.estimate_normals,
+                            viewpoint=a.viewpoint, k=a.k, orient=a.orient, estimator=a.estimator, samples=a.samples,
+                            fix_orientation=not a.keep_orientation, refine=not a.no_refine, trim=a.trim,
+                            threads=a.threads, max_memory=a.max_memory, progress=a.progress)
+    if mesh is None:  # a rank other than 0 under torchrun: rank 0 merges the windows and writes
+        return 0
+    run = mesh.metadata["npsr"]
+    seconds = time.perf_counter() - getattr(a, "started", time.perf_counter() - run["seconds"])
+    print(f"{a.method}: {run['points']} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
+          f"watertight={mesh.is_watertight}, {run['grid']}, {seconds:.2f} s -> {run['out']}")
     return 0
-
-
-def _model(a: argparse.Namespace) -> str:
-    """The shipped model the options ask for: --model, else the scene model for --voxel-size."""
-    return a.model or ("scene" if a.voxel_size is not None else "object")
-
-
-def _method(a: argparse.Namespace):
-    """The method the options ask for, set up as they say."""
-    from npsr.methods import make_method
-    method = make_method(a.method, a.weights, a.device, a.denoise, model=_model(a))
-    method.threads = a.threads
-    method.max_memory = a.max_memory
-    method.fix_orientation = not a.keep_orientation
-    if hasattr(method, "refine"):
-        method.refine = method.refine and not a.no_refine
-    return method
-
-
-def _run(a: argparse.Namespace, method, cloud, out: Path, stage, show: bool, plan=None):
-    """Estimate normals if asked, reconstruct (one grid or windows), carry colours:
-    (mesh, the points used, seconds of the reconstruction, a description of the grid)."""
-    import numpy as np
-    from npsr.io import check_float32_room
-    from npsr.common.ranks import rank_and_world
-    if a.voxel_size is None:
-        method.check_grid(a.resolution, points=len(cloud.points))
-    points, normals = cloud.points, cloud.normals
-    if len(points) and np.isfinite(points).all():  # mesh edges are about half a voxel of the grid over the cloud
-        span = float((points.max(axis=0) - points.min(axis=0)).max())
-        voxel = a.voxel_size if a.voxel_size is not None else span / (method.extent * a.resolution)
-        check_float32_room(out, points, 0.5 * voxel)
-    if a.estimate_normals:  # the file's own normals, if any, are replaced
-        stage("normals")
-        points, normals = _estimate(cloud, a.viewpoint, a.k, scene=a.voxel_size is not None, orient=a.orient,
-                                    estimator=a.estimator)
-    t = time.perf_counter()
-    if a.voxel_size is not None:
-        from npsr.scenes.sliding import reconstruct_scene
-        mesh = reconstruct_scene(method, points, normals, a.voxel_size, a.window, a.overlap, trim=a.trim, progress=show,
-                                 plan=plan)
-        grid = f"voxel size {a.voxel_size:g}, windows of {a.window}^3"
-        world = rank_and_world()[1]
-        grid += f", shared by {world} processes" if world > 1 else ""
-        if mesh is None:
-            return None, points, 0.0, grid
-    else:
-        mesh = method.reconstruct(points, normals, a.resolution, threshold=a.threshold, progress=stage, trim=a.trim)
-        grid = f"resolution {a.resolution}"
-    dt = time.perf_counter() - t
-    if a.method == "npsr":
-        grid += f", weights {a.weights}" if a.weights else f", the {_model(a)} model"
-    if cloud.colors is not None:
-        from npsr.io import transfer_colors
-        mesh = transfer_colors(mesh, points, cloud.colors)
-    return mesh, points, dt, grid
 
 
 def _demo(a: argparse.Namespace) -> int:
@@ -261,6 +106,8 @@ def _train(a: argparse.Namespace) -> int:
         cfg = cfg.override(a.set or [])
     except (ValueError, KeyError, TypeError) as e:
         raise NpsrError(f"bad --set: {e}") from None
+    if a.device:
+        cfg = cfg.override([f"device={a.device}"])
     path = train(cfg, resume=not a.no_resume)
     print(f"weights: {path}")
     return 0
@@ -352,8 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Formats in: PLY, text (XYZ/XYZN/XYZRGB/PTS/TXT/CSV/ASC; docs/cli.md), NPY (N, 6), NPZ (points, normals), "
                                    "PCD, KITTI .bin, LAS/LAZ, and meshes (PLY/OBJ/OFF/STL/GLB with faces: sampled by "
                                    "area with face normals). Out: PLY, OBJ, STL, OFF, GLB.")
-    r.add_argument("input")
-    r.add_argument("-o", "--output", required=True)
+    r.add_argument("input", help="the cloud or mesh file to reconstruct (formats above)")
+    r.add_argument("-o", "--output", required=True, help="the mesh file to write (its extension picks the format); never an input")
     r.add_argument("--resolution", type=int, help=f"grid size, a positive multiple of 8 (default {RESOLUTION}; not with --voxel-size)")
     r.add_argument("--weights", help="safetensors weights (default: the shipped model that --model names)")
     r.add_argument("--model", choices=["object", "scene"],
@@ -402,29 +249,35 @@ def build_parser() -> argparse.ArgumentParser:
                    help="memory budget in GiB (default: $NPSR_MEMORY_BUDGET, else the memory available now)")
     r.set_defaults(func=_reconstruct)
 
-    d = sub.add_parser("demo", help="reconstruct a generated shape from 3 000 points; write a mesh and a PNG")
-    d.add_argument("--out-dir", default="npsr_demo")
-    d.add_argument("--seed", type=int, default=7)
-    d.add_argument("--points", type=int, default=3000)
-    d.add_argument("--resolution", type=int, default=128)
-    d.add_argument("--weights")
-    d.add_argument("--device", choices=["cpu", "cuda"])
+    demo = "reconstruct a generated shape from 3 000 points; write a mesh and a PNG"
+    d = sub.add_parser("demo", help=demo, description=demo[0].upper() + demo[1:] + ", and print its scores against the "
+                       "shape (Chamfer-L1, F-score, normal consistency).")
+    d.add_argument("--out-dir", default="npsr_demo", help="folder for demo_mesh.ply and demo.png (default npsr_demo)")
+    d.add_argument("--seed", type=int, default=7, help="which generated shape (default 7)")
+    d.add_argument("--points", type=int, default=3000, help="Poisson-disk points sampled from it (default 3000)")
+    d.add_argument("--resolution", type=int, default=128, help="grid size, a positive multiple of 8 (default 128)")
+    d.add_argument("--weights", help="safetensors weights (default: the shipped object model)")
+    d.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda if available, else cpu")
     d.set_defaults(func=_demo)
 
-    t = sub.add_parser("train", help="train a model on generated shapes (resumes an interrupted run)")
+    train = "train a model on generated shapes or scanned scenes (resumes an interrupted run)"
+    t = sub.add_parser("train", help=train, description=train[0].upper() + train[1:] + "; docs/training.md has the recipes.")
     t.add_argument("--config", help="JSON file with TrainConfig fields")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a field, e.g. steps=2000 or model.width=24")
-    t.add_argument("--no-resume", action="store_true")
+    t.add_argument("--no-resume", action="store_true", help="start over, ignoring a checkpoint in the run's folder")
+    t.add_argument("--device", choices=["cpu", "cuda"], help="where the network trains (default: the config's device, else cpu)")
     t.set_defaults(func=_train)
 
-    e = sub.add_parser("evaluate", help="score npsr and DPSR on a folder of watertight meshes")
-    e.add_argument("folder")
+    evaluate = "score npsr and DPSR on a folder of watertight meshes"
+    e = sub.add_parser("evaluate", help=evaluate, description=evaluate[0].upper() + evaluate[1:] + " (Chamfer-L1, F-score, "
+                       "normal consistency), each from 3 000 points with noise 0.005 and from 1 000 clean points.")
+    e.add_argument("folder", help="folder of watertight meshes (OBJ/OFF/STL/PLY/GLB)")
     e.add_argument("--out", default="eval_results", help="folder for the CSV and Markdown table")
-    e.add_argument("--resolution", type=int, nargs="+", default=[64, 128])
+    e.add_argument("--resolution", type=int, nargs="+", default=[64, 128], help="grid sizes to score at (default 64 128)")
     e.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=list(METHODS),
                    help="spsr (Open3D screened Poisson, depth log2 N), spsr_trim0.05 (density-trimmed), bpa (ball pivoting) "
                         "need npsr[open3d]")
-    e.add_argument("--weights")
+    e.add_argument("--weights", help="safetensors weights for npsr (default: the shipped object model)")
     e.add_argument("--limit", type=int, help="at most this many meshes")
     e.set_defaults(func=_evaluate)
 
@@ -433,27 +286,29 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Every watertight mesh (OBJ/OFF/STL/PLY/GLB) and voxel file (binvox/.mat/.npz/.npy) "
                                    "under FOLDER, sampled at each --points with each --noise, --outliers, --views and --density. "
                                    "Resumable: rows already in OUT/results.csv are skipped.")
-    b.add_argument("folder", nargs="?")
+    b.add_argument("folder", nargs="?", help="folder of meshes and voxel files (or --scenes instead)")
     b.add_argument("--scenes", choices=["street", "room"],
                    help="instead of a folder: generated test scenes with ground truth (--limit of them, default "
                         "10), scored in metres; npsr is the scene model, the others run in windows or at the depth "
                         "of the voxel size (--points, --noise, --outliers and --resolution do not apply)")
-    b.add_argument("--out", default="bench_results")
-    b.add_argument("--points", type=int, nargs="+", default=[1000, 3000, 10000])
+    b.add_argument("--out", default="bench_results", help="folder for results.csv, the tables and the plots (default bench_results)")
+    b.add_argument("--points", type=int, nargs="+", default=[1000, 3000, 10000], help="point counts sampled (default 1000 3000 10000)")
     b.add_argument("--noise", type=float, nargs="+", default=[0.0], help="Gaussian noise std, unit-box units")
     b.add_argument("--outliers", type=float, nargs="+", default=[0.0], help="share of points replaced by outliers")
     b.add_argument("--views", type=int, nargs="+", default=[0],
                    help="keep only the points seen from this many random sensor positions (holes from occlusion; 0: all)")
     b.add_argument("--density", type=float, nargs="+", default=[1.0],
                    help="the density falls by this factor across each shape along a random direction (1: even)")
-    b.add_argument("--resolution", type=int, nargs="+", default=[64, 128])
-    b.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=methods)
-    b.add_argument("--weights")
+    b.add_argument("--resolution", type=int, nargs="+", default=[64, 128], help="grid sizes (default 64 128)")
+    b.add_argument("--method", nargs="+", default=["npsr", "dpsr"], choices=methods,
+                   help="methods to score (default npsr dpsr); spsr, spsr_trim0.05 and bpa need npsr[open3d]")
+    b.add_argument("--weights", help="safetensors weights for npsr (default: the shipped model)")
     b.add_argument("--limit", type=int, help="at most this many shapes")
     b.set_defaults(func=_bench)
 
-    ab = sub.add_parser("ablate", help="the paper's ablations (Tables 5-8) on small models trained for the purpose")
-    ab.add_argument("--out", default="ablations")
+    ablate = "the paper's ablations (Tables 5-8) on small models trained for the purpose"
+    ab = sub.add_parser("ablate", help=ablate, description=ablate[0].upper() + ablate[1:] + ".")
+    ab.add_argument("--out", default="ablations", help="folder for the runs and the table (default ablations)")
     ab.add_argument("--steps", type=int, default=300, help="training steps per variant (default 300)")
     ab.add_argument("--cache", default="cache", help="folder of generated training shapes")
     ab.add_argument("--only", nargs="+", choices=["normals_input", "sigma_1_64", "sigma_4_64", "sigma_rule", "conv3d"],
@@ -469,7 +324,8 @@ FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overl
          "resolution": "--resolution", "max_memory": "--max-memory", "estimate_normals": "--estimate-normals",
          "orient": "--orient", "estimator": "--estimator",
          "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out",
-         "weights": "--weights"}
+         "weights": "--weights", "samples": "--samples", "k": "--k", "threads": "--threads", "denoise": "--denoise",
+         "viewpoint": "--viewpoint", "method": "--method", "method=dpsr": "--method dpsr", "model": "--model"}
 
 
 def _flags(message: str) -> str:
@@ -482,42 +338,93 @@ def _warn(message, category, filename, lineno, file=None, line=None) -> None:
 
 
 class Terminated(BaseException):
-    """SIGTERM, raised in the main thread so that every ``with`` and ``finally`` cleans up on the way out."""
+    """A signal that ends the run (``SIGNALS``), raised in the main thread so that every ``with`` and
+    ``finally`` cleans up on the way out (the windows' scratch folder, temporary files)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
 
 
-def _on_sigterm(signum, frame):
-    raise Terminated()
+SIGNALS = ("SIGTERM", "SIGHUP", "SIGQUIT")  # their default ends a process at once, with no cleanup
+GRACE_SECONDS = 5.0  # after a first signal, more of them are ignored this long: the cleanup runs to its end
+_first_signal: list[float] = []
+
+
+def _on_signal(signum, frame):
+    import signal
+    if _first_signal and time.monotonic() - _first_signal[0] < GRACE_SECONDS:
+        return  # torchrun sends a second SIGINT or SIGTERM right after the first
+    _first_signal[:] = [time.monotonic()]
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise Terminated(signum)
+
+
+def _hold_signals() -> None:
+    """Ignore the ending signals from now on: this process has its exit code and its line (under
+    torchrun, a signal from torchrun must not turn them into a kill)."""
+    import signal
+    for name in (*SIGNALS, "SIGINT"):
+        signal.signal(getattr(signal, name), signal.SIG_IGN)
+
+
+def _end(line: str, code: int, wait: bool = True) -> int:
+    """Print ``line`` on stderr and return ``code``; under torchrun only rank 0 prints (``ranks.leave``)."""
+    from npsr.common.ranks import joined, leave
+    if joined():
+        _hold_signals()
+    leave(code, line, lambda text: print(text, file=sys.stderr), wait)
+    return code
+
+
+SHARED_COMMANDS = ("reconstruct", "train")  # the commands that share their work among torchrun's processes
 
 
 def main(argv: list[str] | None = None) -> int:
     import signal
     import threading
     import warnings
+    from npsr.common.ranks import PeerExit, joined, peer_exit, rank_and_world
     warnings.showwarning = _warn  # one line on stderr, without the source location
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGTERM, _on_sigterm) if main_thread else None
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for name in (*SIGNALS, "SIGINT"):  # only where the default would act: nohup's ignored SIGHUP stays ignored
+            sig = getattr(signal, name)
+            if signal.getsignal(sig) in (signal.SIG_DFL, signal.default_int_handler):
+                previous[sig] = signal.signal(sig, _on_signal)
+    _first_signal.clear()
     try:
+        world = rank_and_world()[1]  # torchrun's variables checked and the processes met, before any work
         args = build_parser().parse_args(argv)
+        if world > 1 and args.command not in SHARED_COMMANDS:
+            raise NpsrError(f"npsr {args.command} runs in one process; under torchrun only "
+                            f"{' and '.join(SHARED_COMMANDS)} share their work: run it without torchrun")
         return args.func(args)
     except NpsrError as e:
-        print(f"npsr: error: {_flags(str(e))}", file=sys.stderr)
-        return 2
+        return _end(f"npsr: error: {_flags(str(e))}", 2)
+    except PeerExit as e:
+        return _end(f"{e.line} (rank {e.rank})", e.code)
     except KeyboardInterrupt:
-        print("npsr: interrupted", file=sys.stderr)
-        return 130
-    except Terminated:
-        print("npsr: terminated", file=sys.stderr)
-        return 128 + signal.SIGTERM
+        return _end("npsr: interrupted", 130, wait=False)
+    except Terminated as e:
+        return _end(f"npsr: terminated by {signal.Signals(e.signum).name}", 128 + e.signum, wait=False)
     except MemoryError:
-        print("npsr: error: out of memory; use a lower --resolution or fewer points", file=sys.stderr)
-        return 2
+        return _end("npsr: error: out of memory; use a lower --resolution or fewer points", 2)
     except OSError as e:  # e.g. a full disk while appending to a log
         where = f": {e.filename}" if e.filename else ""
-        print(f"npsr: error: {e.strerror or e}{where}", file=sys.stderr)
-        return 2
+        return _end(f"npsr: error: {e.strerror or e}{where}", 2)
+    except RuntimeError:  # under torchrun: torch's collective when another rank has left first
+        gone = peer_exit() if joined() else None
+        if gone is None:
+            raise
+        return _end(f"{gone.line} (rank {gone.rank})", gone.code)
     finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+        if joined():
+            _hold_signals()  # a torchrun worker keeps its exit code to the end
+        else:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

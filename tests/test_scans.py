@@ -183,7 +183,7 @@ def test_las_sensor_positions_orient_estimated_normals(tmp_path):
     """write_las stores the sensor of each point, and --estimate-normals orients towards it: a
     sheet scanned from below gets normals that point down (views from all round could not tell)."""
     pytest.importorskip("laspy")
-    from npsr.cli import _estimate
+    from npsr.pipeline import file_normals
     from npsr.io import write_las
     rng = np.random.default_rng(3)
     g = rng.uniform(-1, 1, (4000, 2))
@@ -193,7 +193,7 @@ def test_las_sensor_positions_orient_estimated_normals(tmp_path):
     write_las(path, p, sensors)
     c = read_cloud_file(path)
     assert np.abs(c.points - p).max() < 1e-3 and np.abs(c.viewpoint - sensors).max() < 1e-5
-    _, normals = _estimate(c, None, 16, scene=False)
+    _, normals = file_normals(c, None, 16, scene=False)
     assert (normals[:, 2] < 0).all()
 
 
