@@ -1,9 +1,9 @@
 """Turn a finished training run into the shipped default model (float16 safetensors + model card).
 
-    python scripts/ship_default.py runs/finetune64 --init-note "..."
-    python scripts/ship_default.py --recard configs/finetune64.json   # the shipped tensors, card refreshed
-    python scripts/ship_default.py --recard configs/finetune64.json --smoothing sigma_noise=0 --why "..."
-    python scripts/ship_default.py runs/scene64 --scene --init-note "..."   # the scene model (scene.safetensors)
+    python scripts/ship_default.py runs/default --init-note "..."
+    python scripts/ship_default.py --recard configs/default.json   # the shipped tensors, card refreshed
+    python scripts/ship_default.py --recard configs/default.json --smoothing disc=0.5 --why "..."
+    python scripts/ship_default.py runs/scene_rooms64 --scene --init-note "..."   # the scene model (scene.safetensors)
     python scripts/ship_default.py --recard configs/scene_rooms64.json --scene --smoothing area_k=8 area_far=40 --why "..."
 
 The card's ``recipe`` is the run's ``TrainConfig.recipe()``; tests/test_default_model.py checks that
