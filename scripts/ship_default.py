@@ -6,30 +6,104 @@
     python scripts/ship_default.py runs/scene_rooms64 --scene --init-note "..."   # the scene model (scene.safetensors)
     python scripts/ship_default.py --recard configs/scene_rooms64.json --scene --smoothing area_k=8 area_far=40 --why "..."
 
+    python scripts/ship_default.py --cards   # only MODEL_CARD.json, SCENE_CARD.json and docs/model_card*.md, again
+
 The card's ``recipe`` is the run's ``TrainConfig.recipe()``; tests/test_default_model.py checks that
 the ``TrainConfig`` defaults equal it. ``--recard`` rewrites the card of the shipped weights (tensors
 unchanged) with the recipe of the config that trained them, for cards written before the field existed.
+The whole card goes into the weights file's metadata; ``npsr/weights/*_CARD.json`` and
+``docs/model_card*.md`` show ``card_view`` of it: the recipe fields that its run read, nothing retired.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import platform
+import re
 from pathlib import Path
 
 import torch
 
 from npsr.training.data import read_mesh_list
 from npsr.field.denoise import DENOISE_ITERATIONS
-from npsr.models.fno import FNOConfig
+from npsr.models.fno import RETIRED, FNOConfig
 from npsr.synthetic.shapes import CAD_SEED0, WALLED_SEED0
 from npsr.training.train import TrainConfig
 from npsr.common.tensorfile import read_metadata
 from npsr.models.weights import default_weights_path, load_model, save_model, shipped_weights_path
 
 
+ROOT = Path(__file__).resolve().parent.parent
+# recipe fields that a run reads only while the field named is on (not 0, False or "")
+NEEDS = {"fine_every": "fine_resolution", "fine_batch": "fine_resolution", "fine_shapes": "fine_resolution",
+         "fine_target_width": "fine_resolution", "heavy_noise_max": "heavy_noise_prob", "mesh_share": "meshes",
+         "voxel_size": "scenes", "room_voxel_size": "rooms"}
+ZERO_IS_A_VALUE = ("target_width",)  # 0: one voxel of the training grid, not off
+OFF = {"target_gain": 1.0}           # the value that turns a field off, where it is not 0, False or ""
+# what a run on scene windows reads (``TrainConfig.on_scenes``): the shapes' fields are not read
+SCENE_ONLY = ("scenes", "rooms", "scene_windows", "voxel_size", "room_voxel_size")
+SCENE_RECIPE = ("val_shapes", "seed", "steps", "batch", "resolution", "lr", "weight_decay", "lr_final", "field_noise",
+                *SCENE_ONLY, "model")
+# names in cards written before 2026-12-25 that have moved since (experiments/2026-12-25-retired.md)
+MOVED = (("configs/default.json at 32^3", "configs/sigma32.json at 32^3"), ("local64b2.json", "default.json"),
+         ("npsr.features.", "npsr.models.features."), ("npsr.discs", "npsr.field.discs"),
+         ("npsr.shapes", "npsr.synthetic.shapes"), ("npsr.scene_data", "npsr.training.scene_data"),
+         ("(configs/disc64.json)", "(configs/disc64.json, retired: experiments/2026-12-25-retired.md)"))
+
+
+def _is_off(key: str, value) -> bool:
+    if key in OFF:
+        return value == OFF[key]
+    return key not in ZERO_IS_A_VALUE and (value is False or value == "" or (not isinstance(value, bool) and value == 0))
+
+
+def live_recipe(recipe: dict) -> dict:
+    """The fields of a ``TrainConfig.recipe()`` that its run read: not those of a switch that is off, nor
+    those only such a switch reads, nor, for a run on scene windows, the shapes' fields; the model's without
+    the retired switches (``fno.RETIRED``)."""
+    if recipe.get("scenes") or recipe.get("rooms"):
+        out = {k: v for k, v in recipe.items() if k in SCENE_RECIPE and not (k in NEEDS and _is_off(NEEDS[k], recipe[NEEDS[k]]))}
+        out = {k: v for k, v in out.items() if k not in ("scenes", "rooms") or v}
+    else:
+        on = lambda k: not _is_off(k, recipe.get(k, 0))
+        out = {k: v for k, v in recipe.items() if k not in SCENE_ONLY
+               and not _is_off(k, v) and not (k in NEEDS and not on(NEEDS[k]))
+               and not (k == "surface_samples" and not (on("level_weight") or on("normal_weight")))}
+    if "model" in out:
+        out["model"] = {k: v for k, v in out["model"].items() if k not in RETIRED}
+    return out
+
+
+def _where(section: re.Match) -> str:
+    """``docs/results.md, 'SECTION'`` as the file of experiments/ whose heading it is (that page moved there)."""
+    title = section.group(1)
+    for page in sorted((ROOT / "experiments").glob("*.md")):
+        if any(line.startswith(f"## {title}") for line in page.read_text().splitlines()):
+            return f"experiments/{page.name}, '{title}'"
+    return f"experiments/, '{title}'"
+
+
+def card_view(card: dict) -> dict:
+    """The card as ``*_CARD.json`` and docs/model_card*.md show it: ``live_recipe`` of its recipe, its model
+    without the retired switches, and the names that moved (``MOVED``) as they are now. The recipe's model
+    is left out where it is the card's model with ``inference_smoothing.trained_with`` (it says so)."""
+    view = dict(card)
+    if "model" in view:
+        view["model"] = {k: v for k, v in view["model"].items() if k not in RETIRED}
+    if "recipe" in view:
+        view["recipe"] = live_recipe(view["recipe"])
+        trained = view.get("model", {}) | view.get("inference_smoothing", {}).get("trained_with", {})
+        if view["recipe"].get("model") == trained:
+            view["recipe"]["model"] = "the model above, with inference_smoothing.trained_with"
+    text = json.dumps(view, ensure_ascii=False)
+    for old, new in MOVED:
+        text = text.replace(old, new)
+    text = re.sub(r"docs/results\.md, '([^']+)'", lambda m: _where(m).replace('"', '\\"'), text)
+    return json.loads(text)
+
+
 def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", card_json: str = "MODEL_CARD.json") -> None:
-    """The model card as a Markdown page (docs/model_card.md), from the same dictionary."""
+    """The model card as a Markdown page (docs/model_card.md), from the same dictionary (``card_view``)."""
     def rows(d: dict, prefix: str = "") -> list[str]:
         out = []
         for k, v in d.items():
@@ -39,8 +113,9 @@ def write_card_md(card: dict, path: Path, weights: str = "default.safetensors", 
                 out.append(f"| {prefix}{k} | {v} |")
         return out
     text = (f"# Model card: {card['name']}\n\nThe weights ship inside the package as `npsr/weights/{weights}` "
-            f"(float16, safetensors); the same card is in the file's metadata and in `npsr/weights/{card_json}`. "
-            "Written by `scripts/ship_default.py`.\n\n| field | value |\n|---|---|\n" + "\n".join(rows(card)) + "\n")
+            f"(float16, safetensors). The table is `npsr/weights/{card_json}`: the card of the file's metadata with "
+            "the recipe fields that its training read (switches at their off value left out). Written by "
+            "`scripts/ship_default.py`.\n\n| field | value |\n|---|---|\n" + "\n".join(rows(card_view(card))) + "\n")
     old = path.read_text() if path.exists() else ""
     if "\n## " in old:  # the hand-written sections after the table are kept
         text += old[old.index("\n## "):]
@@ -96,17 +171,22 @@ def recard(config: Path, smoothing: list[str] = (), note: str = "", scene: bool 
 def _write(model, card: dict, out: Path, scene: bool = False) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     save_model(model, out, half=True, extra={"npsr_card": json.dumps(card)})
-    card_json = "SCENE_CARD.json" if scene else "MODEL_CARD.json"
-    (out.parent / card_json).write_text(json.dumps(card, indent=1) + "\n")
-    write_card_md(card, Path(__file__).resolve().parent.parent / "docs" / ("model_card_scene.md" if scene else "model_card.md"),
-                  out.name, card_json)
+    write_cards(card, out, scene)
     print(json.dumps(card, indent=1))
     print(f"wrote {out} ({out.stat().st_size / 2**20:.1f} MiB)")
+
+
+def write_cards(card: dict, weights: Path, scene: bool = False) -> None:
+    """``*_CARD.json`` beside ``weights`` and its docs/ page, from ``card_view(card)``."""
+    card_json = "SCENE_CARD.json" if scene else "MODEL_CARD.json"
+    (weights.parent / card_json).write_text(json.dumps(card_view(card), indent=1, ensure_ascii=False) + "\n")
+    write_card_md(card, ROOT / "docs" / ("model_card_scene.md" if scene else "model_card.md"), weights.name, card_json)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("run", nargs="?")
+    ap.add_argument("--cards", action="store_true", help="write the JSON and Markdown cards of the shipped weights again")
     ap.add_argument("--recard", type=Path, help="a config: refresh the shipped card's recipe from it, tensors unchanged")
     ap.add_argument("--init-note", default="", help="how the init weights of a fine-tuning run were trained")
     ap.add_argument("--smoothing", nargs="+", default=[], metavar="KEY=VALUE",
@@ -116,6 +196,12 @@ def main() -> None:
     ap.add_argument("--scene", action="store_true", help="the run trained on scene windows: ship it as the scene model")
     ap.add_argument("--machine", default=f"{platform.machine()} CPU, {torch.get_num_threads()} threads, no GPU")
     a = ap.parse_args()
+    if a.cards:  # the shipped files' cards, shown again; tensors and metadata untouched
+        for scene in (False, True):
+            path = shipped_weights_path("scene" if scene else "object")
+            write_cards(json.loads(read_metadata(path)["npsr_card"]), path, scene)
+            print(f"wrote the cards of {path}")
+        return None
     if a.recard:
         return recard(a.recard, a.smoothing, a.why, a.scene)
     run = Path(a.run)
