@@ -62,25 +62,47 @@ def scene_windows(seed: int, voxel_size: float, window: int, count: int, sigma_o
     return out
 
 
-def prepare_scenes(cache: str | Path, seeds, voxel_size: float, window: int, count: int, sigma_of,
-                   kind: str = "street") -> list[Path]:
-    """Make (or reuse) one cached file of ``count`` windows per scene seed of ``kind``; returns their paths."""
-    from tqdm import tqdm
-
+def _write_scene(job: tuple) -> None:
+    """Make one scene's cached file: ``job`` is (path, seed, voxel_size, window, count, sigma_of, kind)."""
     from npsr.common.atomic import write_atomic
+    path, seed, voxel_size, window, count, sigma_of, kind = job
+    recs = scene_windows(seed, voxel_size, window, count, sigma_of, kind)
+    buf = io.BytesIO()
+    np.savez(buf, **{f"{k}_{i}": v for i, r in enumerate(recs) for k, v in r.items()}, count=np.int64(len(recs)))
+    write_atomic(path, buf.getvalue())
+
+
+def _write_scene_alone(job: tuple) -> None:
+    """``_write_scene`` in a worker process of its own, on one thread (the pool's processes share the cores)."""
+    import torch
+    torch.set_num_threads(1)
+    _write_scene(job)
+
+
+def prepare_scenes(cache: str | Path, seeds, voxel_size: float, window: int, count: int, sigma_of,
+                   kind: str = "street", workers: int = 1) -> list[Path]:
+    """Make (or reuse) one cached file of ``count`` windows per scene seed of ``kind``; returns their paths.
+    ``workers`` > 1: the missing files are made in that many processes (``sigma_of`` must then pickle,
+    e.g. a ``functools.partial``); each file is a function of its seed alone."""
+    from tqdm import tqdm
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     prefix = "scene" if kind == "street" else kind
     paths = [cache / f"{prefix}_v{voxel_size:g}_w{window}_c{count}_{s:07d}.npz" for s in seeds]
-    for s, path in tqdm(list(zip(seeds, paths)), desc=f"preparing {kind}s", unit="scene"):
-        if path.exists():
-            continue
-        recs = scene_windows(s, voxel_size, window, count, sigma_of, kind)
-        buf = io.BytesIO()
-        np.savez(buf, **{f"{k}_{i}": v for i, r in enumerate(recs) for k, v in r.items()}, count=np.int64(len(recs)))
-        write_atomic(path, buf.getvalue())
+    jobs = [(path, s, voxel_size, window, count, sigma_of, kind) for s, path in zip(seeds, paths)]
+    todo = [j for j in jobs if not j[0].exists()]
+    if workers > 1 and len(todo) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        # fresh interpreters, as data._make_missing: a fork of a process whose torch thread pool has run hangs
+        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as ex:
+            list(tqdm(ex.map(_write_scene_alone, todo), total=len(todo), desc=f"preparing {kind}s", unit="scene"))
+        return paths
+    for job in tqdm(jobs, desc=f"preparing {kind}s", unit="scene"):
+        if not job[0].exists():
+            _write_scene(job)
     return paths
 
 

@@ -33,7 +33,7 @@ from npsr.common.tensorfile import atomic_save_file
 from npsr.models.weights import load_model, save_model
 
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
-RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "init", "mesh_root",
+RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "device", "loader_workers", "init", "mesh_root",
               "val_meshes", "val_resolution")  # how a run executes
 RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "best.safetensors", "config.json",
              "log.jsonl")  # what a run writes in out
@@ -102,6 +102,8 @@ class TrainConfig:
     ckpt_every: int = 25
     threads: int = 2
     workers: int = 2             # processes preparing shapes
+    device: str = "cpu"          # where the network trains, "cpu" or "cuda" (the batches are rasterised on the CPU)
+    loader_workers: int = 1      # processes rasterising the batches, each every loader_workers-th step (same batches)
     surface_points: int = 50000  # Poisson-disk samples cached per shape
     model: FNOConfig = field(default_factory=shipped_model)
     init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
@@ -126,7 +128,8 @@ class TrainConfig:
             "scene_windows": ("int", 1, 10 ** 4), "voxel_size": ("float", 0.0, 100.0, True),
             "room_voxel_size": ("float", 0.0, 100.0, True),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
-            "threads": ("int", 1, 4096), "workers": ("int", 1, 1024), "surface_points": ("int", 100, 10 ** 7),
+            "threads": ("int", 1, 4096), "workers": ("int", 1, 1024), "device": ("str", None),
+            "loader_workers": ("int", 1, 256), "surface_points": ("int", 100, 10 ** 7),
             "init": ("str", None)}
 
     def __post_init__(self) -> None:
@@ -142,6 +145,8 @@ class TrainConfig:
                             f"{self.resolution}, {self.fine_resolution} and {self.val_resolution}")
         if self.fine_resolution and self.on_scenes:
             raise NpsrError("fine_resolution trains on generated shapes only, not on scenes")
+        if self.device not in ("cpu", "cuda"):
+            raise NpsrError(f"device must be cpu or cuda, got {self.device!r}")
         if not self.out:
             raise NpsrError("out must name a folder")
         if bool(self.meshes) != (self.mesh_share > 0):
@@ -337,7 +342,9 @@ def scene_inputs(items, cfg: TrainConfig, noise: float, gens) -> torch.Tensor:
 
 
 class _Batches(torch.utils.data.IterableDataset):
-    """Batches for steps start.. in a background worker, each with its inputs already rasterised."""
+    """Batches for steps start.. in background workers, each with its inputs already rasterised. Worker w
+    of W makes steps start + w, start + w + W, ...; the loader takes them from its workers in turn, so
+    the steps come in order and each batch is the same for any W (it depends on the seed and step only)."""
 
     def __init__(self, records, cfg: TrainConfig, start: int, shard: tuple[int, int] = (0, 1), fine_records=None,
                  mesh_records=None):
@@ -348,7 +355,9 @@ class _Batches(torch.utils.data.IterableDataset):
     def __iter__(self):
         torch.set_num_threads(1)
         cfg = self.cfg
-        for step in range(self.start, cfg.steps):
+        info = torch.utils.data.get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        for step in range(self.start + worker, cfg.steps, workers):
             res, size = cfg.grid(step)
             items = range(self.shard[0], size, self.shard[1])
             gens = [torch.Generator().manual_seed((cfg.seed * 1_000_003 + step) * 1009 + i) for i in items]
@@ -377,7 +386,8 @@ def val_fields(model: FNO3d, records, cfg: TrainConfig, resolution: int, count: 
             pt, nt = torch.as_tensor(p, dtype=torch.float32), torch.as_tensor(n, dtype=torch.float32)
             idx = shared_neighbours(p.astype(np.float64), cfg.model.area_k)  # as in training
             pt = denoise(pt, nt, cfg.denoise, neighbours=idx)
-            yield i, rec, model(make_inputs(pt, nt, resolution, cfg.model, neighbours=idx))[0].numpy(), pt.numpy(), n
+            x = make_inputs(pt, nt, resolution, cfg.model, neighbours=idx).to(_model_device(model))
+            yield i, rec, model(x)[0].cpu().numpy(), pt.numpy(), n
 
 
 def score_field(occ, rec, cfg: TrainConfig, i: int, method: str = "points",
@@ -428,13 +438,18 @@ def validate_scenes(model: FNO3d, records, cfg: TrainConfig) -> dict[str, float]
     with torch.inference_mode():
         for rec in records:
             items = [(torch.as_tensor(rec["points"]), torch.as_tensor(rec["normals"]), float(rec["sigma"]))]
-            pred = model(scene_inputs(items, cfg, 0.0, [None]))[0]
+            pred = model(scene_inputs(items, cfg, 0.0, [None]).to(_model_device(model)))[0].cpu()
             occ = torch.as_tensor(rec["occ"], dtype=torch.float32) / 255.0
             mse.append(float(((pred - occ) ** 2).mean()))
             inter += float(((pred > 0.5) & (occ > 0.5)).sum())
             union += float(((pred > 0.5) | (occ > 0.5)).sum())
     model.train()
     return {"val_mse": float(np.mean(mse)), "val_iou": inter / max(union, 1.0)}
+
+
+def _model_device(model: torch.nn.Module) -> torch.device:
+    """The device of ``model``'s parameters (where its inputs must be)."""
+    return next(model.parameters()).device
 
 
 def _loss(pred: torch.Tensor, target: torch.Tensor, surface_weight: float) -> torch.Tensor:
@@ -466,14 +481,14 @@ def _lr(cfg: TrainConfig, step: int) -> float:
 
 def save_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam, step: int, cfg: TrainConfig) -> None:
     """``ckpt.safetensors`` (model + Adam moments) then ``ckpt.json`` (config, step), each written atomically."""
-    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    tensors = {f"model.{k}": v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     names = dict(model.named_parameters())
     inv = {id(p): k for k, p in names.items()}
     adam_steps = {}
     for p, st in opt.state.items():
         k = inv[id(p)]
-        tensors[f"adam.exp_avg.{k}"] = st["exp_avg"].contiguous()
-        tensors[f"adam.exp_avg_sq.{k}"] = st["exp_avg_sq"].contiguous()
+        tensors[f"adam.exp_avg.{k}"] = st["exp_avg"].contiguous().cpu()
+        tensors[f"adam.exp_avg_sq.{k}"] = st["exp_avg_sq"].contiguous().cpu()
         adam_steps[k] = float(st["step"])
     meta = {"step": step, "config": asdict(cfg), "adam_steps": adam_steps}
     # one file holds everything, so a kill at any moment leaves the old checkpoint or the new one
@@ -529,8 +544,8 @@ def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
         if f"adam.exp_avg.{k}" in t:
             if k not in adam:
                 raise NpsrError(f"cannot resume from {path}: its metadata has no adam_steps for {k}; {again}")
-            opt.state[p] = {"step": torch.tensor(float(adam[k])), "exp_avg": t[f"adam.exp_avg.{k}"],
-                            "exp_avg_sq": t[f"adam.exp_avg_sq.{k}"]}
+            opt.state[p] = {"step": torch.tensor(float(adam[k])), "exp_avg": t[f"adam.exp_avg.{k}"].to(p.device),
+                            "exp_avg_sq": t[f"adam.exp_avg_sq.{k}"].to(p.device)}
     return step
 
 
@@ -591,13 +606,15 @@ def _init_from(model: FNO3d, path: str) -> None:
 
 def _scene_records(cfg: TrainConfig):
     """(training windows, {kind: held-back windows}) of the scanned streets and rooms (``scene_data``)."""
+    from functools import partial
+
     from npsr.models.features import cloud_sigma
     from npsr.synthetic.scans import TRAIN_SCENE_SEED0, VAL_SCENE_SEED0
     from npsr.training.scene_data import load_scene_records, prepare_scenes
-    sigma_of = lambda q: cloud_sigma(q, cfg.resolution, cfg.model)
+    sigma_of = partial(cloud_sigma, n=cfg.resolution, cfg=cfg.model)  # pickles, for cfg.workers processes
     val_scenes = max(1, min(cfg.val_shapes, 4))
     windows = lambda kind, voxel, seed0, count: load_scene_records(prepare_scenes(
-        cfg.cache, range(seed0, seed0 + count), voxel, cfg.resolution, cfg.scene_windows, sigma_of, kind))
+        cfg.cache, range(seed0, seed0 + count), voxel, cfg.resolution, cfg.scene_windows, sigma_of, kind, cfg.workers))
     train_recs, val_recs = [], {}
     for kind, count, voxel in (("street", cfg.scenes, cfg.voxel_size), ("room", cfg.rooms, cfg.room_voxel_size)):
         if count:
@@ -613,6 +630,8 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     """
     out = check_folder(cfg.out, "out")
     check_folder(cfg.cache, "cache")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise NpsrError("device cuda was asked for, but no CUDA device is available: use device=cpu")
     rank, world = rank_and_world()
     if cfg.batch % world or (cfg.fine_resolution and cfg.fine_batch % world):
         raise NpsrError(f"batch {cfg.batch} (and fine_batch {cfg.fine_batch} with a fine_resolution) must be a "
@@ -645,7 +664,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
 def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[str], val_names: list[str],
          resume: bool, stop_at: int | None) -> Path:
     """The training loop of ``train``, once its checks have passed and it holds ``out``."""
-    model = FNO3d(cfg.model)
+    model = FNO3d(cfg.model).to(cfg.device)  # under torchrun, "cuda" is this rank's GPU (ranks: LOCAL_RANK)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start = 0
     if resume and (out / "ckpt.safetensors").exists():  # before the data, so that a bad checkpoint fails fast
@@ -684,7 +703,8 @@ def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[st
         _trim_log(out / "log.jsonl", start)
     log = open(out / "log.jsonl", "a") if writer else None
     loader = torch.utils.data.DataLoader(_Batches(train_recs, cfg, start, (rank, world), fine_recs, mesh_recs), batch_size=None,
-                                         num_workers=1, prefetch_factor=4)
+                                         num_workers=cfg.loader_workers, prefetch_factor=4 if cfg.loader_workers == 1 else 2,
+                                         pin_memory=cfg.device == "cuda")
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model)  # averages gradients over the processes
@@ -697,6 +717,8 @@ def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[st
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, step)
             torch.manual_seed(cfg.seed * 1_000_003 + step)  # dropout masks depend on the step only
+            x, occ = x.to(cfg.device, non_blocking=True), occ.to(cfg.device, non_blocking=True)  # on the cpu: no copy
+            sp, sn = (None, None) if sp is None else (sp.to(cfg.device), sn.to(cfg.device))
             pred = net(x)
             loss = _loss(pred, occ, cfg.surface_weight)
             if sp is not None:
