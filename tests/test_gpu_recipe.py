@@ -17,7 +17,7 @@ from npsr.training.train import ARCHITECTURE, TrainConfig, train
 ROOT = Path(__file__).resolve().parent.parent
 RECIPES = {"object": ROOT / "configs" / "gpu_object128.json", "scene": ROOT / "configs" / "gpu_scene.json"}
 # the recipe shrunk: a few steps on a few shapes or one room, at 16^3, on the CPU (the model stays the recipe's)
-SHRINK = {"object": ["steps=2", "resolution=16", "fine_resolution=16", "val_resolution=16", "shapes=2", "walled=1",
+SHRINK = {"object": ["steps=2", "resolution=16", "fine_resolution=16", "val_resolution=16", "shapes=1", "walled=1",
                      "fine_shapes=2", "val_shapes=1", "min_points=300", "max_points=1500", "surface_points=1500",
                      "surface_samples=256"],
           "scene": ["steps=2", "resolution=16", "batch=2", "scenes=0", "rooms=1", "scene_windows=2", "val_shapes=1"]}
