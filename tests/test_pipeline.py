@@ -20,17 +20,29 @@ def cloud(tmp_path_factory):
     return path
 
 
+@pytest.fixture(scope="module")
+def terrain(tmp_path_factory):
+    """An open patch of gentle hills, 1.2 x 1.2, normals up: a small scene for windows."""
+    g = np.stack(np.meshgrid(*[np.linspace(0.0, 1.2, 60)] * 2, indexing="ij"), -1).reshape(-1, 2)
+    z = 0.05 * np.sin(4 * g[:, 0]) * np.cos(3 * g[:, 1])
+    n = np.c_[-0.2 * np.cos(4 * g[:, 0]) * np.cos(3 * g[:, 1]), 0.15 * np.sin(4 * g[:, 0]) * np.sin(3 * g[:, 1]), np.ones(len(g))]
+    path = tmp_path_factory.mktemp("in") / "terrain.ply"
+    write_cloud_ply(np.c_[g, z], n / np.linalg.norm(n, axis=1, keepdims=True), path)
+    return path
+
+
 def test_npsr_exports_it():
     assert npsr.reconstruct_file is reconstruct_file and "reconstruct_file" in npsr.__all__
 
 
-@pytest.mark.parametrize("flags, kwargs", [
-    (["--resolution", "32"], dict(resolution=32)),
-    (["--method", "dpsr", "--resolution", "24", "--trim", "2", "--no-refine"], dict(method="dpsr", resolution=24, trim=2.0, refine=False)),
-    (["--method", "dpsr", "--voxel-size", "0.04", "--window", "16", "--overlap", "4"],
-     dict(method="dpsr", voxel_size=0.04, window=16, overlap=4)),
+@pytest.mark.parametrize("source, flags, kwargs", [
+    ("cloud", ["--resolution", "32"], dict(resolution=32)),
+    ("cloud", ["--method", "dpsr", "--resolution", "24", "--trim", "2", "--no-refine"], dict(method="dpsr", resolution=24, trim=2.0, refine=False)),
+    ("terrain", ["--method", "dpsr", "--voxel-size", "0.04", "--window", "24", "--overlap", "8", "--trim", "3"],
+     dict(method="dpsr", voxel_size=0.04, window=24, overlap=8, trim=3.0)),
 ], ids=["npsr", "dpsr-trim", "windows"])
-def test_the_api_writes_the_bytes_the_cli_writes(tmp_path, cloud, capsys, flags, kwargs):
+def test_the_api_writes_the_bytes_the_cli_writes(tmp_path, request, capsys, source, flags, kwargs):
+    cloud = request.getfixturevalue(source)
     assert main(["reconstruct", str(cloud), "-o", str(tmp_path / "cli.ply"), *flags]) == 0
     printed = capsys.readouterr().out
     mesh = reconstruct_file(cloud, tmp_path / "api.ply", **kwargs)
