@@ -54,3 +54,24 @@ def scan_scene(seed: int, size: float = SCENE_SIZE, positions: int = SCAN_POSITI
     rng = np.random.default_rng([seed, 1])
     points, sensors = spin_lidar(world, street_path(world, positions), rng)
     return world, points, sensors
+
+
+def scan_street_frame(seed: int, beams: int = 32, size: float = SCENE_SIZE):
+    """(world, (M, 3) points, (M, 3) sensor positions) of street ``seed`` seen in one turn of a
+    spinning LiDAR of ``beams`` beams (16, 32, 64 or 128: ``sensors.SPINNING``), metres; the
+    same pose for every sensor.
+
+    The sensor stands on the road, within 6 m of the block's middle along it and 1.5 m across,
+    1.7 to 2.0 m above the ground, its frame tilted by up to about 1.5 degrees (roll and pitch,
+    Gaussian, 0.7 degrees)."""
+    from npsr.synthetic.sensors import BEAMS, lidar_frame
+    from npsr.synthetic.worlds import city_block
+    if beams not in BEAMS:
+        raise ValueError(f"beams must be one of {sorted(BEAMS)}, got {beams}")
+    world = city_block(seed, size)
+    pose = np.random.default_rng([seed, 11])           # the same pose for every sensor
+    xy = np.array([pose.uniform(-6.0, 6.0), pose.uniform(-1.5, 1.5)])
+    position = np.r_[xy, world.ground(xy[None])[0] + pose.uniform(1.7, 2.0)]
+    tilt = tuple(np.clip(pose.normal(0.0, 0.7, 2), -1.5, 1.5))
+    points, sensors = lidar_frame(world, position, beams, np.random.default_rng([seed, 12, beams]), tilt=tilt)
+    return world, points, sensors
