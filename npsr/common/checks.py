@@ -175,11 +175,14 @@ def check_resolution(resolution, width: int, proj_hidden: int, in_channels: int,
         q = min(q + 16, r - 8)  # the cube root is exact up to round-off: step down to the largest that fits
         while q >= 8 and est(q) > have:
             q -= 8
-        way_out = (f"use {name} {q} or lower" if q >= 8 else "use fewer points" if points and est(0) > have
-                   else "free some memory")
+        share = POINT_BYTES * points / need  # the points' part of the need: the cause named first where it is the larger
+        lower = f"use {name} {q} or lower" if q >= 8 else ""
+        crowded = bool(points) and (share >= 0.5 or (not lower and est(0) > have))
+        way_out = "use fewer points" + (f", or {lower[4:]}" if lower else "") if crowded else lower or "free some memory"
         what = f"{name} {r}" + (f" with {points} points" if points else "")
-        raise NpsrError(f"{what} needs about {need / 2**30:.1f} GiB but the budget is {have / 2**30:.1f} GiB "
-                        f"({src}); {way_out}" + (", or `voxel_size` to reconstruct in windows" if suggest_windows else ""))
+        part = f" ({POINT_BYTES * points / 2**30:.1f} GiB of it for the points)" if points else ""
+        raise NpsrError(f"{what} needs about {need / 2**30:.1f} GiB{part} but the budget is {have / 2**30:.1f} GiB "
+                        f"({src}); {way_out}" + (", or `voxel_size` to reconstruct in windows" if suggest_windows and not crowded else ""))
     return r
 
 
@@ -202,3 +205,15 @@ def check_fields(obj, spec: dict[str, tuple], prefix: str = "") -> None:
         elif not isinstance(value, str) or (args[0] is not None and value not in args[0]):
             allowed = f"one of {', '.join(args[0])}" if args[0] is not None else "a string"
             raise NpsrError(f"{label} must be {allowed}, got {value!r}")
+
+
+def check_regular_file(path, what: str) -> None:
+    """Refuse a ``path`` that is missing ("<what> not found") or not a regular file (a folder, or a device,
+    FIFO or socket, such as a link to /dev/zero), each said as it is."""
+    from pathlib import Path
+    path = Path(path)
+    if not path.exists():
+        raise NpsrError(f"{what} not found: {path}" + (" (a broken symbolic link)" if path.is_symlink() else ""))
+    if not path.is_file():
+        kind = "a folder" if path.is_dir() else "a device, FIFO or socket"
+        raise NpsrError(f"{what} {path} is not a regular file ({kind}{', through a symbolic link' if path.is_symlink() else ''})")

@@ -1,6 +1,7 @@
 """What the format modules share: ``extension_of``, the lower-case extension that picks a path's format,
-and ``CloudFile``, what every cloud reader returns ((N, 3) float64 points, with normals, a sensor
-position and RGB colours where the file has them).
+``CloudFile``, what every cloud reader returns ((N, 3) float64 points, with normals, a sensor
+position and RGB colours where the file has them), and ``check_no_nul``, which refuses a text file
+holding NUL bytes (a sparse or binary file under a text format's name) before it is read.
 """
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from npsr.errors import NpsrError
 
 
 def extension_of(path: Path) -> str:
@@ -23,3 +26,56 @@ class CloudFile:
     normals: np.ndarray | None = None
     viewpoint: np.ndarray | None = None
     colors: np.ndarray | None = None  # (N, 3) uint8 RGB, from a PLY's red green blue
+
+
+NUL_SAMPLES = 16        # blocks of a text file looked at for NUL bytes
+NUL_BLOCK = 4096        # bytes a block
+
+
+UTF16_MARKS = (b"\xff\xfe", b"\xfe\xff")  # byte-order marks of UTF-16 text, whose every other byte is NUL
+
+
+def check_not_utf16(path: Path, head: bytes) -> None:
+    """Refuse text in UTF-16 (``head``: the file's first bytes), which a spreadsheet may save: its NUL bytes are not binary data."""
+    if head.startswith(UTF16_MARKS):
+        raise NpsrError(f"cannot read {path}: it is UTF-16 text; save it as UTF-8 or ASCII")
+
+
+def check_no_nul(path: Path, start: int = 0, what: str = "text") -> None:
+    """Refuse a file whose text, from byte ``start`` on, holds a NUL byte in the first, the last or one
+    of ``NUL_SAMPLES`` evenly spaced blocks: a sparse file (holes read as NULs) or binary data under a
+    text format's name, refused before it is parsed whole. Reads at most 18 blocks of ``NUL_BLOCK`` bytes."""
+    with open(path, "rb") as f:
+        check_not_utf16(path, f.read(2))
+        size = f.seek(0, 2)
+        span = max(size - start - NUL_BLOCK, 0)
+        for at in sorted({start + span * i // NUL_SAMPLES for i in range(NUL_SAMPLES + 1)} | {start}):
+            f.seek(at)
+            block = f.read(NUL_BLOCK)
+            nul = block.find(b"\0")
+            if nul >= 0:
+                raise NpsrError(f"cannot read {path}: a NUL byte at offset {at + nul} in its {what} "
+                                "(binary data or a sparse file, not text)")
+
+
+ROWS_CHUNK = 1 << 22     # bytes counted at a time by ``text_rows``
+
+
+def text_rows(path: Path, start: int) -> int:
+    """Lines holding something other than white space, from byte ``start`` to the end, counted
+    ``ROWS_CHUNK`` bytes at a time (an ascii PLY's or OFF's rows, to hold against its header)."""
+    rows, open_line = 0, False  # open_line: the line that runs into the next chunk has content
+    with open(path, "rb") as f:
+        f.seek(start)
+        while chunk := f.read(ROWS_CHUNK):
+            a = np.frombuffer(chunk, np.uint8)
+            content = np.cumsum((a != 10) & (a != 13) & (a != 32) & (a != 9), dtype=np.int64)
+            ends = np.flatnonzero(a == 10)
+            at = np.concatenate([[0], content[ends]])
+            full = np.diff(at) > 0
+            if len(full):
+                full[0] |= open_line
+            rows += int(full.sum())
+            tail = content[-1] - at[-1] > 0
+            open_line = bool(tail) or (open_line and not len(ends))
+    return rows + open_line

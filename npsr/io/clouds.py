@@ -18,6 +18,7 @@ from npsr.errors import NpsrError
 from npsr.common.atomic import write_atomic
 from npsr.common.defaults import MESH_SAMPLES
 from npsr.io.base import CloudFile, extension_of
+from npsr.io.headers import Claim, npy_header, off_normals, preflight
 from npsr.io.meshes import check_faces, load_mesh_like
 from npsr.io.pcd import read_pcd
 from npsr.io.text import TEXT_FORMATS, read_text_cloud
@@ -106,39 +107,60 @@ def _scene_geometry(scene, name: str):
     return trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
 
 
-def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """Points and normals of what trimesh read: a cloud's vertices, or ``samples`` area-weighted
-    samples of a mesh's faces with their face normals (inverted closed bodies repaired)."""
+def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool,
+                   max_memory: float | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points and normals of what trimesh read: a cloud's vertices (with a PLY's, an OBJ's or a
+    NOFF's vertex normals), or ``samples`` area-weighted samples of a mesh's faces with their face
+    normals (inverted closed bodies repaired)."""
     import trimesh
     if isinstance(geom, trimesh.Scene):
         geom = _scene_geometry(geom, str(path))
     if isinstance(geom, trimesh.Trimesh):
         check_faces(geom, str(path))
+        _check_mesh_vertices(geom, str(path))
     if isinstance(geom, trimesh.Trimesh) and len(geom.faces) and geom.area > 0:
-        return mesh_cloud(geom, samples, fix_orientation, str(path))
+        if extension_of(path) == ".off":
+            off_normals(path)  # a NOFF's vertex lines hold its normals: refused where they do not
+        return mesh_cloud(geom, samples, fix_orientation, str(path), max_memory)
     if isinstance(geom, (trimesh.PointCloud, trimesh.Trimesh)):
         pts = np.asarray(geom.vertices, dtype=np.float64)
         nrm = _ply_normals(geom)
         if nrm is None and extension_of(path) == ".obj":
             nrm = _obj_normals(path, len(pts))
+        if nrm is None and extension_of(path) == ".off":
+            nrm = off_normals(path)
         return pts, nrm
     raise NpsrError(f"{path} holds no points")
 
 
+def _check_mesh_vertices(mesh: trimesh.Trimesh, name: str) -> None:
+    """A mesh (faces) with a NaN or infinite vertex is an NpsrError that says how many and which."""
+    v = np.asarray(mesh.vertices)
+    if len(mesh.faces) and not np.isfinite(v).all():
+        bad = np.flatnonzero(~np.isfinite(v).all(axis=1))
+        raise NpsrError(f"{name} is a mesh with {len(bad)} NaN or infinite vertices (vertex {bad[0]}: "
+                        f"{' '.join(f'{x:g}' for x in v[bad[0]])}); fix or remove them")
+
+
 def mesh_cloud(mesh: trimesh.Trimesh, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
-               name: str = "the mesh") -> tuple[np.ndarray, np.ndarray]:
+               name: str = "the mesh", max_memory: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """A mesh as an oriented cloud: ((samples, 3) points, (samples, 3) face normals), float64.
 
     Bodies whose faces are wound inconsistently are made consistent, and closed bodies wound
-    inside-out are inverted, first, each with a warning, unless ``fix_orientation`` is False. Face indices out of range are an NpsrError.
+    inside-out are inverted, first, each with a warning, unless ``fix_orientation`` is False. Face
+    indices out of range, NaN vertices and samples whose points (``checks.POINT_BYTES`` each) would
+    not fit in the memory budget (``max_memory`` GiB, ``checks.memory_budget``) are an NpsrError.
     """
+    from npsr.common.checks import POINT_BYTES, check_count, check_memory
     from npsr.normals.orientation import fix_inverted_bodies
     from npsr.synthetic.sampling import sample_mesh_input
     if samples < 1:
         raise NpsrError(f"mesh samples must be at least 1, got {samples}")
+    check_count("`samples`", samples, 1)
     check_faces(mesh, name)
-    if not np.isfinite(np.asarray(mesh.vertices)).all():
-        raise NpsrError(f"{name} has vertices with NaN or inf")
+    _check_mesh_vertices(mesh, name)
+    check_memory(POINT_BYTES * samples, f"drawing {samples} samples from {name}", max_memory,
+                 "draw fewer (`samples`), or set a larger `max_memory` if the memory is there")
     if fix_orientation:
         mesh, flipped, total, mixed = fix_inverted_bodies(mesh)
         if mixed:
@@ -199,24 +221,28 @@ def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientati
     is refused before anything is allocated.
     """
     path = Path(path)
-    check_input(path)
+    head = check_input(path)
     ext = extension_of(path)
+    _check_claim(path, head.points, max_memory, head.held)
     claim = lambda count: _check_claim(path, count, max_memory)
-    if ext == ".pcd":
-        c = read_pcd(path, claim)
-    elif ext == ".bin":
-        claim(path.stat().st_size // 16)
-        c = _read_kitti(path)
-    elif ext in (".las", ".laz"):
-        c = _read_las(path, claim)
-    elif ext == ".npz":
-        c = _read_npz(path, claim)
-    else:
-        if ext == ".npy":
-            claim(_npy_rows(path))
-        elif ext == ".ply":
-            claim(_ply_vertex_count(path))
-        c = _read_plain(path, ext, samples, fix_orientation)
+    try:
+        if ext == ".pcd":
+            c = read_pcd(path)
+        elif ext == ".bin":
+            c = _read_kitti(path)
+        elif ext in (".las", ".laz"):
+            c = _read_las(path, head.points)
+        elif ext == ".npz":
+            c = _read_npz(path, claim)
+        elif ext in TEXT_FORMATS:
+            size = path.stat().st_size
+            c = read_text_cloud(path, lambda lines: _check_claim(path, lines, max_memory, size,
+                                                                 f"{path} has at least {lines} lines, so up to as many points, which"))
+        else:
+            c = _read_plain(path, ext, samples, fix_orientation, max_memory)
+    except MemoryError:
+        raise NpsrError(f"out of memory reading {path} ({path.stat().st_size / 2**20:.1f} MiB): use a smaller file, "
+                        "or free some memory") from None
     p, n = c.points, c.normals
     if p.ndim != 2 or p.shape[1] != 3 or (n is not None and n.shape != p.shape):
         raise NpsrError(f"cannot read {path}: malformed file (points {p.shape}, normals {None if n is None else n.shape})")
@@ -228,62 +254,32 @@ def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientati
     return c
 
 
-def _check_claim(path: Path, count: int, budget: float | None) -> None:
-    """Refuse a file whose header claims more points than the memory budget holds."""
+def _check_claim(path: Path, count: int, budget: float | None, held: int = 0, what: str | None = None) -> None:
+    """Refuse a file whose ``count`` points (``checks.POINT_BYTES`` each), with the ``held`` bytes its
+    reader holds, would not fit in the memory budget; ``what`` names the cause."""
     from npsr.common.checks import POINT_BYTES, check_memory
-    check_memory(POINT_BYTES * count, f"{path} claims {count} points, which", budget,
+    if what is None:
+        what = f"{path} claims {count} points, which" if count else f"reading {path} ({path.stat().st_size / 2**20:.1f} MiB)"
+    check_memory(POINT_BYTES * count + held, what, budget,
                  "use a smaller cloud, or a larger `max_memory` if the memory is there")
 
 
-def _npy_header(f) -> tuple[tuple[int, ...], np.dtype]:
-    """(shape, dtype) from the header of an open .npy stream, reading nothing else; ValueError if malformed."""
-    fmt = np.lib.format
-    version = fmt.read_magic(f)
-    read = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(version)
-    if read is None:
-        raise ValueError(f"unsupported .npy version {version}")
-    shape, _, dtype = read(f)
-    return shape, dtype
-
-
-def _npy_rows(path: Path) -> int:
-    """Rows an .npy file's header claims (0 where the header cannot be read: ``np.load`` reports it)."""
-    try:
-        with open(path, "rb") as f:
-            shape, _ = _npy_header(f)
-    except (ValueError, OSError, EOFError):
-        return 0
-    return int(shape[0]) if shape else 0
-
-
-def _ply_vertex_count(path: Path) -> int:
-    """Vertices a PLY header claims (0 where the header cannot be read: the reader reports it)."""
-    with open(path, "rb") as f:
-        head = f.read(1 << 16)
-    for line in head.split(b"end_header")[0].splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[0] == b"element" and parts[1] == b"vertex" and parts[2].isdigit():
-            return int(parts[2])
-    return 0
-
-
-def check_input(path: str | Path) -> None:
-    """Refuse (NpsrError) an input that is missing, not a file, of an unknown format or empty."""
+def check_input(path: str | Path) -> Claim:
+    """Refuse (NpsrError) an input that is missing, not a regular file, of an unknown format, empty, or
+    whose header claims what its size cannot hold (``headers.preflight``, which reads only headers);
+    returns what the header claims."""
+    from npsr.common.checks import check_regular_file
     path = Path(path)
-    if not path.exists():
-        raise NpsrError(f"input file not found: {path}")
-    if not path.is_file():
-        raise NpsrError(f"input is not a file: {path}")
+    check_regular_file(path, "input file")
     ext = extension_of(path)
     if ext not in CLOUD_FORMATS:
         raise NpsrError(f"unknown input format {ext or '(none)'!r} for {path}; expected one of {', '.join(CLOUD_FORMATS)}")
     if path.stat().st_size == 0:
         raise NpsrError(f"input file is empty: {path}")
+    return preflight(path)
 
 
-def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> CloudFile:
-    if ext in TEXT_FORMATS:
-        return read_text_cloud(path)
+def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool, max_memory: float | None = None) -> CloudFile:
     if ext == ".npy":
         try:
             a = np.load(path, allow_pickle=False)
@@ -298,7 +294,7 @@ def _read_plain(path: Path, ext: str, samples: int, fix_orientation: bool) -> Cl
             return CloudFile(a.astype(np.float64))
         return CloudFile(a[:, :3].astype(np.float64), a[:, 3:6].astype(np.float64))
     geom = load_mesh_like(path)
-    p, n = _from_geometry(geom, path, samples, fix_orientation)
+    p, n = _from_geometry(geom, path, samples, fix_orientation, max_memory)
     return CloudFile(p, n, colors=_ply_colors(geom, len(p)) if ext == ".ply" else None)
 
 
@@ -321,7 +317,7 @@ def _read_npz(path: Path, claim=lambda count: None) -> CloudFile:
             for key in NPZ_ARRAYS:
                 if key in names:
                     with zf.open(names[key]) as f:
-                        shape, dtype = _npy_header(f)
+                        shape, dtype = npy_header(f)
                         head = f.tell()
                     claimed = head + int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
                     if claimed > names[key].file_size:
@@ -338,10 +334,7 @@ def _read_npz(path: Path, claim=lambda count: None) -> CloudFile:
 
 
 def _read_kitti(path: Path) -> CloudFile:
-    size = path.stat().st_size
-    if size % 16:
-        raise NpsrError(f"cannot read {path}: a KITTI .bin holds float32 x y z intensity (16 bytes a point), "
-                        f"but the file has {size} bytes")
+    """A KITTI Velodyne scan (its size, 16 bytes a point, checked by ``headers.preflight``)."""
     a = np.fromfile(path, dtype="<f4").reshape(-1, 4)
     p = a[:, :3].astype(np.float64)
     return CloudFile(p[np.isfinite(p).all(axis=1)], None, np.zeros(3))
@@ -352,22 +345,19 @@ LAS_SENSOR = ("sensor_x", "sensor_y", "sensor_z")  # extra dimensions: the posit
 LAS_CHUNK = 1 << 20  # points read at a time
 
 
-def _read_las(path: Path, claim=lambda count: None) -> CloudFile:
-    """A LAS / LAZ file; the point count of its header is checked (``claim``) before the points are read.
-    Extra dimensions named as in ``LAS_NORMALS`` are read as normals, and ``LAS_SENSOR`` as the
-    sensor position of each point (what ``write_las`` writes)."""
+def _read_las(path: Path, count: int) -> CloudFile:
+    """A LAS / LAZ file of ``count`` points, the count its header claims (checked against its size and
+    the memory budget by ``headers.preflight`` and ``read_cloud_file``). Extra dimensions named as in
+    ``LAS_NORMALS`` are read as normals, and ``LAS_SENSOR`` as the sensor position of each point (what
+    ``write_las`` writes)."""
     try:
         import laspy
     except ImportError:
         raise NpsrError(f"reading {path.suffix} needs laspy: pip install 'npsr[las]'") from None
-    try:
-        with laspy.open(str(path)) as f:
-            count = int(f.header.point_count)
-    except Exception as e:  # laspy raises its own and lazrs errors
-        raise NpsrError(f"cannot read {path}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'malformed'}") from None
-    claim(count)
     try:  # chunk by chunk into the final arrays: memory holds the (N, 3) arrays and one chunk
         with laspy.open(str(path)) as f:
+            if int(f.header.point_count) != count:
+                raise ValueError(f"laspy reads {f.header.point_count} points where the header says {count}")
             names = set(f.header.point_format.extra_dimension_names)
             found = [dims for dims in (next((d for d in LAS_NORMALS if set(d) <= names), None), LAS_SENSOR)
                      if dims is not None and set(dims) <= names]

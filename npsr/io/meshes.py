@@ -15,6 +15,7 @@ import numpy as np
 
 from npsr.errors import NpsrError
 from npsr.common.atomic import check_writable, write_atomic
+from npsr.common.checks import check_regular_file
 from npsr.io.base import extension_of
 
 if TYPE_CHECKING:
@@ -52,8 +53,7 @@ def read_mesh(path: str | Path) -> trimesh.Trimesh:
     """Read a triangle mesh (any format trimesh reads), as one Trimesh."""
     import trimesh
     path = Path(path)
-    if not path.is_file():
-        raise NpsrError(f"mesh file not found: {path}")
+    check_regular_file(path, "mesh file")
     geom = load_mesh_like(path)
     if isinstance(geom, trimesh.Scene):
         parts = [g for g in geom.dump() if isinstance(g, trimesh.Trimesh)]

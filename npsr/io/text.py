@@ -14,8 +14,15 @@
   normals (of any length) unless they are colours: values in [0, 1] or [0, 255] that are not
   unit vectors. Of more, the normals are the three consecutive columns after x y z that hold
   unit vectors, and the colours are the last three other columns where they hold such values;
-  a warning says where neither is found. So ``x y z nx ny nz``, ``x y z r g b`` (Open3D's
-  .xyzrgb) and ``x y z i r g b`` (Leica PTS) all read as they were meant.
+  a warning says where neither is found. So ``x y z nx ny nz``, ``x y z r g b`` and ``x y z i r g b``
+  (Leica PTS) all read as they were meant;
+- but Open3D's ``.xyzn`` and ``.xyzrgb`` say what their six columns are: x y z and normals, or x y z
+  and colours (in [0, 1] or [0, 255]), whatever the values; another count of columns is refused;
+- a column named twice is refused.
+
+Before anything is parsed the file is scanned (``scan_lines``, in chunks): a NUL byte (binary data,
+a sparse file) or a line over ``LINE_BYTES`` is refused, and the count of lines is checked against
+the memory budget as it grows.
 """
 from __future__ import annotations
 
@@ -25,10 +32,13 @@ from pathlib import Path
 import numpy as np
 
 from npsr.errors import NpsrError
-from npsr.io.base import CloudFile
+from npsr.io.base import CloudFile, check_not_utf16
 
 TEXT_FORMATS = (".xyz", ".xyzn", ".xyzrgb", ".pts", ".txt", ".csv", ".asc")
 SNIFF_LINES = 64
+LINE_BYTES = 1 << 16     # the longest line of a text cloud
+SCAN_CHUNK = 1 << 24     # bytes scanned at a time
+FIXED_COLUMNS = {".xyzn": ("normals", "nx ny nz"), ".xyzrgb": ("colors", "r g b")}  # Open3D's: x y z and these
 COLUMN_NAMES = {
     "points": (("x", "y", "z"),),
     "normals": (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"), ("normalx", "normaly", "normalz")),
@@ -108,9 +118,39 @@ def _as_colors(block: np.ndarray) -> np.ndarray | None:
     return np.clip(np.round(block * scale), 0, 255).astype(np.uint8)
 
 
+def scan_lines(path: Path, claim=lambda lines: None) -> int:
+    """The lines of a text file, counted ``SCAN_CHUNK`` bytes at a time (holding no more): a NUL byte,
+    or a line over ``LINE_BYTES``, is an NpsrError; ``claim(lines so far)`` is called after each chunk."""
+    lines = run = offset = 0  # run: bytes since the last line end
+    with open(path, "rb") as f:
+        check_not_utf16(path, f.read(2))
+        f.seek(0)
+        while chunk := f.read(SCAN_CHUNK):
+            nul = chunk.find(b"\0")
+            if nul >= 0:
+                raise NpsrError(f"cannot read {path}: a NUL byte at offset {offset + nul} (binary data or a sparse file, "
+                                "not a text cloud)")
+            ends = np.flatnonzero(np.frombuffer(chunk, np.uint8) == 10)
+            if len(ends):
+                longest = max(run + int(ends[0]), int(np.diff(ends).max()) - 1 if len(ends) > 1 else 0)
+                run = len(chunk) - int(ends[-1]) - 1
+            else:
+                longest, run = 0, run + len(chunk)
+            if max(longest, run) > LINE_BYTES:
+                raise NpsrError(f"cannot read {path}: a line after line {lines + 1} is over {LINE_BYTES} bytes long "
+                                "(a text cloud has one point a line)")
+            lines += len(ends)
+            offset += len(chunk)
+            claim(lines)
+    return lines + (run > 0)
+
+
 def _by_names(path: Path, a: np.ndarray, names: list[str]) -> CloudFile:
     if len(names) != a.shape[1]:
         raise NpsrError(f"{path} names {len(names)} columns but its rows have {a.shape[1]}")
+    twice = next((k for i, k in enumerate(names) if k and k in names[:i]), None)
+    if twice is not None:
+        raise NpsrError(f"{path}: its header line names the column {twice!r} twice ({' '.join(names)})")
 
     def find(kind):
         for keys in COLUMN_NAMES[kind]:
@@ -140,9 +180,26 @@ def _by_position(path: Path, a: np.ndarray) -> CloudFile:
     return CloudFile(a[:, :3], None if normal_at is None else a[:, normal_at:normal_at + 3], colors=colors)
 
 
-def read_text_cloud(path: str | Path) -> CloudFile:
-    """Read a text cloud by the rules of this module's docstring."""
+def _by_extension(path: Path, a: np.ndarray, ext: str) -> CloudFile:
+    """x y z and the three columns that ``FIXED_COLUMNS`` says an ``.xyzn`` or ``.xyzrgb`` file holds."""
+    kind, names = FIXED_COLUMNS[ext]
+    if a.shape[1] != 6:
+        raise NpsrError(f"{path}: a {ext} file holds 6 numbers a line (x y z {names}), this one {a.shape[1]}; "
+                        "name the columns in a first line (such as 'x y z nx ny nz'), or rename it .txt")
+    if kind == "normals":
+        return CloudFile(a[:, :3], a[:, 3:])
+    colors = _as_colors(a[:, 3:])
+    if colors is None:
+        raise NpsrError(f"{path}: the r g b columns of a {ext} file hold colours in [0, 1] or [0, 255], these hold "
+                        f"{a[:, 3:].min():g} to {a[:, 3:].max():g}; for normals rename it .xyzn")
+    return CloudFile(a[:, :3], colors=colors)
+
+
+def read_text_cloud(path: str | Path, claim=lambda lines: None) -> CloudFile:
+    """Read a text cloud by the rules of this module's docstring; ``claim(lines)`` may refuse the
+    count of lines (a bound on the points) before they are parsed."""
     path = Path(path)
+    scan_lines(path, claim)
     sep, skip, names, count = _layout(path)
     try:
         with warnings.catch_warnings():
@@ -158,4 +215,7 @@ def read_text_cloud(path: str | Path) -> CloudFile:
         raise NpsrError(f"{path} starts with the point count {count} but holds {len(a)} points")
     if a.shape[1] < 3:
         raise NpsrError(f"{path} has {a.shape[1]} columns: need x y z (and nx ny nz for normals)")
-    return _by_names(path, a, names) if names is not None else _by_position(path, a)
+    if names is not None:
+        return _by_names(path, a, names)
+    ext = path.suffix.lower()
+    return _by_extension(path, a, ext) if ext in FIXED_COLUMNS else _by_position(path, a)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from npsr.errors import NpsrError
+from npsr.common.checks import check_regular_file
 from npsr.io.base import extension_of
 
 
@@ -22,8 +23,7 @@ def read_voxels(path: str | Path) -> list[np.ndarray]:
     first array (``X_train`` in ModelNet10 dumps), a single grid or a stack of grids.
     """
     path = Path(path)
-    if not path.is_file():
-        raise NpsrError(f"voxel file not found: {path}")
+    check_regular_file(path, "voxel file")
     ext = extension_of(path)
     try:
         if ext == ".binvox":

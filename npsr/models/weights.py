@@ -15,6 +15,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file
 
 from npsr.errors import NpsrError
+from npsr.common.checks import check_regular_file
 from npsr.common.tensorfile import atomic_save_file
 from npsr.models.fno import FNO3d, FNOConfig
 
@@ -58,8 +59,7 @@ def read_config(path: str | Path | None = None) -> FNOConfig:
     """
     from safetensors import safe_open
     path = Path(path) if path is not None else default_weights_path()
-    if not path.is_file():
-        raise NpsrError(f"weights file not found: {path}")
+    check_regular_file(path, "weights file")
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = dict(f.metadata() or {})

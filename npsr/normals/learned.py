@@ -129,8 +129,8 @@ def _load(path: Path) -> PatchNet:
     from safetensors import SafetensorError
     from safetensors.torch import load_file
     from npsr.common.tensorfile import read_metadata
-    if not path.is_file():
-        raise NpsrError(f"normal model file not found: {path}")
+    from npsr.common.checks import check_regular_file
+    check_regular_file(path, "normal model file")
     try:
         meta = read_metadata(path)
         tensors = load_file(str(path))
