@@ -331,6 +331,30 @@ def _mesh_bad_vertex(ext, value):
     return build
 
 
+def _compressed_claim(d: Path):
+    n = 10 ** 8  # 1.2 GB of points in 14 MB of LZF-looking bytes
+    body = struct.pack("<II", 12 * n // 80, 12 * n) + np.random.default_rng(0).bytes(12 * n // 80)
+    (d / "lzf.pcd").write_bytes(_pcd("x y z", n, 1, n, "binary_compressed") + body)
+    return _run(d / "lzf.pcd", "--estimate-normals")
+
+
+def _folder_named(d: Path):
+    (d / "cloud.ply").mkdir()
+    return _run(d / "cloud.ply")
+
+
+def _degenerate_faces(d: Path):
+    (d / "flat.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\n" + "f 1 2 3\n" * 50)
+    return _run(d / "flat.obj")
+
+
+def _weights_a_cloud(d: Path):
+    p, n = _sphere()
+    np.savez(d / "c.npz", points=p, normals=n)
+    (d / "w.safetensors").write_bytes(_ply_head(500) + _oriented().tobytes())
+    return ["reconstruct", str(d / "c.npz"), "-o", str(d / "out.ply"), "--weights", str(d / "w.safetensors")]
+
+
 H = "header lies"
 A = "ambiguous"
 M = "memory"
@@ -368,6 +392,10 @@ CASES = [
                                                       b"property float x\nend_header\n0 0 0\n1 0 0\n0 1 0\n1\n2\n3\n")),
     (H, "ply-property-before-element", _ply_raw("before", b"ply\nformat ascii 1.0\nproperty float x\nelement vertex 1\n"
                                                           b"end_header\n0\n")),
+    (H, "ply-vertex-x-a-list", _ply_raw("xlist", b"ply\nformat ascii 1.0\nelement vertex 3\nproperty list uchar float x\n"
+                                                  b"property float y\nproperty float z\nend_header\n1 0 0 0\n1 1 0 0\n1 0 1 0\n")),
+    (H, "ply-cr-line-ends", _ply_raw("cr", _ply_head(3, "ascii").replace(b"\n", b"\r") + b"0 0 0 0 0 1\r1 0 0 0 0 1\r0 1 0 0 0 1\r")),
+    (H, "pcd-compressed-1e8-points", _compressed_claim),
     # OFF, STL, GLB
     (H, "off-face-count-1e9", _text_case("faces.off", _off(nf=10 ** 9))),
     (H, "off-negative-count", _text_case("neg.off", "OFF\n-3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")),
@@ -401,6 +429,10 @@ CASES = [
     (A, "pts-count-lies", _cloud_text("lie.pts", lambda p, n: np.hstack([p, n]), "1000\n")),
     (A, "xyz-utf16", _utf16),
     (A, "xyzn-zero-normals", _cloud_text("zero.xyzn", lambda p, n: np.hstack([p, 0 * n]))),
+    (A, "csv-decimal-commas", _text_case("dec.csv", "".join(";".join(f"{v:.3f}".replace(".", ",") for v in r) + "\n"
+                                                            for r in np.hstack(_sphere())))),
+    (A, "txt-a-nan-row", _cloud_text("nanrow.txt", lambda p, n: np.vstack([np.hstack([p, n])[:5], np.full((1, 6), np.nan),
+                                                                               np.hstack([p, n])[5:]]))),
     # memory before work
     (M, "sparse-npz", _sparse_case("s.npz", b"PK\x03\x04")),
     (M, "sparse-laz", _sparse_case("s.laz", b"LASF")),
@@ -425,6 +457,9 @@ CASES = [
     (G, "obj-mesh-nan-vertex", _mesh_bad_vertex("obj", np.nan)),
     (G, "stl-mesh-nan-vertex", _mesh_bad_vertex("stl", np.nan)),
     (G, "noff-3-numbers-a-vertex", _text_case("n3.off", _off(keyword="NOFF"))),
+    (G, "input-a-folder-named-ply", _folder_named),
+    (G, "obj-faces-of-zero-area", _degenerate_faces),
+    (G, "weights-a-ply-cloud", _weights_a_cloud),
 ]
 
 

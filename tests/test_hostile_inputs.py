@@ -270,6 +270,26 @@ def test_a_mesh_with_a_nan_vertex_says_so(tmp_path, capsys, ext):
     _refused(capsys, _cli(tmp_path / f"nan.{ext}", tmp_path), ["1 NaN or infinite vertices", "vertex 5"])
 
 
+def test_a_mesh_of_zero_area_faces_says_so(tmp_path, capsys):
+    (tmp_path / "flat.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\n" + "f 1 2 3\n" * 20)  # "no normals" before
+    _refused(capsys, _cli(tmp_path / "flat.obj", tmp_path), "20 faces all have zero area")
+
+
+def test_a_nan_row_of_a_text_cloud_is_named_not_taken_for_colours(tmp_path, capsys):
+    p, n = sphere_cloud(100)
+    a = np.hstack([p, n])
+    a[7, 4] = np.nan
+    np.savetxt(tmp_path / "c.xyz", a)  # "no normals" before: the NaN made the normals look like colours
+    _refused(capsys, _cli(tmp_path / "c.xyz", tmp_path), "normals contain NaN or inf (1 points)")
+
+
+def test_a_text_cloud_after_100_comment_lines_is_read(tmp_path):
+    p, n = sphere_cloud(100)
+    np.savetxt(tmp_path / "c.txt", np.hstack([p, n]), header="\n".join(["made by hand"] * 100))  # "holds no points" before
+    c = read_cloud_file(tmp_path / "c.txt")
+    assert np.allclose(c.points, p) and np.allclose(c.normals, n)
+
+
 def test_a_weights_or_input_link_to_dev_zero_is_not_a_regular_file(tmp_path, capsys):
     os.symlink("/dev/zero", tmp_path / "w.safetensors")
     os.symlink("/dev/zero", tmp_path / "zero.ply")

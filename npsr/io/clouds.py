@@ -125,6 +125,8 @@ def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool,
     if isinstance(geom, (trimesh.PointCloud, trimesh.Trimesh)):
         pts = np.asarray(geom.vertices, dtype=np.float64)
         nrm = _ply_normals(geom)
+        if nrm is None and isinstance(geom, trimesh.Trimesh) and len(geom.faces):
+            raise NpsrError(f"{path} is a mesh whose {len(geom.faces)} faces all have zero area: there is no surface to sample")
         if nrm is None and extension_of(path) == ".obj":
             nrm = _obj_normals(path, len(pts))
         if nrm is None and extension_of(path) == ".off":

@@ -99,6 +99,8 @@ def ply_header(path: Path) -> tuple[str, list[tuple[str, int, list[tuple[str, st
     with open(path, "rb") as f:
         head = f.read(HEADER_BYTES)
     end = re.search(rb"(^|\n)end_header[ \t\r]*(\n|$)", head)
+    if head.startswith(b"ply\r") and b"\n" not in head[:64]:
+        raise NpsrError(f"cannot read {path}: its PLY header's lines end in CR alone (old Mac OS); convert them to LF")
     if not head.startswith(b"ply") or end is None:
         raise NpsrError(f"cannot read {path}: not a PLY file (no 'ply' ... 'end_header' in its first "
                         f"{min(len(head), HEADER_BYTES)} bytes)")
@@ -119,6 +121,10 @@ def ply_header(path: Path) -> tuple[str, list[tuple[str, int, list[tuple[str, st
             raise NpsrError(f"cannot read {path}: bad PLY header line {line.strip()[:80]!r}")
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise NpsrError(f"cannot read {path}: unknown PLY format {fmt!r}")
+    for name, _, props in elements:  # trimesh reads a list where a coordinate belongs as no coordinate at all
+        listed = [k for k, c, _ in props if c and name == "vertex" and k in ("x", "y", "z", "nx", "ny", "nz")]
+        if listed:
+            raise NpsrError(f"cannot read {path}: its PLY vertex property {listed[0]!r} is a list; a coordinate is one number")
     kinds = [e[0] for e in elements]
     twice = next((k for i, k in enumerate(kinds) if k in kinds[:i]), None)
     if twice is not None:

@@ -35,7 +35,6 @@ from npsr.errors import NpsrError
 from npsr.io.base import CloudFile, check_not_utf16
 
 TEXT_FORMATS = (".xyz", ".xyzn", ".xyzrgb", ".pts", ".txt", ".csv", ".asc")
-SNIFF_LINES = 64
 LINE_BYTES = 1 << 16     # the longest line of a text cloud
 SCAN_CHUNK = 1 << 24     # bytes scanned at a time
 FIXED_COLUMNS = {".xyzn": ("normals", "nx ny nz"), ".xyzrgb": ("colors", "r g b")}  # Open3D's: x y z and these
@@ -71,11 +70,15 @@ def _layout(path: Path) -> tuple[str | None, int, list[str] | None, int | None]:
     """(separator, lines to skip, column names or None, the point count line's value or None)."""
     try:
         with open(path, encoding="utf-8-sig") as f:  # -sig: a byte-order mark (spreadsheet CSV) is dropped
-            head = [line for _, line in zip(range(SNIFF_LINES), f)]
+            return _sniff(path, f)
     except UnicodeDecodeError:
         raise NpsrError(f"cannot read {path}: it is not a text file of numbers") from None
+
+
+def _sniff(path: Path, lines) -> tuple[str | None, int, list[str] | None, int | None]:
+    """``_layout`` of the open text ``lines``: read up to the first line of data, past any comments."""
     names, count, skip, data = None, None, 0, None
-    for i, raw in enumerate(head):
+    for i, raw in enumerate(lines):
         line = raw.strip()
         if not line:
             continue
@@ -112,7 +115,7 @@ def _unit(block: np.ndarray) -> float:
 
 
 def _as_colors(block: np.ndarray) -> np.ndarray | None:
-    if block.min() < 0 or block.max() > 255:
+    if not np.isfinite(block).all() or block.min() < 0 or block.max() > 255:
         return None
     scale = 255.0 if block.max() <= 1 else 1.0
     return np.clip(np.round(block * scale), 0, 255).astype(np.uint8)
@@ -166,11 +169,15 @@ def _by_names(path: Path, a: np.ndarray, names: list[str]) -> CloudFile:
 
 
 def _by_position(path: Path, a: np.ndarray) -> CloudFile:
+    """Columns by their values (the module's rules), judged on the rows of finite numbers: a NaN row
+    is then reported where it lies (points or normals), not taken for a sign of colours."""
     cols = a.shape[1]
+    finite = a[np.isfinite(a).all(axis=1)]
+    finite = finite if len(finite) else a
     if cols == 6:  # x y z and normals of any length, unless the three are colours
-        colors = _as_colors(a[:, 3:]) if _unit(a[:, 3:]) == np.inf else None
+        colors = _as_colors(a[:, 3:]) if _unit(finite[:, 3:]) == np.inf else None
         return CloudFile(a[:, :3], None if colors is not None else a[:, 3:], colors=colors)
-    fits = {s: _unit(a[:, s:s + 3]) for s in range(3, cols - 2)}
+    fits = {s: _unit(finite[:, s:s + 3]) for s in range(3, cols - 2)}
     normal_at = min(fits, key=fits.get) if fits and min(fits.values()) < np.inf else None
     rest = [c for c in range(3, cols) if normal_at is None or not normal_at <= c < normal_at + 3]
     colors = _as_colors(a[:, rest[-3:]]) if len(rest) >= 3 else None
