@@ -33,7 +33,7 @@ def _reconstruct(a: argparse.Namespace) -> int:
                             threshold=a.threshold, denoise=a.denoise, estimate_normals=a.estimate_normals,
                             viewpoint=a.viewpoint, k=a.k, orient=a.orient, estimator=a.estimator, samples=a.samples,
                             fix_orientation=not a.keep_orientation, refine=not a.no_refine, trim=a.trim,
-                            threads=a.threads, max_memory=a.max_memory, progress=a.progress)
+                            closed=a.closed, threads=a.threads, max_memory=a.max_memory, progress=a.progress)
     if mesh is None:  # a rank other than 0 under torchrun: rank 0 merges the windows and writes
         return 0
     run = mesh.metadata["npsr"]
@@ -240,7 +240,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--window", type=int, help=f"voxels per window edge with --voxel-size (default {WINDOW})")
     r.add_argument("--overlap", type=int, help=f"voxels shared by neighbouring windows with --voxel-size (default {OVERLAP})")
     r.add_argument("--trim", type=float, metavar="VOXELS",
-                   help="drop faces farther than this many voxels from every point (an open mesh of the scanned surfaces)")
+                   help="drop faces farther than this many voxels from every point (an open mesh of the scanned surfaces); "
+                        "by default a scene with known sensors (--viewpoint, the file's) is cut by the free space of its "
+                        "rays, and an open cloud on one grid is trimmed at 3 voxels")
+    r.add_argument("--closed", action="store_true",
+                   help="keep the closed (watertight) mesh: no cut by free space, no trim of an open cloud")
     r.add_argument("--threads", type=_thread_count, default="auto",
                    help="CPU threads (default auto: the cores no other running task holds now, at most torch's count)")
     r.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
@@ -319,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # the API's parameters that library messages name in backquotes, and the flags that set them
-FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overlap", "trim": "--trim",
+FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overlap", "trim": "--trim", "closed": "--closed",
          "trim=3": "--trim 3",
          "resolution": "--resolution", "max_memory": "--max-memory", "estimate_normals": "--estimate-normals",
          "orient": "--orient", "estimator": "--estimator",

@@ -76,7 +76,7 @@ def _check_types(o: dict) -> None:
         raise NpsrError(f"`device` must be cpu or cuda, got {o['device']!r}")
     if not (isinstance(o["progress"], bool) or o["progress"] in PROGRESS):
         raise NpsrError(f"`progress` must be True, False, or one of {', '.join(PROGRESS)}, got {o['progress']!r}")
-    for name in ("estimate_normals", "fix_orientation", "refine"):
+    for name in ("estimate_normals", "fix_orientation", "refine", "closed"):
         if not isinstance(o[name], bool):
             raise NpsrError(f"`{name}` must be True or False, got {o[name]!r}")
 
@@ -115,6 +115,8 @@ def check_options(o: dict) -> dict:
     o["viewpoint"] = parse_viewpoint(o["viewpoint"])
     if o["trim"] is not None:
         check_number("`trim`", o["trim"], 0.0, low_open=True)
+        if o["closed"]:
+            raise NpsrError("`closed` keeps the closed mesh and `trim` opens it: drop one")
     if o["weights"] and o["method"] != "npsr":
         raise NpsrError(f"`weights` are npsr's: `method` {o['method']} has none, so drop `weights`")
     if o["model"] and (o["weights"] or o["method"] != "npsr"):
@@ -148,6 +150,16 @@ def file_normals(cloud: CloudFile, viewpoint=None, k: int = NORMAL_K, scene: boo
     if view is None and cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
         view = cloud.viewpoint
     return p, oriented_normals(p, k, view, scene, orient=orient, estimator=estimator)
+
+
+def file_sensors(cloud: CloudFile, viewpoint=None) -> np.ndarray | None:
+    """The sensor of a file's points: ``viewpoint`` ("X,Y,Z", three numbers or None), else the file's own
+    sensor position or positions where plausible (``estimate.plausible_viewpoint``), else None."""
+    from npsr.normals.estimate import plausible_viewpoint
+    view = parse_viewpoint(viewpoint)
+    if view is None and cloud.viewpoint is not None and len(cloud.points) and plausible_viewpoint(cloud.points, cloud.viewpoint):
+        view = cloud.viewpoint
+    return view
 
 
 def shipped_model(model: str | None, voxel_size: float | None) -> str:
@@ -187,15 +199,18 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
     t = time.perf_counter()
     if voxel_size is not None:
         from npsr.scenes.sliding import reconstruct_scene
+        # with the sensors known and no trim asked for, free space cuts the mesh (``scenes.freespace``)
+        sensors = None if o["closed"] or o["trim"] is not None else file_sensors(cloud, o["viewpoint"])
         mesh = reconstruct_scene(method, points, normals, voxel_size, o["window"], o["overlap"], trim=o["trim"], progress=show,
-                                 plan=plan)
+                                 plan=plan, sensors=sensors)
         grid = f"voxel size {voxel_size:g}, windows of {o['window']}^3"
         world = rank_and_world()[1]
         grid += f", shared by {world} processes" if world > 1 else ""
         if mesh is None:
             return None, points, 0.0, grid
     else:
-        mesh = method.reconstruct(points, normals, o["resolution"], threshold=o["threshold"], progress=stage, trim=o["trim"])
+        trim = o["trim"] if o["trim"] is not None or o["closed"] else "auto"   # an open cloud is trimmed by default
+        mesh = method.reconstruct(points, normals, o["resolution"], threshold=o["threshold"], progress=stage, trim=trim)
         grid = f"resolution {o['resolution']}"
     dt = time.perf_counter() - t
     if o["method"] == "npsr":
@@ -212,7 +227,7 @@ def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike | None = No
                      device: str | None = None, threshold: str | None = None, denoise: int | None = None,
                      estimate_normals: bool = False, viewpoint=None, k: int | None = None, orient: str | None = None,
                      estimator: str | None = None, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
-                     refine: bool = True, trim: float | None = None, threads: int | str | None = "auto",
+                     refine: bool = True, trim: float | None = None, closed: bool = False, threads: int | str | None = "auto",
                      max_memory: float | None = None, progress: bool | str = False) -> trimesh.Trimesh | None:
     """Reconstruct the cloud (or mesh) in the file ``path`` as ``npsr reconstruct`` does, and write the
     mesh to ``out`` (atomically; its extension picks the format: PLY, OBJ, STL, OFF, GLB) unless it is None.
@@ -235,7 +250,9 @@ def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike | None = No
       ``estimator`` "learned" or "pca";
     - ``samples``: points drawn from a mesh input; ``fix_orientation``: flip inward parts (with a warning);
       ``refine``: move vertices onto the points' tangent planes; ``trim``: drop faces farther than this
-      many voxels from every point;
+      many voxels from every point; by default a scene whose sensors are known (``viewpoint``, or the
+      file's) is cut by the free space of its rays instead (vertex attribute ``confidence``), and an
+      open cloud on one grid is trimmed at 3 voxels, with a warning; ``closed``: keep the closed mesh;
     - ``threads`` (a count, "auto", or None for torch's own), ``max_memory`` (GiB), ``progress``
       (True, False, or "auto", "always", "never": a line on stderr).
     """
@@ -245,7 +262,7 @@ def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike | None = No
     o = check_options(dict(path=path, out=out, resolution=resolution, voxel_size=voxel_size, window=window, overlap=overlap,
                            method=method, model=model, weights=weights, device=device, threshold=threshold, denoise=denoise,
                            estimate_normals=estimate_normals, viewpoint=viewpoint, k=k, orient=orient, estimator=estimator,
-                           samples=samples, fix_orientation=fix_orientation, refine=refine, trim=trim, threads=threads,
+                           samples=samples, fix_orientation=fix_orientation, refine=refine, trim=trim, closed=closed, threads=threads,
                            max_memory=max_memory, progress=progress))
     mode = {True: "always", False: "never"}.get(progress, progress)
     check_input(path)  # before the model loads: a missing file is refused at once

@@ -32,7 +32,7 @@ from npsr.field.poisson import dpsr
 from npsr.common.progress import quiet
 from npsr.meshing.refine import REACH_FLOOR, refine_vertices
 from npsr.common.threads import limited_threads
-from npsr.meshing.trim import OPEN_SHARE, open_mesh, unsupported_share
+from npsr.meshing.trim import AUTO_TRIM, OPEN_SHARE, open_mesh, trim_faces, unsupported_share
 from npsr.models.weights import load_model
 
 
@@ -156,7 +156,7 @@ class GridMethod:
         return common if common == torch.float64 else torch.float32
 
     def reconstruct(self, points, normals=None, resolution: int = RESOLUTION, threshold: str = THRESHOLDS[0],
-                    progress: Callable[[str], None] | None = None, trim: float | None = None,
+                    progress: Callable[[str], None] | None = None, trim: float | str | None = None,
                     fix_orientation: bool | None = None) -> trimesh.Trimesh:
         """Watertight mesh of an oriented cloud, in the input's coordinates.
 
@@ -174,10 +174,13 @@ class GridMethod:
 
         ``trim``: drop the faces farther than this many voxels from every point, for an open surface
         (``npsr.meshing.trim``); the mesh then carries the vertex attribute ``point_distance`` (voxels).
+        "auto": the same at ``AUTO_TRIM`` voxels where the cloud looks open (over ``trim.OPEN_SHARE`` of
+        the closed mesh's area far from every point: a single scan, a patch), with a warning that says so;
+        a closed cloud's mesh stays closed. None (the default): closed, with a warning where it looks open.
         """
         progress = quiet if progress is None else progress
         r = self._check_resolution(resolution, points=_point_count(points))
-        if trim is not None:
+        if trim is not None and not (isinstance(trim, str) and trim == "auto"):
             check_number("trim", trim, 0.0, low_open=True)
         if threshold not in THRESHOLDS:
             raise NpsrError(f"threshold must be one of {', '.join(THRESHOLDS)}, got {threshold!r}")
@@ -204,11 +207,23 @@ class GridMethod:
             radius = disc_radius(torch.as_tensor(p64), self.disc, idx, self.cloud_sigma(p, r)).numpy() if self.disc else None
             mesh = refine_vertices(mesh, p64, n32.astype(np.float64), max(1.0 / r, REACH_FLOOR), neighbours=idx,
                                    radius=radius)
-        if trim is not None:
+        auto = isinstance(trim, str)
+        if trim is not None and not auto:
             mesh = open_mesh(mesh, p64, 1.0 / r, trim)
             if not len(mesh.faces):
                 raise NpsrError(f"no surface within trim = {trim:g} voxels of the points")
-        elif (share := unsupported_share(mesh.vertices, mesh.faces, p64, 1.0 / r)) > OPEN_SHARE:
+        elif (share := unsupported_share(mesh.vertices, mesh.faces, p64, 1.0 / r)) > OPEN_SHARE and auto:
+            # within AUTO_TRIM voxels of the points as given (before the denoising moved them) and as denoised
+            given, _ = cloud_of(points, normals, fix_orientation=False)
+            if isinstance(given, (np.ndarray, torch.Tensor)):
+                v, f, _ = trim_faces(np.asarray(mesh.vertices), np.asarray(mesh.faces),
+                                     box.forward(np.asarray(given, dtype=np.float64)), 1.0 / r, AUTO_TRIM)
+                mesh = trimesh.Trimesh(v, f, process=False)
+            mesh = open_mesh(mesh, p64, 1.0 / r, AUTO_TRIM)
+            warnings.warn(f"the cloud looks open ({share:.0%} of its closed mesh lay far from every point): kept only the "
+                          f"surface within {AUTO_TRIM:g} voxels of the points; `closed` keeps the closed mesh",
+                          OpenCloudWarning, stacklevel=3)
+        elif share > OPEN_SHARE:
             warnings.warn(f"{share:.0%} of the mesh's area lies far from every point: the cloud looks open "
                           "(a single scan, a patch or a cut), or its normals point inwards; the closed mesh caps it, "
                           "and `trim=3` keeps only the surfaces the points support", OpenCloudWarning, stacklevel=3)

@@ -128,7 +128,7 @@ def test_cli_scan_with_estimated_normals_and_windows(tmp_path):
     np.hstack([p, np.zeros((len(p), 1))]).astype("<f4").tofile(tmp_path / "scan.bin")
     out = tmp_path / "mesh.ply"
     code = main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(out), "--estimate-normals",
-                 "--voxel-size", "0.05", "--window", "32", "--overlap", "8"])
+                 "--voxel-size", "0.05", "--window", "32", "--overlap", "8", "--closed"])   # a .bin's sensor: free space by default
     closed = trimesh.load(out)
     assert code == 0 and closed.faces.shape[0] > 1000 and closed.is_watertight
     code = main(["reconstruct", str(tmp_path / "scan.bin"), "-o", str(tmp_path / "trim.ply"), "--estimate-normals",

@@ -95,27 +95,30 @@ FLOAT32_FORMATS = (".stl", ".glb")  # formats whose coordinates are float32 (GLB
 FLOAT32_TOLERANCE = 0.01          # of the median edge: the most float32 may move a vertex
 
 
+VERTEX_FLOATS = ("point_distance", "confidence")  # vertex attributes that PLY carries (float32), in this order
+
+
 def _ply_bytes(mesh: trimesh.Trimesh) -> bytes:
     """Binary little-endian PLY with float64 (``double``) vertices, their RGB colours where the mesh
-    has vertex colours, and int32 triangles."""
+    has vertex colours, the ``VERTEX_FLOATS`` attributes it has, and int32 triangles."""
     colours = mesh.visual.kind == "vertex"
-    support = mesh.vertex_attributes.get("point_distance")
+    extra = [k for k in VERTEX_FLOATS if mesh.vertex_attributes.get(k) is not None]
     fields = [(k, "<f8") for k in "xyz"] + ([(k, "u1") for k in ("red", "green", "blue")] if colours else []) \
-        + ([("point_distance", "<f4")] if support is not None else [])
+        + [(k, "<f4") for k in extra]
     v = np.empty(len(mesh.vertices), dtype=fields)
     for i, k in enumerate("xyz"):
         v[k] = np.asarray(mesh.vertices, dtype=np.float64)[:, i]
     if colours:
         rgb = np.asarray(mesh.visual.vertex_colors)[:, :3]
         v["red"], v["green"], v["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    if support is not None:
-        v["point_distance"] = support
+    for k in extra:
+        v[k] = mesh.vertex_attributes[k]
     f = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     f["n"], f["i"] = 3, mesh.faces
     header = ("ply\nformat binary_little_endian 1.0\ncomment npsr\n" f"element vertex {len(v)}\n"
               + "".join(f"property double {k}\n" for k in "xyz")
               + ("".join(f"property uchar {k}\n" for k in ("red", "green", "blue")) if colours else "")
-              + ("property float point_distance\n" if support is not None else "")
+              + "".join(f"property float {k}\n" for k in extra)
               + f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
     return header.encode() + v.tobytes() + f.tobytes()
 

@@ -38,11 +38,10 @@ ALONG = 2.0        # voxels: a ray is free up to this far before its hit ...
 ACROSS = 2.0       # ... and while it is farther than this from the hit's tangent plane ...
 LONGEST = 40.0     # ... which frees it at most this far before the hit
 STEP = 0.5         # voxels between the samples of a ray
-BEHIND = 0.5       # voxels behind a cell's faces that a free ray must come to cross them
 MIN_FREE = 2       # rays that must cross a face's cell to carve it ...
 HIT_RATIO = 2.0    # ... and at least this many times the points in the cell
 COHERENT = 0.5     # a cell's faces share a plane when their normals' mean is at least this long
-PROBES = (2.0, 3.0, 4.0, 5.0, 6.0)  # voxels along a face's outward normal where free space bounds it
+PROBES = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)  # voxels along a face's outward normal where free space bounds it
 NEAR = 3.0         # voxels: faces this close to a point need no free space to stay ...
 BACK = 1.5         # ... unless they lie this far behind the planes of the nearest points (BEHIND_K of them)
 BEHIND_K = 4
@@ -110,26 +109,29 @@ def _lookup(wanted: np.ndarray, key: np.ndarray) -> np.ndarray:
 
 
 def _walk(lo: np.ndarray, span: np.ndarray, sensors: np.ndarray, points: np.ndarray, normals: np.ndarray | None):
-    """The free samples of the rays from the (N, 3) or (3,) ``sensors`` to the (N, 3) ``points`` (with
-    (N, 3) unit ``normals``, or None: only the ``ALONG`` margin) inside the box of the cells ``lo`` ..
-    ``lo + span``, ``STEP`` voxels apart, in chunks of about ``CHUNK``: (ray index (M,), sample (M, 3),
-    cell key (M,), -1 outside the box), a ray's samples in order."""
+    """The free samples of the rays from the (N, 3) or (3,) ``sensors`` to the (N, 3) ``points``, up to
+    ``ALONG`` voxels before the hit, inside the box of the cells ``lo`` .. ``lo + span``, ``STEP`` voxels
+    apart, in chunks of about ``CHUNK``: (ray index (M,), sample (M, 3), cell key (M,), -1 outside the
+    box, strict (M,): the sample is also farther than ``ACROSS`` from the hit's tangent plane, by the
+    (N, 3) unit ``normals``; None: every sample), a ray's samples in order."""
     o = np.broadcast_to(np.asarray(sensors, dtype=np.float64), points.shape)
     ray = points - o
     length = np.linalg.norm(ray, axis=1)
     d = ray / np.maximum(length, 1e-12)[:, None]
-    margin = np.full(len(points), ALONG)
+    strict = length - ALONG
     if normals is not None:
         cos = np.abs((d * normals).sum(axis=1))
-        margin = np.clip(ACROSS / np.maximum(cos, 1e-6), ALONG, LONGEST)
+        strict = length - np.clip(ACROSS / np.maximum(cos, 1e-6), ALONG, LONGEST)
     # clip each ray to the box of the cells (cells are centred on integers: their box is +-0.5)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / d
         t1, t2 = (lo - 0.5 - o) * inv, (lo + span - 0.5 - o) * inv
     t1, t2 = np.nan_to_num(t1, nan=-np.inf), np.nan_to_num(t2, nan=np.inf)
     enter = np.maximum(np.minimum(t1, t2).max(axis=1), 0.0)
-    leave = np.minimum(np.maximum(t1, t2).min(axis=1), length - margin)
-    steps = np.where(leave > enter, np.ceil((leave - enter) / STEP), 0).astype(np.int64)
+    leave = np.minimum(np.maximum(t1, t2).min(axis=1), length - ALONG)
+    steps = np.zeros(len(points), np.int64)
+    inside = leave > enter
+    steps[inside] = np.ceil((leave[inside] - enter[inside]) / STEP)
     rays = np.flatnonzero(steps)
     total = np.cumsum(steps[rays])
     first = 0
@@ -142,7 +144,7 @@ def _walk(lo: np.ndarray, span: np.ndarray, sensors: np.ndarray, points: np.ndar
         j = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
         t = np.minimum(enter[owner] + (j + 0.5) * STEP, leave[owner])
         x = o[owner] + t[:, None] * d[owner]
-        yield owner, x, _keys(np.rint(x).astype(np.int64), lo, span)
+        yield owner, x, _keys(np.rint(x).astype(np.int64), lo, span), t <= strict[owner]
         first = last
 
 
@@ -153,14 +155,15 @@ def free_counts(wanted: np.ndarray, lo: np.ndarray, span: np.ndarray, sensors: n
     ``points`` with (N, 3) unit ``normals`` (None: only the ``ALONG`` margin); voxel units.
 
     ``planes``: (K, 4) the plane of each cell's faces (unit outward normal, offset: n . x + offset is
-    the height above it), NaN where a cell has none. Returns (K,) rays that cross each cell, and (K,)
-    rays that come ``BEHIND`` voxels behind the cell's plane inside it (the surface is crossed, not
-    grazed; every crossing where the cell has no plane)."""
+    the height above it), NaN where a cell has none. Returns (K,) rays that cross each cell up to
+    ``ALONG`` before their hit (free space next to a surface), and (K,) rays that cross the cell's
+    plane there in their strict part (``_walk``: the surface is crossed, not grazed; every visit
+    where the cell has no plane)."""
     count = np.zeros(len(wanted), np.int64)
     behind = np.zeros(len(wanted), np.int64)
     if not len(wanted) or not len(points):
         return count, behind
-    for owner, x, key in _walk(lo, span, sensors, points, normals):
+    for owner, x, key, strict in _walk(lo, span, sensors, points, normals):
         idx = _lookup(wanted, key)
         # a ray counts once a cell: a run of its samples in one cell is one crossing
         start = np.ones(len(idx), bool)
@@ -169,11 +172,35 @@ def free_counts(wanted: np.ndarray, lo: np.ndarray, span: np.ndarray, sensors: n
         cell = idx[runs]
         count += np.bincount(cell[cell >= 0], minlength=len(wanted))
         if planes is not None:
-            pl = planes[np.maximum(idx, 0)]
-            deep = ~(np.einsum("ij,ij->i", x, pl[:, :3]) + pl[:, 3] > -BEHIND)   # NaN (no plane): every sample
-            hit = np.logical_or.reduceat(deep, runs) & (cell >= 0)
-            behind += np.bincount(cell[hit], minlength=len(wanted))
+            behind += _crossings(planes, idx, owner, x, strict, len(wanted))
     return count, behind
+
+
+def _crossings(planes: np.ndarray, idx: np.ndarray, owner: np.ndarray, x: np.ndarray, strict: np.ndarray,
+               cells: int) -> np.ndarray:
+    """(cells,) how many rays cross each cell's plane between two consecutive strict samples of theirs,
+    one of them in the cell (``idx`` (M,) the samples' cells, -1 for none; ``owner`` (M,) their rays;
+    ``x`` (M, 3) the samples; ``strict`` (M,) from ``_walk``); a cell without a plane counts every ray
+    with a strict sample in it."""
+    pair = np.flatnonzero((owner[1:] == owner[:-1]) & strict[1:] & strict[:-1])   # samples k, k + 1 of a ray
+    found = []
+    for cell in (idx[pair], idx[pair + 1]):
+        ok = cell >= 0
+        k, c = pair[ok], cell[ok]
+        pl = planes[c]
+        h0 = np.einsum("ij,ij->i", x[k], pl[:, :3]) + pl[:, 3]
+        h1 = np.einsum("ij,ij->i", x[k + 1], pl[:, :3]) + pl[:, 3]
+        cross = (h0 > 0) != (h1 > 0)
+        cross |= np.isnan(h0)                                            # no plane: any visit
+        found.append(owner[k[cross]].astype(np.int64) * cells + c[cross])
+    lone = np.ones(len(idx), bool)                                       # a ray's only sample in a plane-less cell
+    lone[pair] = False
+    lone[pair + 1] = False
+    lone &= (idx >= 0) & strict
+    lone[lone] = np.isnan(planes[idx[lone], 0])
+    found.append(owner[lone].astype(np.int64) * cells + idx[lone])
+    key = _distinct(np.concatenate(found))
+    return np.bincount(key % cells, minlength=cells)
 
 
 def sensor_conflict(points: np.ndarray, sensors: np.ndarray, normals: np.ndarray | None, sample: int = CONFLICT_SAMPLE) -> float:
@@ -192,8 +219,8 @@ def sensor_conflict(points: np.ndarray, sensors: np.ndarray, normals: np.ndarray
     s = np.asarray(sensors, dtype=np.float64)
     s = s[take] if s.shape == pts.shape else s
     crossed = np.zeros(len(take), bool)
-    for owner, _, key in _walk(lo, span, s, pts[take], None if normals is None else np.asarray(normals)[take]):
-        hit = _lookup(occupied, key) >= 0
+    for owner, _, key, strict in _walk(lo, span, s, pts[take], None if normals is None else np.asarray(normals)[take]):
+        hit = (_lookup(occupied, key) >= 0) & strict
         crossed[owner[hit]] = True
     return float(crossed.mean())
 
@@ -272,10 +299,10 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
         bounded_share[far] = probe_free.mean(axis=1)
     unbounded = far & ((bounded_share == 0) | (dist > reach))
     keep = ~carved & ~unbounded & ~behind
-    face_conf = np.maximum(np.clip(1.0 - (dist - 1.0) / near, 0.0, 1.0), 0.5 * bounded_share)
-    vert_conf = np.zeros(len(v))
-    np.maximum.at(vert_conf, f[keep].ravel(), np.repeat(face_conf[keep], 3))
+    bounded = np.zeros(len(v))
+    np.maximum.at(bounded, f[keep].ravel(), np.repeat(bounded_share[keep], 3))
     v2, f2, kept = compact(v, f[keep])
+    vert_conf = np.maximum(np.clip(1.0 - (knn(support, v2)[0] - 1.0) / near, 0.0, 1.0), 0.5 * bounded[kept])
     summary = FreeSpace(int(carved.sum()), int((unbounded & ~carved).sum()), int((behind & ~carved).sum()), int(keep.sum()),
                         int(len(pts)), conflict)
-    return v2, f2, kept, vert_conf[kept].astype(np.float32), summary
+    return v2, f2, kept, vert_conf.astype(np.float32), summary

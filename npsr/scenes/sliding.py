@@ -18,6 +18,7 @@ import io
 import itertools
 import math
 import tempfile
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -41,6 +42,7 @@ from npsr.meshing.refine import face_weighted_normals, vertex_moves
 from npsr.common.threads import limited_threads
 from npsr.meshing.trim import compact, point_distance, trim_faces
 from npsr.scenes.windows import WINDOW_POINTS, WindowPlan, plan_windows, unique_cells
+from npsr.scenes.freespace import NEAR, REACH as FREE_REACH, check_sensors, free_space_trim
 
 
 REACH = 2  # voxels
@@ -94,8 +96,8 @@ def window_points(g: np.ndarray, lo: np.ndarray, window: int) -> tuple[np.ndarra
 
 def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = WINDOW, overlap: int = OVERLAP,
                       sigma_voxels: float | None = None, level: float | None = None,
-                      trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None
-                      ) -> trimesh.Trimesh | None:
+                      trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None,
+                      sensors=None) -> trimesh.Trimesh | None:
     """Mesh of a large oriented cloud from overlapping windows of one model.
 
     Under ``torchrun`` the ranks share the windows (each makes every world-th one, on its own
@@ -114,15 +116,20 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
             caps that close the mesh where the data ends, e.g. behind the walls of a room).
         plan: ``windows.plan_windows`` of these same points and settings, if already made (its
             checks are then not run again).
+        sensors: the sensor position of each point, (N, 3), or one (3,) for all, input units: then,
+            unless ``trim`` is given, the mesh is cut by the free space of the rays from the sensors
+            to the points (``freespace.free_space_trim``) and carries the vertex attribute
+            ``confidence`` in [0, 1].
     Returns:
-        A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` is given; None
-        on the ranks other than 0 under torchrun.
+        A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` or ``sensors``
+        is given; None on the ranks other than 0 under torchrun.
     """
     raw, n = check_cloud(points, normals)
     if plan is None:  # the CLI has made it before loading the model
         plan_windows(raw, voxel_size, window, overlap, budget=method.max_memory)
     if trim is not None:
         check_number("`trim`", trim, 0.0, low_open=True)
+    sensors = check_sensors(sensors, raw) if trim is None else None   # an explicit trim wins
     half, stride = overlap // 2, window - overlap
     method.check_grid(window, points=len(raw), name="`window`")
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
@@ -132,7 +139,8 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close;
     # trimmed, farther (TRIM_MARGIN voxels past the trim), so that the caps where the meshed blocks
     # end lie beyond the trim and go with it
-    reach = min(REACH if trim is None else max(REACH, math.ceil(trim) + TRIM_MARGIN), half)
+    cut = trim if sensors is None else FREE_REACH                # faces farther than this from every point go
+    reach = min(REACH if cut is None else max(REACH, math.ceil(cut) + TRIM_MARGIN), half)
     # (the reach and the stride are whole voxels, so the occupied voxels decide it: floor((g + r) / s)
     # = floor((floor(g) + r) / s) for integers r and s > 0)
     cells = unique_cells(np.floor(g).astype(np.int64))
@@ -216,12 +224,22 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
         v = v + vertex_moves(v, face_weighted_normals(v, f), g, n, 1.0)
     del g
     support = tree((raw - origin) / voxel_size - 0.5)          # the raw points, in global voxel units
+    confidence = None
     if trim is not None:
         v, f, _ = trim_faces(v, f, support, 1.0, trim)
+    elif sensors is not None:
+        v, f, _, confidence, free = free_space_trim(v, f, support.data, (sensors - origin) / voxel_size - 0.5, n,
+                                                    support=support)
+        if not free.fitted:
+            warnings.warn(f"the sensor positions do not fit the points ({free.conflict:.0%} of the rays pass through other "
+                          f"points before their hit): trimmed at {NEAR:g} voxels from the points instead of by free space",
+                          stacklevel=3)
     if not len(f):
         raise NpsrError("no surface found near the points")
     mesh = trimesh.Trimesh(vertices=cell_centres(v, origin, voxel_size), faces=f, process=False)
     mesh.vertex_attributes["point_distance"] = point_distance(v, support, 1.0).astype(np.float32)
+    if confidence is not None:
+        mesh.vertex_attributes["confidence"] = confidence
     return mesh
 
 

@@ -1,0 +1,174 @@
+"""Free space as evidence (npsr.scenes.freespace): rays carve caps, ring gaps stay, unseen surface goes,
+the confidence is written; and an open single-view cloud is never returned as a box by default."""
+import warnings
+
+import numpy as np
+import pytest
+import trimesh
+
+from npsr.common.knn import knn
+from npsr.errors import NpsrError, OpenCloudWarning
+from npsr.io import write_cloud_ply, write_mesh
+from npsr.scenes.freespace import NEAR, REACH, check_sensors, free_space_trim, sensor_conflict
+from npsr.synthetic.sensors import NO_FAULTS, lidar_frame
+from npsr.synthetic.worlds import World
+
+
+def _sheet(x0, x1, y0, y1, z, up=True, step=1.0):
+    """A horizontal grid of triangles at height z over [x0, x1] x [y0, y1] (voxel units), its normals
+    up (or down)."""
+    xs, ys = np.arange(x0, x1 + 1e-9, step), np.arange(y0, y1 + 1e-9, step)
+    v = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    v = np.c_[v, np.full(len(v), float(z))]
+    i = np.arange(len(xs) - 1)[:, None] * len(ys) + np.arange(len(ys) - 1)[None, :]
+    i = i.ravel()
+    f = np.concatenate([np.c_[i, i + len(ys), i + 1], np.c_[i + 1, i + len(ys), i + len(ys) + 1]])
+    return v, (f if up else f[:, ::-1])
+
+
+def _scene():
+    """Ground points in rows a voxel apart at x 0..30 and 38..46 (a gap 8 voxels wide between), and a
+    wall at x = 60, seen from a sensor 9 voxels up at x = -10; and a mesh: the ground (up), a cap 2.5
+    voxels over it at x 8..18 that the rays to the rows behind it cross, a sheet 2 voxels under the
+    ground (behind the hits) and one 8 under it (nothing bounds it)."""
+    ys = np.arange(0.0, 40.0, 0.5)
+    xs = np.r_[np.arange(0.0, 30.5, 1.0), np.arange(38.0, 46.5, 1.0)]
+    rows = np.stack(np.meshgrid(xs, ys, [0.0], indexing="ij"), -1).reshape(-1, 3)
+    wall = np.stack(np.meshgrid([60.0], ys, np.arange(0.0, 20.0, 0.5), indexing="ij"), -1).reshape(-1, 3)
+    points = np.r_[rows, wall]
+    normals = np.r_[np.tile([0.0, 0.0, 1.0], (len(rows), 1)), np.tile([-1.0, 0.0, 0.0], (len(wall), 1))]
+    sensor = np.array([-10.0, 20.0, 9.0])
+    parts = [_sheet(0, 46, 0, 39, 0.0), _sheet(8, 18, 10, 30, 2.5), _sheet(0, 46, 0, 39, -2.0, up=False),
+             _sheet(0, 46, 0, 39, -8.0, up=False)]
+    v, f, count = [], [], 0
+    for pv, pf in parts:
+        v.append(pv), f.append(pf + count)
+        count += len(pv)
+    return np.concatenate(v), np.concatenate(f), points, normals, sensor
+
+
+def test_rays_carve_the_cap_and_free_space_keeps_the_ground_between_rows():
+    v, f, points, normals, sensor = _scene()
+    rows = points[points[:, 0] < 50]
+    v2, f2, kept, conf, summary = free_space_trim(v, f, points, sensor, normals)
+    c = v2[f2].mean(axis=1)
+    assert summary.fitted and summary.carved > 0 and summary.behind > 0 and summary.unbounded > 0
+    assert not ((c[:, 2] > 1.0)).any()                                    # the cap is gone ...
+    assert not (c[:, 2] < -0.5).any()                                     # ... and both sheets under the ground
+    inner = lambda c: (np.abs(c[:, 2]) < 1e-9) & (np.abs(c[:, 0] - 34.0) < 0.75) & (np.abs(c[:, 1] - 20.0) < 12.0)
+    gap = inner(c)                                                        # the middle of the gap: 4 voxels from a row
+    assert gap.sum() == inner(v[f].mean(axis=1)).sum() > 80               # all of it stays ...
+    assert (knn(rows, c[gap])[0] > NEAR).all()                            # ... where a trim at NEAR voxels drops it
+    assert np.array_equal(v2, v[kept]) and conf.shape == (len(v2),) and conf.dtype == np.float32
+    assert 0.0 <= conf.min() and conf.max() <= 1.0
+    near = knn(rows, v2)[0] <= 1.0
+    assert (conf[near] == 1.0).all() and conf[~near].max() <= 0.75
+
+
+def test_a_distance_trim_leaves_the_ring_gaps_open_and_free_space_fills_them():
+    """A ground plane scanned by a 16-beam sensor 1.8 m up: rings at 6.7, 7.8, 9.3 and 11.4 m. A trim
+    at 3 voxels (0.75 m) cuts the ground between the last two, 2.1 m apart; free space keeps it."""
+    from npsr.reconstruct import DPSR
+    from npsr.scenes.sliding import reconstruct_scene
+    world = World(np.zeros((0, 2, 3)), np.zeros((0, 5)), np.zeros((0, 4)), np.zeros(2),
+                  np.array([[-14.0, -14.0, -2.0], [14.0, 14.0, 10.0]]))
+    sensor = np.array([0.0, 0.0, 1.8])
+    p, s = lidar_frame(world, sensor, 16, np.random.default_rng(0), faults=NO_FAULTS)
+    p, s = p[::3], s[::3]
+    n = np.tile([0.0, 0.0, 1.0], (len(p), 1))
+    voxel = 0.25
+    kw = dict(window=32, overlap=8, progress=False)
+    free = reconstruct_scene(DPSR(), p, n, voxel, sensors=sensor, **kw)
+    cut = reconstruct_scene(DPSR(), p, n, voxel, trim=3.0, **kw)
+    g = np.stack(np.meshgrid(*[np.arange(-11.0, 11.0, 0.1)] * 2, indexing="ij"), -1).reshape(-1, 2)
+    r = np.linalg.norm(g, axis=1)
+    ring = (r > 9.9) & (r < 10.7)                                         # the middle of the gap
+    annulus = np.c_[g[ring], np.zeros(ring.sum())]
+
+    def covered(m):   # the share of the annulus within 0.1 m of the mesh's upward-facing surface
+        x, face = trimesh.sample.sample_surface(m, 400000, seed=0)
+        return (knn(x[m.face_normals[face, 2] > 0.9], annulus)[0] < 0.1).mean()
+
+    assert covered(free) > 0.93 and covered(cut) < 0.75, (covered(free), covered(cut))
+    assert (knn(p, free.triangles_center)[0] <= REACH * voxel + 1e-9).all()
+    assert (free.triangles_center[:, 2] > -2 * voxel).all()               # nothing under the ground
+    conf = free.vertex_attributes["confidence"]
+    assert conf.shape == (len(free.vertices),) and 0.0 <= conf.min() and conf.max() <= 1.0 and conf.min() < 0.6
+    assert "confidence" not in cut.vertex_attributes
+
+
+def test_the_confidence_round_trips_through_ply(tmp_path):
+    v, f = _sheet(0, 6, 0, 6, 0.0)
+    mesh = trimesh.Trimesh(v, f, process=False)
+    conf = np.linspace(0.0, 1.0, len(v)).astype(np.float32)
+    mesh.vertex_attributes["point_distance"] = np.ones(len(v), np.float32)
+    mesh.vertex_attributes["confidence"] = conf
+    write_mesh(mesh, tmp_path / "m.ply")
+    back = trimesh.load(tmp_path / "m.ply", process=False)
+    data = back.metadata["_ply_raw"]["vertex"]["data"]
+    assert np.array_equal(data["confidence"], conf) and np.array_equal(back.vertices, v) and len(back.faces) == len(f)
+    assert b"property float confidence" in (tmp_path / "m.ply").read_bytes()[:400]
+
+
+def test_a_sensor_that_did_not_see_the_points_falls_back_to_a_distance_trim():
+    v, f, points, normals, sensor = _scene()
+    rows = points[points[:, 0] < 50]
+    assert sensor_conflict(points, sensor, normals) < 0.05
+    behind = np.array([80.0, 20.0, 5.0])                                   # behind the wall: its rays cross it
+    assert sensor_conflict(points, behind, normals) > 0.4   # every ray to the ground (half the points)
+    v2, f2, _, conf, summary = free_space_trim(v, f, points, behind, normals)
+    assert not summary.fitted and summary.carved == 0
+    assert (knn(rows, v2[f2].mean(axis=1))[0] <= NEAR).all() and (v2[f2].mean(axis=1)[:, 2] > 2.0).any()  # the cap stays
+
+
+@pytest.mark.parametrize("bad, message", [(np.zeros(2), "one .x, y, z. or one per point"),
+                                         (np.full(3, np.nan), "finite"), ("a,b,c", "numbers")])
+def test_sensors_are_checked(bad, message):
+    with pytest.raises(NpsrError, match=message):
+        check_sensors(bad, np.zeros((5, 3)))
+
+
+def _half_sphere(count=3000):
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(count, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    p[:, 2] = np.abs(p[:, 2])
+    return p, p.copy()
+
+
+def test_a_single_view_cloud_gives_its_surface_by_default_never_a_box(tmp_path, capsys):
+    """One side of an object, through the command as a user runs it: the default keeps only the
+    surface within 3 voxels of the points, and says so; --closed gives the capped, closed mesh."""
+    from npsr.cli import main
+    p, n = _half_sphere()
+    write_cloud_ply(p, n, tmp_path / "half.ply")
+    assert main(["reconstruct", str(tmp_path / "half.ply"), "-o", str(tmp_path / "open.ply"), "--method", "dpsr",
+                 "--resolution", "32"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("looks open") == 1 and "--closed keeps the closed mesh" in err
+    mesh = trimesh.load(tmp_path / "open.ply", process=False)
+    voxel = 2.0 / (0.8 * 32)                                             # the longest edge spans 0.8 of the 32 voxels
+    assert not mesh.is_watertight and (knn(p, mesh.triangles_center)[0] <= 3 * voxel + 1e-9).all()
+    assert main(["reconstruct", str(tmp_path / "half.ply"), "-o", str(tmp_path / "closed.ply"), "--method", "dpsr",
+                 "--resolution", "32", "--closed"]) == 0
+    assert "the closed mesh caps it" in capsys.readouterr().err
+    closed = trimesh.load(tmp_path / "closed.ply", process=False)
+    assert closed.is_watertight and closed.area > 1.25 * mesh.area
+    assert (knn(p, closed.triangles_center)[0] > 3 * voxel).mean() > 0.1        # the cap over the open side
+    assert main(["reconstruct", str(tmp_path / "half.ply"), "-o", str(tmp_path / "x.ply"), "--closed", "--trim", "3"]) == 2
+    assert "--closed keeps the closed mesh and --trim opens it" in capsys.readouterr().err
+
+
+def test_the_api_trims_an_open_cloud_only_when_asked():
+    from npsr.reconstruct import DPSR
+    p, n = _half_sphere()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        auto = DPSR().reconstruct(p, n, 32, trim="auto")
+        closed = DPSR().reconstruct(p, n, 32)
+        whole = DPSR().reconstruct(np.r_[p, p * [1, 1, -1]], np.r_[n, n * [1, 1, -1]], 32, trim="auto")
+    said = [str(w.message) for w in caught if issubclass(w.category, OpenCloudWarning)]
+    assert len(said) == 2 and "kept only the surface within 3 voxels" in said[0] and "caps it" in said[1]
+    assert closed.is_watertight and whole.is_watertight and not auto.is_watertight
+    with pytest.raises(NpsrError, match="trim"):
+        DPSR().reconstruct(p, n, 32, trim="some")
