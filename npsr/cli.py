@@ -172,13 +172,14 @@ def _bench(a: argparse.Namespace) -> int:
 
 
 def _ablate(a: argparse.Namespace) -> int:
-    from npsr.training.ablate import run_ablations
+    from npsr.training.ablate import base_config, run_ablations
     if a.steps < 1:
         raise NpsrError(f"--steps must be at least 1, got {a.steps}")
-    try:
-        run_ablations(a.out, a.steps, a.cache, a.only, a.set)
+    try:  # the recipe checked first: a training's own refusal is not a bad --set
+        base_config(Path(a.out), a.steps, a.cache).override(a.set or [])
     except (ValueError, KeyError, TypeError) as e:
         raise NpsrError(f"bad --set: {e}") from None
+    run_ablations(a.out, a.steps, a.cache, a.only, a.set)
     return 0
 
 

@@ -506,15 +506,14 @@ def test_training_into_an_existing_folder_keeps_files_it_did_not_make(tmp_path, 
     cfg = _cfg(tmp_path, "run", train_cache, steps=1)
     out = tmp_path / "run"
     out.mkdir()
-    notes = {".notes.tmp": b"my notes", ".ckpt.safetensors.tmp": b"someone else's", "x.npsr-1.tmp": b"other"}
+    notes = {".notes.tmp": b"my notes", ".ckpt.safetensors.tmp": b"someone else's", "x.npsr-1.tmp": b"other",
+             ".model.safetensors.npsr-abcd1234.tmp": b"named like a torn write, but no run made it"}
     for name, data in notes.items():
         (out / name).write_bytes(data)
-    (out / ".model.safetensors.npsr-abcd1234.tmp").write_bytes(b"a torn write of this run")
     from dataclasses import asdict
     (tmp_path / "c.json").write_text(json.dumps(asdict(cfg)))
     assert main(["train", "--config", str(tmp_path / "c.json")]) == 0, capsys.readouterr().err
-    assert all((out / name).read_bytes() == data for name, data in notes.items())
-    assert not (out / ".model.safetensors.npsr-abcd1234.tmp").exists()
+    assert all((out / name).read_bytes() == data for name, data in notes.items())  # a kill's torn writes: test_hostile_env
     assert (out / "model.safetensors").exists()
 
 

@@ -1,5 +1,6 @@
 """Windows shared by processes under torchrun: the same mesh, byte for byte, as one process."""
 import os
+import re
 import subprocess
 import sys
 
@@ -32,9 +33,11 @@ def test_two_processes_give_the_mesh_of_one(tmp_path):
     assert (tmp_path / "one.ply").read_bytes() == (tmp_path / "two.ply").read_bytes()
 
 
-def test_a_single_grid_under_torchrun_is_refused(tmp_path):
+def test_a_single_grid_under_torchrun_is_refused_by_one_line_and_exit_2_on_each_rank(tmp_path):
     cloud = _sphere_file(tmp_path)
-    r = _run([sys.executable, "-m", "npsr", "reconstruct", str(cloud), "-o", str(tmp_path / "m.ply")],
-             {"WORLD_SIZE": "2", "RANK": "0"})
-    assert r.returncode == 2 and "add --voxel-size" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
+              "-m", "npsr", "reconstruct", str(cloud), "-o", str(tmp_path / "m.ply")])
+    ours = [line for line in r.stderr.splitlines() if line.startswith("npsr:")]
+    assert r.returncode == 1 and len(ours) == 1 and "add --voxel-size" in ours[0], r.stderr  # rank 0's line only
+    assert re.findall(r"exitcode\s+:\s+(-?\d+) \(pid", r.stderr) == ["2", "2"], r.stderr  # torchrun's report of both ranks
     assert not (tmp_path / "m.ply").exists()

@@ -2,13 +2,16 @@
 (``.NAME.npsr-XXXXXXXX.tmp``, ``TMP_TAG`` / ``temp_name_glob``), flushes it to disk and renames it
 into place, so a reader sees the old file or the whole new one; ``check_writable`` refuses, before
 any work, a path that could not be written, and ``check_folder`` a folder that a file stands in the
-way of; ``hold_folder`` keeps a second run from writing into a folder a run is writing. Depends on
-no other ``npsr.io`` module.
+way of; ``hold_folder`` keeps a second run from writing into a folder a run is writing, and lists in
+its lock file the temporary files the run makes there, so that the next run removes the ones a kill
+left and no other file. Depends on no other ``npsr.io`` module.
 """
 from __future__ import annotations
 
 import errno
 import os
+import re
+import secrets
 import stat
 import tempfile
 from pathlib import Path
@@ -27,10 +30,31 @@ def temp_name_glob(name: str) -> str:
     return f".{escape(name)}{TMP_TAG}*.tmp"
 
 
+_HELD: dict[str, IO[str]] = {}  # folder -> its open lock file (``hold_folder``), which lists the temporary files made there
+
+
 def _temp_file(path: Path) -> tuple[int, str]:
-    """A new temporary file beside ``path``: (fd, name)."""
+    """A new temporary file beside ``path``: (fd, name). In a folder this process holds
+    (``hold_folder``) the name is written to the lock file before the file is made."""
     folder = path.parent if str(path.parent) else Path(".")
-    return tempfile.mkstemp(prefix=f".{path.name}{TMP_TAG}", suffix=".tmp", dir=folder)
+    lock = _HELD.get(os.path.realpath(folder))
+    if lock is None or lock.closed:
+        return tempfile.mkstemp(prefix=f".{path.name}{TMP_TAG}", suffix=".tmp", dir=folder)
+    while True:
+        name = f".{path.name}{TMP_TAG}{secrets.token_hex(4)}.tmp"
+        lock.write(name + "\n")
+        lock.flush()
+        try:
+            return os.open(folder / name, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600), str(folder / name)
+        except FileExistsError:  # another file has the name: draw again (the listed name is not this run's file)
+            continue
+
+
+def _own_temps(listed: list[str], folder: Path) -> list[Path]:
+    """The files of ``listed`` (a lock file's lines after the pid) that are this module's temporary
+    files in ``folder`` and are still there."""
+    pattern = re.compile(rf"\.[^/]+{re.escape(TMP_TAG)}[0-9a-f]{{8}}\.tmp")
+    return [folder / n for n in dict.fromkeys(listed) if pattern.fullmatch(n) and (folder / n).is_file()]
 
 
 def check_writable(path: str | Path, what: str = "output") -> Path:
@@ -72,7 +96,11 @@ def hold_folder(path: str | Path, what: str = "folder") -> IO[str] | None:
     so a killed run leaves no stale lock, and a POSIX lock belongs to the process, so the workers it
     forks (the training's data loader) do not hold it on after a kill. Returns the open lock file:
     keep it while writing, close it after. None where the platform has no ``fcntl`` (Windows): there
-    the folder is made but not locked."""
+    the folder is made but not locked.
+
+    The lock file holds the pid, then the name of every temporary file that ``write_atomic`` makes
+    in the folder while it is held; taking the lock removes those of the last holder's that are
+    still there (a kill's leftovers), and no other file."""
     try:
         import fcntl
     except ImportError:  # pragma: no cover - Windows
@@ -88,15 +116,35 @@ def hold_folder(path: str | Path, what: str = "folder") -> IO[str] | None:
         fcntl.lockf(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         f.seek(0)
-        pid = f.read().strip()
+        pid = f.readline().strip()
         f.close()
         raise NpsrError(f"{what} {path} is in use by another run{f' (pid {pid})' if pid else ''}: wait for it "
                         f"to end or give this run another {what}") from None
     f.seek(0)
+    for stale in _own_temps(f.read().splitlines()[1:], path):
+        stale.unlink(missing_ok=True)
+    f.seek(0)
     f.truncate()
-    f.write(str(os.getpid()))
+    f.write(f"{os.getpid()}\n")
     f.flush()
+    _HELD[os.path.realpath(path)] = f
     return f
+
+
+def missing_folders(path: str | Path) -> list[Path]:
+    """``path`` and those of its parents that do not exist yet, deepest first: what making it makes."""
+    path = Path(path)
+    return [p for p in (path, *path.parents) if not p.exists() and not p.is_symlink()]
+
+
+def remove_empty(folders: list[Path]) -> None:
+    """Remove each of ``folders`` (deepest first, e.g. ``missing_folders``) that is empty, stopping at
+    the first that is not: a refused run leaves no folder it made."""
+    for p in folders:
+        try:
+            p.rmdir()
+        except OSError:
+            break
 
 
 def _umask() -> int:

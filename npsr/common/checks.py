@@ -100,13 +100,15 @@ def available_memory() -> int:
 
 
 BUDGET_ENV = "NPSR_MEMORY_BUDGET"  # GiB; the default budget is the memory available now
+MAX_BUDGET = 2 ** 20  # GiB (1 PiB): a larger budget is a typo, and its bytes would overflow float32 sums
 
 
 def memory_budget(budget: float | None = None) -> tuple[int, str]:
-    """(bytes, where the number came from): ``budget`` GiB, else $NPSR_MEMORY_BUDGET GiB, else MemAvailable."""
+    """(bytes, where the number came from): ``budget`` GiB, else $NPSR_MEMORY_BUDGET GiB, else MemAvailable.
+    A given budget must be a finite number of GiB above 0 and at most ``MAX_BUDGET``."""
     if budget is not None:
         src = "`max_memory`"
-    elif os.environ.get(BUDGET_ENV):
+    elif os.environ.get(BUDGET_ENV, "").strip():
         try:
             budget = float(os.environ[BUDGET_ENV])
         except ValueError:
@@ -114,8 +116,11 @@ def memory_budget(budget: float | None = None) -> tuple[int, str]:
         src = BUDGET_ENV
     else:
         return available_memory(), "available memory"
-    if not (budget > 0 and math.isfinite(budget)):
-        raise NpsrError(f"the memory budget ({src}) must be a finite positive number of GiB, got {budget}")
+    if isinstance(budget, bool) or not isinstance(budget, (int, float, np.integer, np.floating)):
+        raise NpsrError(f"the memory budget ({src}) must be a number of GiB, got {budget!r}")
+    if not (0 < budget <= MAX_BUDGET):  # NaN fails too
+        raise NpsrError(f"the memory budget ({src}) must be a finite number of GiB above 0 and at most {MAX_BUDGET} "
+                        f"(1 PiB), got {budget:g}")
     return int(budget * 2 ** 30), src
 
 

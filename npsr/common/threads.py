@@ -58,11 +58,23 @@ def free_cores(samples: int = 3, interval: float = 0.005) -> int:
     return max(1, cores - max(0, min(seen)))
 
 
+def cap_at_cores(count: int, name: str = "`threads`") -> int:
+    """``count``, or the cores this process may run on (``os.sched_getaffinity``) where it asks for
+    more, with a warning that names ``name``: threads past the cores only wait for one another at
+    torch's barriers (and thousands of them cannot even be started)."""
+    cores = _cores()
+    if count > cores:
+        import warnings
+        warnings.warn(f"{name} {count} is more than the {cores} cores this process may use: using {cores}", stacklevel=2)
+        return cores
+    return count
+
+
 @contextmanager
 def limited_threads(threads: int | str | None) -> Iterator[int]:
     """Run the block with ``threads`` torch threads, and as many BLAS threads for numpy and scipy
-    ("auto": ``free_cores``, never more than torch's own setting; None: both settings untouched);
-    yields the count used."""
+    ("auto": ``free_cores``, never more than torch's own setting; None: both settings untouched; a
+    count above the cores is cut to them, ``cap_at_cores``); yields the count used."""
     import torch
     before = torch.get_num_threads()
     if threads is None:
@@ -72,7 +84,7 @@ def limited_threads(threads: int | str | None) -> Iterator[int]:
         n = min(before, free_cores())
     else:
         from npsr.common.checks import check_count
-        n = check_count("threads", threads, 1, 4096)
+        n = cap_at_cores(check_count("`threads`", threads, 1, 4096))
     from threadpoolctl import threadpool_limits
     torch.set_num_threads(n)
     try:

@@ -77,9 +77,8 @@ def run_ablations(out: str | Path, steps: int = 300, cache: str = "cache", only:
     """Train (or reuse) every variant, score them, write ``OUT/ablations.md``; ``overrides`` are
     ``key=value`` changes to the base recipe (``TrainConfig.override``)."""
     out = check_folder(out, "`out`")
-    base = base_config(out / "base", steps, cache).override(overrides or [])  # checked before the folder is made
-    out.mkdir(parents=True, exist_ok=True)
-    table = variants(base)
+    base = base_config(out / "base", steps, cache).override(overrides or [])
+    table = variants(base)  # each variant's training makes its folder (and OUT), once its checks have passed
     rows = []
     val = None
     for name, (tab, cfg) in table.items():

@@ -17,7 +17,7 @@ import argparse
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -178,7 +178,9 @@ def card(cfg: NormalTrainConfig, train_seeds: list[int], val_seeds: list[int]) -
 
 def train(cfg: NormalTrainConfig) -> Path:
     from npsr.common.tensorfile import atomic_save_file
+    from npsr.common.threads import cap_at_cores
     cfg.check()
+    cfg = replace(cfg, threads=cap_at_cores(cfg.threads, "threads"), workers=cap_at_cores(cfg.workers, "workers"))
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     lock = hold_folder(out, "out")  # held to the end: a second run into this folder is refused

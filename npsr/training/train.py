@@ -22,11 +22,12 @@ from npsr.field.denoise import denoise
 from npsr.errors import NpsrError
 from npsr.meshing.extract import extract_mesh
 from npsr.models.features import make_inputs, shared_neighbours
-from npsr.common.atomic import check_folder, hold_folder, temp_name_glob, write_atomic
+from npsr.common.atomic import LOCK_NAME, check_folder, hold_folder, missing_folders, remove_empty, write_atomic
 from npsr.evaluation.metrics import compare_points, sample_surface
 from npsr.models.fno import RETIRED, FNO3d, FNOConfig
 from npsr.synthetic.occupancy import narrow_thin
 from npsr.common.ranks import rank_and_world
+from npsr.common.threads import cap_at_cores
 from npsr.synthetic.sampling import VIEW_DISTANCE, corrupt, occlude, random_viewpoints, uneven_keep
 from npsr.synthetic.shapes import CAD_SEED0, WALLED_SEED0
 from npsr.common.tensorfile import atomic_save_file
@@ -35,8 +36,6 @@ from npsr.models.weights import load_model, save_model
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
 RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "device", "loader_workers", "init", "mesh_root",
               "val_meshes", "val_resolution")  # how a run executes
-RUN_FILES = ("ckpt.safetensors", "ckpt.json", "model.safetensors", "best.safetensors", "config.json",
-             "log.jsonl")  # what a run writes in out
 MESH_VAL = ((3000, 0.005), (3000, 0.025))  # (points, noise in unit-box units) of the validation on real meshes
 
 
@@ -636,6 +635,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     if cfg.batch % world or (cfg.fine_resolution and cfg.fine_batch % world):
         raise NpsrError(f"batch {cfg.batch} (and fine_batch {cfg.fine_batch} with a fine_resolution) must be a "
                         f"multiple of the {world} processes")
+    cfg = replace(cfg, **{k: cap_at_cores(getattr(cfg, k), k) for k in ("threads", "workers", "loader_workers")})
     torch.set_num_threads(max(1, cfg.threads // world))
     torch.manual_seed(cfg.seed)
     m = cfg.model
@@ -653,9 +653,17 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
                         "a training mesh")
     if val_names and cfg.on_scenes:
         raise NpsrError("val_meshes validates shape models, not scene models")
+    made, had_lock = missing_folders(out), (out / LOCK_NAME).exists()
     lock = hold_folder(out, "out") if rank == 0 else None  # one writer: two runs in one folder would mix their files
     try:
         return _fit(cfg, out, rank, world, mesh_names, val_names, resume, stop_at)
+    except BaseException:
+        if lock is not None and [q.name for q in out.iterdir()] == [LOCK_NAME]:  # refused before it wrote: leave nothing
+            lock.close()
+            if not had_lock:
+                (out / LOCK_NAME).unlink(missing_ok=True)
+            remove_empty(made)
+        raise
     finally:
         if lock is not None:
             lock.close()
@@ -672,11 +680,7 @@ def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[st
         tqdm.write(f"resuming from step {start}")
     elif cfg.init:
         _init_from(model, cfg.init)
-    writer = rank == 0  # one process writes checkpoints, weights and the log
-    if writer:
-        for name in RUN_FILES:  # temporary files of this run's own writes that a kill interrupted
-            for stale in out.glob(temp_name_glob(name)):
-                stale.unlink(missing_ok=True)
+    writer = rank == 0  # one process writes checkpoints, weights and the log (a kill's torn writes went with hold_folder)
     fine_recs = mesh_recs = val_mesh_recs = None
     if cfg.on_scenes:
         train_recs, val_recs = _scene_records(cfg)
