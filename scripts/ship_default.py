@@ -28,7 +28,7 @@ from npsr.training.data import read_mesh_list
 from npsr.field.denoise import DENOISE_ITERATIONS
 from npsr.models.fno import RETIRED, FNOConfig
 from npsr.synthetic.shapes import CAD_SEED0, WALLED_SEED0
-from npsr.training.train import TrainConfig
+from npsr.training.config import TrainConfig
 from npsr.common.tensorfile import read_metadata
 from npsr.models.weights import default_weights_path, load_model, save_model, shipped_weights_path
 

@@ -10,7 +10,7 @@ import pytest
 from npsr.common.tensorfile import read_metadata
 from npsr.models.fno import RETIRED
 from npsr.models.weights import shipped_weights_path
-from npsr.training.train import TrainConfig
+from npsr.training.config import TrainConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -7,7 +7,7 @@ from pathlib import Path
 from npsr.common.tensorfile import read_metadata
 from npsr.models.fno import RETIRED
 from npsr.models.weights import shipped_weights_path
-from npsr.training.train import TrainConfig
+from npsr.training.config import TrainConfig
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

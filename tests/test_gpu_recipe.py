@@ -12,7 +12,9 @@ import torch
 from npsr.common.defaults import RESOLUTION, WINDOW
 from npsr.errors import NpsrError
 from npsr.models.weights import load_model, read_config, shipped_weights_path
-from npsr.training.train import ARCHITECTURE, TrainConfig, train
+from npsr.training.checkpoints import ARCHITECTURE
+from npsr.training.config import TrainConfig
+from npsr.training.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
 RECIPES = {"object": ROOT / "configs" / "gpu_object128.json", "scene": ROOT / "configs" / "gpu_scene.json"}

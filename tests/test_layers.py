@@ -132,13 +132,13 @@ def test_local_lifting_reads_each_field_channels_slope_and_curvature():
 
 def test_weights_without_local_start_a_local_model_as_the_same_function(tmp_path):
     """train.init: the new convolution starts at zero, so the grown model computes the old one's field."""
-    from npsr.training.train import _init_from
+    from npsr.training.checkpoints import init_from
     from npsr.models.weights import save_model
     torch.manual_seed(12)
     plain = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0)).eval()
     save_model(plain, tmp_path / "plain.safetensors")
     grown = FNO3d(FNOConfig(width=4, modes=3, proj_hidden=4, dropout=0.0, local=True)).eval()
-    _init_from(grown, str(tmp_path / "plain.safetensors"))
+    init_from(grown, str(tmp_path / "plain.safetensors"))
     x = torch.randn(1, grown.cfg.in_channels, 12, 10, 8)
     with torch.inference_mode():
         assert torch.equal(grown.local.weight, torch.zeros_like(grown.local.weight))

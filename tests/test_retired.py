@@ -12,7 +12,7 @@ from npsr.common.tensorfile import read_metadata
 from npsr.errors import NpsrError
 from npsr.models.fno import RETIRED, FNO3d, FNOConfig
 from npsr.models.weights import load_model, read_config, save_model, shipped_weights_path
-from npsr.training.train import TrainConfig
+from npsr.training.config import TrainConfig
 
 
 def test_the_shipped_weights_name_retired_switches_at_their_inert_values_and_load():
@@ -71,7 +71,7 @@ def test_the_cli_refuses_such_weights_in_one_line_before_reading_the_cloud(tmp_p
 
 
 def test_training_configs_and_checkpoints_refuse_a_retired_switch(tmp_path):
-    from npsr.training.train import load_checkpoint, save_checkpoint
+    from npsr.training.checkpoints import load_checkpoint, save_checkpoint
     assert TrainConfig.from_dict({"model": {"residual": False, "cloud": False}}).model == TrainConfig().model
     with pytest.raises(NpsrError, match=r"^model\.local_wide = 2 is a retired switch"):
         TrainConfig.from_dict({"model": {"local_wide": 2}})

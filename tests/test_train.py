@@ -115,7 +115,8 @@ def test_every_shipped_config_is_a_valid_recipe():
 def test_fine_grid_steps_train_at_the_inference_grid(tmp_path, train_cache):
     """With ``fine_resolution``, every ``fine_every``-th step is a batch of ``fine_batch`` at that grid, drawn
     from the ``fine_shapes`` shapes that have a target there; validation reports both grids."""
-    from npsr.training.train import fine_seeds, make_batch
+    from npsr.training.batches import make_batch
+    from npsr.training.config import fine_seeds
     from npsr.training.data import load_records, prepare_generated
     from npsr.synthetic.shapes import WALLED_SEED0
     cfg = tiny_cfg(tmp_path, "fine", train_cache).override(
@@ -137,7 +138,8 @@ def test_the_fine_grid_has_its_own_ramp_width(tmp_path, train_cache):
     """``fine_target_width`` sets the ramp of the fine grid's targets only: its shapes are cached with
     that width, and a fine batch's ramp is wider than the one-voxel ramp of the same shape."""
     from npsr.training.data import load_records, prepare_generated
-    from npsr.training.train import fine_seeds, make_batch
+    from npsr.training.batches import make_batch
+    from npsr.training.config import fine_seeds
     cfg = tiny_cfg(tmp_path, "wide", train_cache).override(
         ["fine_resolution=40", "fine_shapes=1", "steps=2", "val_every=100", "fine_target_width=0.1"])
     train(cfg)
@@ -155,7 +157,7 @@ def test_training_meshes_are_drawn_at_their_share(tmp_path, train_cache):
     import trimesh
     from npsr.training.data import load_records, prepare_meshes, read_mesh_list
     from npsr.errors import NpsrError
-    from npsr.training.train import make_batch
+    from npsr.training.batches import make_batch
     trimesh.creation.box((1.0, 0.6, 0.4)).export(tmp_path / "slab.stl")
     (tmp_path / "list.txt").write_text("# a comment\nslab.stl MIT\n")
     assert read_mesh_list(tmp_path / "list.txt") == [("slab.stl", "MIT")]
@@ -193,7 +195,7 @@ def test_gross_errors_add_outliers_and_a_flipped_patch(tmp_path, train_cache):
     import torch
     from npsr.training.data import load_records
     from npsr.errors import NpsrError
-    from npsr.training.train import FLIP_PATCH_RADIUS, OUTLIER_BOX, _gross_errors, make_batch
+    from npsr.training.batches import FLIP_PATCH_RADIUS, OUTLIER_BOX, gross_errors, make_batch
     shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
     cfg = tiny_cfg(tmp_path, "gross", train_cache).override(["batch=4"])
     off = make_batch(shapes, cfg, 3)
@@ -209,7 +211,7 @@ def test_gross_errors_add_outliers_and_a_flipped_patch(tmp_path, train_cache):
     extent = cfg.model.extent
     moved, flips = [], []
     for seed in range(40):
-        q, m = _gross_errors(p, n, cfg.override(["outlier_max=0.05", "flip_patch_prob=1"]), np.random.default_rng(seed))
+        q, m = gross_errors(p, n, cfg.override(["outlier_max=0.05", "flip_patch_prob=1"]), np.random.default_rng(seed))
         out = np.abs(q - p).sum(axis=1) > 0
         assert np.abs(q).max() <= max(np.abs(p).max(), OUTLIER_BOX * extent) and np.allclose(np.linalg.norm(m, axis=1), 1)
         flip = ~out & (np.einsum("ni,ni->n", m, n) < 0)
@@ -229,7 +231,7 @@ def test_heavy_noise_draws_above_the_noise_range(tmp_path, train_cache, monkeypa
     """``heavy_noise_prob`` gives that share of the noisy samples a noise std drawn from
     (``noise_max``, ``heavy_noise_max``); at 0 the batches are exactly those of the recipe without it."""
     import torch
-    import npsr.training.train as T
+    import npsr.training.batches as T
     from npsr.training.data import load_records
     from npsr.errors import NpsrError
     shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
@@ -262,7 +264,7 @@ def test_holes_and_uneven_density_thin_each_cloud(tmp_path, train_cache):
     import numpy as np
     import torch
     from npsr.training.data import load_records
-    from npsr.training.train import make_batch
+    from npsr.training.batches import make_batch
     shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
     cfg = tiny_cfg(tmp_path, "cover", train_cache).override(["batch=4"])
     off = make_batch(shapes, cfg, 5)
@@ -286,7 +288,7 @@ def test_real_mesh_validation_keeps_the_best_weights(tmp_path, train_cache):
     ``mesh_score`` so far are ``best.safetensors``, and a training mesh may not be a validation mesh."""
     import trimesh
     from npsr.errors import NpsrError
-    from npsr.training.train import MESH_VAL, mesh_score
+    from npsr.training.validation import MESH_VAL, mesh_score
     trimesh.creation.box((1.0, 0.6, 0.4)).export(tmp_path / "slab.stl")
     trimesh.creation.icosphere(2).export(tmp_path / "ball.stl")
     (tmp_path / "val.txt").write_text("slab.stl\nball.stl\n")

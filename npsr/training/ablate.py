@@ -2,7 +2,7 @@
 
 One small base recipe (``base_config``) is trained once per variant, each variant changing
 one thing, and every model is scored on the same held-out generated shapes (seeds from
-``VAL_SEED0``, never trained on) with ``npsr.training.train.validate`` (3 000 points, noise 0.005,
+``VAL_SEED0``, never trained on) with ``npsr.training.validation.validate`` (3 000 points, noise 0.005,
 Chamfer-L1 and F@1% in the unit box) at the training resolution and at 64^3:
 
 - Table 8, input: the divergence field (paper) against the smoothed normal field;
@@ -27,7 +27,9 @@ import numpy as np
 from npsr.training.data import load_records, prepare_generated
 from npsr.common.atomic import check_folder, write_atomic
 from npsr.models.fno import FNO3d, FNOConfig
-from npsr.training.train import VAL_SEED0, TrainConfig, cache_resolutions, score_field, train, val_fields, validate
+from npsr.training.config import VAL_SEED0, TrainConfig, cache_resolutions
+from npsr.training.train import train
+from npsr.training.validation import score_field, val_fields, validate
 from npsr.models.weights import load_model
 
 
