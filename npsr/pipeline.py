@@ -14,6 +14,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -130,6 +131,8 @@ def check_options(o: dict) -> dict:
     check_number("`voxel_size`", o["voxel_size"], 0.0, low_open=True)
     check_resolution(o["window"], width=0, proj_hidden=0, in_channels=1, budget=o["max_memory"], name="`window`",
                      suggest_windows=False)
+    from npsr.scenes.windows import check_window
+    check_window(o["window"])
     check_count("`overlap`", o["overlap"], 2, o["window"] // 2)
     if o["overlap"] % 2:
         raise NpsrError(f"`overlap` must be even, got {o['overlap']}")
@@ -142,13 +145,15 @@ def file_normals(cloud: CloudFile, viewpoint=None, k: int = NORMAL_K, scene: boo
     oriented towards ``viewpoint`` ("X,Y,Z", three numbers or None), else the file's sensor where it
     is plausible (``estimate.plausible_viewpoint``), else by ``orient`` (``orientation.oriented_normals``)."""
     from npsr.common.checks import check_cloud
-    from npsr.normals.estimate import plausible_viewpoint
+    from npsr.normals.estimate import plausible_viewpoint, viewpoint_problem
     from npsr.normals.orientation import oriented_normals
     p = cloud.points
     check_cloud(p, np.ones_like(p))  # shape, count, finiteness of the points
     view = parse_viewpoint(viewpoint)
     if view is None and cloud.viewpoint is not None and plausible_viewpoint(p, cloud.viewpoint):
         view = cloud.viewpoint
+    elif view is None and cloud.viewpoint is not None and (why := viewpoint_problem(p, cloud.viewpoint, "the file's sensor")):
+        warnings.warn(f"{why}: the normals are oriented without it", stacklevel=2)
     return p, oriented_normals(p, k, view, scene, orient=orient, estimator=estimator)
 
 
@@ -196,6 +201,20 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         stage("normals")
         points, normals = file_normals(cloud, o["viewpoint"], o["k"], scene=voxel_size is not None, orient=o["orient"],
                                        estimator=o["estimator"])
+    if voxel_size is not None and o["method"] == "npsr" and o["model"] is None and not o["weights"]:
+        from npsr.meshing.closed import closed_object, object_grid
+        why = closed_object(points, normals)  # the default scene model is not made for a closed object
+        if why is not None:
+            o = dict(o, model="object")
+            method = _method(o)
+            r = object_grid(method, points, voxel_size) if rank_and_world()[1] == 1 else None
+            where = f"on one grid of {r}^3" if r else "in the same windows"
+            warnings.warn(f"the cloud is a closed object ({why}), which the scene model is not made for: the object "
+                          f"model reconstructs it {where} (`model` scene refuses it; `model` object keeps the windows)",
+                          stacklevel=2)
+            if r:
+                o.update(voxel_size=None, resolution=r)
+                voxel_size = None
     t = time.perf_counter()
     if voxel_size is not None:
         from npsr.scenes.sliding import reconstruct_scene

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import trimesh
 
+from npsr.common.bounds import drop_strays, far_points, stray_note
 from npsr.common.checks import check_cloud, check_number, check_resolution
 from npsr.common.defaults import RESOLUTION, THRESHOLDS
 from npsr.field.denoise import DENOISE_ITERATIONS, denoise
@@ -33,15 +34,27 @@ from npsr.common.progress import quiet
 from npsr.meshing.refine import REACH_FLOOR, refine_vertices
 from npsr.common.threads import limited_threads
 from npsr.meshing.trim import AUTO_TRIM, OPEN_SHARE, open_mesh, trim_faces, unsupported_share
+from npsr.meshing.closed import refuse_closed_object
 from npsr.models.weights import load_model
 
 
 def _device(device) -> torch.device:
+    """``device``: None (CUDA if present, else the CPU), "cpu", "cuda", "cuda:N" or such a
+    ``torch.device``; anything else (meta, mps, a typo) is an NpsrError naming ``device``."""
     if device is None:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    d = torch.device(device)
+    if not isinstance(device, (str, torch.device)):
+        raise NpsrError(f"`device` must be cpu or cuda (or cuda:N), got {device!r}")
+    try:
+        d = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise NpsrError(f"`device` must be cpu or cuda (or cuda:N), got {device!r}") from None
+    if d.type not in ("cpu", "cuda"):
+        raise NpsrError(f"`device` must be cpu or cuda (or cuda:N), got {device!r}: npsr runs on the CPU or on CUDA")
     if d.type == "cuda" and not torch.cuda.is_available():
         raise NpsrError("device cuda was asked for, but no CUDA device is available")
+    if d.type == "cuda" and d.index is not None and d.index >= torch.cuda.device_count():
+        raise NpsrError(f"`device` {device!r}: there are only {torch.cuda.device_count()} CUDA devices")
     return d
 
 
@@ -60,6 +73,7 @@ class GridMethod:
     device = torch.device("cpu")
     extent = 0.8
     max_memory: float | None = None  # GiB; None: $NPSR_MEMORY_BUDGET, else the memory available now
+    shipped: str | None = None  # the shipped model these are ("object", "scene"; ``Reconstructor.load``), None for others
     denoise: int = 0  # passes of ``denoise.denoise`` on the normalised cloud before the field
     fix_orientation: bool = True  # negate (with a warning) the normals of parts that point inwards
     threads: int | str | None = "auto"  # torch threads for reconstruct ("auto": threads.free_cores; None: untouched)
@@ -102,9 +116,14 @@ class GridMethod:
         """A cloud (``io.cloud_of``) -> (the box map, (N, 3) float32 box-unit points, (N, 3) unit normals)
         on the device, and the (N, K) ``knn.neighbours`` of the points before denoising (None when no
         stage needs them); a cloud denser than the ``resolution`` grid can use is merged (``merge``).
-        ``fix_orientation``: None for the method's own setting."""
+        ``fix_orientation``: None for the method's own setting. A few stray points far from the rest
+        are dropped with a warning (``bounds.far_points``), and the shipped scene model refuses a
+        closed object (``closed.closed_object``), before any of it."""
         fix = self.fix_orientation if fix_orientation is None else fix_orientation
         p64, n64 = check_cloud(*cloud_of(points, normals, fix_orientation=fix))
+        p64, n64 = drop_strays(p64, n64)
+        if self.shipped == "scene":
+            refuse_closed_object(p64, n64)
         box = UnitBox.fit(p64, self.extent)
         pb, n64 = merge_dense(box.forward(p64), n64, resolution)
         if len(pb) < len(p64):
@@ -123,12 +142,18 @@ class GridMethod:
         return box, denoise(p, n, self.denoise, neighbours=idx), n, idx
 
     def occupancy(self, points, normals, resolution: int = 64) -> torch.Tensor:
-        """The (resolution,)*3 field over the cloud's padded bounding box.
+        """The (resolution,)*3 field over the cloud's padded bounding box: for npsr the occupancy,
+        1 inside and 0 outside, clamped to [0, 1] (the network's own output overshoots by a few
+        hundredths near the surface; meshing reads it unclamped); for DPSR the indicator,
+        positive inside, 0 at the points, unit RMS.
 
         Tensors keep their autograd graph: the result is differentiable with respect to
-        both ``points`` (N, 3) and ``normals`` (N, 3). Arrays are accepted too. A batch, as
-        (B, N, 3) tensors or as lists of B (N_i, 3) tensors, gives (B, resolution, resolution,
-        resolution), each cloud in its own box.
+        both ``points`` (N, 3) and ``normals`` (N, 3), with zero gradient where the clamp holds
+        the occupancy at 0 or 1. Arrays are accepted too. A batch, as (B, N, 3) tensors or as
+        lists of B (N_i, 3) tensors, gives (B, resolution, resolution, resolution), each cloud in
+        its own box. Every cloud is checked as ``reconstruct`` checks it (NpsrError naming
+        ``points`` or ``normals``), and a few stray points far from the rest are dropped with a
+        warning (``bounds.far_points``).
         """
         r = self._check_resolution(resolution, autograd=torch.is_grad_enabled())
         batched = isinstance(points, (list, tuple)) and isinstance(normals, (list, tuple))
@@ -143,12 +168,36 @@ class GridMethod:
         if isinstance(points, torch.Tensor) and isinstance(normals, torch.Tensor):
             if points.shape != normals.shape or points.dim() != 2 or points.shape[1] != 3:
                 raise NpsrError(f"points and normals must both be (N, 3), got {tuple(points.shape)} and {tuple(normals.shape)}")
+            points, normals = self._checked_tensors(points, normals)
             dtype = self._field_dtype(points, normals)
-            n = torch.nn.functional.normalize(normals.to(self.device, dtype), dim=1)
+            n = normals.to(self.device, dtype)
+            n = torch.nn.functional.normalize(n / n.abs().amax(dim=1, keepdim=True), dim=1)  # scaled first: no overflow
             p, idx = denoise(normalize_torch(points.to(self.device, dtype), self.extent), n, self.denoise), None
         else:
             _, p, n, idx = self._prepare(points, normals, r)
-        return self.field(p, n, r, neighbours=idx)[0]
+        return self._as_occupancy(self.field(p, n, r, neighbours=idx)[0])
+
+    def _as_occupancy(self, field: torch.Tensor) -> torch.Tensor:
+        """What ``occupancy`` returns of this method's raw ``field``: the field itself (DPSR's indicator)."""
+        return field
+
+    def _checked_tensors(self, points: torch.Tensor, normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, 3) tensors checked as ``reconstruct`` checks a cloud (``checks.check_cloud`` on their
+        values), without their stray points (``bounds.far_points``, with a warning); the graph is kept."""
+        for name, t in (("points", points), ("normals", normals)):
+            if t.device.type == "meta":
+                raise NpsrError(f"`{name}` is a meta tensor, which holds no values: make it on the cpu or cuda")
+            if t.dtype == torch.bool or t.dtype.is_complex:
+                raise NpsrError(f"`{name}` must hold real numbers, got a tensor of {t.dtype}")
+        p64, n64 = check_cloud(points, normals)
+        far = far_points(p64)
+        if far.any():
+            warnings.warn(stray_note(int(far.sum()), len(p64)), stacklevel=4)
+            keep = torch.as_tensor(~far, device=points.device)
+            points, normals, p64, n64 = points[keep], normals[keep.to(normals.device)], p64[~far], n64[~far]
+        if self.shipped == "scene":
+            refuse_closed_object(p64, n64)
+        return points, normals
 
     def _field_dtype(self, points: torch.Tensor, normals: torch.Tensor) -> torch.dtype:
         """The dtype ``occupancy`` computes tensors in: their common one, float32 unless both are float64."""
@@ -237,7 +286,9 @@ class Reconstructor(GridMethod):
     name = "npsr"
 
     def __init__(self, model: FNO3d, device: torch.device | str = "cpu", denoise: int = DENOISE_ITERATIONS):
-        self.device = torch.device(device)
+        if not isinstance(model, FNO3d):
+            raise NpsrError(f"`model` must be an npsr FNO3d (Reconstructor.load reads one from weights), got {type(model).__name__}")
+        self.device = _device(device)
         self.model = model.to(self.device).eval()
         self.cfg = model.cfg
         self.extent = model.cfg.extent
@@ -259,7 +310,9 @@ class Reconstructor(GridMethod):
         cloud as it is."""
         from npsr.models.weights import shipped_weights_path
         d = _device(device)
-        return cls(load_model(weights if weights is not None else shipped_weights_path(model), d), d, denoise)
+        rec = cls(load_model(weights if weights is not None else shipped_weights_path(model), d), d, denoise)
+        rec.shipped = model if weights is None else None
+        return rec
 
     def _check_resolution(self, resolution, autograd: bool = False, points: int = 0, name: str = "resolution") -> int:
         return check_resolution(resolution, self.cfg.width, self.cfg.proj_hidden, self.cfg.in_channels,
@@ -267,6 +320,10 @@ class Reconstructor(GridMethod):
 
     def _field_dtype(self, points: torch.Tensor, normals: torch.Tensor) -> torch.dtype:
         return next(self.model.parameters()).dtype  # the model's: float64 tensors into float32 weights work too
+
+    def _as_occupancy(self, field: torch.Tensor) -> torch.Tensor:
+        """The network's occupancy clamped to [0, 1]: its gradient passes where it lies inside."""
+        return field.clamp(0.0, 1.0)
 
     def field(self, p: torch.Tensor, n: torch.Tensor, resolution: int, sigma: float | None = None,
               neighbours: np.ndarray | None = None) -> torch.Tensor:

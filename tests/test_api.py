@@ -10,8 +10,13 @@ from conftest import sphere_cloud
 
 
 def tiny(dtype=torch.float32):
+    """An untrained tiny model, its output (about -0.17 everywhere) lifted to about 0.5: inside [0, 1],
+    where ``occupancy``'s clamp passes the gradient."""
     torch.manual_seed(0)
-    return Reconstructor(FNO3d(FNOConfig(width=3, modes=2, proj_hidden=3, dropout=0.0)).to(dtype))
+    model = FNO3d(FNOConfig(width=3, modes=2, proj_hidden=3, dropout=0.0))
+    with torch.no_grad():
+        model.proj2.bias += 0.67
+    return Reconstructor(model.to(dtype))
 
 
 def test_occupancy_gradcheck_points_and_normals():

@@ -1,7 +1,9 @@
 """PCD point clouds (the Point Cloud Library's format): the header, the ascii, binary and
 binary_compressed bodies, and the LZF decompression the last one needs. Gives a ``CloudFile``:
 (N, 3) float64 points (rows with NaN, missing pixels of organised clouds, dropped), normals where
-the fields have them, and the VIEWPOINT translation as the (3,) sensor position.
+the fields have them, and the VIEWPOINT translation as the (3,) sensor position. A file without
+a VIEWPOINT line, or with PCL's default ``0 0 0 1 0 0 0`` (which PCL writes into every file), has
+no sensor: its viewpoint is None (``--viewpoint 0,0,0`` says that the scan was taken from there).
 """
 from __future__ import annotations
 
@@ -74,7 +76,7 @@ class PcdHeader:
     counts: list[int]
     count: int
     mode: str
-    view: np.ndarray
+    view: np.ndarray | None
     pos: int
     row: int
 
@@ -169,7 +171,12 @@ def pcd_header(path: Path) -> PcdHeader:
     else:
         raise NpsrError(f"cannot read {path}: unknown PCD DATA mode {mode!r}")
     return PcdHeader(names, [np.dtype(_PCD_KINDS[t, z]) for t, z in zip(types, sizes)], counts, count, mode,
-                     view[:3], pos, row)
+                     None if _default_view(view) else view[:3], pos, row)
+
+
+def _default_view(view: np.ndarray) -> bool:
+    """Whether a (7,) VIEWPOINT is PCL's default (origin, identity) or absent (all zeros): no sensor."""
+    return not view[:3].any() and (not view[3:].any() or (view[3:] == [1, 0, 0, 0]).all())
 
 
 def read_pcd(path: Path, claim=lambda count: None) -> CloudFile:

@@ -165,15 +165,58 @@ def orient_normals(points: np.ndarray, normals: np.ndarray, viewpoint: np.ndarra
 
 
 def plausible_viewpoint(points: np.ndarray, viewpoint: np.ndarray) -> bool:
-    """Whether a file's sensor position can orient its cloud: per-point positions always;
-    one position only within 10 bounding-box diagonals of the cloud (a PCD's default
-    VIEWPOINT is the origin, which for georeferenced tiles is thousands of km away)."""
+    """Whether a file's sensor position can orient its cloud: per-point positions where
+    ``viewpoint_problem`` finds none; one position only within 10 bounding-box diagonals of the
+    cloud (a georeferenced tile's origin is thousands of km away)."""
     v = np.asarray(viewpoint, dtype=np.float64)
+    if viewpoint_problem(points, v) is not None:
+        return False
     if v.shape == points.shape:
         return True
     lo, hi = points.min(axis=0), points.max(axis=0)
     gap = np.linalg.norm(np.maximum(0.0, np.maximum(lo - v, v - hi)))
     return bool(gap <= 10 * np.linalg.norm(hi - lo))
+
+
+FAR_SENSOR = 1000.0   # a sensor farther than this many of the cloud's diagonals from it is not one,
+ON_POINT = 0.01       # ... nor are per-point sensors of which over this share lie within a point spacing of
+                      # their points (a scanner stands metres from what it measures, points mm to cm apart)
+
+
+def viewpoint_problem(points: np.ndarray, viewpoint, name: str = "`viewpoint`") -> str | None:
+    """Why ``viewpoint`` cannot be the sensor of the (N, 3) finite ``points``, as a phrase that
+    names it ``name``; None when it can. It must be 3 finite numbers or an (N, 3) array, one position per
+    point, within ``FAR_SENSOR`` diagonals of the cloud's bounding box (a sensor farther than that
+    sees the cloud as one direction, and the arithmetic of 1e308 overflows), and a per-point position
+    must not lie within a point spacing of its point, for more than ``ON_POINT`` of them (the side it
+    saw is then undefined: sensor columns that repeat the points, quantised)."""
+    try:
+        v = np.asarray(viewpoint, dtype=np.float64)
+    except (TypeError, ValueError):
+        return f"{name} must be 3 numbers or one position per point, got {viewpoint!r}"
+    p = np.asarray(points, dtype=np.float64)
+    if v.shape not in ((3,), p.shape):
+        return f"{name} must be 3 numbers or one position per point {p.shape}, got shape {v.shape}"
+    rows = v.reshape(-1, 3)
+    if not np.isfinite(rows).all():
+        return f"{name} holds NaN or inf ({int((~np.isfinite(rows)).any(axis=1).sum())} positions)"
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    size = float(np.linalg.norm(hi - lo))
+    gap = np.maximum(0.0, np.maximum(lo - rows, rows - hi)).max(axis=1)  # along the farthest axis: no overflow
+    if (far := gap > FAR_SENSOR * size).any():
+        return (f"{name} lies {gap.max():.3g} beyond the cloud's box, over {FAR_SENSOR:g} times its size ({size:.3g}) "
+                f"({int(far.sum())} of {len(rows)} positions): a sensor is near what it scans; give its position in the "
+                "cloud's coordinates")
+    if v.shape == p.shape:
+        from npsr.common.knn import knn
+        sub = p[:: max(1, len(p) // 2000)]
+        gap = spacing_of(knn(p, sub, k=min(5, len(p)), workers=1)[0][:, 1:]) if len(p) > 1 else 0.0
+        on = np.linalg.norm(rows - p, axis=1) <= max(gap, 1e-12 * size)
+        if on.mean() > ON_POINT:
+            return (f"{name}: {int(on.sum())} of {len(p)} sensor positions lie on their points (within the "
+                    f"point spacing, {gap:.3g}), so they cannot say which side was seen (are the sensor columns "
+                    "the points' own?)")
+    return None
 
 
 def estimate_noise(points: np.ndarray, k: int = DEFAULT_K, sample: int = 3000, seed: int = 0,

@@ -21,6 +21,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from npsr.common.bounds import far_points
 from npsr.common.defaults import NORMAL_ESTIMATORS, ORIENT_METHODS
 from npsr.common.knn import neighbours as knn_neighbours
 
@@ -158,16 +159,41 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
 
     For an object, a single viewpoint inside the cloud's convex hull cannot orient it: a warning
     says so and ``orient`` is used. A room scanned from inside is a scene, where an inside
-    viewpoint is the usual case. Returns (N, 3) unit normals.
+    viewpoint is the usual case. A few stray points far from the rest (``bounds.far_points``) are
+    left out of the estimation and get normals pointing away from the rest's centroid.
+
+    The points are checked as a cloud to reconstruct (``checks.check_cloud``), ``k`` is an integer
+    from 3 to 1000, and a ``viewpoint`` must be a plausible sensor (``estimate.viewpoint_problem``:
+    finite, near the cloud, not on the points); each refusal is an NpsrError naming its argument.
+    Returns (N, 3) unit normals.
     """
     import warnings
+    from npsr.common.checks import check_cloud, check_count
     from npsr.errors import NpsrError
-    from npsr.normals.estimate import orient_by_views, orient_normals, plane_fits, sharpen_normals
+    from npsr.normals.estimate import orient_by_views, orient_normals, plane_fits, sharpen_normals, viewpoint_problem
     if orient not in ORIENT_METHODS:
         raise NpsrError(f"`orient` must be one of {', '.join(ORIENT_METHODS)}, got {orient!r}")
     if estimator not in NORMAL_ESTIMATORS:
         raise NpsrError(f"`estimator` must be one of {', '.join(NORMAL_ESTIMATORS)}, got {estimator!r}")
-    p = np.asarray(points, dtype=np.float64)
+    if not isinstance(scene, bool):
+        raise NpsrError(f"`scene` must be True or False, got {scene!r}")
+    k = check_count("`k`", k, 3, 1000)
+    if getattr(getattr(points, "device", None), "type", None) == "meta":
+        raise NpsrError("`points` is a meta tensor, which holds no values: make it on the cpu or cuda")
+    try:
+        rows = len(points)
+    except TypeError:
+        rows = 0
+    p = check_cloud(points, np.ones((rows, 3)))[0]  # the checks of a cloud to reconstruct: shape, count, finite, spread
+    if viewpoint is not None and (why := viewpoint_problem(p, viewpoint)) is not None:
+        raise NpsrError(why)
+    far = far_points(p)
+    if far.any():  # strays far from the rest (``bounds.far_points``), which reconstruct drops: the rest without them
+        out = p - p[~far].mean(axis=0)
+        out /= np.linalg.norm(out, axis=1, keepdims=True)  # a stray's normal: away from the rest
+        view = viewpoint if viewpoint is None or np.shape(viewpoint) == (3,) else np.asarray(viewpoint)[~far]
+        out[~far] = oriented_normals(p[~far], k, view, scene, orient, estimator)
+        return out
     if viewpoint is not None and not scene and np.shape(viewpoint) == (3,) and inside_hull(p, viewpoint):
         warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
                       f"normals: orienting them by {orient} instead (a scene scanned from inside needs "

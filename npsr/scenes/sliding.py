@@ -41,6 +41,7 @@ from npsr.common.ranks import barrier, rank_and_world, share
 from npsr.meshing.refine import face_weighted_normals, vertex_moves
 from npsr.common.threads import limited_threads
 from npsr.meshing.trim import compact, point_distance, trim_faces
+from npsr.meshing.closed import refuse_closed_object
 from npsr.scenes.windows import WINDOW_POINTS, WindowPlan, plan_windows, unique_cells
 from npsr.scenes.freespace import NEAR, REACH as FREE_REACH, check_sensors, free_space_trim
 
@@ -132,6 +133,8 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     sensors = check_sensors(sensors, raw) if trim is None else None   # an explicit trim wins
     half, stride = overlap // 2, window - overlap
     method.check_grid(window, points=len(raw), name="`window`")
+    if getattr(method, "shipped", None) == "scene":  # a closed object is the object model's (npsr.meshing.closed)
+        refuse_closed_object(raw, n)
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
     origin, g = scene_voxels(p, voxel_size)

@@ -17,9 +17,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from npsr.common.checks import check_count, check_number, check_resolution
+from npsr.common.defaults import WINDOW
 from npsr.errors import NpsrError
 
 MIN_VOXELS = 8          # the cloud's longest edge spans at least this many voxels
+# the smallest window that meshes right: at 16 a closed sphere 50 voxels across comes out hollow in windows
+# (npsr and DPSR alike), at 8 a street is 1.07 m off (CD-L1) and the sphere in 34 bodies (docs/design.md)
+MIN_WINDOW = 24
 MAX_VOXELS = 2 ** 40    # ... and at most this many (voxel indices stay exact in float64 and int64)
 WINDOW_POINTS = 10      # a window with fewer points is left empty
 FINEST = 0.25           # voxels finer than this share of the points' spacing leave the surface in holes
@@ -134,6 +138,15 @@ def spacing(points: np.ndarray, sample: int = SPACING_SAMPLE) -> float:
     return float(np.median(d)) if len(d) else 0.0
 
 
+def check_window(window) -> int:
+    """Refuse a `window` under ``MIN_WINDOW`` voxels (an NpsrError that says why); the count otherwise."""
+    check_count("`window`", window, 8)
+    if window < MIN_WINDOW:
+        raise NpsrError(f"`window` {window} is too small: windows under {MIN_WINDOW} voxels give too little room round "
+                        f"the points, and the mesh comes out hollow or in pieces; use `window` {MIN_WINDOW} or more (default {WINDOW})")
+    return int(window)
+
+
 def _round(x: float) -> str:
     return f"{float(f'{x:.2g}'):g}"
 
@@ -144,6 +157,7 @@ def plan_windows(points: np.ndarray, voxel_size: float, window: int, overlap: in
     refusal is an NpsrError that names the flag, the numbers and a setting that works."""
     check_number("`voxel_size`", voxel_size, 0.0, low_open=True)
     check_resolution(window, 0, 0, 1, budget=budget, name="`window`", suggest_windows=False)
+    check_window(window)
     check_count("`overlap`", overlap, 2, window // 2)
     if overlap % 2:
         raise NpsrError(f"`overlap` must be even and between 2 and window / 2 = {window // 2}, got {overlap}")
