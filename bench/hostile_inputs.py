@@ -355,10 +355,20 @@ def _weights_a_cloud(d: Path):
     return ["reconstruct", str(d / "c.npz"), "-o", str(d / "out.ply"), "--weights", str(d / "w.safetensors")]
 
 
+def _sphere_cli(*extra: str, normals: bool = True):
+    """A closed sphere of 2 000 points (with normals, or x y z only) and the flags to try on it."""
+    p, n = _sphere(2000)
+    def build(d: Path):
+        np.savetxt(d / ("s.xyzn" if normals else "s.xyz"), np.hstack([p, n]) if normals else p)
+        return ["reconstruct", str(d / ("s.xyzn" if normals else "s.xyz")), "-o", str(d / "out.ply"), *extra]
+    return build
+
+
 H = "header lies"
 A = "ambiguous"
 M = "memory"
 G = "messages"
+W = "wrong meshes"  # refused now; bench/wrong_meshes.py checks the meshes of those now right
 
 CASES = [
     # PCD headers
@@ -460,6 +470,14 @@ CASES = [
     (G, "input-a-folder-named-ply", _folder_named),
     (G, "obj-faces-of-zero-area", _degenerate_faces),
     (G, "weights-a-ply-cloud", _weights_a_cloud),
+    # wrong meshes with exit 0 before (issue 52), refused now
+    (W, "window-8", _sphere_cli("--voxel-size", "0.02", "--window", "8", "--overlap", "4")),
+    (W, "window-16-dpsr", _sphere_cli("--voxel-size", "0.02", "--window", "16", "--overlap", "8", "--method", "dpsr")),
+    (W, "model-scene-closed-sphere", _sphere_cli("--model", "scene", "--resolution", "64")),
+    (W, "model-scene-closed-sphere-windows", _sphere_cli("--model", "scene", "--voxel-size", "0.02")),
+    (W, "viewpoint-1e308-scene", _sphere_cli("--estimate-normals", "--voxel-size", "0.05", "--viewpoint", "1e308,1e308,1e308",
+                                             normals=False)),
+    (W, "viewpoint-1e5-object", _sphere_cli("--estimate-normals", "--viewpoint", "0,0,1e5", normals=False)),
 ]
 
 
