@@ -11,7 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-from npsr.common.defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, THRESHOLDS, WINDOW
+from npsr.common.defaults import (MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, SCENE_OVERLAP,
+                                  SCENE_WINDOW, THRESHOLDS, WINDOW)
 from npsr.errors import NpsrError
 from npsr.methods import GRID_METHODS, METHODS
 
@@ -33,13 +34,17 @@ def _reconstruct(a: argparse.Namespace) -> int:
                             threshold=a.threshold, denoise=a.denoise, estimate_normals=a.estimate_normals,
                             viewpoint=a.viewpoint, k=a.k, orient=a.orient, estimator=a.estimator, samples=a.samples,
                             fix_orientation=not a.keep_orientation, refine=not a.no_refine, trim=a.trim,
-                            closed=a.closed, threads=a.threads, max_memory=a.max_memory, progress=a.progress)
+                            closed=a.closed, threads=a.threads, max_memory=a.max_memory, progress=a.progress,
+                            poses=a.poses, frames=a.frames)
     if mesh is None:  # a rank other than 0 under torchrun: rank 0 merges the windows and writes
         return 0
     run = mesh.metadata["npsr"]
     seconds = time.perf_counter() - getattr(a, "started", time.perf_counter() - run["seconds"])
     print(f"{a.method}: {run['points']} points -> {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, "
           f"watertight={mesh.is_watertight}, {run['grid']}, {seconds:.2f} s -> {run['out']}")
+    if a.timings:  # the stages of the run, and its whole time since the process started
+        from npsr.common.timings import process_seconds, stage_table
+        print(stage_table(run["stages"], process_seconds()), file=sys.stderr)
     return 0
 
 
@@ -199,8 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reconstruct", help="reconstruct a mesh from an oriented point cloud",
                        description="Formats in: PLY, text (XYZ/XYZN/XYZRGB/PTS/TXT/CSV/ASC; docs/cli.md), NPY (N, 6), NPZ (points, normals), "
                                    "PCD, KITTI .bin, LAS/LAZ, and meshes (PLY/OBJ/OFF/STL/GLB with faces: sampled by "
-                                   "area with face normals). Out: PLY, OBJ, STL, OFF, GLB.")
-    r.add_argument("input", help="the cloud or mesh file to reconstruct (formats above)")
+                                   "area with face normals), or a drive: a folder of frames with their poses (KITTI's "
+                                   "velodyne/*.bin, or .bin/.ply/.pcd frames beside poses.txt). Out: PLY, OBJ, STL, OFF, GLB.")
+    r.add_argument("input", help="the cloud or mesh file to reconstruct (formats above), or a drive folder (with --voxel-size)")
     r.add_argument("-o", "--output", required=True, help="the mesh file to write (its extension picks the format); never an input")
     r.add_argument("--resolution", type=int, help=f"grid size, a positive multiple of 8 (default {RESOLUTION}; not with --voxel-size)")
     r.add_argument("--weights", help="safetensors weights (default: the shipped model that --model names)")
@@ -238,8 +244,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "points' tangent planes, at most a voxel)")
     r.add_argument("--voxel-size", type=float, metavar="S",
                    help="reconstruct a scene in overlapping windows of voxels of edge S (input units)")
-    r.add_argument("--window", type=int, help=f"voxels per window edge with --voxel-size (default {WINDOW})")
-    r.add_argument("--overlap", type=int, help=f"voxels shared by neighbouring windows with --voxel-size (default {OVERLAP})")
+    r.add_argument("--window", type=int, help=f"voxels per window edge with --voxel-size (default {SCENE_WINDOW} for the scene "
+                                              f"model, the windows it was trained on; {WINDOW} otherwise)")
+    r.add_argument("--overlap", type=int, help=f"voxels shared by neighbouring windows with --voxel-size (default {SCENE_OVERLAP} "
+                                               f"for the scene model, {OVERLAP} otherwise)")
     r.add_argument("--trim", type=float, metavar="VOXELS",
                    help="drop faces farther than this many voxels from every point (an open mesh of the scanned surfaces); "
                         "by default a scene with known sensors (--viewpoint, the file's) is cut by the free space of its "
@@ -252,6 +260,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a progress line on stderr naming the stages (auto: on a terminal, for runs expected to take over 2 s)")
     r.add_argument("--max-memory", type=float, metavar="GIB",
                    help="memory budget in GiB (default: $NPSR_MEMORY_BUDGET, else the memory available now)")
+    r.add_argument("--poses", metavar="FILE",
+                   help="a drive's poses, one a line in frame order: 12 numbers (3x4 row-major, KITTI), 16 (4x4) or 8 "
+                        "(TUM: time x y z qx qy qz qw) (default: poses.txt beside the frames, or KITTI's poses/NN.txt)")
+    r.add_argument("--frames", metavar="A:B:STEP", help="a drive's frames to fuse, as a Python slice of them in order (default: all)")
+    r.add_argument("--timings", action="store_true",
+                   help="print the seconds of each stage (read, normals, windows, network, extract, refine, trim, write) "
+                        "and the whole run's, since the process started, on stderr")
     r.set_defaults(func=_reconstruct)
 
     demo = "reconstruct a generated shape from 3 000 points; write a mesh and a PNG"
@@ -330,7 +345,8 @@ FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overl
          "orient": "--orient", "estimator": "--estimator",
          "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out",
          "weights": "--weights", "samples": "--samples", "k": "--k", "threads": "--threads", "denoise": "--denoise",
-         "viewpoint": "--viewpoint", "method": "--method", "method=dpsr": "--method dpsr", "model": "--model"}
+         "viewpoint": "--viewpoint", "method": "--method", "method=dpsr": "--method dpsr", "model": "--model",
+         "poses": "--poses", "frames": "--frames"}
 
 
 def _flags(message: str) -> str:

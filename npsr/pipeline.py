@@ -20,7 +20,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from npsr.common.defaults import MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, THRESHOLDS, WINDOW
+from npsr.common.defaults import (MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, SCENE_OVERLAP,
+                                  SCENE_WINDOW, THRESHOLDS, WINDOW)
 from npsr.errors import NpsrError
 from npsr.methods import GRID_METHODS
 
@@ -39,6 +40,7 @@ WINDOW_OPTIONS = {"window": (WINDOW, "it sizes the windows of a scene"), "overla
 # options of ``estimate_normals``, with their defaults: refused without it, as ``viewpoint`` is
 ESTIMATE_OPTIONS = {"k": (NORMAL_K, "sets the neighbours of"), "orient": (ORIENT_METHODS[0], "orients"),
                     "estimator": (NORMAL_ESTIMATORS[0], "sets the directions of")}
+DRIVE_FRAME_SECONDS = 0.2  # about the time to read and merge one frame of a drive (the progress line's guess)
 CHOICES = {"method": GRID_METHODS, "threshold": THRESHOLDS, "orient": ORIENT_METHODS, "estimator": NORMAL_ESTIMATORS}
 
 
@@ -96,6 +98,9 @@ def check_options(o: dict) -> dict:
     for name, (_, what) in ESTIMATE_OPTIONS.items():
         if o[name] is not None and not o["estimate_normals"]:
             raise NpsrError(f"`{name}` {what} estimated normals: add `estimate_normals`, or drop `{name}`")
+    if scene and o["method"] == "npsr" and not o["weights"] and shipped_model(o["model"], o["voxel_size"]) == "scene":
+        o["window"] = SCENE_WINDOW if o["window"] is None else o["window"]     # the windows the scene model was trained on
+        o["overlap"] = SCENE_OVERLAP if o["overlap"] is None else o["overlap"]
     for name, (default, _) in (GRID_OPTIONS | WINDOW_OPTIONS | ESTIMATE_OPTIONS).items():
         if o[name] is None:
             o[name] = default
@@ -221,7 +226,7 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         # with the sensors known and no trim asked for, free space cuts the mesh (``scenes.freespace``)
         sensors = None if o["closed"] or o["trim"] is not None else file_sensors(cloud, o["viewpoint"])
         mesh = reconstruct_scene(method, points, normals, voxel_size, o["window"], o["overlap"], trim=o["trim"], progress=show,
-                                 plan=plan, sensors=sensors)
+                                 plan=plan, sensors=sensors, stage=stage)
         grid = f"voxel size {voxel_size:g}, windows of {o['window']}^3"
         world = rank_and_world()[1]
         grid += f", shared by {world} processes" if world > 1 else ""
@@ -247,7 +252,8 @@ def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike | None = No
                      estimate_normals: bool = False, viewpoint=None, k: int | None = None, orient: str | None = None,
                      estimator: str | None = None, samples: int = MESH_SAMPLES, fix_orientation: bool = True,
                      refine: bool = True, trim: float | None = None, closed: bool = False, threads: int | str | None = "auto",
-                     max_memory: float | None = None, progress: bool | str = False) -> trimesh.Trimesh | None:
+                     max_memory: float | None = None, progress: bool | str = False, poses: str | os.PathLike | None = None,
+                     frames: str | None = None) -> trimesh.Trimesh | None:
     """Reconstruct the cloud (or mesh) in the file ``path`` as ``npsr reconstruct`` does, and write the
     mesh to ``out`` (atomically; its extension picks the format: PLY, OBJ, STL, OFF, GLB) unless it is None.
 
@@ -273,41 +279,73 @@ def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike | None = No
       file's) is cut by the free space of its rays instead (vertex attribute ``confidence``), and an
       open cloud on one grid is trimmed at 3 voxels, with a warning; ``closed``: keep the closed mesh;
     - ``threads`` (a count, "auto", or None for torch's own), ``max_memory`` (GiB), ``progress``
-      (True, False, or "auto", "always", "never": a line on stderr).
+      (True, False, or "auto", "always", "never": a line on stderr);
+    - a drive: ``path`` a folder of frames with their poses (``npsr.io.drives``: KITTI's odometry
+      layout, or frames beside a poses file), fused with each point's sensor (``scenes.drive``) and
+      reconstructed as a scene (``voxel_size``; normals estimated); ``poses`` the poses file (default:
+      found beside the frames), ``frames`` "A:B:STEP" of them.
+
+    ``mesh.metadata["npsr"]["stages"]`` holds the seconds of each stage ("start-up", "import", "model", "read",
+    "plan", "normals", "denoise", "windows", "network", "extract", "refine", "trim", "write", as they
+    ran; one grid's "field" and "mesh"; ``timings.StageClock``),
+    ``["stage_cpu"]`` their CPU seconds (all threads), and ``["since_start"]`` the seconds since the process started.
     """
     from npsr.common.progress import Stages, expected_seconds, show_progress
     from npsr.io import check_input, check_output, read_cloud_file, write_mesh
+    from npsr.common.timings import StageClock
+    from npsr.scenes.drive import drive_input, fuse_drive
     started = time.perf_counter()
+    clock = StageClock()   # the time before this call, from the process's start, is "start-up"
+    drive = drive_input(path, poses, frames, voxel_size, viewpoint)  # None for a file
+    estimate_normals = estimate_normals or drive is not None      # a drive's frames have no normals
     o = check_options(dict(path=path, out=out, resolution=resolution, voxel_size=voxel_size, window=window, overlap=overlap,
                            method=method, model=model, weights=weights, device=device, threshold=threshold, denoise=denoise,
                            estimate_normals=estimate_normals, viewpoint=viewpoint, k=k, orient=orient, estimator=estimator,
                            samples=samples, fix_orientation=fix_orientation, refine=refine, trim=trim, closed=closed, threads=threads,
                            max_memory=max_memory, progress=progress))
     mode = {True: "always", False: "never"}.get(progress, progress)
-    check_input(path)  # before the model loads: a missing file is refused at once
+    clock("import")   # the numerical stack, timed apart from the stage that would first import it
+    import torch  # noqa: F401
+    import trimesh  # noqa: F401
+    if drive is None:
+        check_input(path)  # before the model loads: a missing file is refused at once
     target = None if out is None else check_output(out, inputs=(path, *([weights] if weights else [])))  # the weights are an input too
     runner = plan = None
     if voxel_size is None:  # a scene's model loads after its pre-flight, which needs the points
+        clock("model")
         runner = _method(o)
         runner.check_grid(o["resolution"])
     # before reading, the point count is guessed from the file's size (about 24 bytes a point)
     guess = Path(path).stat().st_size // 24 if Path(path).is_file() else 0
-    show = show_progress(mode, expected_seconds(guess, o["resolution"], estimate_normals))
-    with Stages(show and voxel_size is None) as stage:
+    show = show_progress(mode, expected_seconds(guess, o["resolution"], estimate_normals) if drive is None
+                         else DRIVE_FRAME_SECONDS * len(drive))
+    with Stages(show and voxel_size is None) as bar:
+        def stage(name: str) -> None:
+            bar(name)
+            clock(name)
         stage("read")
-        cloud = read_cloud_file(path, samples, fix_orientation=fix_orientation, max_memory=max_memory)
+        if drive is None:
+            cloud = read_cloud_file(path, samples, fix_orientation=fix_orientation, max_memory=max_memory)
+        else:
+            cloud = fuse_drive(drive, voxel_size, max_memory, progress=show)[0]
         if voxel_size is not None:
             from npsr.scenes.windows import plan_windows
+            stage("plan")
             plan = plan_windows(cloud.points, voxel_size, o["window"], o["overlap"], budget=max_memory)
             show = show_progress(mode, plan.seconds)
             if show:
                 print(f"npsr: {plan.describe()}", file=sys.stderr)
-        mesh, points, dt, grid = _run(o, runner or _method(o), cloud, target, stage, show, plan)
+        if runner is None:
+            stage("model")
+            runner = _method(o)
+        mesh, points, dt, grid = _run(o, runner, cloud, target, stage, show, plan)
         if mesh is None:  # a rank other than 0 under torchrun: rank 0 merges the windows and writes
             return None
         if target is not None:
             stage("write")
             write_mesh(mesh, target)
+    since_start = clock.stop()
     mesh.metadata["npsr"] = {"method": method, "points": len(points), "grid": grid, "reconstruction_seconds": dt,
-                             "seconds": time.perf_counter() - started, "out": None if target is None else str(target)}
+                             "seconds": time.perf_counter() - started, "out": None if target is None else str(target),
+                             "stages": dict(clock.times), "stage_cpu": dict(clock.cpu_times), "since_start": since_start}
     return mesh

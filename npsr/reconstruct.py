@@ -88,6 +88,14 @@ class GridMethod:
         ``neighbours``: the points' (N, >= 2 area_k + 1) ``knn.neighbours``, for the area weights."""
         raise NotImplementedError
 
+    def fields(self, clouds: list[tuple[torch.Tensor, torch.Tensor]], resolution: int, sigma: float,
+               stage: Callable[[str], None] = quiet) -> torch.Tensor:
+        """(B, r, r, r) fields of B clouds of (N_i, 3) box-unit points and unit normals, each as ``field``
+        with the smoothing ``sigma``, in one pass where the method can (a scene's windows, batched);
+        ``stage`` is told "windows" while the inputs are made and "network" while the fields are solved."""
+        stage("network")
+        return torch.cat([self.field(p, n, resolution, sigma) for p, n in clouds])
+
     def cloud_sigma(self, p, resolution: int) -> float:
         """This method's rasteriser smoothing, box units, for (N, 3) box-unit points at grid size ``resolution``."""
         return smoothing(p, resolution, self.sigma, self.sigma_voxels, self.sigma_noise)
@@ -329,6 +337,14 @@ class Reconstructor(GridMethod):
               neighbours: np.ndarray | None = None) -> torch.Tensor:
         cfg = self.cfg if sigma is None else replace(self.cfg, sigma=sigma, sigma_voxels=0.0, sigma_noise=0.0)
         return self.model(make_inputs(p, n, resolution, cfg, neighbours=neighbours))
+
+    def fields(self, clouds: list[tuple[torch.Tensor, torch.Tensor]], resolution: int, sigma: float,
+               stage: Callable[[str], None] = quiet) -> torch.Tensor:
+        stage("windows")
+        cfg = replace(self.cfg, sigma=sigma, sigma_voxels=0.0, sigma_noise=0.0)
+        x = torch.cat([make_inputs(p, n, resolution, cfg) for p, n in clouds])
+        stage("network")
+        return self.model(x)
 
     def _solve(self, p: torch.Tensor, n: torch.Tensor, resolution: int, progress: Callable[[str], None],
                neighbours: np.ndarray | None = None) -> torch.Tensor:

@@ -202,3 +202,47 @@ def test_fusion_refuses_a_drive_over_the_memory_budget(tmp_path, tiny_drive):
     with pytest.raises(NpsrError, match=r"the first 4 of the drive's 4 frames merge to \d+ points at `voxel_size` 0.2, whose "
                                         r"reconstruction needs about .* GiB but the budget is 0.0 GiB \(`max_memory`\); use a larger"):
         fuse_drive(find_drive(tmp_path), 0.2, max_memory=0.01)   # each frame fits, the fused cloud not
+
+
+def _npsr(*args, timeout: int = 300):
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, "-m", "npsr", *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+def test_cli_reconstructs_a_drive(tmp_path, tiny_drive):
+    """``npsr reconstruct DRIVE -o mesh.ply --voxel-size S``: frames fused in the world, normals estimated
+    towards each point's sensor, one scene mesh on the street's surfaces."""
+    import trimesh
+    from npsr.common.knn import knn
+    _, frames, poses = tiny_drive
+    write_kitti_drive(tmp_path / "seq", frames, poses, KITTI_TR)
+    r = _npsr("reconstruct", tmp_path / "seq", "-o", tmp_path / "drive.ply", "--voxel-size", 0.4, "--window", 32, "--overlap", 8,
+              "--frames", "0:4:2", "--timings")
+    assert r.returncode == 0, r.stderr
+    assert "read" in r.stderr and "network" in r.stderr and "since the process started" in r.stderr
+    mesh = trimesh.load(tmp_path / "drive.ply", process=False)
+    world = np.concatenate([f @ m[:3, :3].T + m[:3, 3] for f, m in zip(frames[0:4:2], poses[0:4:2])])
+    assert len(mesh.faces) > 1000
+    assert np.percentile(knn(world, mesh.vertices)[0], 90) < 3 * 0.4   # on the scanned surfaces (16 beams: rings apart)
+    assert knn(mesh.vertices, world)[0].mean() < 0.5 * 0.4            # and covering them, within half a voxel
+
+
+@pytest.mark.parametrize("extra, message", [
+    ((), "is a folder, read as a drive of frames: a drive is a scene, so add --voxel-size"),
+    (("--voxel-size", "0.4", "--viewpoint", "0,0,0"), "--viewpoint does not apply to a drive"),
+    (("--voxel-size", "0.4", "--frames", "x"), "--frames must be A:B:STEP"),
+    (("--voxel-size", "0.4", "--poses", "missing.txt"), "poses file not found: missing.txt"),
+])
+def test_cli_drive_errors_are_one_line(tmp_path, tiny_drive, extra, message):
+    _, frames, poses = tiny_drive
+    write_kitti_drive(tmp_path / "seq", frames, poses)
+    r = _npsr("reconstruct", tmp_path / "seq", "-o", tmp_path / "drive.ply", *extra, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and message in r.stderr, r.stderr
+    assert not (tmp_path / "drive.ply").exists()
+
+
+def test_cli_poses_without_a_drive_is_refused(tmp_path):
+    np.savez(tmp_path / "c.npz", points=np.random.default_rng(0).normal(size=(100, 3)))
+    r = _npsr("reconstruct", tmp_path / "c.npz", "-o", tmp_path / "m.ply", "--poses", "p.txt", timeout=120)
+    assert r.returncode == 2 and "--poses is for a drive (a folder of frames)" in r.stderr, r.stderr

@@ -269,7 +269,8 @@ def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
         method = Reconstructor.load(model=model)
         method.cfg = replace(method.cfg, disc=0.0)
         method.refine = refine
-        mesh = reconstruct_scene(method, points, normals, 0.08, trim=3.0, progress=False)
+        # the two models on the same windows (the scene model's default, 64 and 16, is its training window)
+        mesh = reconstruct_scene(method, points, normals, 0.08, 96, 32, trim=3.0, progress=False)
         return scene_scores(mesh, truth, seen, kind)["cd_l1"]
     plain = {model: cd(model, False) for model in ("object", "scene")}  # the models' own fields
     assert plain["scene"] < 0.9 * plain["object"], plain

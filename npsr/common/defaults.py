@@ -6,4 +6,5 @@ NORMAL_ESTIMATORS = ("learned", "pca")  # directions of estimated normals: the f
 THRESHOLDS = ("points", "otsu", "iso", "mean")  # where the field is cut (extract.threshold); the first is the default
 RESOLUTION = 128  # the grid of one reconstruction
 WINDOW, OVERLAP = 96, 32  # voxels per window edge of a scene, and shared by neighbouring windows
+SCENE_WINDOW, SCENE_OVERLAP = 64, 16  # ... for the shipped scene model: the windows it was trained on
 NORMAL_K = 16  # neighbours of normal estimation

@@ -27,6 +27,24 @@ HALF_SPAN = 1 << (AXIS_BITS - 1)    # cells either side of the first sensor that
 CONSOLIDATE_ROWS = 1 << 20          # rows waiting before they are merged into the cloud (at least)
 
 
+def drive_input(path, poses=None, frames=None, voxel_size: float | None = None, viewpoint=None) -> Drive | None:
+    """The drive that ``npsr reconstruct``'s input names, found and checked (``io.drives.find_drive``)
+    before any work, or None for a file. A drive is a scene (it needs ``voxel_size``) whose sensors
+    are its poses (no ``viewpoint``); ``poses`` and ``frames`` are for a drive folder only."""
+    from pathlib import Path
+    from npsr.io.drives import find_drive
+    if not Path(path).is_dir():
+        for name, value in (("poses", poses), ("frames", frames)):
+            if value is not None:
+                raise NpsrError(f"`{name}` is for a drive (a folder of frames), but the input {path} is not a folder")
+        return None
+    if voxel_size is None:
+        raise NpsrError(f"the input {path} is a folder, read as a drive of frames: a drive is a scene, so add `voxel_size`")
+    if viewpoint is not None and not (isinstance(viewpoint, str) and not viewpoint):
+        raise NpsrError("`viewpoint` does not apply to a drive: each point's sensor is its frame's pose; drop `viewpoint`")
+    return find_drive(path, poses, frames)
+
+
 def _keys(q: np.ndarray, to_sensor: np.ndarray, origin: np.ndarray, cell: float, name: str) -> np.ndarray:
     """(M,) int64 merge keys: the cell of each (M, 3) point relative to ``origin`` and the octant of its
     direction to the sensor."""

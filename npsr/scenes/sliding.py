@@ -8,7 +8,8 @@ with weights that ramp linearly from 0 to 1 over the shared voxels (the ramps of
 neighbours sum to 1), and each block is meshed by marching cubes on the blended field,
 one voxel past its far faces, so that neighbouring blocks meet on identical vertices
 which are then merged: one seamless mesh. Windows are written to a temporary folder as
-they are made, so memory is bounded by a window and a block, not by the scene.
+they are made, so memory is bounded by a window and a block, not by the scene; where their
+fields fit in an eighth of the memory budget (and no torchrun shares them) they stay in memory.
 
 Shapes: points and normals (N, 3) in input units; window fields (W, W, W) float32.
 """
@@ -19,7 +20,7 @@ import itertools
 import math
 import tempfile
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -29,8 +30,8 @@ import trimesh
 from skimage import measure
 from tqdm import tqdm
 
-from npsr.common.checks import check_cloud, check_number
-from npsr.common.defaults import OVERLAP, WINDOW
+from npsr.common.checks import check_cloud, check_number, estimate_bytes, memory_budget
+from npsr.common.defaults import OVERLAP, SCENE_OVERLAP, SCENE_WINDOW, WINDOW
 from npsr.field.denoise import denoise
 from npsr.errors import NpsrError
 from npsr.meshing.extract import threshold
@@ -39,6 +40,7 @@ from npsr.common.knn import tree, within
 from npsr.methods import FieldMethod
 from npsr.common.ranks import barrier, rank_and_world, share
 from npsr.meshing.refine import face_weighted_normals, vertex_moves
+from npsr.common.progress import quiet
 from npsr.common.threads import limited_threads
 from npsr.meshing.trim import compact, point_distance, trim_faces
 from npsr.meshing.closed import refuse_closed_object
@@ -48,6 +50,8 @@ from npsr.scenes.freespace import NEAR, REACH as FREE_REACH, check_sensors, free
 
 REACH = 2  # voxels
 TRIM_MARGIN = 2  # voxels
+WINDOW_BATCH = 4  # windows at most through the network at once (one pass of the model over a batch)
+IN_MEMORY_SHARE = 0.125  # the share of the memory budget that the windows' fields may take in memory
 def _save_window(path: Path, field: np.ndarray, count: int) -> None:
     """One window's field into the temporary folder; a full disk is an NpsrError.
 
@@ -62,6 +66,27 @@ def _save_window(path: Path, field: np.ndarray, count: int) -> None:
         raise NpsrError(f"cannot write the windows to the temporary folder {path.parent.parent} ({e.strerror or e}; "
                         f"{count} windows of {field.nbytes / 2**20:.1f} MiB): free some space there, or set TMPDIR "
                         "to a folder with more") from None
+
+
+class _WindowFields:
+    """The windows' fields by block: kept in memory where one process makes them all and they fit in
+    ``IN_MEMORY_SHARE`` of the memory budget, else written to the temporary folder ``tmp`` (read back
+    memory-mapped), where the ranks of a torchrun share them."""
+
+    def __init__(self, tmp: str, count: int, window: int, budget: float | None, world: int):
+        self.tmp, self.count = Path(tmp), count
+        self.memory: dict | None = {} if world == 1 and count * window ** 3 * 4 <= IN_MEMORY_SHARE * memory_budget(budget)[0] else None
+
+    def put(self, b: tuple[int, int, int], field: np.ndarray) -> None:
+        if self.memory is not None:
+            self.memory[b] = field
+        else:
+            _save_window(self.tmp / f"{b[0]}_{b[1]}_{b[2]}.npy", field, self.count)
+
+    def get(self, b: tuple[int, int, int]) -> np.ndarray:
+        if self.memory is not None:
+            return self.memory[b]
+        return np.load(self.tmp / f"{b[0]}_{b[1]}_{b[2]}.npy", mmap_mode="r")
 
 
 @contextmanager
@@ -95,9 +120,31 @@ def window_points(g: np.ndarray, lo: np.ndarray, window: int) -> tuple[np.ndarra
     return box, (np.abs(box) < 0.5).all(axis=1)
 
 
-def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int = WINDOW, overlap: int = OVERLAP,
+def window_batch(method: FieldMethod, window: int) -> int:
+    """Windows that go through the network at once: on a GPU up to ``WINDOW_BATCH``, as many as a
+    quarter of the memory budget holds (``checks.estimate_bytes`` of one window); on the CPU one,
+    which is as fast (the work is per voxel) and keeps the field the same to the bit (a batch's
+    transforms round otherwise, by about 1e-7)."""
+    if method.device.type != "cuda":
+        return 1
+    cfg = getattr(method, "cfg", None)
+    sizes = (cfg.width, cfg.proj_hidden, cfg.in_channels) if cfg is not None else (0, 0, 1)
+    one = estimate_bytes(window, *sizes)
+    return int(max(1, min(WINDOW_BATCH, memory_budget(method.max_memory)[0] // (4 * one))))
+
+
+def _fields(method: FieldMethod, clouds: list, window: int, sigma: float, stage: Callable[[str], None]) -> torch.Tensor:
+    """(B, W, W, W) fields of B windows' (points, normals): in one pass where the method batches them."""
+    if hasattr(method, "fields"):
+        return method.fields(clouds, window, sigma, stage)
+    stage("network")
+    return torch.cat([method.field(p, nt, window, sigma) for p, nt in clouds])
+
+
+def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, window: int | None = None, overlap: int | None = None,
                       sigma_voxels: float | None = None, level: float | None = None,
                       trim: float | None = None, progress: bool = True, plan: WindowPlan | None = None,
+                      stage: Callable[[str], None] | None = None, neighbours: np.ndarray | None = None,
                       sensors=None) -> trimesh.Trimesh | None:
     """Mesh of a large oriented cloud from overlapping windows of one model.
 
@@ -109,14 +156,18 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
         method: a ``methods.FieldMethod`` (npsr's ``Reconstructor``, or ``DPSR``).
         points, normals: (N, 3) arrays, input units.
         voxel_size: edge of a voxel, input units.
-        window: voxels per window edge (a multiple of 8).
-        overlap: voxels shared by neighbouring windows (even, 2 .. window / 2).
+        window: voxels per window edge (a multiple of 8); default ``window_defaults(method)``.
+        overlap: voxels shared by neighbouring windows (even, 2 .. window / 2); default as ``window``.
         sigma_voxels: rasteriser smoothing in voxels (default: the model's rule, on the whole cloud).
         level: occupancy level of the surface (default: Otsu over all windows).
         trim: if given, drop the faces farther than this many voxels from every input point (the
             caps that close the mesh where the data ends, e.g. behind the walls of a room).
         plan: ``windows.plan_windows`` of these same points and settings, if already made (its
             checks are then not run again).
+        stage: called with each stage's name as it starts ("denoise", "windows", "network",
+            "extract", "refine", "trim"; ``timings.StageClock`` times them).
+        neighbours: the points' (N, >= 16) ``knn.neighbours``, if already found (by the normals'
+            estimation), for the denoising.
         sensors: the sensor position of each point, (N, 3), or one (3,) for all, input units: then,
             unless ``trim`` is given, the mesh is cut by the free space of the rays from the sensors
             to the points (``freespace.free_space_trim``) and carries the vertex attribute
@@ -124,7 +175,24 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     Returns:
         A trimesh.Trimesh in input coordinates: closed (watertight) unless ``trim`` or ``sensors``
         is given; None on the ranks other than 0 under torchrun.
+
+    Every stage runs with ``method.threads`` threads (``threads.limited_threads``).
     """
+    window = window_defaults(method)[0] if window is None else window
+    overlap = window_defaults(method)[1] if overlap is None else overlap
+    with limited_threads(method.threads):
+        return _reconstruct_scene(**locals())
+
+
+def window_defaults(method: FieldMethod) -> tuple[int, int]:
+    """(window, overlap) voxels for ``method``: the shipped scene model's training windows (``SCENE_WINDOW``,
+    ``SCENE_OVERLAP``: nearer and better than larger ones, docs/design.md), else ``WINDOW``, ``OVERLAP``."""
+    return (SCENE_WINDOW, SCENE_OVERLAP) if getattr(method, "shipped", None) == "scene" else (WINDOW, OVERLAP)
+
+
+def _reconstruct_scene(method, points, normals, voxel_size, window, overlap, sigma_voxels, level, trim, progress, plan,
+                       stage, neighbours, sensors):
+    stage = quiet if stage is None else stage
     raw, n = check_cloud(points, normals)
     if plan is None:  # the CLI has made it before loading the model
         plan_windows(raw, voxel_size, window, overlap, budget=method.max_memory)
@@ -136,7 +204,8 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     if getattr(method, "shipped", None) == "scene":  # a closed object is the object model's (npsr.meshing.closed)
         refuse_closed_object(raw, n)
     # the denoising is scale-free, so it runs in input units on the whole cloud; trimming keeps to the raw points
-    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise).numpy()
+    stage("denoise")
+    p = denoise(torch.as_tensor(raw), torch.as_tensor(n), method.denoise, neighbours=neighbours).numpy()
     origin, g = scene_voxels(p, voxel_size)
     del p  # the windows read g
     # a block is meshed when a point lies within REACH voxels of it: the surface stays that close;
@@ -159,26 +228,36 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     # applied to the whole cloud, in window box units
     sig = method.cloud_sigma(g / window, window) if sigma_voxels is None else sigma_voxels / window
     rank, world = rank_and_world()
-    with _scratch(rank) as tmp, limited_threads(method.threads):
-        # under torchrun each rank makes every world-th window; rank 0 then meshes them all
-        with tqdm(window_list[rank::world], desc="windows", unit="window", disable=not progress or rank > 0) as bar:
-            for b in bar:
-                lo = np.array(b) * stride - half           # the window's first global voxel
-                box, inside = window_points(g, lo, window)
-                if inside.sum() < WINDOW_POINTS:
-                    field = np.zeros((window,) * 3, np.float32)
-                else:
-                    pt = torch.as_tensor(box[inside], dtype=torch.float32, device=method.device)
-                    nt = torch.as_tensor(n[inside], dtype=torch.float32, device=method.device)
+    mine = window_list[rank::world]  # under torchrun each rank makes every world-th window; rank 0 then meshes them all
+    batch = window_batch(method, window)
+    with _scratch(rank) as tmp:
+        store = _WindowFields(tmp, len(window_list), window, method.max_memory, world)
+        with tqdm(total=len(mine), desc="windows", unit="window", disable=not progress or rank > 0) as bar:
+            for start in range(0, len(mine), batch):   # up to ``batch`` windows through the network at once
+                stage("windows")
+                clouds, made = [], []
+                for b in mine[start:start + batch]:
+                    lo = np.array(b) * stride - half           # the window's first global voxel
+                    box, inside = window_points(g, lo, window)
+                    if inside.sum() < WINDOW_POINTS:           # too few points to say anything: no network, empty
+                        store.put(b, np.zeros((window,) * 3, np.float32))
+                        continue
+                    clouds.append((torch.as_tensor(box[inside], dtype=torch.float32, device=method.device),
+                                   torch.as_tensor(n[inside], dtype=torch.float32, device=method.device)))
+                    made.append(b)
+                if clouds:
                     with torch.inference_mode():
-                        field = method.field(pt, nt, window, sig)[0].float().cpu().numpy()
-                _save_window(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", field, len(window_list))
+                        fields = _fields(method, clouds, window, sig, stage).float().cpu().numpy()
+                    stage("windows")
+                    for b, field in zip(made, fields):
+                        store.put(b, field)
+                bar.update(len(mine[start:start + batch]))
         barrier()
         if rank > 0:
             return None
+        stage("extract")
         if level is None:
-            pooled = np.concatenate([np.load(Path(tmp) / f"{b[0]}_{b[1]}_{b[2]}.npy", mmap_mode="r")
-                                     [half:-half:4, half:-half:4, half:-half:4].ravel() for b in window_list])
+            pooled = np.concatenate([store.get(b)[half:-half:4, half:-half:4, half:-half:4].ravel() for b in window_list])
             level = method.level(pooled, "otsu")
             level = threshold(pooled) if level is None else level
         # One global field: blended in meshed blocks, "outside" in every other block. Meshing the
@@ -197,7 +276,7 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
                 axes = [_ramp(u0[a] + np.arange(stride + 1), window, half) for a in range(3)]
                 if not all(ax.any() for ax in axes):
                     continue
-                f = np.load(Path(tmp) / f"{nb[0]}_{nb[1]}_{nb[2]}.npy", mmap_mode="r")
+                f = store.get(nb)
                 sl = [slice(max(0, u0[a]), min(window, u0[a] + stride + 1)) for a in range(3)]
                 dst = [slice(s.start - u0[a], s.stop - u0[a]) for a, s in enumerate(sl)]
                 w = axes[0][dst[0], None, None] * axes[1][None, dst[1], None] * axes[2][None, None, dst[2]]
@@ -224,8 +303,10 @@ def reconstruct_scene(method: FieldMethod, points, normals, voxel_size: float, w
     g -= 0.5                                                   # the denoised points in vertex units
     v, f = _drop_unsupported(v, f, g)
     if getattr(method, "refine", False):                       # onto the points' tangent planes (npsr.meshing.refine)
+        stage("refine")
         v = v + vertex_moves(v, face_weighted_normals(v, f), g, n, 1.0)
     del g
+    stage("trim")
     support = tree((raw - origin) / voxel_size - 0.5)          # the raw points, in global voxel units
     confidence = None
     if trim is not None:
