@@ -117,15 +117,22 @@ def test_ascii_ply_rows_must_be_its_vertex_count(tmp_path, capsys, rows):
     head = ("ply\nformat ascii 1.0\nelement vertex 100\n"
             + "".join(f"property float {k}\n" for k in ("x", "y", "z", "nx", "ny", "nz")) + "end_header\n")
     (tmp_path / "rows.ply").write_text(head + "\n".join(" ".join(f"{v:.7g}" for v in r) for r in a) + "\n\n")
-    _refused(capsys, _cli(tmp_path / "rows.ply", tmp_path), ["claims 100 points", f"but {rows} lines"])  # read before
+    _refused(capsys, _cli(tmp_path / "rows.ply", tmp_path), ["claims 100 points", f"but {6 * rows} numbers"])  # read before
 
 
 def test_other_header_lies_are_refused(tmp_path, capsys):
     m = trimesh.creation.icosphere(subdivisions=1)
-    off = "OFF\n# made by hand\n%d %d 0\n" % (20, len(m.faces)) + "".join(" ".join(map(str, v)) + "\n" for v in m.vertices) \
-        + "".join("3 %d %d %d\n" % tuple(f) for f in m.faces)
-    (tmp_path / "nv.off").write_text(off)
-    _refused(capsys, _cli(tmp_path / "nv.off", tmp_path), ["claims 20 vertices", "lines follow"])
+    off = "OFF\n# made by hand\n100 0 0\n" + "".join(" ".join(f"{x:.20f}" for x in v) + "\n" for v in m.vertices[:30])
+    (tmp_path / "nv.off").write_text(off)  # long numbers: room for 100 vertices, but 30 of them
+    _refused(capsys, _cli(tmp_path / "nv.off", tmp_path), ["claims 100 vertices", "but 90 numbers"])
+    glued = "OFF%d %d 0\n" % (len(m.vertices), len(m.faces)) + "".join(" ".join(map(str, v)) + "\n" for v in m.vertices) \
+        + "".join("3 %d %d %d\n" % tuple(f) for f in m.faces)  # the count glued on (as trimesh reads it): read
+    (tmp_path / "glued.off").write_text(glued)
+    assert len(read_cloud_file(tmp_path / "glued.off", samples=500).points) == 500
+    split = glued.replace("3 %d %d %d\n" % tuple(m.faces[0]), "3 %d\n%d\n%d\n" % tuple(m.faces[0]))
+    (tmp_path / "split.off").write_text(split)  # a face over three lines: trimesh reads no faces (a cloud before)
+    with pytest.raises(NpsrError, match=f"claims {len(m.faces)} faces, but {len(m.faces) - 3} triangles could be read"):
+        read_cloud_file(tmp_path / "split.off")
     (tmp_path / "twice.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nelement vertex 1\n"
                                         "property float y\nend_header\n0\n1\n")
     _refused(capsys, _cli(tmp_path / "twice.ply", tmp_path), "element 'vertex' twice")

@@ -58,24 +58,23 @@ def check_no_nul(path: Path, start: int = 0, what: str = "text") -> None:
                                 "(binary data or a sparse file, not text)")
 
 
-ROWS_CHUNK = 1 << 22     # bytes counted at a time by ``text_rows``
+TOKENS_CHUNK = 1 << 22   # bytes counted at a time by ``text_tokens``
 
 
-def text_rows(path: Path, start: int) -> int:
-    """Lines holding something other than white space, from byte ``start`` to the end, counted
-    ``ROWS_CHUNK`` bytes at a time (an ascii PLY's or OFF's rows, to hold against its header)."""
-    rows, open_line = 0, False  # open_line: the line that runs into the next chunk has content
+def text_tokens(path: Path, start: int, comments: bool = False) -> int:
+    """Words (runs of other than white space) from byte ``start`` to the end, counted ``TOKENS_CHUNK``
+    bytes at a time: the numbers of an ascii PLY's or OFF's data, to hold against its header. With
+    ``comments``, what follows a ``#`` on a line is not counted (then the file is read a line at a time)."""
+    if comments:
+        with open(path, "rb") as f:
+            f.seek(start)
+            return sum(len(line.split(b"#")[0].split()) for line in f)
+    words, inside = 0, False  # inside: the previous chunk ended inside a word
     with open(path, "rb") as f:
         f.seek(start)
-        while chunk := f.read(ROWS_CHUNK):
+        while chunk := f.read(TOKENS_CHUNK):
             a = np.frombuffer(chunk, np.uint8)
-            content = np.cumsum((a != 10) & (a != 13) & (a != 32) & (a != 9), dtype=np.int64)
-            ends = np.flatnonzero(a == 10)
-            at = np.concatenate([[0], content[ends]])
-            full = np.diff(at) > 0
-            if len(full):
-                full[0] |= open_line
-            rows += int(full.sum())
-            tail = content[-1] - at[-1] > 0
-            open_line = bool(tail) or (open_line and not len(ends))
-    return rows + open_line
+            word = (a != 32) & (a != 9) & (a != 10) & (a != 13) & (a != 11) & (a != 12)
+            words += int(np.count_nonzero(word[1:] & ~word[:-1])) + int(bool(word[0]) and not inside)
+            inside = bool(word[-1])
+    return words

@@ -18,7 +18,7 @@ from npsr.errors import NpsrError
 from npsr.common.atomic import write_atomic
 from npsr.common.defaults import MESH_SAMPLES
 from npsr.io.base import CloudFile, extension_of
-from npsr.io.headers import Claim, npy_header, off_normals, preflight
+from npsr.io.headers import Claim, npy_header, off_header, off_normals, preflight
 from npsr.io.meshes import check_faces, load_mesh_like
 from npsr.io.pcd import read_pcd
 from npsr.io.text import TEXT_FORMATS, read_text_cloud
@@ -118,6 +118,11 @@ def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool,
     if isinstance(geom, trimesh.Trimesh):
         check_faces(geom, str(path))
         _check_mesh_vertices(geom, str(path))
+    if extension_of(path) == ".off":  # trimesh reads a face a line, and a face over several lines as less or nothing
+        faces, read = off_header(path)[2], len(getattr(geom, "faces", ()))
+        if read < faces:  # each polygon gives a triangle or more
+            raise NpsrError(f"cannot read {path}: its OFF header claims {faces} faces, but {read or 'no'} triangles could be "
+                            "read (a face a line: its count of vertices, then their indices)")
     if isinstance(geom, trimesh.Trimesh) and len(geom.faces) and geom.area > 0:
         if extension_of(path) == ".off":
             off_normals(path)  # a NOFF's vertex lines hold its normals: refused where they do not
@@ -129,8 +134,8 @@ def _from_geometry(geom, path: Path, samples: int, fix_orientation: bool,
             raise NpsrError(f"{path} is a mesh whose {len(geom.faces)} faces all have zero area: there is no surface to sample")
         if nrm is None and extension_of(path) == ".obj":
             nrm = _obj_normals(path, len(pts))
-        if nrm is None and extension_of(path) == ".off":
-            nrm = off_normals(path)
+        if extension_of(path) == ".off":
+            nrm = nrm if nrm is not None else off_normals(path)
         return pts, nrm
     raise NpsrError(f"{path} holds no points")
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from npsr.errors import NpsrError
-from npsr.io.base import check_no_nul, extension_of, text_rows
+from npsr.io.base import check_no_nul, extension_of, text_tokens
 
 HEADER_BYTES = 1 << 20     # a PLY or OFF header must end within the file's first bytes
 NUMBER_BYTES = 64          # the most bytes of ascii data a number may take, with its separator
@@ -164,10 +164,12 @@ def _ply(path: Path, size: int) -> Claim:
                         f"({high:.0f} bytes at most)")
     if fmt == "ascii":
         check_no_nul(path, pos, "PLY ascii data")
-        rows = text_rows(path, pos)  # one line an element: trimesh reads ascii as a stream of numbers, and would shift
-        if rows != sum(counts.values()):
-            raise NpsrError(f"cannot read {path}: its PLY header claims {what}, {sum(counts.values())} lines, "
-                            f"but {rows} lines of data follow the header")
+        words = text_tokens(path, pos)  # trimesh reads ascii PLY as a stream of numbers, and would drop the rest
+        least = sum(count * len(props) for _, count, props in elements)  # a list holds its count, then its items
+        lists = any(c for _, _, props in elements for _, c, _ in props)
+        if words < least or (not lists and words != least):
+            raise NpsrError(f"cannot read {path}: its PLY header claims {what}, {'at least ' if lists else ''}{least} "
+                            f"numbers, but {words} numbers follow the header")
     return Claim(counts.get("vertex", 0) if cloud else 0, (TRIMESH_TEXT if fmt == "ascii" else TRIMESH_BINARY) * size)
 
 
@@ -185,7 +187,8 @@ def off_header(path: Path) -> tuple[str, int, int, int]:
         if not w:
             continue
         if keyword is None:
-            keyword, w = w[0], w[1:]
+            glued = re.match(r"^([A-Za-z0-9]*OFF)(\d+)$", w[0])  # "OFF8 6 12": trimesh reads the count glued on
+            keyword, w = (glued.group(1), [glued.group(2), *w[1:]]) if glued and not OFF_KEYWORD.match(w[0]) else (w[0], w[1:])
             if not OFF_KEYWORD.match(keyword):
                 raise NpsrError(f"cannot read {path}: an OFF file starts with OFF (or NOFF, COFF, ...), this one with {keyword[:20]!r}")
             if "BINARY" in (t.upper() for t in w):
@@ -206,26 +209,22 @@ def _off(path: Path, size: int) -> Claim:
     if need > size:
         _room(path, f"{nv} vertices and {nf} faces", need, size, at_least=True, where="are in the file")
     check_no_nul(path, 0, "OFF text")
-    rows = _off_rows(path, first)
-    if rows != nv + nf:
-        raise NpsrError(f"cannot read {path}: its {keyword} header claims {nv} vertices and {nf} faces, {nv + nf} lines, "
-                        f"but {rows} lines follow the header")
+    words = _off_words(path, first)  # OFF is a stream of numbers (some files give a face index a line): at least these
+    if words < 3 * nv + 4 * nf:
+        raise NpsrError(f"cannot read {path}: its {keyword} header claims {nv} vertices and {nf} faces, at least "
+                        f"{3 * nv + 4 * nf} numbers, but {words} numbers follow the header")
     return Claim(0 if nf else nv, TRIMESH_TEXT * size)
 
 
-def _off_rows(path: Path, first: int) -> int:
-    """The lines of an OFF after its header (line ``first`` on) that hold something other than a comment."""
+def _off_words(path: Path, first: int) -> int:
+    """The numbers of an OFF after its header (line ``first`` on), comments left out."""
     with open(path, "rb") as f:
         for _ in range(first):
             f.readline(HEADER_BYTES)
-        rows = text_rows(path, f.tell())
-        if rows:  # comments are rare: only where the file has a '#' are its lines read one by one
-            f.seek(0)
-            if b"#" in f.read():
-                f.seek(0)
-                lines = f.read().split(b"\n")[first:]
-                rows = sum(1 for line in lines if line.split(b"#")[0].strip())
-    return rows
+        start = f.tell()
+        f.seek(0)
+        hashes = b"#" in f.read()  # comments are rare: only then is the file read a line at a time
+    return text_tokens(path, start, comments=hashes)
 
 
 def off_normals(path: Path) -> np.ndarray | None:
