@@ -127,9 +127,10 @@ def test_windows_under_24_voxels_are_refused_and_24_meshes_right(tmp_path, capsy
 
 # --- a PCD's default VIEWPOINT is not a sensor --------------------------------------------------
 
-def test_a_pcd_with_the_default_viewpoint_or_none_has_no_sensor(tmp_path, capsys):
+def test_a_pcd_default_viewpoint_away_from_the_points_is_no_sensor(tmp_path, capsys):
     """Before: PCL's default VIEWPOINT (and a file without one) was a sensor at the origin, and a closed
-    box beside it came out in several bodies with a negative volume."""
+    box beside it came out in several bodies with a negative volume. It is a sensor only where the
+    origin lies among the points."""
     p, _, box = box_part(1500, offset=(2.0, 0.5, 0.3))
     out = tmp_path / "b.ply"
     code, err = run(capsys, write_pcd(tmp_path / "box.pcd", p, "0 0 0 1 0 0 0"), "-o", out, "--estimate-normals",
@@ -143,6 +144,8 @@ def test_a_pcd_with_the_default_viewpoint_or_none_has_no_sensor(tmp_path, capsys
         path = write_pcd(tmp_path / "box.pcd", p, view)
         assert read_cloud_file(path).viewpoint is None
     assert np.array_equal(read_cloud_file(write_pcd(tmp_path / "cam.pcd", p, "0 0 0 0 1 0 0")).viewpoint, [0, 0, 0])
+    room = p - p.mean(axis=0)   # a scan kept in its sensor's frame (a room, a LiDAR frame): the origin is among its points
+    assert np.array_equal(read_cloud_file(write_pcd(tmp_path / "room.pcd", room, "0 0 0 1 0 0 0")).viewpoint, [0, 0, 0])
     assert np.array_equal(read_cloud_file(write_pcd(tmp_path / "v.pcd", p, "1 2 3 1 0 0 0")).viewpoint, [1, 2, 3])
 
 

@@ -1,9 +1,11 @@
 """PCD point clouds (the Point Cloud Library's format): the header, the ascii, binary and
 binary_compressed bodies, and the LZF decompression the last one needs. Gives a ``CloudFile``:
 (N, 3) float64 points (rows with NaN, missing pixels of organised clouds, dropped), normals where
-the fields have them, and the VIEWPOINT translation as the (3,) sensor position. A file without
-a VIEWPOINT line, or with PCL's default ``0 0 0 1 0 0 0`` (which PCL writes into every file), has
-no sensor: its viewpoint is None (``--viewpoint 0,0,0`` says that the scan was taken from there).
+the fields have them, and the VIEWPOINT translation as the (3,) sensor position. PCL writes its
+default ``0 0 0 1 0 0 0`` into every file, so that line (or none) says only that a scan kept in its
+sensor's frame was taken at the origin: it is the sensor where the origin lies among the points
+(inside their bounding box: a room, a LiDAR frame), and no sensor elsewhere (an object exported
+away from the origin), whose viewpoint is None (``--viewpoint 0,0,0`` says it is one).
 """
 from __future__ import annotations
 
@@ -174,6 +176,14 @@ def pcd_header(path: Path) -> PcdHeader:
                      None if _default_view(view) else view[:3], pos, row)
 
 
+def _origin_among(points: np.ndarray) -> np.ndarray | None:
+    """The origin as the sensor of a PCD with the default VIEWPOINT: where it lies inside the (N, 3)
+    points' bounding box, else None."""
+    if len(points) and (points.min(axis=0) <= 0).all() and (points.max(axis=0) >= 0).all():
+        return np.zeros(3)
+    return None
+
+
 def _default_view(view: np.ndarray) -> bool:
     """Whether a (7,) VIEWPOINT is PCL's default (origin, identity) or absent (all zeros): no sensor."""
     return not view[:3].any() and (not view[3:].any() or (view[3:] == [1, 0, 0, 0]).all())
@@ -216,4 +226,4 @@ def read_pcd(path: Path, claim=lambda count: None) -> CloudFile:
     p = np.stack([cols[k] for k in "xyz"], axis=1)
     n = np.stack([cols[f"normal_{k}"] for k in "xyz"], axis=1) if all(f"normal_{k}" in cols for k in "xyz") else None
     ok = np.isfinite(p).all(axis=1)     # organised clouds mark missing pixels with NaN
-    return CloudFile(p[ok], None if n is None else n[ok], h.view)
+    return CloudFile(p[ok], None if n is None else n[ok], h.view if h.view is not None else _origin_among(p[ok]))
