@@ -11,8 +11,8 @@ Voxel grids (training and evaluation ground truth): binvox, ModelNet .mat (key
 ``instance``), .npz / .npy grids ((r, r, r) or a stack (K, r, r, r)).
 
 Modules: ``clouds`` (the cloud readers), ``text`` (text clouds), ``pcd`` (PCD with LZF), ``meshes`` (mesh reading and
-writing), ``voxels``, ``atomic`` (atomic writes) and ``base`` (what they share); this package
-re-exports their public names.
+writing), ``headers`` (every header's counts held against the file's size before it is read), ``voxels``,
+``atomic`` (atomic writes) and ``base`` (what they share); this package re-exports their public names.
 """
 from __future__ import annotations
 

@@ -223,9 +223,10 @@ def read_cloud_file(path: str | Path, samples: int = MESH_SAMPLES, fix_orientati
     """Read a cloud with its sensor position, if the format has one (see ``CloudFile``);
     a mesh gives ``samples`` area-weighted surface samples (``mesh_cloud``).
 
-    Where the header says how many points the file holds (NPY, NPZ, PLY, PCD, KITTI), a count
-    whose points would not fit in the memory budget (``max_memory`` GiB, ``checks.memory_budget``)
-    is refused before anything is allocated.
+    The header is first held against the file's size (``check_input``, ``headers.preflight``); then
+    the points it claims (NPY, NPZ, PLY, PCD, KITTI, LAS), the lines of a text cloud and the bytes the
+    reader holds (trimesh's parse of a mesh) are checked against the memory budget (``max_memory``
+    GiB, ``checks.memory_budget``) before they are allocated, and a mesh's ``samples`` before they are drawn.
     """
     path = Path(path)
     head = check_input(path)
