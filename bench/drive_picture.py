@@ -65,9 +65,9 @@ def main() -> None:
     truth = near.surface(int(kind.density * surface_area(near)), np.random.default_rng([seed, 3]))[0]
     scores = scene_scores(mesh, truth, observed_surface(truth, scan, kind), kind)
     print("scores against the true surface (m): " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()))
-    view = z_up_view(-60.0, 45.0)
-    lo, hi = scan.min(axis=0), scan.max(axis=0)
-    centre, scale = (lo + hi) / 2, 1.0 * a.size / float(np.linalg.norm((hi - lo)[:2]))
+    view = z_up_view(-75.0, 50.0)
+    lo, hi = np.percentile(scan, 1, axis=0), np.percentile(scan, 99, axis=0)   # a few far returns do not set the frame
+    centre, scale = (lo + hi) / 2, 0.85 * a.size / float(np.linalg.norm((hi - lo)[:2]))
     png = strip_png([(f"{a.frames} frames fused: {run['points']} points", render_points(scan[::max(1, len(scan) // 60000)], centre,
                                                                                           scale, a.size, view)),
                      (f"npsr: {len(mesh.faces)} triangles", render_mesh(mesh, centre, scale, a.size, view))])

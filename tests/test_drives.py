@@ -246,3 +246,17 @@ def test_cli_poses_without_a_drive_is_refused(tmp_path):
     np.savez(tmp_path / "c.npz", points=np.random.default_rng(0).normal(size=(100, 3)))
     r = _npsr("reconstruct", tmp_path / "c.npz", "-o", tmp_path / "m.ply", "--poses", "p.txt", timeout=120)
     assert r.returncode == 2 and "--poses is for a drive (a folder of frames)" in r.stderr, r.stderr
+
+
+def test_a_drive_and_its_fused_cloud_with_per_point_sensors_give_one_mesh(tmp_path, tiny_drive):
+    """The fused drive written as an NPZ with ``viewpoints`` (one sensor a point) and read back with
+    --estimate-normals is the same reconstruction, byte for byte: per-point sensors orient and trim alike."""
+    _, frames, poses = tiny_drive
+    write_kitti_drive(tmp_path / "seq", frames, poses)
+    cloud, _ = fuse_drive(find_drive(tmp_path / "seq"), 0.4)
+    np.savez(tmp_path / "fused.npz", points=cloud.points, viewpoints=cloud.viewpoint)
+    common = ("--voxel-size", 0.4, "--window", 32, "--overlap", 8, "--threads", 1, "--max-memory", 4)  # nothing from the machine's load
+    drive = _npsr("reconstruct", tmp_path / "seq", "-o", tmp_path / "drive.ply", *common)
+    fused = _npsr("reconstruct", tmp_path / "fused.npz", "-o", tmp_path / "fused.ply", "--estimate-normals", *common)
+    assert drive.returncode == 0 and fused.returncode == 0, drive.stderr + fused.stderr
+    assert (tmp_path / "drive.ply").read_bytes() == (tmp_path / "fused.ply").read_bytes()

@@ -145,7 +145,8 @@ def fix_inverted_bodies(mesh):
 
 
 def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | None = None,
-                     scene: bool = False, orient: str = "views", estimator: str = "learned") -> np.ndarray:
+                     scene: bool = False, orient: str = "views", estimator: str = "learned",
+                     neighbours: np.ndarray | None = None) -> np.ndarray:
     """Normals for a cloud without them. Their directions come first: with ``estimator``
     "learned" (the default) an object's are the learned estimator's (``normal_model``, the shipped
     weights), with "pca" (and always for a scene) the kNN PCA planes'. Their signs come next:
@@ -192,7 +193,7 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
         out = p - p[~far].mean(axis=0)
         out /= np.linalg.norm(out, axis=1, keepdims=True)  # a stray's normal: away from the rest
         view = viewpoint if viewpoint is None or np.shape(viewpoint) == (3,) else np.asarray(viewpoint)[~far]
-        out[~far] = oriented_normals(p[~far], k, view, scene, orient, estimator)
+        out[~far] = oriented_normals(p[~far], k, view, scene, orient, estimator)   # ``neighbours`` are of all the points
         return out
     if viewpoint is not None and not scene and np.shape(viewpoint) == (3,) and inside_hull(p, viewpoint):
         warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
@@ -200,7 +201,9 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
                       "`voxel_size`)", stacklevel=2)
         viewpoint = None
     learned = estimator == "learned" and not scene
-    wide = knn_neighbours(p, max(k, _patch_size()) if learned else k)  # each point first, nearest first
+    need = max(k, _patch_size()) if learned else k
+    # each point first, nearest first; ``neighbours``: the (N, need) ``knn.neighbours`` of these points, if found already
+    wide = neighbours if neighbours is not None and np.shape(neighbours) == (len(p), need) else knn_neighbours(p, need)
     idx = wide[:, :k]
     fits = plane_fits(p, k, neighbours=idx)                      # PCA normals, and what sharpening reads
     d = _directions(p, fits[0], wide) if learned else fits[0]    # unsigned
