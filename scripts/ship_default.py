@@ -24,11 +24,10 @@ from pathlib import Path
 
 import torch
 
-from npsr.training.data import read_mesh_list
 from npsr.field.denoise import DENOISE_ITERATIONS
 from npsr.models.fno import RETIRED, FNOConfig
-from npsr.synthetic.shapes import CAD_SEED0, WALLED_SEED0
-from npsr.training.config import TrainConfig
+from npsr.synthetic.shapes import WALLED_SEED0
+from npsr.training.config import RETIRED as TRAIN_RETIRED, TrainConfig
 from npsr.common.tensorfile import read_metadata
 from npsr.models.weights import default_weights_path, load_model, save_model, shipped_weights_path
 
@@ -36,10 +35,8 @@ from npsr.models.weights import default_weights_path, load_model, save_model, sh
 ROOT = Path(__file__).resolve().parent.parent
 # recipe fields that a run reads only while the field named is on (not 0, False or "")
 NEEDS = {"fine_every": "fine_resolution", "fine_batch": "fine_resolution", "fine_shapes": "fine_resolution",
-         "fine_target_width": "fine_resolution", "heavy_noise_max": "heavy_noise_prob", "mesh_share": "meshes",
-         "voxel_size": "scenes", "room_voxel_size": "rooms"}
+         "fine_target_width": "fine_resolution", "voxel_size": "scenes", "room_voxel_size": "rooms"}
 ZERO_IS_A_VALUE = ("target_width",)  # 0: one voxel of the training grid, not off
-OFF = {"target_gain": 1.0}           # the value that turns a field off, where it is not 0, False or ""
 # what a run on scene windows reads (``TrainConfig.on_scenes``): the shapes' fields are not read
 SCENE_ONLY = ("scenes", "rooms", "scene_windows", "voxel_size", "room_voxel_size")
 SCENE_RECIPE = ("val_shapes", "seed", "steps", "batch", "resolution", "lr", "weight_decay", "lr_final", "field_noise",
@@ -52,15 +49,14 @@ MOVED = (("configs/default.json at 32^3", "configs/sigma32.json at 32^3"), ("loc
 
 
 def _is_off(key: str, value) -> bool:
-    if key in OFF:
-        return value == OFF[key]
     return key not in ZERO_IS_A_VALUE and (value is False or value == "" or (not isinstance(value, bool) and value == 0))
 
 
 def live_recipe(recipe: dict) -> dict:
     """The fields of a ``TrainConfig.recipe()`` that its run read: not those of a switch that is off, nor
-    those only such a switch reads, nor, for a run on scene windows, the shapes' fields; the model's without
-    the retired switches (``fno.RETIRED``)."""
+    those only such a switch reads, nor, for a run on scene windows, the shapes' fields, nor the retired
+    switches (``training.config.RETIRED``, ``fno.RETIRED`` for the model's), off in every shipped recipe."""
+    recipe = {k: v for k, v in recipe.items() if k not in TRAIN_RETIRED}
     if recipe.get("scenes") or recipe.get("rooms"):
         out = {k: v for k, v in recipe.items() if k in SCENE_RECIPE and not (k in NEEDS and _is_off(NEEDS[k], recipe[NEEDS[k]]))}
         out = {k: v for k, v in out.items() if k not in ("scenes", "rooms") or v}
@@ -210,19 +206,15 @@ def main() -> None:
     val = [r for r in rows if any(k.startswith("val_cd_") or k == "val_iou" for k in r)][-1]
     t0 = rows[0]["time"]
     wall = sum(max(0.0, b["time"] - a_["time"]) for a_, b in zip(rows, rows[1:]) if b["time"] - a_["time"] < 600)
-    meshes = read_mesh_list(cfg["meshes"]) if cfg.get("meshes") else []
-    data = (f"procedurally generated shapes{'' if meshes else ' only'} (npsr.synthetic.shapes, seeds 0..{cfg['shapes'] - 1}): "
+    TrainConfig.from_dict(cfg)  # a run with a retired switch on is refused here, by name
+    data = (f"procedurally generated shapes only (npsr.synthetic.shapes, seeds 0..{cfg['shapes'] - 1}): "
             "unions and differences of "
             "spheres, ellipsoids, rounded boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs; "
             "random rotations, scales and the 48 symmetries of the cube"
             + (f"; and {cfg['walled']} thin-walled parts (npsr.synthetic.shapes.random_walled_shape, seeds {WALLED_SEED0}.."
                f"{WALLED_SEED0 + cfg['walled'] - 1}): shells of boxes, cylinders and spheres, mostly open on one side, "
                "some ribbed" if cfg.get("walled") else "")
-            + (f"; and {cfg['cad']} machined parts (npsr.synthetic.shapes.random_cad_shape, seeds {CAD_SEED0}.."
-               f"{CAD_SEED0 + cfg['cad'] - 1}): sharp blocks, cylinders and prisms with bosses, holes, pockets, "
-               "steps and chamfers" if cfg.get("cad") else "")
-            + (f"; and, for {cfg['mesh_share']:.0%} of the samples, the {len(meshes)} closed third-party meshes of "
-               f"{cfg['meshes']} (training.meshes, each with its licence)" if meshes else "; no third-party meshes"))
+            + "; no third-party meshes")
     if a.scene:
         kinds = [f"generated streets (worlds.city_block seeds 0..{cfg['scenes'] - 1} scanned by scanner.spin_lidar "
                  f"along the road, voxels of {cfg['voxel_size']} m)"] if cfg.get("scenes") else []
@@ -234,21 +226,16 @@ def main() -> None:
                 "symmetries that keep z up; no third-party data")
     card = {
         "name": "npsr-scene" if a.scene else "npsr-default",
-        "licence": ("MIT (the weights; their third-party training meshes are MIT, CC-BY-4.0 or CC0-1.0, listed in "
-                    "training.meshes; the CC-BY ones are Thingiverse models by their authors, "
-                    "https://www.thingiverse.com/download:<id>)" if meshes else
-                    "MIT (weights and the code that generated all of their training data)"),
+        "licence": "MIT (weights and the code that generated all of their training data)",
         "training": {
             "data": data,
             **({} if a.scene else {
                 "points_per_sample": f"{cfg['min_points']}..{cfg['max_points']} (log-uniform)",
                 "position_noise": f"0..{cfg['noise_max']} of the box edge, {1 - cfg['clean_prob']:.0%} of samples"}),
-            **({"meshes": ", ".join(f"{name} ({licence})" for name, licence in meshes)} if meshes else {}),
             "resolution": cfg["resolution"],
             "steps": rows[-1]["step"],
             "batch": cfg["batch"],
             "optimiser": f"Adam lr {cfg['lr']} (cosine to {cfg['lr_final']}x), weight decay {cfg['weight_decay']}, MSE loss"
-                         + (f" weighted 1 + {cfg['surface_weight']:g} on the target's ramp" if cfg.get("surface_weight") else "")
                          + (f", plus {cfg['level_weight']:g} x (f - 0.5)^2 and {cfg['normal_weight']:g} x (1 - cos(-grad f, "
                             f"normal)) at {cfg['surface_samples']} true surface samples (train.surface_terms)"
                             if cfg.get("level_weight") or cfg.get("normal_weight") else ""),

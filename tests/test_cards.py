@@ -42,9 +42,13 @@ def test_the_cards_are_the_weights_cards_without_what_their_run_did_not_read(mod
 
 def test_live_recipe_keeps_a_switch_that_is_on_and_what_it_reads():
     ship = _ship()
-    recipe = TrainConfig().override(["fine_resolution=128", "heavy_noise_prob=0.25"]).recipe()
+    recipe = TrainConfig().override(["fine_resolution=128"]).recipe()
     live = ship.live_recipe(recipe)
-    assert {"fine_resolution", "fine_every", "fine_batch", "heavy_noise_prob", "heavy_noise_max", "target_width"} <= set(live)
-    assert not {"outlier_max", "scenes", "voxel_size", "mesh_share", "target_gain"} & set(live)
+    assert {"fine_resolution", "fine_every", "fine_batch", "target_width"} <= set(live)
+    assert not {"scenes", "voxel_size", "rooms"} & set(live)
+    assert "fine_every" not in ship.live_recipe(TrainConfig().recipe())  # what only an off switch reads
+    # a card written before the training switches left names them, off: the view leaves them out
+    old = recipe | {"heavy_noise_prob": 0.0, "heavy_noise_max": 0.05, "target_gain": 1.0, "meshes": ""}
+    assert ship.live_recipe(old) == live
     scene = ship.live_recipe(TrainConfig().override(["scenes=4", "walled=0"]).recipe())
     assert {"scenes", "voxel_size", "scene_windows"} <= set(scene) and not {"rooms", "room_voxel_size", "shapes"} & set(scene)

@@ -24,38 +24,6 @@ def test_generated_record_is_consistent():
     assert (occ[inside] == 1).all() and 0.01 < occ.mean() < 0.6
 
 
-def test_machined_parts_are_closed_sharp_and_consistent():
-    from npsr.synthetic.shapes import CAD_SEED0
-    for seed in (CAD_SEED0, CAD_SEED0 + 1, CAD_SEED0 + 5):
-        mesh, sdf, desc = generated_mesh(seed)
-        assert mesh.is_watertight and desc.split("+")[0] in ("block", "cylinder", "prism")
-        p, n = poisson_disk_sample(mesh, 3000, np.random.default_rng(0), smooth_normals=False)
-        assert np.median(np.abs(sdf(p))) < 0.003
-        assert (sdf(p + 0.01 * n) > sdf(p - 0.01 * n)).mean() > 0.97   # normals point outwards
-    # a plain prism (seed CAD_SEED0 + 6): flat faces, so most face normals repeat a few directions
-    mesh, _, desc = generated_mesh(CAD_SEED0 + 6)
-    assert desc == "prism"
-    _, n = poisson_disk_sample(mesh, 3000, np.random.default_rng(0), smooth_normals=False)
-    dirs = np.unique(np.round(n, 1), axis=0, return_counts=True)[1]
-    assert np.sort(dirs)[::-1][:12].sum() > 0.8 * len(n)
-
-
-def test_onto_surface_gives_the_true_surface_and_sharp_normals_at_edges():
-    from npsr.training.data import onto_surface
-    from npsr.synthetic.shapes import box
-    sdf = box(np.array([0.3, 0.2, 0.1]))
-    # marching cubes cuts a convex edge inwards: surface samples moved a little into the solid
-    q = trimesh.creation.box(extents=(0.6, 0.4, 0.2)).sample(2000, seed=0)
-    q = q * (1 - np.random.default_rng(0).uniform(0.001, 0.05, (len(q), 1)))
-    p, n = onto_surface(sdf, q)
-    assert np.abs(sdf(p)).max() < 1e-6
-    assert np.abs(n).max(axis=1).min() > 1 - 1e-6      # every normal is a face's, also at edges and corners
-    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
-    rec = generated_record(3, resolutions=(32,), points=2000, exact=True)
-    mesh, sdf3, _ = generated_mesh(3)
-    assert np.abs(sdf3(rec["points"].astype(np.float64))).max() < 1e-4
-
-
 def test_generated_shapes_are_deterministic_and_varied():
     a, b, c = generated_record(5, (32,), 500), generated_record(5, (32,), 500), generated_record(6, (32,), 500)
     assert np.array_equal(a["points"], b["points"]) and np.array_equal(a["occ32"], b["occ32"])
@@ -193,24 +161,3 @@ def test_occupancy_ramp_width_is_in_box_units():
         assert (occ[d <= -0.025] == 1).all() and (occ[d >= 0.025] == 0).all()
     one_voxel = occupancy_from_sdf(sphere(0.3), 32)
     assert np.allclose(one_voxel, occupancy_from_sdf(sphere(0.3), 32, width=1 / 32))
-
-
-def test_surface_weight_weights_the_ramp():
-    import torch
-    from npsr.training.train import _loss
-    target = torch.tensor([0.0, 0.5, 1.0])
-    pred = torch.tensor([0.1, 0.6, 0.9])
-    assert torch.isclose(_loss(pred, target, 0.0), torch.tensor(0.01))
-    assert torch.isclose(_loss(pred, target, 4.0), torch.tensor((0.01 + 5 * 0.01 + 0.01) / 3))
-
-
-def test_the_training_mesh_list_never_holds_a_tuning_mesh():
-    """configs/train_meshes.txt and docs/tuning_split.txt share no file, and every line names a
-    licence that lets the trained weights be redistributed."""
-    from pathlib import Path
-    from npsr.training.data import read_mesh_list
-    root = Path(__file__).resolve().parent.parent
-    listed = read_mesh_list(root / "configs" / "train_meshes.txt")
-    tuning = {line.strip() for line in (root / "docs" / "tuning_split.txt").read_text().splitlines()}
-    assert listed and not {name for name, _ in listed} & tuning
-    assert {licence for _, licence in listed} <= {"MIT", "CC-BY-4.0", "CC0-1.0"}

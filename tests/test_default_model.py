@@ -70,6 +70,7 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     import json
 
     from npsr.models.fno import RETIRED
+    from npsr.training.config import RETIRED as TRAIN_RETIRED
     from npsr.training.train import TrainConfig
     from npsr.common.tensorfile import read_metadata
     from npsr.models.weights import default_weights_path
@@ -77,9 +78,11 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     recipe = TrainConfig().recipe()
     # a field added after the card was written reads as its default, as load_model reads a model config
     added = set(recipe) - set(card["recipe"]) | {f"model.{k}" for k in set(recipe["model"]) - set(card["recipe"]["model"])}
-    assert added <= {"cad", "exact_surface", "model.disc"}  # 0 or off
+    assert added <= {"model.disc"}  # 0 or off
     assert recipe == TrainConfig.from_dict(card["recipe"]).recipe()
-    assert all(recipe[k] == v for k, v in card["recipe"].items() if k != "model")
+    # and training switches retired since, each at its off value (config.RETIRED)
+    assert {k: v for k, v in card["recipe"].items() if k in TRAIN_RETIRED}.items() <= TRAIN_RETIRED.items()
+    assert all(recipe[k] == v for k, v in card["recipe"].items() if k != "model" and k not in TRAIN_RETIRED)
     # the card names switches retired since, each at the value this version runs (fno.RETIRED)
     assert {k: v for k, v in card["recipe"]["model"].items() if k in RETIRED}.items() <= RETIRED.items()
     assert all(recipe["model"][k] == v for k, v in card["recipe"]["model"].items() if k not in RETIRED)

@@ -545,9 +545,9 @@ def test_a_non_finite_loss_stops_training_with_the_step_named(tmp_path, train_ca
     (tmp_path / "c.json").write_text(json.dumps(asdict(cfg)))
     real, calls = tr._loss, []
 
-    def loss(pred, target, w):
+    def loss(pred, target):
         calls.append(1)
-        value = real(pred, target, w)
+        value = real(pred, target)
         return value * torch.tensor(float("nan")) if len(calls) == 2 else value
     monkeypatch.setattr(tr, "_loss", loss)
     code = main(["train", "--config", str(tmp_path / "c.json")])
@@ -641,7 +641,8 @@ def test_sigterm_during_windows_leaves_nothing_in_tmpdir(tmp_path, tiny_weights)
     proc = subprocess.Popen([sys.executable, "-m", "npsr", "reconstruct", str(tmp_path / "c.npz"), "-o",
                              str(tmp_path / "m.ply"), "--voxel-size", "0.002", "--window", "32", "--overlap", "8",
                              "--weights", str(tiny_weights), "--threads", "1"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env={**ENV, "TMPDIR": str(tmp)})
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**ENV, "TMPDIR": str(tmp), "NPSR_MEMORY_BUDGET": "0.3"})  # the fields on disk, not in memory
     deadline = time.time() + 120
     while time.time() < deadline and not list(tmp.glob("npsr_scene_*/*.npy")):
         time.sleep(0.005)

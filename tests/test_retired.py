@@ -1,7 +1,9 @@
-"""Switches that did not ship are gone from the code (experiments/2026-12-25-retired.md): a config may
-still name one at its inert value (the shipped weights files do), and any other value is refused by name
-before any work."""
+"""Switches that did not ship are gone from the code (experiments/2026-12-25-retired.md): a config, a
+weights file or a checkpoint may still name one at its inert value (the shipped weights files and their
+cards do), and any other value is refused by name before any work: the model's (``fno.RETIRED``) and the
+training recipe's (``training.config.RETIRED``)."""
 import json
+import re
 
 import pytest
 import torch
@@ -12,7 +14,7 @@ from npsr.common.tensorfile import read_metadata
 from npsr.errors import NpsrError
 from npsr.models.fno import RETIRED, FNO3d, FNOConfig
 from npsr.models.weights import load_model, read_config, save_model, shipped_weights_path
-from npsr.training.config import TrainConfig
+from npsr.training.config import RETIRED as TRAIN_RETIRED, TrainConfig
 
 
 def test_the_shipped_weights_name_retired_switches_at_their_inert_values_and_load():
@@ -89,3 +91,46 @@ def test_training_configs_and_checkpoints_refuse_a_retired_switch(tmp_path):
     save_file(load_file(str(path)), str(path), metadata=meta | {"npsr_ckpt": json.dumps(ckpt)})
     with pytest.raises(NpsrError, match="model.residual=True but this run has model.residual=False"):
         load_checkpoint(tmp_path, FNO3d(cfg.model), torch.optim.Adam(model.parameters()))
+
+
+@pytest.mark.parametrize("key", sorted(TRAIN_RETIRED))
+def test_a_retired_training_switch_at_its_off_value_is_dropped(key):
+    off = TRAIN_RETIRED[key]
+    assert TrainConfig.from_dict({key: off}) == TrainConfig()
+    assert TrainConfig().override([f"{key}={json.dumps(off)}"]) == TrainConfig()
+    assert key not in TrainConfig().recipe()
+
+
+@pytest.mark.parametrize("key,value", [("cad", 240), ("exact_surface", True), ("heavy_noise_prob", 0.25),
+                                       ("heavy_noise_max", 0.03), ("outlier_max", 0.05), ("flip_patch_prob", 1.0),
+                                       ("occlusion_prob", 0.3), ("uneven_prob", 0.3), ("surface_weight", 4.0),
+                                       ("target_gain", 2.0), ("thin_walls", True), ("meshes", "configs/train_meshes.txt"),
+                                       ("mesh_share", 0.35), ("thin_walls", 0), ("cad", False)])
+def test_a_retired_training_switch_at_any_other_value_is_refused_by_name(key, value):
+    for make in (lambda: TrainConfig.from_dict({key: value}), lambda: TrainConfig().override([f"{key}={json.dumps(value)}"])):
+        with pytest.raises(NpsrError, match=rf"^{key} = {re.escape(json.dumps(value))} is a retired switch "
+                                            r"\(experiments/2026-12-25-retired\.md\)") as e:
+            make()
+        assert "\n" not in str(e.value)
+
+
+def test_a_float_switch_given_an_int_zero_is_off():
+    assert TrainConfig.from_dict({"outlier_max": 0, "surface_weight": 0}) == TrainConfig()
+
+
+def test_a_checkpoint_trained_with_a_retired_training_switch_on_is_refused(tmp_path):
+    from npsr.training.checkpoints import load_checkpoint, save_checkpoint
+    cfg = TrainConfig(out=str(tmp_path)).override(["model.width=4", "model.modes=2", "model.proj_hidden=4"])
+    model = FNO3d(cfg.model)
+    save_checkpoint(tmp_path, model, torch.optim.Adam(model.parameters()), 3, cfg)
+    path = tmp_path / "ckpt.safetensors"
+    meta = read_metadata(path)
+    ckpt = json.loads(meta["npsr_ckpt"])
+    ckpt["config"] |= dict(TRAIN_RETIRED)  # a checkpoint of the version before, every switch off: resumes
+    save_file(load_file(str(path)), str(path), metadata=meta | {"npsr_ckpt": json.dumps(ckpt)})
+    assert load_checkpoint(tmp_path, FNO3d(cfg.model), torch.optim.Adam(model.parameters())) == 3
+    ckpt["config"]["occlusion_prob"] = 0.3
+    save_file(load_file(str(path)), str(path), metadata=meta | {"npsr_ckpt": json.dumps(ckpt)})
+    with pytest.raises(NpsrError, match=r"^cannot resume from .*: occlusion_prob = 0.3 is a retired switch .*resume=False") as e:
+        load_checkpoint(tmp_path, FNO3d(cfg.model), torch.optim.Adam(model.parameters()))
+    assert "\n" not in str(e.value)

@@ -150,142 +150,11 @@ def test_the_fine_grid_has_its_own_ramp_width(tmp_path, train_cache):
     assert ramp(make_batch(wide, cfg, 1)[2]) > 2 * ramp(make_batch(sharp, cfg, 1)[2])
 
 
-def test_training_meshes_are_drawn_at_their_share(tmp_path, train_cache):
-    """``meshes`` lists closed mesh files that batch items are drawn from at ``mesh_share``; the two
-    come together, and a run trains on them."""
-    import numpy as np
-    import trimesh
-    from npsr.training.data import load_records, prepare_meshes, read_mesh_list
-    from npsr.errors import NpsrError
-    from npsr.training.batches import make_batch
-    trimesh.creation.box((1.0, 0.6, 0.4)).export(tmp_path / "slab.stl")
-    (tmp_path / "list.txt").write_text("# a comment\nslab.stl MIT\n")
-    assert read_mesh_list(tmp_path / "list.txt") == [("slab.stl", "MIT")]
-    cfg = tiny_cfg(tmp_path, "meshes", train_cache).override(
-        [f"meshes={tmp_path / 'list.txt'}", f"mesh_root={tmp_path}", "mesh_share=1.0", "steps=2", "val_every=100"])
-    meshes = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, ["slab.stl"], [32, 64], 1, cfg.surface_points))
-    shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
-    occ = make_batch(shapes, cfg, 0, mesh_records=meshes)[2]
-    full = 0.8 * 0.48 * 0.32  # the slab's volume in the box frame
-    assert np.allclose(occ.mean(dim=(1, 2, 3)).numpy(), full, rtol=0.05)
-    none = make_batch(shapes, cfg.override(["meshes=", "mesh_share=0"]), 0, mesh_records=meshes)[2]
-    assert not np.allclose(none.mean(dim=(1, 2, 3)).numpy(), full, rtol=0.05)
-    train(cfg)
-    assert len(losses(tmp_path / "meshes")) == 2
-    with pytest.raises(NpsrError, match="go together"):
-        cfg.override(["mesh_share=0"])
-    for text, message in (("slab.stl\n", "expected 'path licence'"), ("# none\n", "names no mesh"),
-                          ("gone.stl MIT\n", "gone.stl does not exist")):
-        (tmp_path / "bad.txt").write_text(text)
-        with pytest.raises(NpsrError, match=message):
-            read_mesh_list(tmp_path / "bad.txt", tmp_path)
-    with pytest.raises(NpsrError, match="cannot read the training mesh list"):
-        read_mesh_list(tmp_path / "missing.txt")
-    bad = cfg.override([f"meshes={tmp_path / 'bad.txt'}", "out=" + str(tmp_path / "never")])
-    with pytest.raises(NpsrError, match="does not exist"):  # before any shape is prepared or folder made
-        train(bad)
-    assert not (tmp_path / "never").exists()
-
-
-def test_gross_errors_add_outliers_and_a_flipped_patch(tmp_path, train_cache):
-    """``outlier_max`` moves up to that share of a sample's points to random places inside the grid's
-    box, on half the samples; ``flip_patch_prob`` flips the normals inside one ball. Both off, the
-    batches are exactly those of the recipe without them."""
-    import numpy as np
-    import torch
-    from npsr.training.data import load_records
-    from npsr.errors import NpsrError
-    from npsr.training.batches import FLIP_PATCH_RADIUS, OUTLIER_BOX, gross_errors, make_batch
-    shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
-    cfg = tiny_cfg(tmp_path, "gross", train_cache).override(["batch=4"])
-    off = make_batch(shapes, cfg, 3)
-    again = make_batch(shapes, cfg.override(["outlier_max=0", "flip_patch_prob=0"]), 3)
-    same = lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b)) and len(a) == len(b)
-    assert all(same(a, b) for a, b in zip(off[:2], again[:2])) and torch.equal(off[2], again[2])
-    on = make_batch(shapes, cfg.override(["outlier_max=0.05", "flip_patch_prob=1"]), 3)
-    assert torch.equal(off[2], on[2])                        # the same shapes and targets
-    assert not same(off[1], on[1])
-
-    rec = shapes[0]
-    p, n = rec["points"][:3000], rec["normals"][:3000]
-    extent = cfg.model.extent
-    moved, flips = [], []
-    for seed in range(40):
-        q, m = gross_errors(p, n, cfg.override(["outlier_max=0.05", "flip_patch_prob=1"]), np.random.default_rng(seed))
-        out = np.abs(q - p).sum(axis=1) > 0
-        assert np.abs(q).max() <= max(np.abs(p).max(), OUTLIER_BOX * extent) and np.allclose(np.linalg.norm(m, axis=1), 1)
-        flip = ~out & (np.einsum("ni,ni->n", m, n) < 0)
-        if flip.any():  # one ball: every flipped point within twice the largest radius of each other
-            span = np.linalg.norm(p[flip][:, None] - p[flip][None], axis=-1).max()
-            assert span <= 2 * FLIP_PATCH_RADIUS[1] * extent
-        moved.append(out.mean()), flips.append(flip.mean())
-    moved = np.array(moved)
-    assert moved.max() <= 0.05 + 1e-9 and 10 <= (moved > 0).sum() <= 30   # about half the samples
-    assert (np.array(flips) > 0).mean() > 0.9
-    for bad in ("outlier_max=0.6", "flip_patch_prob=1.5", "outlier_max=-0.1"):
-        with pytest.raises(NpsrError):
-            cfg.override([bad])
-
-
-def test_heavy_noise_draws_above_the_noise_range(tmp_path, train_cache, monkeypatch):
-    """``heavy_noise_prob`` gives that share of the noisy samples a noise std drawn from
-    (``noise_max``, ``heavy_noise_max``); at 0 the batches are exactly those of the recipe without it."""
-    import torch
-    import npsr.training.batches as T
-    from npsr.training.data import load_records
-    from npsr.errors import NpsrError
-    shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
-    cfg = tiny_cfg(tmp_path, "heavy", train_cache).override(["batch=4", "clean_prob=0"])
-    same = lambda a, b: all(torch.equal(x, y) for x, y in zip(a, b)) and len(a) == len(b)
-    off, again = T.make_batch(shapes, cfg, 3), T.make_batch(shapes, cfg.override(["heavy_noise_prob=0"]), 3)
-    assert all(same(a, b) for a, b in zip(off[:2], again[:2]))
-    seen = []
-    real = T.corrupt
-    monkeypatch.setattr(T, "corrupt", lambda p, n, rng, count, noise, nnoise: seen.append(noise) or real(p, n, rng, count, noise, nnoise))
-    extent = cfg.model.extent
-    for prob, lo, hi in ((0.0, 0.0, cfg.noise_max), (1.0, cfg.noise_max, 0.05)):
-        seen.clear()
-        for step in range(5):
-            T.make_batch(shapes, cfg.override([f"heavy_noise_prob={prob}", "heavy_noise_max=0.05"]), step)
-        assert len(seen) == 20 and all(lo * extent <= s <= hi * extent for s in seen)
-    seen.clear()
-    for step in range(10):
-        T.make_batch(shapes, cfg.override(["heavy_noise_prob=0.5"]), step)
-    heavy = sum(s > cfg.noise_max * extent for s in seen)
-    assert 8 <= heavy <= 32                                   # about half of the 40
-    with pytest.raises(NpsrError, match="heavy_noise_max"):
-        cfg.override(["heavy_noise_prob=0.5", "heavy_noise_max=0.01"])
-
-
-def test_holes_and_uneven_density_thin_each_cloud(tmp_path, train_cache):
-    """``occlusion_prob`` keeps the points seen from 1-4 sensors and ``uneven_prob`` thins a cloud
-    along a direction; each item keeps its own count, the targets stay the whole shapes, and with
-    both off the batches are exactly as before."""
-    import numpy as np
-    import torch
-    from npsr.training.data import load_records
-    from npsr.training.batches import make_batch
-    shapes = load_records([p for p in sorted(train_cache.glob("gen_32-64_p4000_*.npz"))[:3]])
-    cfg = tiny_cfg(tmp_path, "cover", train_cache).override(["batch=4"])
-    off = make_batch(shapes, cfg, 5)
-    again = make_batch(shapes, cfg.override(["occlusion_prob=0", "uneven_prob=0"]), 5)
-    assert all(torch.equal(x, y) for a, b in zip(off[:2], again[:2]) for x, y in zip(a, b)) and torch.equal(off[2], again[2])
-    for fields in (["occlusion_prob=1"], ["uneven_prob=1"]):
-        on = make_batch(shapes, cfg.override(fields), 5)
-        assert torch.equal(off[2], on[2])
-        kept = np.array([len(q) for q in on[0]]) / np.array([len(q) for q in off[0]])
-        assert ((kept > 0.1) & (kept < 0.95)).all(), (fields, kept)
-        for q, m in zip(on[0], on[1]):  # what is kept is a subset of the clean cloud's points, normals with them
-            assert len(q) == len(m)
-    cfg2 = cfg.override(["occlusion_prob=0.5", "uneven_prob=0.5", "steps=2", "val_every=100"])
-    train(cfg2)  # clouds of different sizes in one batch train
-    assert len(losses(tmp_path / "cover")) == 2
-
-
 def test_real_mesh_validation_keeps_the_best_weights(tmp_path, train_cache):
     """``val_meshes`` names real meshes (a path a line) scored in each ``MESH_VAL`` condition at
     every validation, at the training grid or at ``val_resolution``; the weights of the best
-    ``mesh_score`` so far are ``best.safetensors``, and a training mesh may not be a validation mesh."""
+    ``mesh_score`` so far are ``best.safetensors``; a list that names a missing mesh is refused before
+    any work."""
     import trimesh
     from npsr.errors import NpsrError
     from npsr.training.validation import MESH_VAL, mesh_score
@@ -308,8 +177,15 @@ def test_real_mesh_validation_keeps_the_best_weights(tmp_path, train_cache):
     assert all(0 < row[f"mesh{c}n{nz:g}_cd_40"] < 1 for c, nz in MESH_VAL) and "mesh3000n0.005_cd_32" not in row
     with pytest.raises(ValueError, match="val_resolution"):
         TrainConfig(val_resolution=44)
-    (tmp_path / "train.txt").write_text("slab.stl MIT\n")
-    both = cfg.override([f"meshes={tmp_path / 'train.txt'}", "mesh_share=0.5", "out=" + str(tmp_path / "never")])
-    with pytest.raises(NpsrError, match="never validate on a training mesh"):
-        train(both)
+    from npsr.training.data import read_mesh_list
+    assert read_mesh_list(tmp_path / "val.txt", tmp_path) == ["slab.stl", "ball.stl"]
+    for text, message in (("# none\n", "names no mesh"), ("gone.stl\n", "gone.stl does not exist")):
+        (tmp_path / "bad.txt").write_text(text)
+        with pytest.raises(NpsrError, match=message):
+            read_mesh_list(tmp_path / "bad.txt", tmp_path)
+    with pytest.raises(NpsrError, match="cannot read the validation mesh list"):
+        read_mesh_list(tmp_path / "missing.txt")
+    bad = cfg.override([f"val_meshes={tmp_path / 'bad.txt'}", "out=" + str(tmp_path / "never")])
+    with pytest.raises(NpsrError, match="does not exist"):  # before any shape is prepared or folder made
+        train(bad)
     assert not (tmp_path / "never").exists()

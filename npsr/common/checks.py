@@ -1,6 +1,7 @@
 """Checks of user input, each failing with one clear NpsrError line."""
 from __future__ import annotations
 
+import json
 import math
 import os
 
@@ -210,6 +211,22 @@ def check_fields(obj, spec: dict[str, tuple], prefix: str = "") -> None:
         elif not isinstance(value, str) or (args[0] is not None and value not in args[0]):
             allowed = f"one of {', '.join(args[0])}" if args[0] is not None else "a string"
             raise NpsrError(f"{label} must be {allowed}, got {value!r}")
+
+
+RETIRED_LOG = "experiments/2026-12-25-retired.md"
+
+
+def drop_retired(d: dict, retired: dict, prefix: str = "") -> dict:
+    """``d`` (a config's fields) without those of ``retired``, switches that did not ship (``RETIRED_LOG``),
+    each accepted at the one value in ``retired`` that turns it off (an int for a float's 0 included); any
+    other value is an NpsrError naming the field as ``prefix + name``."""
+    for k in sorted(set(d) & set(retired)):
+        off, v = retired[k], d[k]
+        same_type = type(v) is type(off) or (type(off) is float and type(v) is int)
+        if not same_type or v != off:
+            raise NpsrError(f"{prefix}{k} = {json.dumps(v, default=repr)} is a retired switch ({RETIRED_LOG}); "
+                            f"this version runs only {prefix}{k} = {json.dumps(off)}")
+    return {k: v for k, v in d.items() if k not in retired}
 
 
 def check_regular_file(path, what: str) -> None:

@@ -15,13 +15,12 @@ a weights file may still name them, at their inert value only (``RETIRED``).
 """
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, fields
 
 import torch
 from torch import nn
 
-from npsr.common.checks import check_fields, check_resolution
+from npsr.common.checks import check_fields, check_resolution, drop_retired
 from npsr.errors import NpsrError
 from npsr.models.layers import SpectralConv3d
 from npsr.field.grid import DEFAULT_EXTENT
@@ -97,12 +96,7 @@ class FNOConfig:
         """The config of a dict of its fields (a weights file's, a training config's ``model``). A
         retired field (``RETIRED``) is accepted at its inert value only and dropped; any other value
         is refused (NpsrError naming it), as is an unknown key (ValueError)."""
-        for k in sorted(set(d) & set(RETIRED)):
-            inert, v = RETIRED[k], d[k]
-            if type(v) is not type(inert) or v != inert:
-                raise NpsrError(f"{k} = {json.dumps(v, default=repr)} is a retired switch (experiments/2026-12-25-retired.md); "
-                                f"this version runs only {k} = {json.dumps(inert)}")
-        d = {k: v for k, v in d.items() if k not in RETIRED}
+        d = drop_retired(d, RETIRED)
         known = {f.name for f in fields(FNOConfig)}
         unknown = set(d) - known
         if unknown:

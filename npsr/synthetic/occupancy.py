@@ -5,7 +5,6 @@ axes x, y, z) and hold soft occupancy in [0, 1]: 1 inside, 0 outside.
 """
 from __future__ import annotations
 
-import math
 import numpy as np
 import torch
 import trimesh
@@ -54,21 +53,6 @@ def mesh_sdf_grid(mesh: trimesh.Trimesh, n: int, band: float = 2.0) -> np.ndarra
     if near.any():
         dist[near] = triangle_distances(mesh.vertices, mesh.faces, q[near])
     return np.where(inside, -dist, dist).astype(np.float32).reshape(n, n, n)
-
-
-def narrow_thin(occ: torch.Tensor, width_voxels: float) -> torch.Tensor:
-    """Narrow a ramp target where the body is thinner than the ramp, keeping its 0.5 level.
-
-    ``occ`` (B, n, n, n) is the ramp clip(0.5 - sdf / w, 0, 1) with w = ``width_voxels`` voxels.
-    ``m``, the largest value within ceil(w) voxels, reads the depth of the nearest inside: below 1,
-    the body there is 2 (m - 0.5) w thick, and the ramp is steepened to that width (gain
-    0.5 / (m - 0.5)), but never below one voxel. Thick parts keep the full ramp. Returns (B, n, n, n).
-    """
-    k = 2 * math.ceil(width_voxels) + 1
-    m = torch.nn.functional.max_pool3d(occ[:, None], k, stride=1, padding=k // 2)[:, 0]
-    top = max(float(width_voxels), 1.0)
-    gain = torch.where(m > 0.5, (0.5 / (m - 0.5).clamp_min(1e-6)).clamp(1.0, top), torch.ones_like(m))
-    return (0.5 + gain * (occ - 0.5)).clamp_(0.0, 1.0)
 
 
 def winding_numbers(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray, chunk: int = 4096) -> np.ndarray:

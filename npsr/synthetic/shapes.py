@@ -6,9 +6,7 @@ boxes, cylinders, capsules, tori, thin plates and rods, smooth blobs), minus 0-2
 cutters (through-holes, slots, pockets), each randomly rotated, scaled and placed.
 Seeds from ``WALLED_SEED0`` on make thin-walled parts instead (``random_walled_shape``):
 shells of boxes, cylinders and spheres, mostly opened on one side (trays, cups, tubes),
-some with ribs, which the CSG shapes above hardly ever make. Seeds from ``CAD_SEED0`` on make
-machined parts (``random_cad_shape``): a sharp block, cylinder or prism with bosses, through-holes,
-pockets, steps and chamfers along its own axes, the flat faces and sharp edges of CAD models.
+some with ribs, which the CSG shapes above hardly ever make.
 
 SDFs take points (M, 3) and return (M,) distances: negative inside. Compositions are
 not exact distances, but their sign is exact and their magnitude is close near the
@@ -24,7 +22,6 @@ from scipy.spatial.transform import Rotation
 
 SDF = Callable[[np.ndarray], np.ndarray]
 WALLED_SEED0 = 20_000_000  # generated seeds from here on are thin-walled parts (random_walled_shape)
-CAD_SEED0 = 30_000_000  # ... and from here on machined parts (random_cad_shape)
 
 
 def sphere(r: float) -> SDF:
@@ -66,17 +63,6 @@ def torus(big_r: float, small_r: float) -> SDF:
         q = np.stack([np.linalg.norm(p[:, :2], axis=1) - big_r, p[:, 2]], axis=1)
         return np.linalg.norm(q, axis=1) - small_r
     return f
-
-
-def prism(vertices: np.ndarray, half_h: float) -> SDF:
-    """A right prism along z over the convex polygon of (K, 2) ``vertices`` in counter-clockwise
-    order: the most positive of its side planes' and caps' distances (exact on the faces, a little
-    short of the true distance off its edges)."""
-    a, b = vertices, np.roll(vertices, -1, axis=0)
-    t = b - a
-    nrm = np.stack([t[:, 1], -t[:, 0]], axis=1) / np.linalg.norm(t, axis=1, keepdims=True)  # outward
-    off = (nrm * a).sum(axis=1)
-    return lambda p: np.maximum((p[:, :2] @ nrm.T - off).max(axis=1), np.abs(p[:, 2]) - half_h)
 
 
 def transformed(f: SDF, rotation: np.ndarray, offset: np.ndarray, scale: float = 1.0) -> SDF:
@@ -224,76 +210,7 @@ def random_walled_shape(rng: np.random.Generator) -> ShapeSpec:
     return ShapeSpec(sdf=sdf, description="+".join(names))
 
 
-def _axis_frame(axis: int) -> np.ndarray:
-    """The rotation that takes a primitive's z axis to ``axis`` (0, 1, 2)."""
-    return np.eye(3)[[(axis + 1) % 3, (axis + 2) % 3, axis]].T
-
-
-def random_cad_shape(rng: np.random.Generator) -> ShapeSpec:
-    """One random machined part inside roughly [-0.9, 0.9]^3: a sharp block, cylinder or convex
-    prism, with up to three bosses on its faces, and up to four cuts along its axes (through-holes,
-    pockets, a step off a corner, a 45-degree chamfer of an edge); upright with probability 0.5,
-    else turned at random."""
-    kind = str(rng.choice(["block", "cylinder", "prism"], p=[0.5, 0.25, 0.25]))
-    half = rng.uniform(0.45, 0.8) * rng.uniform(0.25, 1.0, 3)
-    half[int(rng.integers(3))] = rng.uniform(0.5, 0.8)  # one long side, so that a part fills the box
-    if kind == "block":
-        base = box(half)
-    elif kind == "cylinder":
-        r = float(min(half[0], half[1]))
-        base, half = cylinder(r, half[2]), np.array([r, r, half[2]])
-    else:
-        ang = np.sort(rng.uniform(0, 2 * np.pi, int(rng.integers(3, 9))))
-        ang = ang if np.diff(np.r_[ang, ang[0] + 2 * np.pi]).max() < np.pi else np.linspace(0, 2 * np.pi, 7)[:-1]
-        verts = np.stack([np.cos(ang) * half[0], np.sin(ang) * half[1]], axis=1)
-        base = prism(verts, half[2])
-    names, adds, cuts = [kind], [], []
-    for _ in range(int(rng.choice([0, 1, 2, 3], p=[0.35, 0.35, 0.2, 0.1]))):  # bosses on a face
-        axis, side = int(rng.integers(3)), float(rng.choice([-1.0, 1.0]))
-        h = rng.uniform(0.04, 0.25)  # how far it stands out of the bounding box's face
-        at = rng.uniform(-0.6, 0.6, 3) * half
-        at[axis] = side * (1.3 * half[axis] + h) / 2  # from 0.3 x half inside (a prism's face may lie deeper)
-        size, depth = rng.uniform(0.06, 0.35, 2), (0.7 * half[axis] + h) / 2
-        f = box(np.array([size[0], size[1], depth])) if rng.random() < 0.5 else cylinder(float(size[0]), depth)
-        adds.append(transformed(f, _axis_frame(axis), at))
-        names.append("boss")
-    for _ in range(int(rng.choice([0, 1, 2, 3, 4], p=[0.2, 0.3, 0.25, 0.15, 0.1]))):
-        cut = str(rng.choice(["hole", "pocket", "step", "chamfer"], p=[0.35, 0.3, 0.2, 0.15]))
-        axis = int(rng.integers(3))
-        at = rng.uniform(-0.6, 0.6, 3) * half
-        if cut == "hole":
-            r = rng.uniform(0.03, 0.4) * float(min(np.delete(half, axis)))
-            f = transformed(cylinder(r, 2.0), _axis_frame(axis), at)
-        elif cut == "pocket":  # a box sunk into one face, to a random depth
-            side = float(rng.choice([-1.0, 1.0]))
-            size = rng.uniform(0.15, 0.6, 3) * half
-            size[axis] = rng.uniform(0.1, 0.7) * half[axis]
-            at[axis] = side * half[axis]
-            f = transformed(box(size), np.eye(3), at)
-        elif cut == "step":  # a corner block removed
-            corner = rng.choice([-1.0, 1.0], 3) * half
-            f = transformed(box(rng.uniform(0.2, 0.6, 3) * half), np.eye(3), corner)
-        else:  # an edge cut at 45 degrees
-            u, v = [a for a in range(3) if a != axis]
-            nrm = np.zeros(3)
-            nrm[u], nrm[v] = rng.choice([-1.0, 1.0], 2) / np.sqrt(2)
-            depth = (abs(nrm[u]) * half[u] + abs(nrm[v]) * half[v]) - rng.uniform(0.03, 0.2)
-            f = (lambda p, nrm=nrm, depth=depth: depth - p @ nrm)  # inside the cutter beyond the plane
-        cuts.append(f)
-        names.append("-" + cut)
-    body = union(base, *adds) if adds else base
-    if cuts:
-        body = difference(body, *cuts)
-    rot = np.eye(3) if rng.random() < 0.5 else Rotation.random(random_state=rng).as_matrix()
-    body = transformed(body, rot, rng.uniform(-0.05, 0.05, 3))
-    domain = box(np.full(3, 0.95))
-    sdf = difference(body, lambda p: -domain(p))
-    return ShapeSpec(sdf=sdf, description="+".join(names))
-
-
 def random_spec(seed: int, rng: np.random.Generator) -> ShapeSpec:
-    """The family a generated seed belongs to, drawn from ``rng``: machined parts from ``CAD_SEED0``,
-    thin-walled parts from ``WALLED_SEED0``, CSG shapes below."""
-    if seed >= CAD_SEED0:
-        return random_cad_shape(rng)
+    """The family a generated seed belongs to, drawn from ``rng``: thin-walled parts from ``WALLED_SEED0``,
+    CSG shapes below."""
     return random_walled_shape(rng) if seed >= WALLED_SEED0 else random_shape(rng)

@@ -10,11 +10,12 @@ from pathlib import Path
 import torch
 
 from npsr.common.atomic import write_atomic
+from npsr.common.checks import drop_retired
 from npsr.common.tensorfile import atomic_save_file
 from npsr.errors import NpsrError
 from npsr.models.fno import RETIRED, FNO3d
 from npsr.models.weights import load_model
-from npsr.training.config import TrainConfig
+from npsr.training.config import RETIRED as TRAIN_RETIRED, TrainConfig
 
 
 def save_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam, step: int, cfg: TrainConfig) -> None:
@@ -44,7 +45,8 @@ def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
 
     Refused (NpsrError, with --no-resume as the way out): a torn or malformed file, metadata
     without an integer ``step`` or the ``adam_steps``, a checkpoint of another architecture
-    (``ARCHITECTURE``) or of other tensor shapes, and non-finite weights or moments.
+    (``ARCHITECTURE``) or of other tensor shapes, one trained with a retired switch on (``config.RETIRED``),
+    and non-finite weights or moments.
     """
     from safetensors.torch import load_file
 
@@ -62,6 +64,10 @@ def load_checkpoint(out: Path, model: FNO3d, opt: torch.optim.Adam) -> int:
         raise NpsrError(f"cannot resume from {path}: its step is {step!r}, not a count of steps; {again}")
     if not isinstance(adam, dict) or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in adam.values()):
         raise NpsrError(f"cannot resume from {path}: its metadata has no valid adam_steps; {again}")
+    try:  # trained with a switch this version no longer has: its data would change under it
+        drop_retired(meta["config"] if isinstance(meta.get("config"), dict) else {}, TRAIN_RETIRED)
+    except NpsrError as e:
+        raise NpsrError(f"cannot resume from {path}: {e}; {again}") from None
     saved = meta.get("config", {}).get("model", {}) if isinstance(meta.get("config"), dict) else {}
     diff = [k for k in ARCHITECTURE if k in saved and saved[k] != getattr(model.cfg, k)]
     diff += [k for k, inert in RETIRED.items() if k in saved and saved[k] != inert]  # this run has them at their inert value

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field, fields
 
-from npsr.common.checks import check_fields
+from npsr.common.checks import check_fields, drop_retired
 from npsr.errors import NpsrError
 from npsr.models.fno import FNOConfig
 from npsr.synthetic.shapes import WALLED_SEED0
@@ -14,6 +14,11 @@ from npsr.synthetic.shapes import WALLED_SEED0
 VAL_SEED0 = 10_000_000  # generated shapes from this seed on are never trained on
 RUN_FIELDS = ("out", "cache", "val_every", "ckpt_every", "threads", "workers", "device", "loader_workers", "init", "mesh_root",
               "val_meshes", "val_resolution")  # how a run executes
+# fields of switches that no shipped recipe turned on (experiments/2026-12-25-retired.md), each with the one
+# value a config, a run's config.json or a card's recipe may still give it (checks.drop_retired)
+RETIRED = {"cad": 0, "exact_surface": False, "heavy_noise_prob": 0.0, "heavy_noise_max": 0.05, "outlier_max": 0.0,
+           "flip_patch_prob": 0.0, "occlusion_prob": 0.0, "uneven_prob": 0.0, "surface_weight": 0.0, "target_gain": 1.0,
+           "thin_walls": False, "meshes": "", "mesh_share": 0.0}
 
 
 def shipped_model() -> FNOConfig:
@@ -29,8 +34,6 @@ class TrainConfig:
     cache: str = "cache"
     shapes: int = 320            # generated training shapes (seeds 0 .. shapes-1)
     walled: int = 160            # thin-walled training parts besides them (seeds shapes.WALLED_SEED0 ..)
-    cad: int = 0                 # machined parts besides them (seeds shapes.CAD_SEED0 ..)
-    exact_surface: bool = False  # generated samples on the SDF's surface with its normals (data.onto_surface)
     val_shapes: int = 8          # held-back generated shapes (seeds VAL_SEED0 ..)
     seed: int = 41
     steps: int = 900
@@ -48,31 +51,20 @@ class TrainConfig:
     max_points: int = 50000
     noise_max: float = 0.025     # position noise std, unit-box units (longest edge 1)
     clean_prob: float = 0.3      # share of clean samples
-    heavy_noise_prob: float = 0.0  # share of the noisy samples whose noise std is drawn from (noise_max, heavy_noise_max)
-    heavy_noise_max: float = 0.05  # unit-box units
     normal_noise_max: float = 0.1
-    outlier_max: float = 0.0     # > 0: half the samples get a share in [0, outlier_max] of points moved to random places
-    flip_patch_prob: float = 0.0  # share of samples with a patch of flipped normals (a ball around a random point)
-    occlusion_prob: float = 0.0  # share of samples reduced to the points seen from 1-4 random sensor positions
-    uneven_prob: float = 0.0     # share of samples whose density falls across the shape (by a ratio in DENSITY_RATIO)
     field_noise: float = 0.05    # paper 3.1, step 3
     denoise: int = 3             # passes of denoise.denoise on each training cloud (as reconstruct does)
     target_width: float = 1 / 32  # occupancy ramp width, box units (0: one voxel of the training grid)
-    surface_weight: float = 0.0  # extra loss weight on voxels inside the ramp (0 < target < 1)
-    target_gain: float = 1.0     # steepen the cached ramp: clip(0.5 + gain (occ - 0.5)), i.e. width / gain
     level_weight: float = 0.1    # weight of the mean (f - 0.5)^2 of the prediction at true surface samples
     normal_weight: float = 0.1   # weight of the mean 1 - cos(-grad f, true normal) at those samples
     surface_samples: int = 4096  # true surface samples per item for those two terms
-    thin_walls: bool = False     # narrow the ramp to the local thickness where a body is thinner (occupancy.narrow_thin)
-    meshes: str = ""             # a list of closed training meshes, lines "path licence" (data.read_mesh_list)
-    mesh_root: str = "../shared/data/meshes"  # the folder those paths are relative to
-    mesh_share: float = 0.0      # share of batch items drawn from those meshes rather than generated shapes
     scenes: int = 0              # > 0: train on windows of this many scanned streets (npsr.training.scene_data), not shapes
     rooms: int = 0               # > 0: and on windows of this many rooms scanned from inside (scene_data.scan_room)
     scene_windows: int = 16      # windows cut from each scene
     voxel_size: float = 0.15     # metres, the voxel of the street windows
     room_voxel_size: float = 0.05  # metres, the voxel of the room windows
-    val_meshes: str = ""         # closed real meshes to validate on (one path a line, under mesh_root; never trained on)
+    mesh_root: str = "../shared/data/meshes"  # the folder the paths of val_meshes are relative to
+    val_meshes: str = ""         # closed real meshes to validate on (one path a line, under mesh_root)
     val_resolution: int = 0      # > 0: validate on them at this grid (the grid of inference) instead of the training grid
     val_every: int = 450
     ckpt_every: int = 25
@@ -85,21 +77,17 @@ class TrainConfig:
     init: str = ""               # weights to start from (fine-tuning, e.g. the shipped model); same architecture
 
     SPEC = {"out": ("str", None), "cache": ("str", None), "shapes": ("int", 1, 10 ** 7), "val_shapes": ("int", 1, 10 ** 5),
-            "walled": ("int", 0, 10 ** 7), "cad": ("int", 0, 10 ** 7), "exact_surface": ("bool",),
-            "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
+            "walled": ("int", 0, 10 ** 7), "seed": ("int", 0, 2 ** 63 - 1), "steps": ("int", 1, 10 ** 9), "batch": ("int", 1, 4096),
             "resolution": ("int", 8, 4096), "fine_resolution": ("int", 0, 4096), "fine_every": ("int", 1, 10 ** 6),
             "fine_batch": ("int", 1, 4096), "fine_shapes": ("int", 1, 10 ** 7),
             "fine_target_width": ("float", 0.0, 0.5), "lr": ("float", 0.0, 10.0, True), "weight_decay": ("float", 0.0, 1.0),
             "lr_final": ("float", 0.0, 1.0), "min_points": ("int", 10, 10 ** 7), "max_points": ("int", 10, 10 ** 7),
             "noise_max": ("float", 0.0, 0.5), "clean_prob": ("float", 0.0, 1.0),
-            "heavy_noise_prob": ("float", 0.0, 1.0), "heavy_noise_max": ("float", 0.0, 0.5), "normal_noise_max": ("float", 0.0, 10.0),
-            "outlier_max": ("float", 0.0, 0.5), "flip_patch_prob": ("float", 0.0, 1.0),
-            "occlusion_prob": ("float", 0.0, 1.0), "uneven_prob": ("float", 0.0, 1.0),
+            "normal_noise_max": ("float", 0.0, 10.0),
             "field_noise": ("float", 0.0, 10.0), "denoise": ("int", 0, 100), "target_width": ("float", 0.0, 0.5),
-            "surface_weight": ("float", 0.0, 1e6), "target_gain": ("float", 1.0, 64.0),
-            "thin_walls": ("bool",), "level_weight": ("float", 0.0, 1e6), "normal_weight": ("float", 0.0, 1e6),
-            "surface_samples": ("int", 1, 10 ** 7), "meshes": ("str", None), "mesh_root": ("str", None),
-            "mesh_share": ("float", 0.0, 1.0), "val_meshes": ("str", None), "val_resolution": ("int", 0, 4096),
+            "level_weight": ("float", 0.0, 1e6), "normal_weight": ("float", 0.0, 1e6),
+            "surface_samples": ("int", 1, 10 ** 7), "mesh_root": ("str", None),
+            "val_meshes": ("str", None), "val_resolution": ("int", 0, 4096),
             "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
             "scene_windows": ("int", 1, 10 ** 4), "voxel_size": ("float", 0.0, 100.0, True),
             "room_voxel_size": ("float", 0.0, 100.0, True),
@@ -112,8 +100,6 @@ class TrainConfig:
         check_fields(self, self.SPEC)
         if not isinstance(self.model, FNOConfig):
             raise NpsrError(f"model must be a model config, got {self.model!r}")
-        if self.heavy_noise_prob and self.heavy_noise_max < self.noise_max:
-            raise NpsrError(f"heavy_noise_max ({self.heavy_noise_max}) must be at least noise_max ({self.noise_max})")
         if self.max_points < self.min_points:
             raise NpsrError(f"max_points ({self.max_points}) must be at least min_points ({self.min_points})")
         if self.resolution % 8 or self.fine_resolution % 8 or self.val_resolution % 8:
@@ -125,11 +111,6 @@ class TrainConfig:
             raise NpsrError(f"device must be cpu or cuda, got {self.device!r}")
         if not self.out:
             raise NpsrError("out must name a folder")
-        if bool(self.meshes) != (self.mesh_share > 0):
-            raise NpsrError(f"meshes ({self.meshes!r}) and mesh_share ({self.mesh_share}) go together: "
-                            "a list of training meshes needs a share above 0, and a share needs the list")
-        if self.meshes and (self.on_scenes or self.fine_resolution):
-            raise NpsrError("meshes train at resolution only, not with scenes or a fine_resolution")
 
     def is_fine(self, step: int) -> bool:
         """Whether training step ``step`` (0-based) is one at ``fine_resolution`` (every ``fine_every``-th)."""
@@ -163,6 +144,7 @@ class TrainConfig:
             m = FNOConfig.from_dict(shipped_model().to_dict() | model)
         except NpsrError as e:
             raise NpsrError(f"model.{e}") from None
+        d = drop_retired(d, RETIRED)
         known = {f.name for f in fields(TrainConfig)}
         if set(d) - known:
             raise ValueError(f"unknown training config keys: {sorted(set(d) - known)}")
@@ -185,7 +167,7 @@ class TrainConfig:
                 target = target.get(p) if isinstance(target, dict) else None
                 if not isinstance(target, dict):
                     raise ValueError(f"unknown config key {k!r}")
-            if last not in target:
+            if last not in target and not (not path and last in RETIRED):  # a retired one: from_dict says so
                 raise ValueError(f"unknown config key {k!r}")
             target[last] = val
         return TrainConfig.from_dict(d)
@@ -193,7 +175,7 @@ class TrainConfig:
 
 def fine_seeds(cfg: TrainConfig) -> list[int]:
     """The ``fine_shapes`` training seeds that also get a target at ``fine_resolution``: the first
-    generated and thin-walled seeds, in the proportion of ``shapes`` to ``walled`` (no machined parts)."""
+    generated and thin-walled seeds, in the proportion of ``shapes`` to ``walled``."""
     k = min(cfg.fine_shapes, cfg.shapes + cfg.walled)
     walled = round(k * cfg.walled / (cfg.shapes + cfg.walled))
     return [*range(k - walled), *range(WALLED_SEED0, WALLED_SEED0 + walled)]

@@ -70,33 +70,14 @@ def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int
     return mesh, sdf_box, spec.description
 
 
-def sdf_normals(sdf, points: np.ndarray, step: float = 1e-4) -> np.ndarray:
-    """(M, 3) unit gradients of ``sdf`` at (M, 3) points, by central differences ``step`` apart."""
-    g = np.stack([sdf(points + step * e) - sdf(points - step * e) for e in np.eye(3)], axis=1)
-    return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
-
-
-def onto_surface(sdf, points: np.ndarray, steps: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 3) points moved onto the zero level of ``sdf`` (``steps`` Newton steps along its gradient)
-    and their (M, 3) unit normals there, the gradient's: a marching-cubes sample with the true
-    surface's position and its sharp normals at edges, as a mesh sampled with face normals has."""
-    p = np.asarray(points, dtype=np.float64)
-    for _ in range(steps):
-        p = p - sdf(p)[:, None] * sdf_normals(sdf, p)
-    return p, sdf_normals(sdf, p)
-
-
 def generated_record(seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS, extent: float = DEFAULT_EXTENT,
-                     mc_resolution: int = 128, width: float = 0.0, exact: bool = False) -> dict[str, np.ndarray]:
+                     mc_resolution: int = 128, width: float = 0.0) -> dict[str, np.ndarray]:
     """One procedural shape as a training record, deterministic in ``seed``; the occupancy is a ramp
     ``width`` box units wide (0: one voxel of each grid, ``occupancy_from_sdf``). The samples lie on
-    the marching-cubes surface with its interpolated normals, or with ``exact`` on the SDF's own
-    surface with its gradient (``onto_surface``)."""
+    the marching-cubes surface with its interpolated normals."""
     mesh, sdf_box, _ = generated_mesh(seed, extent, mc_resolution)
     rng = np.random.default_rng([seed, 1])
     pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
-    if exact:
-        pts, nrm = onto_surface(sdf_box, pts)
     return _record(pts, nrm, lambda n: occupancy_from_sdf(sdf_box, n, width), resolutions)
 
 
@@ -135,19 +116,18 @@ def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int =
 
 
 def _write_generated(args) -> str:
-    path, seed, resolutions, points, width, exact = args
+    path, seed, resolutions, points, width = args
     if not os.path.exists(path):
         buf = io.BytesIO()
-        np.savez(buf, **generated_record(seed, resolutions, points, width=width, exact=exact))
+        np.savez(buf, **generated_record(seed, resolutions, points, width=width))
         write_atomic(path, buf.getvalue())
     return path
 
 
-def _cache_tag(resolutions, points: int, width: float, exact: bool = False) -> str:
-    """The part of a cached record's name that says how it was made: grids, samples, ramp width, and
-    samples on the SDF's own surface (``generated_record``'s ``exact``)."""
+def _cache_tag(resolutions, points: int, width: float) -> str:
+    """The part of a cached record's name that says how it was made: grids, samples and ramp width."""
     tag = "-".join(str(r) for r in resolutions) + ("" if points == SURFACE_POINTS else f"_p{points}")
-    return tag + (f"_w{width:g}" if width > 0 else "") + ("_exact" if exact else "")
+    return tag + (f"_w{width:g}" if width > 0 else "")
 
 
 def _make_missing(write, jobs: list[tuple], workers: int, desc: str, unit: str) -> list[Path]:
@@ -165,38 +145,33 @@ def _make_missing(write, jobs: list[tuple], workers: int, desc: str, unit: str) 
 
 
 def prepare_generated(cache: str | Path, seeds: Sequence[int], resolutions=(32, 64), workers: int = 2,
-                      points: int = SURFACE_POINTS, width: float = 0.0, exact: bool = False) -> list[Path]:
+                      points: int = SURFACE_POINTS, width: float = 0.0) -> list[Path]:
     """Make (or reuse) the cached records of generated shapes with the given seeds (occupancy ramp
-    ``width`` box units wide, 0: one voxel; ``exact``: samples on the SDF's surface, ``generated_record``)."""
+    ``width`` box units wide, 0: one voxel; ``generated_record``)."""
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
-    tag = _cache_tag(resolutions, points, width, exact)
-    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points, width, exact) for s in seeds]
+    tag = _cache_tag(resolutions, points, width)
+    jobs = [(str(cache / f"gen_{tag}_{s:06d}.npz"), s, tuple(resolutions), points, width) for s in seeds]
     return _make_missing(_write_generated, jobs, workers, "preparing shapes", "shape")
 
 
-def read_mesh_list(path: str | Path, root: str | Path | None = None, licences: bool = True,
-                   kind: str = "training") -> list[tuple[str, str]]:
-    """(mesh path, licence) of each line ``path licence`` of a training mesh list; ``#`` starts a
-    comment. With ``root``, every path must name a file under it. Without ``licences``, a line is
-    a path alone and its licence reads "". ``kind`` names the list in errors. An unreadable list, a malformed line, an empty list or
-    a missing file is an NpsrError naming it."""
+def read_mesh_list(path: str | Path, root: str | Path | None = None) -> list[str]:
+    """The mesh paths of a list of validation meshes, one a line; ``#`` starts a comment. With
+    ``root``, every path must name a file under it. An unreadable list, an empty list or a missing
+    file is an NpsrError naming it."""
     try:
         text = Path(path).read_text()
     except (OSError, UnicodeDecodeError) as e:
-        raise NpsrError(f"cannot read the {kind} mesh list {path}: {e}") from None
+        raise NpsrError(f"cannot read the validation mesh list {path}: {e}") from None
     out = []
     for i, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if line:
-            parts = line.split() if licences else [line, ""]
-            if len(parts) != 2:
-                raise NpsrError(f"{path}:{i}: expected 'path licence', got {line!r}")
-            if root is not None and not (Path(root) / parts[0]).is_file():
-                raise NpsrError(f"{path}:{i}: {kind} mesh {Path(root) / parts[0]} does not exist")
-            out.append((parts[0], parts[1]))
+            if root is not None and not (Path(root) / line).is_file():
+                raise NpsrError(f"{path}:{i}: validation mesh {Path(root) / line} does not exist")
+            out.append(line)
     if not out:
-        raise NpsrError(f"the {kind} mesh list {path} names no mesh")
+        raise NpsrError(f"the validation mesh list {path} names no mesh")
     return out
 
 
@@ -205,7 +180,7 @@ def _write_mesh(args) -> str:
     if not os.path.exists(path):
         mesh = load_watertight(Path(source))  # the bench's reading: merged, outward, closed
         if mesh is None:
-            raise NpsrError(f"training mesh {source} is not a closed triangle mesh")
+            raise NpsrError(f"validation mesh {source} is not a closed triangle mesh")
         buf = io.BytesIO()
         np.savez(buf, **mesh_record(mesh, seed, resolutions, points, width=width))
         write_atomic(path, buf.getvalue())
@@ -225,7 +200,7 @@ def prepare_meshes(cache: str | Path, root: str | Path, names: Sequence[str], re
     for name in names:
         src = root / name
         if not src.is_file():
-            raise NpsrError(f"training mesh {src} does not exist")
+            raise NpsrError(f"validation mesh {src} does not exist")
         digest = hashlib.sha1(src.read_bytes()).hexdigest()[:16]
         jobs.append((str(cache / f"mesh_{tag}_{digest}.npz"), str(src), int(digest[:8], 16), tuple(resolutions),
                      points, width))

@@ -25,7 +25,7 @@ from npsr.field.denoise import denoise
 from npsr.models.features import make_inputs, shared_neighbours
 from npsr.models.fno import FNO3d
 from npsr.models.weights import save_model
-from npsr.synthetic.shapes import CAD_SEED0, WALLED_SEED0
+from npsr.synthetic.shapes import WALLED_SEED0
 from npsr.training.batches import make_batch
 from npsr.training.checkpoints import init_from, load_checkpoint, log_rows, non_finite, save_checkpoint, trim_log
 from npsr.training.config import VAL_SEED0, TrainConfig, cache_resolutions, fine_seeds
@@ -39,11 +39,9 @@ class Batches(torch.utils.data.IterableDataset):
     of W makes steps start + w, start + w + W, ...; the loader takes them from its workers in turn, so
     the steps come in order and each batch is the same for any W (it depends on the seed and step only)."""
 
-    def __init__(self, records, cfg: TrainConfig, start: int, shard: tuple[int, int] = (0, 1), fine_records=None,
-                 mesh_records=None):
+    def __init__(self, records, cfg: TrainConfig, start: int, shard: tuple[int, int] = (0, 1), fine_records=None):
         self.records, self.cfg, self.start, self.shard = records, cfg, start, shard
         self.fine_records = fine_records  # the records with a target at cfg.fine_resolution
-        self.mesh_records = mesh_records  # the records of cfg.meshes
 
     def __iter__(self):
         torch.set_num_threads(1)
@@ -59,7 +57,7 @@ class Batches(torch.utils.data.IterableDataset):
                 yield step, scene_inputs(batch, cfg, cfg.field_noise, gens), occ, None, None
                 continue
             recs = self.fine_records if cfg.is_fine(step) else self.records
-            p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard, self.mesh_records)
+            p, n, occ, sp, sn = make_batch(recs, cfg, step, self.shard)
             # as reconstruct: one neighbour query of the cloud as given, for the denoising, the area
             # weights and the tangent discs
             idx = [shared_neighbours(q.double().numpy(), cfg.model.area_k) for q in p] if cfg.denoise else [None] * len(p)
@@ -69,12 +67,9 @@ class Batches(torch.utils.data.IterableDataset):
             yield step, x, occ, sp, sn
 
 
-def _loss(pred: torch.Tensor, target: torch.Tensor, surface_weight: float) -> torch.Tensor:
-    """MSE between (B, n, n, n) grids, with voxels on the target's ramp weighted 1 + ``surface_weight``."""
-    err = (pred - target) ** 2
-    if surface_weight > 0:
-        err = err * (1.0 + surface_weight * ((target > 0) & (target < 1)).to(err.dtype))
-    return err.mean()
+def _loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """MSE between (B, n, n, n) grids."""
+    return ((pred - target) ** 2).mean()
 
 
 def surface_terms(pred: torch.Tensor, points: torch.Tensor, normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -119,18 +114,13 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
         check_resolution(cfg.fine_resolution, m.width, m.proj_hidden, m.in_channels, autograd=True,
                          batch=cfg.fine_batch, parameters=m.parameter_count(), name="fine_resolution",
                          suggest_windows=False)
-    mesh_names = [name for name, _ in read_mesh_list(cfg.meshes, cfg.mesh_root)] if cfg.meshes else []
-    val_names = [name for name, _ in read_mesh_list(cfg.val_meshes, cfg.mesh_root, licences=False, kind="validation")
-                 ] if cfg.val_meshes else []
-    if set(val_names) & set(mesh_names):
-        raise NpsrError(f"val_meshes and meshes share {sorted(set(val_names) & set(mesh_names))[0]}: never validate on "
-                        "a training mesh")
+    val_names = read_mesh_list(cfg.val_meshes, cfg.mesh_root) if cfg.val_meshes else []
     if val_names and cfg.on_scenes:
         raise NpsrError("val_meshes validates shape models, not scene models")
     made, had_lock = missing_folders(out), (out / LOCK_NAME).exists()
     lock = hold_folder(out, "out") if rank == 0 else None  # one writer: two runs in one folder would mix their files
     try:
-        return _fit(cfg, out, rank, world, mesh_names, val_names, resume, stop_at)
+        return _fit(cfg, out, rank, world, val_names, resume, stop_at)
     except BaseException:
         if lock is not None and [q.name for q in out.iterdir()] == [LOCK_NAME]:  # refused before it wrote: leave nothing
             lock.close()
@@ -143,7 +133,7 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
             lock.close()
 
 
-def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[str], val_names: list[str],
+def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, val_names: list[str],
          resume: bool, stop_at: int | None) -> Path:
     """The training loop of ``train``, once its checks have passed and it holds ``out``."""
     model = FNO3d(cfg.model).to(cfg.device)  # under torchrun, "cuda" is this rank's GPU (ranks: LOCAL_RANK)
@@ -155,32 +145,26 @@ def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[st
     elif cfg.init:
         init_from(model, cfg.init)
     writer = rank == 0  # one process writes checkpoints, weights and the log (a kill's torn writes went with hold_folder)
-    fine_recs = mesh_recs = val_mesh_recs = None
+    fine_recs = val_mesh_recs = None
     if cfg.on_scenes:
         train_recs, val_recs = scene_records(cfg)
     else:
         res = cache_resolutions(cfg)
-        seeds = [*range(cfg.shapes), *range(WALLED_SEED0, WALLED_SEED0 + cfg.walled),
-                 *range(CAD_SEED0, CAD_SEED0 + cfg.cad)]
-        train_recs = load_records(prepare_generated(cfg.cache, seeds, res, cfg.workers, cfg.surface_points,
-                                                    cfg.target_width, cfg.exact_surface))
+        seeds = [*range(cfg.shapes), *range(WALLED_SEED0, WALLED_SEED0 + cfg.walled)]
+        train_recs = load_records(prepare_generated(cfg.cache, seeds, res, cfg.workers, cfg.surface_points, cfg.target_width))
         val_recs = load_records(prepare_generated(cfg.cache, range(VAL_SEED0, VAL_SEED0 + cfg.val_shapes), res,
-                                                  cfg.workers, cfg.surface_points, cfg.target_width, cfg.exact_surface))
+                                                  cfg.workers, cfg.surface_points, cfg.target_width))
         if val_names:
             val_mesh_recs = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, val_names, res, cfg.workers,
                                                         cfg.surface_points, cfg.target_width))
-        if mesh_names:
-            mesh_recs = load_records(prepare_meshes(cfg.cache, cfg.mesh_root, mesh_names, res, cfg.workers,
-                                                    cfg.surface_points, cfg.target_width))
         if cfg.fine_resolution:
             fine_recs = load_records(prepare_generated(cfg.cache, fine_seeds(cfg), sorted({*res, cfg.fine_resolution}),
-                                                       cfg.workers, cfg.surface_points, cfg.fine_target_width,
-                                                       cfg.exact_surface))
+                                                       cfg.workers, cfg.surface_points, cfg.fine_target_width))
     if writer:
         write_atomic(out / "config.json", json.dumps(asdict(cfg), indent=1).encode())
         trim_log(out / "log.jsonl", start)
     log = open(out / "log.jsonl", "a") if writer else None
-    loader = torch.utils.data.DataLoader(Batches(train_recs, cfg, start, (rank, world), fine_recs, mesh_recs), batch_size=None,
+    loader = torch.utils.data.DataLoader(Batches(train_recs, cfg, start, (rank, world), fine_recs), batch_size=None,
                                          num_workers=cfg.loader_workers, prefetch_factor=4 if cfg.loader_workers == 1 else 2,
                                          pin_memory=cfg.device == "cuda")
     net = model
@@ -198,7 +182,7 @@ def _fit(cfg: TrainConfig, out: Path, rank: int, world: int, mesh_names: list[st
             x, occ = x.to(cfg.device, non_blocking=True), occ.to(cfg.device, non_blocking=True)  # on the cpu: no copy
             sp, sn = (None, None) if sp is None else (sp.to(cfg.device), sn.to(cfg.device))
             pred = net(x)
-            loss = _loss(pred, occ, cfg.surface_weight)
+            loss = _loss(pred, occ)
             if sp is not None:
                 level, normal = surface_terms(pred, sp, sn)
                 loss = loss + cfg.level_weight * level + cfg.normal_weight * normal
