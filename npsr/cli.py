@@ -146,7 +146,7 @@ def _bench(a: argparse.Namespace) -> int:
     from npsr.common.checks import check_count, check_number
     from npsr.models.fno import check_model_grid
     if (a.folder is None) == (a.scenes is None):
-        raise NpsrError("give a FOLDER of meshes, or --scenes street|room for generated scenes (not both)")
+        raise NpsrError("give a FOLDER of meshes, or --scenes KIND for generated scenes (not both)")
     _once_each(a, ("method",) if a.scenes is not None else ("method", "resolution", "points", "noise", "outliers",
                                                              "views", "density"))
     if a.scenes is not None:
@@ -157,8 +157,12 @@ def _bench(a: argparse.Namespace) -> int:
                 raise NpsrError(f"--method {m} does not run on scenes; use {', '.join(SCENE_METHODS)}")
         count = check_count("--limit", 10 if a.limit is None else a.limit, 1)
         from npsr.evaluation.scenes import run_scene_bench, scene_table
-        print(scene_table(run_scene_bench(a.scenes, count, a.out, a.method, a.weights), a.scenes))
+        if a.trim is not None:
+            check_number("--trim", a.trim, 0.0, low_open=True)
+        print(scene_table(run_scene_bench(a.scenes, count, a.out, a.method, a.weights, trim=a.trim), a.scenes))
         return 0
+    if a.trim is not None:
+        raise NpsrError("--trim applies to --scenes only: a folder's meshes are scored closed")
     for p in a.points:  # each value checked before any shape is read, the error naming its flag
         check_count("--points", p, 10, 10 ** 7)
     for name, values in (("--noise", a.noise), ("--outliers", a.outliers)):
@@ -307,10 +311,16 @@ def build_parser() -> argparse.ArgumentParser:
                                    "under FOLDER, sampled at each --points with each --noise, --outliers, --views and --density. "
                                    "Resumable: rows already in OUT/results.csv are skipped.")
     b.add_argument("folder", nargs="?", help="folder of meshes and voxel files (or --scenes instead)")
-    b.add_argument("--scenes", choices=["street", "room"],
+    b.add_argument("--scenes", choices=["street", "room", "street16", "street32", "street64", "street128", "object1"],
                    help="instead of a folder: generated test scenes with ground truth (--limit of them, default "
-                        "10), scored in metres; npsr is the scene model, the others run in windows or at the depth "
-                        "of the voxel size (--points, --noise, --outliers and --resolution do not apply)")
+                        "10), scored in metres: streets scanned along the road, rooms, or one turn of a 16- to 128-beam "
+                        "LiDAR in a street (object1: generated shapes seen from one side, the object model on 128^3, "
+                        "in unit-box units); npsr is the scene model, cut by free space like a scan with sensors, the "
+                        "others run in windows or at the depth of the voxel size (--points, --noise, --outliers and "
+                        "--resolution do not apply)")
+    b.add_argument("--trim", type=float, metavar="VOXELS",
+                   help="with --scenes: trim npsr's and DPSR's meshes at this many voxels from the points instead of "
+                        "cutting them by free space")
     b.add_argument("--out", default="bench_results", help="folder for results.csv, the tables and the plots (default bench_results)")
     b.add_argument("--points", type=int, nargs="+", default=[1000, 3000, 10000], help="point counts sampled (default 1000 3000 10000)")
     b.add_argument("--noise", type=float, nargs="+", default=[0.0], help="Gaussian noise std, unit-box units")

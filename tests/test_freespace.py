@@ -9,7 +9,7 @@ import trimesh
 from npsr.common.knn import knn
 from npsr.errors import NpsrError, OpenCloudWarning
 from npsr.io import write_cloud_ply, write_mesh
-from npsr.scenes.freespace import NEAR, REACH, check_sensors, free_space_trim, sensor_conflict
+from npsr.scenes.freespace import FALLBACK_TRIM, REACH, check_sensors, free_space_trim, sensor_conflict
 from npsr.synthetic.sensors import NO_FAULTS, lidar_frame
 from npsr.synthetic.worlds import World
 
@@ -27,18 +27,18 @@ def _sheet(x0, x1, y0, y1, z, up=True, step=1.0):
 
 
 def _scene():
-    """Ground points in rows a voxel apart at x 0..30 and 38..46 (a gap 8 voxels wide between), and a
+    """Ground points in rows a voxel apart at x 0..30 and 37..46 (a gap 7 voxels wide between), and a
     wall at x = 60, seen from a sensor 9 voxels up at x = -10; and a mesh: the ground (up), a cap 2.5
-    voxels over it at x 8..18 that the rays to the rows behind it cross, a sheet 2 voxels under the
+    voxels over it at x 8..18 that the rays to the rows behind it cross, a sheet 1.75 voxels under the
     ground (behind the hits) and one 8 under it (nothing bounds it)."""
     ys = np.arange(0.0, 40.0, 0.5)
-    xs = np.r_[np.arange(0.0, 30.5, 1.0), np.arange(38.0, 46.5, 1.0)]
+    xs = np.r_[np.arange(0.0, 30.5, 1.0), np.arange(37.0, 46.5, 1.0)]
     rows = np.stack(np.meshgrid(xs, ys, [0.0], indexing="ij"), -1).reshape(-1, 3)
     wall = np.stack(np.meshgrid([60.0], ys, np.arange(0.0, 20.0, 0.5), indexing="ij"), -1).reshape(-1, 3)
     points = np.r_[rows, wall]
     normals = np.r_[np.tile([0.0, 0.0, 1.0], (len(rows), 1)), np.tile([-1.0, 0.0, 0.0], (len(wall), 1))]
     sensor = np.array([-10.0, 20.0, 9.0])
-    parts = [_sheet(0, 46, 0, 39, 0.0), _sheet(8, 18, 10, 30, 2.5), _sheet(0, 46, 0, 39, -2.0, up=False),
+    parts = [_sheet(0, 46, 0, 39, 0.0), _sheet(8, 18, 10, 30, 2.5), _sheet(0, 46, 0, 39, -1.75, up=False),
              _sheet(0, 46, 0, 39, -8.0, up=False)]
     v, f, count = [], [], 0
     for pv, pf in parts:
@@ -55,10 +55,10 @@ def test_rays_carve_the_cap_and_free_space_keeps_the_ground_between_rows():
     assert summary.fitted and summary.carved > 0 and summary.behind > 0 and summary.unbounded > 0
     assert not ((c[:, 2] > 1.0)).any()                                    # the cap is gone ...
     assert not (c[:, 2] < -0.5).any()                                     # ... and both sheets under the ground
-    inner = lambda c: (np.abs(c[:, 2]) < 1e-9) & (np.abs(c[:, 0] - 34.0) < 0.75) & (np.abs(c[:, 1] - 20.0) < 12.0)
-    gap = inner(c)                                                        # the middle of the gap: 4 voxels from a row
-    assert gap.sum() == inner(v[f].mean(axis=1)).sum() > 80               # all of it stays ...
-    assert (knn(rows, c[gap])[0] > NEAR).all()                            # ... where a trim at NEAR voxels drops it
+    inner = lambda c: (np.abs(c[:, 2]) < 1e-9) & (np.abs(c[:, 0] - 33.5) < 0.4) & (np.abs(c[:, 1] - 20.0) < 12.0)
+    gap = inner(c)                                                        # the middle of the gap: 3.5 voxels from a row
+    assert gap.sum() == inner(v[f].mean(axis=1)).sum() > 40               # all of it stays ...
+    assert (knn(rows, c[gap])[0] > 3.0).all()                             # ... where a trim at 3 voxels drops it
     assert np.array_equal(v2, v[kept]) and conf.shape == (len(v2),) and conf.dtype == np.float32
     assert 0.0 <= conf.min() and conf.max() <= 1.0
     near = knn(rows, v2)[0] <= 1.0
@@ -66,32 +66,40 @@ def test_rays_carve_the_cap_and_free_space_keeps_the_ground_between_rows():
 
 
 def test_a_distance_trim_leaves_the_ring_gaps_open_and_free_space_fills_them():
-    """A ground plane scanned by a 16-beam sensor 1.8 m up: rings at 6.7, 7.8, 9.3 and 11.4 m. A trim
-    at 3 voxels (0.75 m) cuts the ground between the last two, 2.1 m apart; free space keeps it."""
+    """A ground plane in a yard of walls 13 m away, scanned by a 16-beam sensor 1.8 m up: rings at 6.7,
+    7.8, 9.3 and 11.4 m. A trim at 3 voxels (0.9 m) cuts the ground between the last two, 2.1 m apart;
+    free space keeps it (the rays to the walls pass over it)."""
     from npsr.reconstruct import DPSR
     from npsr.scenes.sliding import reconstruct_scene
-    world = World(np.zeros((0, 2, 3)), np.zeros((0, 5)), np.zeros((0, 4)), np.zeros(2),
+    walls = [((-14, -14, 0), (-13, 14, 4)), ((13, -14, 0), (14, 14, 4)), ((-13, -14, 0), (13, -13, 4)), ((-13, 13, 0), (13, 14, 4))]
+    world = World(np.array(walls, dtype=np.float64), np.zeros((0, 5)), np.zeros((0, 4)), np.zeros(2),
                   np.array([[-14.0, -14.0, -2.0], [14.0, 14.0, 10.0]]))
     sensor = np.array([0.0, 0.0, 1.8])
     p, s = lidar_frame(world, sensor, 16, np.random.default_rng(0), faults=NO_FAULTS)
     p, s = p[::3], s[::3]
-    n = np.tile([0.0, 0.0, 1.0], (len(p), 1))
-    voxel = 0.25
+    n = np.zeros_like(p)                                                  # the true normals: up, or off the wall
+    ground, across = p[:, 2] < 0.01, np.abs(p[:, 0]) > np.abs(p[:, 1])
+    n[ground, 2] = 1.0
+    n[~ground & across, 0] = -np.sign(p[~ground & across, 0])
+    n[~ground & ~across, 1] = -np.sign(p[~ground & ~across, 1])
+    voxel = 0.3
     kw = dict(window=32, overlap=8, progress=False)
     free = reconstruct_scene(DPSR(), p, n, voxel, sensors=sensor, **kw)
     cut = reconstruct_scene(DPSR(), p, n, voxel, trim=3.0, **kw)
-    g = np.stack(np.meshgrid(*[np.arange(-11.0, 11.0, 0.1)] * 2, indexing="ij"), -1).reshape(-1, 2)
-    r = np.linalg.norm(g, axis=1)
-    ring = (r > 9.9) & (r < 10.7)                                         # the middle of the gap
-    annulus = np.c_[g[ring], np.zeros(ring.sum())]
+    lo, hi = 10.15, 10.45                                                 # the middle of the gap
 
-    def covered(m):   # the share of the annulus within 0.1 m of the mesh's upward-facing surface
-        x, face = trimesh.sample.sample_surface(m, 400000, seed=0)
-        return (knn(x[m.face_normals[face, 2] > 0.9], annulus)[0] < 0.1).mean()
+    def covered(m):   # the area of ground-like faces (facing up, within 2 voxels of z = 0) over the annulus's
+        c = m.triangles_center
+        r = np.linalg.norm(c[:, :2], axis=1)
+        ground = (r > lo) & (r < hi) & (m.face_normals[:, 2] > 0.5) & (np.abs(c[:, 2]) < 2 * voxel)
+        return m.area_faces[ground].sum() / (np.pi * (hi ** 2 - lo ** 2))
 
-    assert covered(free) > 0.93 and covered(cut) < 0.75, (covered(free), covered(cut))
+    assert covered(free) > 0.7 and covered(cut) < 0.35, (covered(free), covered(cut))
     assert (knn(p, free.triangles_center)[0] <= REACH * voxel + 1e-9).all()
-    assert (free.triangles_center[:, 2] > -2 * voxel).all()               # nothing under the ground
+    low = free.triangles_center[:, 2] < -2 * voxel                        # hardly anything under the ground
+    closed = reconstruct_scene(DPSR(), p, n, voxel, **kw)
+    assert free.area_faces[low].sum() < 0.01 * free.area < 0.1 * closed.area_faces[closed.triangles_center[:, 2] < -2 * voxel].sum()
+    assert (free.triangles_center[:, 2] < 4.0 + 2 * voxel).all()          # nor over the walls
     conf = free.vertex_attributes["confidence"]
     assert conf.shape == (len(free.vertices),) and 0.0 <= conf.min() and conf.max() <= 1.0 and conf.min() < 0.6
     assert "confidence" not in cut.vertex_attributes
@@ -118,7 +126,7 @@ def test_a_sensor_that_did_not_see_the_points_falls_back_to_a_distance_trim():
     assert sensor_conflict(points, behind, normals) > 0.4   # every ray to the ground (half the points)
     v2, f2, _, conf, summary = free_space_trim(v, f, points, behind, normals)
     assert not summary.fitted and summary.carved == 0
-    assert (knn(rows, v2[f2].mean(axis=1))[0] <= NEAR).all() and (v2[f2].mean(axis=1)[:, 2] > 2.0).any()  # the cap stays
+    assert (knn(rows, v2[f2].mean(axis=1))[0] <= FALLBACK_TRIM).all() and (v2[f2].mean(axis=1)[:, 2] > 2.0).any()  # the cap stays
 
 
 @pytest.mark.parametrize("bad, message", [(np.zeros(2), "one .x, y, z. or one per point"),

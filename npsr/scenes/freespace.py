@@ -1,19 +1,26 @@
 """Free space as evidence: trimming a scan's mesh by the rays from its sensors to its points.
 
 A range sensor's point says more than "surface here": the ray from the sensor to it crossed empty
-space. So where the sensor of each point is known, the closed mesh of a scan is cut by two tests
-on a grid of cells one voxel a side (``free_space_trim``):
+space. So where the sensor of each point is known, the closed mesh of a scan is cut by the rays
+(``free_space_trim``), on a grid of cells one voxel a side:
 
-- **carved**: a face whose cell some rays crossed well before their hit (at least ``MIN_FREE``
-  rays, and ``HIT_RATIO`` times as many as the points in the cell) lies in seen empty space: the
-  closure caps and bulges go. A ray counts as free up to ``ALONG`` voxels before its hit and until
-  it comes within ``ACROSS`` voxels of the hit's tangent plane (at most ``LONGEST`` voxels before
-  the hit), so that rays grazing the ground near their own hit do not cut the ground they land on.
+- **carved**: a face whose plane some rays cross in its cell (``MIN_FREE`` rays at least, and
+  ``HIT_RATIO`` times the points in the cell) lies in seen empty space: the closure caps and bulges
+  go. A ray counts here while it is farther than ``ACROSS`` voxels from its hit's tangent plane (at
+  most ``LONGEST`` voxels before the hit) and ``ALONG`` voxels before the hit; crossing the plane,
+  not visiting the cell, so that a ray grazing the ground near its own hit cuts nothing.
 - **bounded**: a face farther than ``near`` voxels from every point stays only where free space
-  lies just outside it (a cell ``PROBES`` voxels along its outward normal that some ray crossed):
-  the ground between two scan rings, which the rays of the farther rings pass over and no ray
-  crosses, stays; surface in space no ray saw (under the ground, behind walls, the sides of the
-  meshed region) goes. Faces within ``near`` voxels of a point stay unless carved.
+  lies just outside it (a cell ``PROBES`` voxels along its outward normal that a ray crossed, up
+  to ``ALONG`` voxels before its hit), and never farther than ``reach`` voxels: the ground between
+  two scan rings, which the rays of the farther rings graze and no ray crosses, stays; surface in
+  space no ray saw (under the ground, behind walls, the sides of the meshed region) goes, and so
+  does a surface that sags away from the free space above it.
+- **behind**: a face within ``near`` voxels of the points but ``BACK`` voxels behind the planes of
+  its ``BEHIND_K`` nearest points lies in the band behind the hits, which is solid: it goes.
+
+A sensor position that did not see the points (``sensor_conflict``: more than ``MAX_CONFLICT`` of
+a sample of rays pass through cells holding other points) would carve real surfaces; the mesh is
+then trimmed at ``FALLBACK_TRIM`` voxels instead, and the summary says so.
 
 Each kept vertex gets a confidence in [0, 1]: 1 within a voxel of a point, falling linearly to 0
 at ``near + 1`` voxels, and at least half the share of its faces' probes that found free space
@@ -22,7 +29,8 @@ at ``near + 1`` voxels, and at least half the share of its faces' probes that fo
 Units: everything in voxels of the scene grid (``sliding.reconstruct_scene``'s vertex units); a
 cell is the voxel whose centre is nearest (``round``). The rays are walked in steps of
 ``STEP`` voxels, ``CHUNK`` samples at a time, and counted only in the cells the mesh needs, so
-memory is bounded by the mesh and a chunk, not by the scene's volume. Shapes in the docstrings.
+memory is bounded by the mesh and a chunk, not by the scene's volume. Constants chosen on
+held-back 32-beam street frames (docs/scenes.md); the reasons in docs/design.md, "Free space".
 """
 from __future__ import annotations
 
@@ -41,21 +49,22 @@ STEP = 0.5         # voxels between the samples of a ray
 MIN_FREE = 2       # rays that must cross a face's cell to carve it ...
 HIT_RATIO = 2.0    # ... and at least this many times the points in the cell
 COHERENT = 0.5     # a cell's faces share a plane when their normals' mean is at least this long
-PROBES = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)  # voxels along a face's outward normal where free space bounds it
-NEAR = 3.0         # voxels: faces this close to a point need no free space to stay ...
+PROBES = (1.0, 2.0)  # voxels along a face's outward normal where free space bounds it
+NEAR = 2.0         # voxels: faces this close to a point need no free space to stay ...
 BACK = 1.5         # ... unless they lie this far behind the planes of the nearest points (BEHIND_K of them)
 BEHIND_K = 4
-REACH = 5.0        # voxels: no face farther than this from every point stays
+REACH = 8.0        # voxels: no face farther than this from every point stays
 CHUNK = 1 << 21    # ray samples walked at once
 CONFLICT_SAMPLE = 4096  # rays that test whether the sensors saw the points ...
-MAX_CONFLICT = 0.2      # ... of which at most this share may pass through other points
+MAX_CONFLICT = 0.2      # ... of which at most this share may pass through other points; else:
+FALLBACK_TRIM = 3.0     # voxels: the distance trim of a mesh whose sensors do not fit
 
 
 @dataclass(frozen=True)
 class FreeSpace:
     """What ``free_space_trim`` did: faces carved by the rays, dropped as unbounded (or, where the
-    sensors do not fit, as farther than ``near``), dropped as behind the hits, kept; the rays, and
-    their ``sensor_conflict``."""
+    sensors do not fit, as farther than ``FALLBACK_TRIM``), dropped as behind the hits, kept; the
+    rays, and their ``sensor_conflict``."""
 
     carved: int
     unbounded: int
@@ -67,7 +76,7 @@ class FreeSpace:
     @property
     def fitted(self) -> bool:
         """Whether the sensors fit the points (``sensor_conflict`` at most ``MAX_CONFLICT``), so that
-        free space cut the mesh; else it was trimmed at ``near`` voxels from the points."""
+        free space cut the mesh; else it was trimmed at ``FALLBACK_TRIM`` voxels from the points."""
         return self.conflict <= MAX_CONFLICT
 
 
@@ -264,9 +273,9 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     conflict = sensor_conflict(pts, sensors, normals)
     if conflict > MAX_CONFLICT:   # not the sensors that saw these points: trimmed by distance alone
         dist = knn(support, v[f].mean(axis=1))[0]
-        keep = dist <= near
+        keep = dist <= FALLBACK_TRIM
         v2, f2, kept = compact(v, f[keep])
-        conf = np.clip(1.0 - (knn(support, v2)[0] - 1.0) / near, 0.0, 1.0).astype(np.float32)
+        conf = np.clip(1.0 - (knn(support, v2)[0] - 1.0) / FALLBACK_TRIM, 0.0, 1.0).astype(np.float32)
         return v2, f2, kept, conf, FreeSpace(0, int((~keep).sum()), 0, int(keep.sum()), int(len(pts)), conflict)
     tri = v[f]
     centre = tri.mean(axis=1)

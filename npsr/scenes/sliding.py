@@ -45,7 +45,7 @@ from npsr.common.threads import limited_threads
 from npsr.meshing.trim import compact, point_distance, trim_faces
 from npsr.meshing.closed import refuse_closed_object
 from npsr.scenes.windows import WINDOW_POINTS, WindowPlan, plan_windows, unique_cells
-from npsr.scenes.freespace import NEAR, REACH as FREE_REACH, check_sensors, free_space_trim
+from npsr.scenes.freespace import FALLBACK_TRIM, REACH as FREE_REACH, check_sensors, free_space_trim
 
 
 REACH = 2  # voxels
@@ -316,7 +316,7 @@ def _reconstruct_scene(method, points, normals, voxel_size, window, overlap, sig
                                                     support=support)
         if not free.fitted:
             warnings.warn(f"the sensor positions do not fit the points ({free.conflict:.0%} of the rays pass through other "
-                          f"points before their hit): trimmed at {NEAR:g} voxels from the points instead of by free space",
+                          f"points before their hit): trimmed at {FALLBACK_TRIM:g} voxels from the points instead of by free space",
                           stacklevel=3)
     if not len(f):
         raise NpsrError("no surface found near the points")

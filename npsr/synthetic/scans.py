@@ -69,9 +69,16 @@ def scan_street_frame(seed: int, beams: int = 32, size: float = SCENE_SIZE):
     if beams not in BEAMS:
         raise ValueError(f"beams must be one of {sorted(BEAMS)}, got {beams}")
     world = city_block(seed, size)
-    pose = np.random.default_rng([seed, 11])           # the same pose for every sensor
-    xy = np.array([pose.uniform(-6.0, 6.0), pose.uniform(-1.5, 1.5)])
-    position = np.r_[xy, world.ground(xy[None])[0] + pose.uniform(1.7, 2.0)]
-    tilt = tuple(np.clip(pose.normal(0.0, 0.7, 2), -1.5, 1.5))
+    position, tilt = street_frame_pose(world, seed)
     points, sensors = lidar_frame(world, position, beams, np.random.default_rng([seed, 12, beams]), tilt=tilt)
     return world, points, sensors
+
+
+def street_frame_pose(world, seed: int) -> tuple[np.ndarray, tuple[float, float]]:
+    """The (3,) position and (roll, pitch) tilt in degrees of the sensor of ``scan_street_frame(seed)``
+    in its ``world``: the same for every sensor."""
+    pose = np.random.default_rng([seed, 11])
+    xy = np.array([pose.uniform(-6.0, 6.0), pose.uniform(-1.5, 1.5)])
+    position = np.r_[xy, world.ground(xy[None])[0] + pose.uniform(1.7, 2.0)]
+    tilt = tuple(float(t) for t in np.clip(pose.normal(0.0, 0.7, 2), -1.5, 1.5))
+    return position, tilt
