@@ -20,7 +20,7 @@ import npsr  # noqa: F401  (before torch: npsr sets torch's allocator options, a
 import numpy as np, torch
 from npsr import Reconstructor
 from npsr.common.checks import estimate_bytes
-from npsr.training.data import generated_mesh
+from npsr.synthetic.generated import generated_mesh
 from npsr.evaluation.metrics import compare_meshes
 from npsr.field.grid import to_unit_cube
 from npsr.synthetic.sampling import poisson_disk_sample

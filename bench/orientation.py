@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from npsr.training.data import generated_mesh
+from npsr.synthetic.generated import generated_mesh
 from npsr.evaluation.evaluate import Condition, case_seed, make_input, usable_shapes
 from npsr.io import write_atomic
 from npsr.common.knn import knn, nearest

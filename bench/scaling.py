@@ -27,7 +27,7 @@ RESOLUTIONS = (32, 64, 128, 256)
 
 
 def _cloud(count: int):
-    from npsr.training.data import generated_mesh
+    from npsr.synthetic.generated import generated_mesh
     from npsr.synthetic.sampling import uniform_sample
     mesh, _, _ = generated_mesh(7)
     return uniform_sample(mesh, count, np.random.default_rng(0), smooth_normals=True)

@@ -23,7 +23,7 @@ from timing import median_seconds
 def main() -> None:
     from npsr import Reconstructor
     from npsr.field.denoise import denoise
-    from npsr.training.data import generated_mesh
+    from npsr.synthetic.generated import generated_mesh
     from npsr.meshing.extract import extract_mesh, threshold
     from npsr.models.features import make_inputs
     from npsr.field.grid import UnitBox

@@ -20,7 +20,7 @@ from npsr import Reconstructor
 from npsr.evaluation.metrics import volume_iou
 from npsr.field.grid import normalize_torch
 from npsr.synthetic.occupancy import occupancy_from_sdf
-from npsr.training.data import generated_mesh
+from npsr.synthetic.generated import generated_mesh
 
 
 def fit(target_seed: int = 3, points: int = 1000, resolution: int = 32, steps: int = 100, lr: float = 0.01,

@@ -50,7 +50,7 @@ def _reconstruct(a: argparse.Namespace) -> int:
 
 def _demo(a: argparse.Namespace) -> int:
     import numpy as np
-    from npsr.training.data import generated_mesh
+    from npsr.synthetic.generated import generated_mesh
     from npsr.io import write_atomic, write_mesh
     from npsr.evaluation.metrics import compare_meshes
     from npsr.field.grid import to_unit_cube

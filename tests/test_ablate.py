@@ -2,6 +2,9 @@
 of the shared training cache: no thin-walled parts, which would be made afresh)."""
 from npsr.training.ablate import matched_conv, run_ablations
 from npsr.models.fno import FNO3d, FNOConfig
+import pytest
+
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
 
 
 def test_conv3d_variant_matches_the_parameter_count():

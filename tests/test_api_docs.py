@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
+
 pytest.importorskip("pdoc")
 
 ROOT = Path(__file__).resolve().parents[1]

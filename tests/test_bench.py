@@ -9,6 +9,8 @@ import trimesh
 
 from npsr.cli import main
 
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
+
 
 def test_bench_writes_tables_plots_and_resumes(tmp_path, capsys):
     data = tmp_path / "shapes"

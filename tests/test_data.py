@@ -1,7 +1,8 @@
 import numpy as np
 import trimesh
 
-from npsr.training.data import generated_mesh, generated_record
+from npsr.synthetic.generated import generated_mesh
+from npsr.training.data import generated_record
 from npsr.meshing.extract import extract_mesh, threshold
 from npsr.field.grid import centers
 from npsr.synthetic.occupancy import mesh_from_field, occupancy_from_mesh, winding_numbers

@@ -10,6 +10,8 @@ from safetensors.numpy import load_file
 
 from npsr.training.train import TrainConfig, train
 
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
+
 
 def _cfg(tmp_path, out, cache):
     return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, walled=0, val_shapes=1, steps=6, batch=4, resolution=32,

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from npsr import DPSR, Reconstructor
-from npsr.training.data import generated_mesh
+from npsr.synthetic.generated import generated_mesh
 from npsr.evaluation.metrics import compare_meshes
 from npsr.synthetic.sampling import corrupt, poisson_disk_sample
 from npsr.training.train import VAL_SEED0

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import trimesh
 
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
+
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 
@@ -39,7 +41,7 @@ def test_fitting_through_the_differentiable_occupancy_approaches_the_target(fitt
 def test_the_fitted_mesh_lies_on_the_target_in_its_coordinates(fitted):
     """The points come back in the target's frame wherever the fit started, so the mesh's bounds are the
     target's to within a few voxels of the fitted grid (32^3, a voxel is 0.025 here)."""
-    from npsr.training.data import generated_mesh
+    from npsr.synthetic.generated import generated_mesh
     (rec, p, n, *_), _ = fitted
     mesh = rec.reconstruct(p.numpy().astype(np.float64), n.numpy().astype(np.float64), 32)
     target = generated_mesh(3, extent=rec.extent)[0]

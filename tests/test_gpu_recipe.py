@@ -16,6 +16,8 @@ from npsr.training.checkpoints import ARCHITECTURE
 from npsr.training.config import TrainConfig
 from npsr.training.train import train
 
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
+
 ROOT = Path(__file__).resolve().parent.parent
 RECIPES = {"object": ROOT / "configs" / "gpu_object128.json", "scene": ROOT / "configs" / "gpu_scene.json"}
 # the recipe shrunk: a few steps on a few shapes or one room, at 16^3, on the CPU (the model stays the recipe's)

@@ -92,7 +92,7 @@ def test_propagation_orients_a_plane_with_a_bump_upwards():
 
 
 def _three_shapes(count):
-    from npsr.training.data import generated_mesh
+    from npsr.synthetic.generated import generated_mesh
     from npsr.synthetic.sampling import poisson_disk_sample
     parts = []
     for i, off in enumerate([(0, 0, 0), (1.1, 0, 0), (0.4, 1.0, 0.2)]):

@@ -14,6 +14,9 @@ from npsr.reconstruct import DPSR, Reconstructor
 from npsr.scenes import sliding
 from npsr.scenes.sliding import reconstruct_scene, scene_voxels
 from npsr.scenes.windows import WINDOW_POINTS, unique_cells
+import pytest
+
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
 
 
 def _plane(centre, size: float, count: int, rng) -> tuple[np.ndarray, np.ndarray]:

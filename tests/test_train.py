@@ -5,6 +5,8 @@ import pytest
 from npsr.training.train import TrainConfig, train
 from npsr.models.weights import load_model
 
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
+
 
 def tiny_cfg(tmp_path, out, cache):
     return TrainConfig(out=str(tmp_path / out), cache=str(cache), shapes=3, walled=0, val_shapes=1, steps=4, batch=2, resolution=32,

@@ -21,21 +21,13 @@ from tqdm import tqdm
 
 from npsr.errors import NpsrError
 from npsr.evaluation.evaluate import load_watertight
-from npsr.field.grid import DEFAULT_EXTENT, centers, fit_bounds
+from npsr.field.grid import DEFAULT_EXTENT, centers
 from npsr.common.atomic import write_atomic
 from npsr.synthetic.occupancy import mesh_from_field, mesh_sdf_grid, occupancy_from_mesh, occupancy_from_sdf, ramp
 from npsr.synthetic.sampling import poisson_disk_sample, uniform_sample
-from npsr.synthetic.shapes import random_spec
+from npsr.synthetic.generated import generated_mesh, into_box
 
 SURFACE_POINTS = 50_000
-
-
-def _into_box(mesh: trimesh.Trimesh, extent: float) -> tuple[np.ndarray, float]:
-    """Move and scale ``mesh`` in place into the box frame; returns (center, scale), box = (x - center) * scale."""
-    center, scale = fit_bounds(*mesh.bounds, extent)
-    mesh.apply_translation(-center)
-    mesh.apply_scale(scale)
-    return center, scale
 
 
 def _record(points: np.ndarray, normals: np.ndarray, occupancy, resolutions) -> dict[str, np.ndarray]:
@@ -44,30 +36,6 @@ def _record(points: np.ndarray, normals: np.ndarray, occupancy, resolutions) -> 
     for n in resolutions:
         rec[f"occ{n}"] = np.round(np.clip(occupancy(n), 0, 1) * 255).astype(np.uint8)
     return rec
-
-
-def generated_mesh(seed: int, extent: float = DEFAULT_EXTENT, mc_resolution: int = 128):
-    """One procedural shape, deterministic in ``seed``, in the box frame.
-
-    Returns (mesh, sdf_box, description): the marching-cubes surface of the SDF
-    (longest edge ``extent``, centred), the SDF in the same frame, and what it is made of.
-    """
-    rng = np.random.default_rng(seed)
-    for _ in range(20):
-        spec = random_spec(seed, rng)
-        # surface by marching cubes on the SDF over [-1, 1]^3
-        field = -spec.sdf(centers(mc_resolution) * 2.0).reshape((mc_resolution,) * 3)
-        if (field > 0).mean() < 0.002:
-            continue
-        mesh = mesh_from_field(field, 0.0, lo=-1.0, hi=1.0)
-        if mesh.area > 0 and len(mesh.faces) >= 50:
-            break
-    center, scale = _into_box(mesh, extent)
-
-    def sdf_box(y):
-        return spec.sdf(y / scale + center) * scale
-
-    return mesh, sdf_box, spec.description
 
 
 def generated_record(seed: int, resolutions=(32, 64), points: int = SURFACE_POINTS, extent: float = DEFAULT_EXTENT,
@@ -88,7 +56,7 @@ def mesh_record(mesh: trimesh.Trimesh, seed: int, resolutions=(32, 64), points: 
     winding numbers, 0 or 1."""
     rng = np.random.default_rng(seed)
     mesh = mesh.copy()
-    _into_box(mesh, extent)
+    into_box(mesh, extent)
     if not mesh.is_watertight:
         pts, nrm = uniform_sample(mesh, points, rng)
         return _record(pts, nrm, lambda n: occupancy_from_mesh(mesh, n), resolutions)
@@ -104,7 +72,7 @@ def voxel_record(vox: np.ndarray, seed: int, resolutions=(32, 64), points: int =
     rng = np.random.default_rng(seed)
     r = vox.shape[0]
     mesh = mesh_from_field(vox.astype(np.float32), 0.5, lo=0.0, hi=float(r))  # voxel-index units
-    center, scale = _into_box(mesh, extent)
+    center, scale = into_box(mesh, extent)
     pts, nrm = poisson_disk_sample(mesh, points, rng, smooth_normals=True)
     grid = vox.astype(np.float32)
 

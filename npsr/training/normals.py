@@ -2,7 +2,7 @@
 
 ``python -m npsr.training.normals --out DIR [--set KEY=VALUE ...]`` writes DIR/normals.safetensors.
 
-Data: clouds sampled on the project's generated shapes (``data.generated_mesh``), each point moved
+Data: clouds sampled on the project's generated shapes (``synthetic.generated.generated_mesh``), each point moved
 onto the shape's SDF zero set, whose gradient there is the true normal (sharp at every edge, where
 a mesh's vertex normals would round it). Each cloud has a random size (``points_min`` to
 ``points_max``, log-uniform) and, with probability ``1 - clean_prob``, Gaussian position noise
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from npsr.training.data import generated_mesh
+from npsr.synthetic.generated import generated_mesh
 from npsr.common.checks import check_fields
 from npsr.errors import NpsrError
 from npsr.field.grid import DEFAULT_EXTENT
