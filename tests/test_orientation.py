@@ -111,7 +111,8 @@ def test_inverted_stl_is_repaired_with_a_warning_and_the_flag_keeps_it(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("npsr: warning:") and "inside-out" in err[0]
     assert trimesh.load(tmp_path / "a.ply").volume == pytest.approx(-tor.volume, rel=0.15)
-    assert main(["reconstruct", str(path), "-o", str(tmp_path / "b.ply"), "--resolution", "32", "--keep-orientation"]) == 0
+    assert main(["reconstruct", str(path), "-o", str(tmp_path / "b.ply"), "--resolution", "32", "--keep-orientation",
+                 "--closed"]) == 0  # --closed: the inward normals' capped box, not trimmed as an open cloud
     assert trimesh.load(tmp_path / "b.ply").volume > 5 * -tor.volume
 
 

@@ -23,7 +23,8 @@ def _run(args, env_extra=None):
 
 def test_two_processes_give_the_mesh_of_one(tmp_path):
     cloud = _sphere_file(tmp_path)
-    scene = ["reconstruct", str(cloud), "--voxel-size", "0.05", "--window", "32", "--overlap", "8"]
+    # --model object: a closed sphere keeps its windows (the default would move it to one grid in one process)
+    scene = ["reconstruct", str(cloud), "--voxel-size", "0.05", "--window", "32", "--overlap", "8", "--model", "object"]
     one = _run([sys.executable, "-m", "npsr", *scene, "-o", str(tmp_path / "one.ply")])
     assert one.returncode == 0, one.stderr
     two = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",

@@ -113,4 +113,6 @@ def test_the_open_cloud_warning_names_the_flag_on_the_command_line(tmp_path):
                         "--method", "dpsr", "--resolution", "48"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     line = [s for s in r.stderr.splitlines() if "looks open" in s]
-    assert len(line) == 1 and line[0].startswith("npsr: warning: ") and "--trim 3 keeps only" in line[0]
+    # an open cloud on one grid is trimmed by default: the warning says so and names the flag that keeps it closed
+    assert len(line) == 1 and line[0].startswith("npsr: warning: ") and "kept only the surface within 3 voxels" in line[0]
+    assert "--closed keeps the closed mesh" in line[0]
