@@ -38,7 +38,8 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     # the scene bench's methods: dpsr_denoise has the scene model's denoising, area weights and stray rule
     methods = {name: make_method(name, a.scene_weights, model="scene") for name in ("npsr", "dpsr_denoise", "spsr_trim0.05")}
-    for kind, k in SCENE_KINDS.items():
+    for kind in ("street", "room"):   # the frames have bench/frame_gallery.py
+        k = SCENE_KINDS[kind]
         for s in range(a.count):
             seed = TEST_SCENE_SEED0 + s
             _, points, sensors, (gt, _) = make_test_scene(kind, seed)

@@ -71,7 +71,7 @@ def _single_view(seed: int):
     shape ``seed`` (longest edge 1, centred) seen from ``single_view_sensor(seed)``: ``VIEW_POINTS`` of
     the surface samples it sees (hidden point removal), with noise."""
     from npsr.synthetic.sampling import visible_from
-    from npsr.training.data import generated_mesh
+    from npsr.synthetic.generated import generated_mesh
     mesh, _, _ = generated_mesh(seed)
     mesh.vertices = (mesh.vertices - mesh.bounds.mean(axis=0)) / float(np.ptp(mesh.vertices, axis=0).max())
     rng = np.random.default_rng([seed, 22])
@@ -228,7 +228,7 @@ def scene_table(rows: list[dict], kind: str) -> str:
     scenes = sorted({r["scene"] for r in rows})
     cd = np.array([[next(r["cd_l1"] for r in rows if r["method"] == m and r["scene"] == s) for s in scenes] for m in names])
     wins = (cd == cd.min(axis=0)).sum(axis=1)
-    out = [f"| method | CD-L1 (m) | F-score at {k.tau:g} m | completeness at {k.tau:g} m | area over {k.far:g} m from the scan "
+    out = [f"| method | CD-L1 (m) | F-score at {k.tau:g} m | completeness at {k.tau:g} m | area over {k.far:.3g} m from the scan "
            "| seconds | scenes won on CD-L1 |", "|---|---|---|---|---|---|---|"]
     for name, w in zip(names, wins):
         mean = lambda key: np.mean([r[key] for r in rows if r["method"] == name])
