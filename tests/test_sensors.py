@@ -111,3 +111,40 @@ def test_street_frames_share_their_pose_across_sensors():
     assert 1.7 <= h <= 2.0
     with pytest.raises(ValueError):
         scan_street_frame(1_000_000, 24)
+
+
+def test_a_frame_sees_the_ground_between_its_rings_but_not_under_its_sensor():
+    """The observed surface of a 16-beam frame (``npsr bench --scenes street16``): the ground between two
+    rings counts (so a mesh of ribbons scores low on completeness), the ground under the sensor, below
+    its lowest beam, does not."""
+    from npsr.evaluation.scenes import SCENE_KINDS, observed_surface
+    from npsr.synthetic.scans import street_frame_pose
+    from npsr.synthetic.worlds import city_block
+    seed, kind = 1_000_000, SCENE_KINDS["street16"]
+    world = city_block(seed, 40.0)
+    o, _ = street_frame_pose(world, seed)
+    _, points, sensors = scan_street_frame(seed, 16)
+    g = np.stack(np.meshgrid(np.arange(-12.0, 12.0, 0.1), [-0.5, 0.0, 0.5], indexing="ij"), -1).reshape(-1, 2) + o[:2]
+    ground = np.c_[g, world.ground(g)]                                    # a strip of road through the sensor
+    seen = observed_surface(ground, points, kind, world, seed)
+    r = np.linalg.norm(seen[:, :2] - o[:2], axis=1)
+    assert r.min() > 1.8 / np.tan(np.deg2rad(16.5)) - 0.5                 # nothing under the lowest beam (-15 deg)
+    ring = lambda e: (o[2] - world.ground(o[None, :2])[0]) / np.tan(np.deg2rad(-e))
+    between = (r > ring(-11.0) + 0.3) & (r < ring(-9.0) - 0.3)            # between the rings of -11 and -9 degrees
+    assert between.sum() > 30 and (np.abs(r - 0.5 * (ring(-11.0) + ring(-9.0))) < 0.3).any()
+    assert len(observed_surface(ground, points, kind)) > len(seen)        # without the world: every point near the scan
+
+
+def test_scene_scores_count_the_area_far_from_the_scan():
+    import trimesh
+
+    from npsr.evaluation.scenes import SCENE_KINDS, scene_scores
+    kind = SCENE_KINDS["street32"]
+    g = np.stack(np.meshgrid(np.arange(0.0, 4.0, 0.05), np.arange(0.0, 4.0, 0.05), indexing="ij"), -1).reshape(-1, 2)
+    points = np.c_[g, np.zeros(len(g))]                                   # a 4 x 4 m patch of ground
+    near = [[0, 0, 0], [4, 0, 0], [4, 4, 0], [0, 4, 0]]
+    far = [[10, 0, 0], [14, 0, 0], [14, 4, 0], [10, 4, 0]]                # as large, 6 m away
+    mesh = trimesh.Trimesh(np.array(near + far, float), [[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]], process=False)
+    s = scene_scores(mesh, points, points, kind, points)
+    assert s["far"] == pytest.approx(0.5, abs=0.03) and s["complete"] == 1.0
+    assert np.isnan(scene_scores(mesh, points, points, kind)["far"])
