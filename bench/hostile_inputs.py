@@ -481,6 +481,12 @@ CASES = [
 ]
 
 
+sys.path.insert(0, str(Path(__file__).parent))
+from hostile_env import CASES as ENV_CASES  # noqa: E402  (environment, options, torchrun, signals, leftovers)
+
+CASES += ENV_CASES
+
+
 def _limit_memory():
     resource.setrlimit(resource.RLIMIT_AS, (MEMORY_LIMIT, MEMORY_LIMIT))
 
@@ -491,6 +497,9 @@ def run_case(cls: str, name: str, build, folder: Path, timeout: float) -> dict:
         argv = build(folder)
     except Exception as e:  # a case that cannot be built here (no laspy, say) is reported, not counted
         return dict(cls=cls, name=name, outcome="not built", rc=None, seconds=0.0, line=f"{type(e).__name__}: {e}")
+    if not isinstance(argv, list):  # a case of bench/hostile_env.py (environment, signals, torchrun): run as it says
+        from hostile_env import run_case as run_env_case
+        return run_env_case(cls, name, argv, folder, timeout)
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     env.pop("NPSR_MEMORY_BUDGET", None)
     start = time.perf_counter()
@@ -511,7 +520,7 @@ def run_case(cls: str, name: str, build, folder: Path, timeout: float) -> dict:
                 line=(lines[-1] if lines else r.stdout.strip()[-200:])[:240])
 
 
-OUTCOMES = ("clean", "traceback", "hang", "exit 0", "not one line", "not built")
+OUTCOMES = ("clean", "traceback", "hang", "exit 0", "not one line", "wrong", "not built")  # wrong: hostile_env's
 
 
 def report(rows: list[dict]) -> str:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 import time
@@ -377,7 +378,8 @@ class Terminated(BaseException):
         self.signum = signum
 
 
-SIGNALS = ("SIGTERM", "SIGHUP", "SIGQUIT")  # their default ends a process at once, with no cleanup
+SIGNALS = ("SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM", "SIGXCPU")  # their default ends a
+# process at once, with no cleanup (SIGXCPU: the CPU time limit of ulimit -t)
 GRACE_SECONDS = 5.0  # after a first signal, more of them are ignored this long: the cleanup runs to its end
 _first_signal: list[float] = []
 
@@ -418,6 +420,14 @@ def main(argv: list[str] | None = None) -> int:
     import warnings
     from npsr.common.ranks import PeerExit, joined, peer_exit, rank_and_world
     warnings.showwarning = _warn  # one line on stderr, without the source location
+    for fd in (0, 1, 2):  # a closed standard stream: /dev/null in its place, or a file opened later would take its number
+        try:
+            os.fstat(fd)
+        except OSError:
+            os.open(os.devnull, os.O_RDWR)
+    for name in ("stdout", "stderr"):  # and not print's fallback: a note for stderr written on stdout
+        if getattr(sys, name) is None:
+            setattr(sys, name, open(os.devnull, "w"))
     previous = {}
     if threading.current_thread() is threading.main_thread():
         for name in (*SIGNALS, "SIGINT"):  # only where the default would act: nohup's ignored SIGHUP stays ignored
@@ -426,6 +436,8 @@ def main(argv: list[str] | None = None) -> int:
                 previous[sig] = signal.signal(sig, _on_signal)
     _first_signal.clear()
     try:
+        from npsr.common.threads import check_thread_env
+        check_thread_env()  # before torch loads and reads them
         world = rank_and_world()[1]  # torchrun's variables checked and the processes met, before any work
         args = build_parser().parse_args(argv)
         if world > 1 and args.command not in SHARED_COMMANDS:
@@ -440,6 +452,8 @@ def main(argv: list[str] | None = None) -> int:
         return _end("npsr: interrupted", 130, wait=False)
     except Terminated as e:
         return _end(f"npsr: terminated by {signal.Signals(e.signum).name}", 128 + e.signum, wait=False)
+    except Warning as e:  # a warnings filter of "error" (python -W error, PYTHONWARNINGS) raises them
+        return _end(f"npsr: error: {_flags(str(e))} (a warning, raised as an error by the warnings filter)", 2)
     except MemoryError:
         return _end("npsr: error: out of memory; use a lower --resolution or fewer points", 2)
     except OSError as e:  # e.g. a full disk while appending to a log

@@ -110,6 +110,7 @@ def test_the_meeting_of_the_processes_is_bounded(rank, words, cloud, tmp_path, m
     assert not dist.is_initialized()
 
 
+@pytest.mark.slow  # a subprocess, torchrun or a training (CI runs -m slow)
 def test_a_signal_reaches_a_process_waiting_for_the_others(cloud, tmp_path):
     """Rank 0 waiting for a rank 1 that never comes ends at once on SIGTERM, with one line (torch's own
     wait would hold the signal back until its timeout, and torchrun kills a worker after 30 s)."""
@@ -137,6 +138,7 @@ def test_a_signal_reaches_a_process_waiting_for_the_others(cloud, tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM and err.strip() == "npsr: terminated by SIGTERM", err
 
 
+@pytest.mark.slow  # a subprocess, torchrun or a training (CI runs -m slow)
 def test_a_command_that_shares_no_work_is_refused_under_torchrun_by_rank_0_alone(tmp_path):
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "-m", "npsr",
                         "demo", "--out-dir", str(tmp_path / "demo")], capture_output=True, text=True, env=ENV, timeout=300)
@@ -184,6 +186,7 @@ def test_threads_past_the_cores_are_capped_with_a_note(cloud, tmp_path, capsys):
                                  f"using {cores}"], err
 
 
+@pytest.mark.slow  # a subprocess, torchrun or a training (CI runs -m slow)
 def test_training_threads_and_workers_past_the_cores_are_capped(tmp_path, train_cache):
     cores = len(os.sched_getaffinity(0))
     before = torch.get_num_threads()
@@ -202,21 +205,25 @@ def test_training_threads_and_workers_past_the_cores_are_capped(tmp_path, train_
 
 # signals during a windowed run: the scratch folder goes, one line, exit 128 + the signal
 
-def _windowed(tmp_path, tiny_weights, voxel="0.002", preexec=None):
-    np.savez(tmp_path / "c.npz", **dict(zip(("points", "normals"), sphere_cloud(20000))))
+def _windowed(tmp_path, tiny_weights, voxel="0.002", preexec=None, half=False):
+    p, n = sphere_cloud(40000 if half else 20000)
+    keep = p[:, 2] > 0 if half else slice(None)  # half a sphere: an open cloud, meshed in windows at any voxel size
+    np.savez(tmp_path / "c.npz", points=p[keep], normals=n[keep])
     tmp = tmp_path / "tmp"
     tmp.mkdir()
     proc = subprocess.Popen([sys.executable, "-m", "npsr", "reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "m.ply"),
                              "--voxel-size", voxel, "--window", "32", "--overlap", "8", "--weights", str(tiny_weights),
                              "--threads", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**ENV, "TMPDIR": str(tmp)}, preexec_fn=preexec)
+                            env={**ENV, "TMPDIR": str(tmp), "NPSR_MEMORY_BUDGET": "0.3"}, preexec_fn=preexec)  # fields on disk
+    mark = "npsr_scene_*" if half else "npsr_scene_*/*.npy"  # the scratch folder, or a window written in it
     deadline = time.time() + 120
-    while time.time() < deadline and not list(tmp.glob("npsr_scene_*/*.npy")):
+    while time.time() < deadline and not list(tmp.glob(mark)):
         time.sleep(0.005)
-    assert list(tmp.glob("npsr_scene_*/*.npy")), "no window was written"
+    assert list(tmp.glob(mark)), "no window was written"
     return proc, tmp
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signals", [("SIGHUP",), ("SIGQUIT",), ("SIGINT",), ("SIGTERM", "SIGHUP", "SIGTERM")])
 def test_a_signal_during_the_windows_removes_the_scratch_folder(signals, tmp_path, tiny_weights):
     proc, tmp = _windowed(tmp_path, tiny_weights)
@@ -230,8 +237,9 @@ def test_a_signal_during_the_windows_removes_the_scratch_folder(signals, tmp_pat
     assert not list(tmp.iterdir()) and not (tmp_path / "m.ply").exists()
 
 
+@pytest.mark.slow  # a subprocess, torchrun or a training (CI runs -m slow)
 def test_a_sighup_that_nohup_ignores_stays_ignored(tmp_path, tiny_weights):
-    proc, tmp = _windowed(tmp_path, tiny_weights, voxel="0.006",
+    proc, tmp = _windowed(tmp_path, tiny_weights, voxel="0.006", half=True,
                           preexec=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
     proc.send_signal(signal.SIGHUP)
     out, err = proc.communicate(timeout=300)
@@ -247,23 +255,24 @@ def _cfg(out, cache, steps=1) -> TrainConfig:
         ["model.width=4", "model.modes=3", "model.proj_hidden=4"])
 
 
-def test_a_refused_training_leaves_no_folder_and_no_lock(tmp_path, train_cache, capsys):
+def test_a_refused_training_leaves_no_folder_and_no_lock(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("not weights\n")
-    cfg = asdict(_cfg(tmp_path / "new" / "a" / "run", train_cache))
+    cfg = asdict(_cfg(tmp_path / "new" / "a" / "run", tmp_path / "new" / "cache"))  # refused before any data is read
     cfg["init"] = str(tmp_path / "notes.txt")
     (tmp_path / "c.json").write_text(json.dumps(cfg))
     _one_error(capsys, main(["train", "--config", str(tmp_path / "c.json")]), ["notes.txt"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.json", "notes.txt"]
-    (tmp_path / "mine").mkdir()  # the user's own folder stays, without a lock file in it
+    (tmp_path / "mine").mkdir()  # the user's own folder stays as it was, without a lock file in it
+    (tmp_path / "mine" / ".log.jsonl.npsr-0badc0de.tmp").write_text("the user's\n")
     cfg["out"] = str(tmp_path / "mine")
     (tmp_path / "c.json").write_text(json.dumps(cfg))
     _one_error(capsys, main(["train", "--config", str(tmp_path / "c.json")]), ["notes.txt"])
-    assert (tmp_path / "mine").is_dir() and not list((tmp_path / "mine").iterdir())
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == [".log.jsonl.npsr-0badc0de.tmp"]
 
 
-def test_a_refused_ablation_leaves_no_folder(tmp_path, train_cache, capsys):
+def test_a_refused_ablation_leaves_no_folder(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("not weights\n")
-    code = main(["ablate", "--out", str(tmp_path / "abl" / "x"), "--steps", "1", "--cache", str(train_cache),
+    code = main(["ablate", "--out", str(tmp_path / "abl" / "x"), "--steps", "1", "--cache", str(tmp_path / "abl" / "cache"),
                  "--set", f"init={tmp_path / 'notes.txt'}"])
     _one_error(capsys, code, ["notes.txt"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
@@ -272,11 +281,13 @@ def test_a_refused_ablation_leaves_no_folder(tmp_path, train_cache, capsys):
 _TORN = """
 import json, os, sys
 from npsr.training.train import TrainConfig, train
-os.fsync = lambda fd: os._exit(9)  # killed in the middle of the first atomic write (config.json)
+replace = os.replace
+os.replace = lambda src, dst: os._exit(9) if str(dst).endswith("config.json") else replace(src, dst)  # killed mid-write
 train(TrainConfig.from_dict(json.load(open(sys.argv[1]))))
 """
 
 
+@pytest.mark.slow  # a subprocess, torchrun or a training (CI runs -m slow)
 def test_a_kills_torn_write_goes_and_a_users_file_of_that_name_stays(tmp_path, train_cache, capsys):
     out = tmp_path / "run"
     cfg = _cfg(out, train_cache)

@@ -8,9 +8,12 @@ import numpy as np
 
 
 def _sphere_file(tmp_path):
+    """8 000 points of a half sphere: an open cloud, which one process too meshes in windows (a closed
+    object's cloud would be routed to one grid of the object model)."""
     rng = np.random.default_rng(0)
-    p = rng.normal(size=(8000, 3))
+    p = rng.normal(size=(16000, 3))
     p /= np.linalg.norm(p, axis=1, keepdims=True)
+    p = p[p[:, 2] > 0][:8000]
     path = tmp_path / "sphere.xyz"
     np.savetxt(path, np.c_[p, p])
     return path

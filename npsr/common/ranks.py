@@ -41,6 +41,7 @@ class Launch:
     addr: str
     port: int
     timeout: float
+    problem: str = ""  # a bad NPSR_RENDEZVOUS_TIMEOUT under torchrun: said once the processes have met
 
 
 def _env_int(name: str, low: int, high: int, why: str = "") -> int | None:
@@ -90,7 +91,13 @@ def launch() -> Launch | None:
     if port is None:
         raise NpsrError(f"WORLD_SIZE is {world}, so MASTER_PORT must be set (a port from 1 to 65535): start the "
                         "processes with torchrun, or unset WORLD_SIZE for one process")
-    return Launch(rank, world, 0 if local is None else local, addr, port, _timeout())
+    try:
+        timeout, problem = _timeout(), ""
+    except NpsrError as e:
+        if os.environ.get("TORCHELASTIC_USE_AGENT_STORE") != "True":
+            raise
+        timeout, problem = JOIN_SECONDS, str(e)  # torchrun's store is there: meet, and let rank 0 alone say it
+    return Launch(rank, world, 0 if local is None else local, addr, port, timeout, problem)
 
 
 @dataclass
@@ -110,7 +117,7 @@ def joined() -> bool:
     return _GROUP is not None
 
 
-def _wait_for_port(launch: Launch, deadline: float) -> None:
+def _wait_for_port(launch: Launch, deadline: float, agent: bool) -> None:
     """Until rank 0's store listens at MASTER_ADDR:MASTER_PORT, or the deadline: plain connects, so
     that torch's store logs no failed attempt."""
     last = ""
@@ -121,9 +128,32 @@ def _wait_for_port(launch: Launch, deadline: float) -> None:
         except OSError as e:
             last = e.strerror or str(e)
         if time.monotonic() > deadline:
-            raise NpsrError(f"rank {launch.rank} found no process 0 at MASTER_ADDR:MASTER_PORT {launch.addr}:{launch.port} "
+            host = "torchrun's store (TORCHELASTIC_USE_AGENT_STORE)" if agent else "process 0"
+            raise NpsrError(f"rank {launch.rank} found no {host} at MASTER_ADDR:MASTER_PORT {launch.addr}:{launch.port} "
                             f"within {launch.timeout:g} s ({last}; {TIMEOUT_ENV}): start every process, e.g. with torchrun")
         time.sleep(min(0.1, POLL * 5))
+
+
+def _in_thread(make, deadline: float):
+    """``make()`` run in a daemon thread, waited for in short slices (a signal reaches this thread at
+    once) until the deadline (then TimeoutError; the thread is left to itself)."""
+    import threading
+    box: dict = {}
+
+    def run():
+        try:
+            box["value"] = make()
+        except BaseException as e:  # handed to the waiting thread
+            box["error"] = e
+    t = threading.Thread(target=run, name="npsr-meet", daemon=True)
+    t.start()
+    while t.is_alive():
+        t.join(min(0.1, max(0.01, deadline - time.monotonic())))
+        if t.is_alive() and time.monotonic() > deadline:
+            raise TimeoutError
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
 
 
 def _join(launch: Launch) -> _Group:
@@ -136,14 +166,21 @@ def _join(launch: Launch) -> _Group:
                         f"start at most {count} processes a machine (torchrun --nproc-per-node {count})")
     deadline = time.monotonic() + launch.timeout
     where = f"{launch.addr}:{launch.port}"
+    try:  # a name that does not resolve holds torch's store in retries, and fills stderr with its log
+        socket.getaddrinfo(launch.addr, launch.port, type=socket.SOCK_STREAM)
+    except OSError as e:
+        raise NpsrError(f"MASTER_ADDR {launch.addr!r} does not name a host ({e.strerror or e}): set it to rank 0's host, "
+                        "as torchrun does") from None
     agent = os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"  # torchrun's own store, its rank 0 a client too
-    try:
-        if launch.rank == 0 and not agent:
-            store = dist.TCPStore(launch.addr, launch.port, launch.world, True, timeout=COLLECTIVE, wait_for_workers=False)
-        else:
-            _wait_for_port(launch, deadline)
-            store = dist.TCPStore(launch.addr, launch.port, launch.world, False, timeout=timedelta(seconds=30),
-                                  wait_for_workers=False)
+    master = launch.rank == 0 and not agent
+    if not master:
+        _wait_for_port(launch, deadline, agent)
+    try:  # in a thread: a port where something other than a store listens holds torch's client forever
+        store = _in_thread(lambda: dist.TCPStore(launch.addr, launch.port, launch.world, master, wait_for_workers=False,
+                                                 timeout=COLLECTIVE if master else timedelta(seconds=30)), deadline)
+    except TimeoutError:
+        raise NpsrError(f"rank {launch.rank} found no answer from process 0 at MASTER_ADDR:MASTER_PORT {where} within "
+                        f"{launch.timeout:g} s ({TIMEOUT_ENV}): is another program using the port?") from None
     except RuntimeError as e:  # torch's DistNetworkError: the port is taken, the host is not this one
         raise NpsrError(f"rank {launch.rank} cannot meet the others at MASTER_ADDR:MASTER_PORT {where}: "
                         f"{str(e).splitlines()[0]}") from None
@@ -190,6 +227,8 @@ def rank_and_world() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     _GROUP = _join(env)
+    if env.problem:
+        raise NpsrError(env.problem)
     return _GROUP.rank, _GROUP.world
 
 

@@ -58,6 +58,23 @@ def free_cores(samples: int = 3, interval: float = 0.005) -> int:
     return max(1, cores - max(0, min(seen)))
 
 
+THREAD_ENV = {"OMP_NUM_THREADS": r"[1-9][0-9]{0,5}(,[1-9][0-9]{0,5})*",  # OpenMP's: a count per nesting level
+              "MKL_NUM_THREADS": r"[1-9][0-9]{0,5}", "OPENBLAS_NUM_THREADS": r"[1-9][0-9]{0,5}"}
+
+
+def check_thread_env() -> None:
+    """Refuse a thread count in the environment that torch's and numpy's libraries would not read (OpenMP
+    prints a line and ignores it, MKL's makes torch take one thread): before they are loaded."""
+    import re
+    from npsr.errors import NpsrError
+    for name, pattern in THREAD_ENV.items():
+        value = os.environ.get(name)
+        if value is None or (not value.strip() and name != "OMP_NUM_THREADS"):
+            continue
+        if not re.fullmatch(pattern, value.strip()):
+            raise NpsrError(f"{name} must be a whole number of threads above 0, got {value!r}: fix it or unset it")
+
+
 def cap_at_cores(count: int, name: str = "`threads`") -> int:
     """``count``, or the cores this process may run on (``os.sched_getaffinity``) where it asks for
     more, with a warning that names ``name``: threads past the cores only wait for one another at

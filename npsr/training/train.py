@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -117,14 +118,14 @@ def train(cfg: TrainConfig, resume: bool = True, stop_at: int | None = None) -> 
     val_names = read_mesh_list(cfg.val_meshes, cfg.mesh_root) if cfg.val_meshes else []
     if val_names and cfg.on_scenes:
         raise NpsrError("val_meshes validates shape models, not scene models")
-    made, had_lock = missing_folders(out), (out / LOCK_NAME).exists()
+    made, before = missing_folders(out), set(os.listdir(out)) if out.is_dir() else set()
     lock = hold_folder(out, "out") if rank == 0 else None  # one writer: two runs in one folder would mix their files
     try:
         return _fit(cfg, out, rank, world, val_names, resume, stop_at)
     except BaseException:
-        if lock is not None and [q.name for q in out.iterdir()] == [LOCK_NAME]:  # refused before it wrote: leave nothing
+        if lock is not None and set(os.listdir(out)) <= before | {LOCK_NAME}:  # ended before it wrote: leave nothing
             lock.close()
-            if not had_lock:
+            if LOCK_NAME not in before:
                 (out / LOCK_NAME).unlink(missing_ok=True)
             remove_empty(made)
         raise
