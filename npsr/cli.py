@@ -357,7 +357,7 @@ FLAGS = {"voxel_size": "--voxel-size", "window": "--window", "overlap": "--overl
          "fix_orientation=False": "--keep-orientation", "resume=False": "--no-resume", "out": "--out",
          "weights": "--weights", "samples": "--samples", "k": "--k", "threads": "--threads", "denoise": "--denoise",
          "viewpoint": "--viewpoint", "method": "--method", "method=dpsr": "--method dpsr", "model": "--model",
-         "poses": "--poses", "frames": "--frames"}
+         "poses": "--poses", "frames": "--frames", "threshold": "--threshold", "device": "--device"}
 
 
 def _flags(message: str) -> str:

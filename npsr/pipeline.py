@@ -309,11 +309,11 @@ def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike | None = No
                            samples=samples, fix_orientation=fix_orientation, refine=refine, trim=trim, closed=closed, threads=threads,
                            max_memory=max_memory, progress=progress))
     mode = {True: "always", False: "never"}.get(progress, progress)
+    if drive is None:
+        check_input(path)  # before the numerical stack and the model load: a missing file is refused at once
     clock("import")   # the numerical stack, timed apart from the stage that would first import it
     import torch  # noqa: F401
     import trimesh  # noqa: F401
-    if drive is None:
-        check_input(path)  # before the model loads: a missing file is refused at once
     target = None if out is None else check_output(out, inputs=(path, *([weights] if weights else [])))  # the weights are an input too
     runner = plan = None
     if voxel_size is None:  # a scene's model loads after its pre-flight, which needs the points

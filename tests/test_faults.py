@@ -627,6 +627,7 @@ def test_a_full_tmpdir_during_the_windows_is_a_clear_error(tmp_path, tiny_weight
     (tmp_path / "tmp").mkdir()
     np.savez(tmp_path / "c.npz", **dict(zip(("points", "normals"), sphere_cloud(2000))))
     monkeypatch.setattr("npsr.scenes.sliding.np.save", _no_space)
+    monkeypatch.setattr("npsr.scenes.sliding.IN_MEMORY_SHARE", 0.0)  # the window fields go to disk, not stay in memory
     code = main(["reconstruct", str(tmp_path / "c.npz"), "-o", str(tmp_path / "m.ply"), "--voxel-size", "0.02",
                  "--window", "32", "--overlap", "8", "--weights", str(tiny_weights)])
     err = [line for line in capsys.readouterr().err.replace("\r", "\n").splitlines() if line.startswith("npsr:")]
