@@ -181,6 +181,7 @@ def test_bad_inputs_in_a_real_process(tmp_path, case):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, (name, r.stderr)
 
 
+@pytest.mark.slow
 def test_demo_runs_without_files(tmp_path, tiny_weights):
     r = npsr("demo", "--out-dir", tmp_path / "d", "--resolution", 32, "--points", 3000, cwd=tmp_path)
     assert r.returncode == 0, r.stderr

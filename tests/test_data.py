@@ -1,3 +1,4 @@
+import pytest
 import numpy as np
 import trimesh
 
@@ -140,6 +141,7 @@ def test_a_closed_mesh_record_has_the_ramp_of_its_sdf():
     assert on_face.all()  # face normals of a box are axis-aligned
 
 
+@pytest.mark.slow
 def test_mesh_sdf_signs_a_cavity_as_outside():
     """Far from the surface each region takes one winding number: a closed cavity reads outside."""
     from npsr.synthetic.occupancy import mesh_sdf_grid

@@ -248,6 +248,7 @@ def test_cli_poses_without_a_drive_is_refused(tmp_path):
     assert r.returncode == 2 and "--poses is for a drive (a folder of frames)" in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 def test_a_drive_and_its_fused_cloud_with_per_point_sensors_give_one_mesh(tmp_path, tiny_drive):
     """The fused drive written as an NPZ with ``viewpoints`` (one sensor a point) and read back with
     --estimate-normals is the same reconstruction, byte for byte: per-point sensors orient and trim alike."""

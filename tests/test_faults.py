@@ -25,6 +25,7 @@ def _run(*args, **kw):
                           env=ENV, **kw)
 
 
+@pytest.mark.slow
 def test_same_mesh_bytes_run_after_run_and_with_1_or_2_threads(tmp_path):
     p, n = sphere_cloud(3000)
     p = p * [1.0, 0.7, 0.5]  # an ellipsoid, so that the mesh is not symmetric
@@ -68,6 +69,7 @@ def _kill_when(proc, path, rows, extra_s):
     return proc.returncode
 
 
+@pytest.mark.slow
 def test_sigkill_at_any_moment_then_resume_gives_the_same_run(tmp_path, train_cache):
     whole = _cfg(tmp_path, "whole", train_cache)
     train(whole)

@@ -22,6 +22,8 @@ from npsr.training.train import TrainConfig, train
 
 from conftest import sphere_cloud
 
+pytestmark = pytest.mark.slow  # CI runs these with -m slow (pyproject.toml)
+
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"}
 RANK_VARS = ("WORLD_SIZE", "RANK", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT", "NPSR_RENDEZVOUS_TIMEOUT", "NPSR_MEMORY_BUDGET")
 

@@ -97,6 +97,7 @@ def test_bad_weights_files_are_refused(tmp_path):
         load_normal_model(bad)
 
 
+@pytest.mark.slow
 def test_a_tiny_training_run_writes_a_loadable_model(tmp_path):
     from npsr.training.normals import NormalTrainConfig, train
     cfg = NormalTrainConfig(out=str(tmp_path / "run"), cache=str(tmp_path / "cache"), shapes=2, walled=1, val_shapes=2,

@@ -284,6 +284,7 @@ def test_point_spacing_passes_over_twins():
     assert point_spacing(twins, neighbours(twins, 16)) == pytest.approx(alone, rel=0.2)
 
 
+@pytest.mark.slow
 def test_views_of_a_dense_cluster_beside_a_far_point():
     from npsr.normals.estimate import orient_by_views
     p, n = _samples(trimesh.creation.icosphere(3, radius=0.5), 2000)

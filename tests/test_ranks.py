@@ -1,4 +1,5 @@
 """Windows shared by processes under torchrun: the same mesh, byte for byte, as one process."""
+import pytest
 import os
 import re
 import subprocess
@@ -24,6 +25,7 @@ def _run(args, env_extra=None):
     return subprocess.run(args, capture_output=True, text=True, env=env, timeout=300)
 
 
+@pytest.mark.slow
 def test_two_processes_give_the_mesh_of_one(tmp_path):
     cloud = _sphere_file(tmp_path)
     # --model object: a closed sphere keeps its windows (the default would move it to one grid in one process)
@@ -37,6 +39,7 @@ def test_two_processes_give_the_mesh_of_one(tmp_path):
     assert (tmp_path / "one.ply").read_bytes() == (tmp_path / "two.ply").read_bytes()
 
 
+@pytest.mark.slow
 def test_a_single_grid_under_torchrun_is_refused_by_one_line_and_exit_2_on_each_rank(tmp_path):
     cloud = _sphere_file(tmp_path)
     r = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",

@@ -102,6 +102,7 @@ def _three_shapes(count):
     return poisson_disk_sample(trimesh.util.concatenate(parts), count, np.random.default_rng(0))
 
 
+@pytest.mark.slow
 def test_windows_match_one_grid_and_leave_no_seams():
     """Objects spread over 3 x 3 x 2 windows: the windowed mesh is closed (no cracks at window
     borders) and lies within a voxel of the single-grid mesh of the same scene (same voxel size and
@@ -123,6 +124,7 @@ def test_windows_match_one_grid_and_leave_no_seams():
     assert len(win.split(only_watertight=False)) == len(one.split(only_watertight=False))
 
 
+@pytest.mark.slow
 def test_cli_scan_with_estimated_normals_and_windows(tmp_path):
     p, _ = _three_shapes(6000)
     np.hstack([p, np.zeros((len(p), 1))]).astype("<f4").tofile(tmp_path / "scan.bin")
@@ -144,6 +146,7 @@ def test_cli_scan_with_estimated_normals_and_windows(tmp_path):
                  "--voxel-size", "-1"]) == 2
 
 
+@pytest.mark.slow
 def test_scenes_take_any_field_method_from_the_registry():
     """The classical solver runs in windows through the same registry: a closed mesh near the shapes."""
     from npsr.methods import FieldMethod, make_method
@@ -157,6 +160,7 @@ def test_scenes_take_any_field_method_from_the_registry():
     assert np.median(d) < 0.5, np.median(d)
 
 
+@pytest.mark.slow
 def test_a_millimetre_cloud_with_a_metre_voxel_is_refused_before_the_model_loads(tmp_path):
     """The pre-flight needs only the points: the refusal comes before the weights are read (here they
     do not exist), and it gives the window count, the cost and a voxel size near the points' spacing."""
@@ -197,6 +201,7 @@ def test_las_sensor_positions_orient_estimated_normals(tmp_path):
     assert (normals[:, 2] < 0).all()
 
 
+@pytest.mark.slow
 def test_scenes_use_the_scene_model_unless_told_otherwise(tmp_path, capsys):
     p, _ = _three_shapes(6000)
     np.hstack([p, np.zeros((len(p), 1))]).astype("<f4").tofile(tmp_path / "scan.bin")
@@ -212,6 +217,7 @@ def test_scenes_use_the_scene_model_unless_told_otherwise(tmp_path, capsys):
     assert not (tmp_path / "x.ply").exists() and not (tmp_path / "y.ply").exists()
 
 
+@pytest.mark.slow
 def test_area_weights_and_the_scene_model_on_a_scanned_street():
     """A small street that no model trained on (a test seed), scanned by the virtual LiDAR, whose
     density falls with the range: the object model's surface is nearer the truth, both ways, with
@@ -247,6 +253,7 @@ def test_area_weights_and_the_scene_model_on_a_scanned_street():
     assert cd["scene"] < 0.95 * cd["object"], cd
 
 
+@pytest.mark.slow
 def test_the_scene_model_beats_the_object_model_in_a_scanned_room():
     """A room that no model trained on, scanned from inside: the scene model's trimmed mesh is
     nearer the truth, both ways, than the object model's, and refining its vertices brings it nearer.

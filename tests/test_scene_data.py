@@ -1,4 +1,5 @@
 """Training windows of scanned streets and rooms (npsr.training.scene_data) and training on them."""
+import pytest
 import json
 
 import numpy as np
@@ -35,6 +36,7 @@ def test_a_room_is_scanned_from_its_air_onto_its_solids():
     assert min(near(2, 0.0), near(2, hi[2]), near(0, lo[0]), near(0, hi[0]), near(1, lo[1]), near(1, hi[1])) > 0.01
 
 
+@pytest.mark.slow
 def test_scene_windows_put_the_scan_on_the_boundary_of_their_occupancy():
     """The points and the target share one frame: the target read at the scan points is on its
     ramp, about half, while a window's voxels are mostly all in or all out (streets and rooms)."""
@@ -52,6 +54,7 @@ def test_scene_windows_put_the_scan_on_the_boundary_of_their_occupancy():
         assert ((r["occ"] == 0) | (r["occ"] == 255)).mean() > 0.5
 
 
+@pytest.mark.slow
 def test_training_on_scene_windows_runs_and_validates(tmp_path):
     from npsr.training.train import TrainConfig, train
     cfg = TrainConfig.from_dict({"out": str(tmp_path / "run"), "cache": str(tmp_path / "cache"), "scenes": 1,

@@ -1,4 +1,5 @@
 """Generated worlds and virtual scanners: exact ray hits against a slow marching reference."""
+import pytest
 import numpy as np
 
 from npsr.synthetic.scanner import depth_camera, spin_lidar, street_path
@@ -14,6 +15,7 @@ def _march(world, origin, dirs, max_range, step=0.01):
     return t
 
 
+@pytest.mark.slow
 def test_cast_matches_marching():
     w = city_block(1, size=30.0)
     rng = np.random.default_rng(0)
