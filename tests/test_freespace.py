@@ -180,3 +180,18 @@ def test_the_api_trims_an_open_cloud_only_when_asked():
     assert closed.is_watertight and whole.is_watertight and not auto.is_watertight
     with pytest.raises(NpsrError, match="trim"):
         DPSR().reconstruct(p, n, 32, trim="some")
+
+
+def test_sensors_at_several_positions_only_carve_within_three_voxels():
+    """A scan from several positions covers its own gaps: only the rays' carving applies there, within
+    3 voxels of the points; nothing is dropped as behind the hits, nothing farther stays."""
+    v, f, points, normals, sensor = _scene()
+    sensors = np.where((np.arange(len(points)) % 2)[:, None] == 0, sensor, sensor + [0.0, 4.0, 1.0])
+    v2, f2, _, _, summary = free_space_trim(v, f, points, sensors, normals)
+    c = v2[f2].mean(axis=1)
+    d = knn(points, c)[0]
+    assert summary.fitted and summary.carved > 0 and summary.behind == 0
+    assert d.max() <= 3.0 and not (c[:, 2] > 1.0).any()                  # the cap is carved
+    assert (np.abs(c[:, 2] + 1.75) < 1e-9).any()                          # the sheet 1.75 under the ground stays
+    single = free_space_trim(v, f, points, sensor, normals)[4]
+    assert single.behind > 0

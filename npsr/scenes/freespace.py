@@ -18,6 +18,12 @@ space. So where the sensor of each point is known, the closed mesh of a scan is 
 - **behind**: a face within ``near`` voxels of the points but ``BACK`` voxels behind the planes of
   its ``BEHIND_K`` nearest points lies in the band behind the hits, which is solid: it goes.
 
+These are the rules for sensors at one position (a LiDAR frame, one depth view), where a closed
+mesh's surface away from the points is mostly the model's guess. With sensors at several positions
+(a scan along a path, a room's views) the scan covers its own ring gaps and the surface 2-3 voxels
+from its points is mostly right, so only carving applies there, within ``NEAR_SEVERAL`` voxels of the
+points (``REACH_SEVERAL``): a 3-voxel trim that rays cut further.
+
 A sensor position that did not see the points (``sensor_conflict``: more than ``MAX_CONFLICT`` of
 a sample of rays pass through cells holding other points) would carve real surfaces; the mesh is
 then trimmed at ``FALLBACK_TRIM`` voxels instead, and the summary says so.
@@ -54,6 +60,10 @@ NEAR = 2.0         # voxels: faces this close to a point need no free space to s
 BACK = 1.5         # ... unless they lie this far behind the planes of the nearest points (BEHIND_K of them)
 BEHIND_K = 4
 REACH = 8.0        # voxels: no face farther than this from every point stays
+# with sensors at several positions (a scan from a path, a room's views): faces within NEAR_SEVERAL voxels
+# stay unless carved, none farther does, and nothing is dropped as behind the hits (docs/design.md)
+NEAR_SEVERAL = 3.0
+REACH_SEVERAL = 3.0
 CHUNK = 1 << 21    # ray samples walked at once
 CONFLICT_SAMPLE = 4096  # rays that test whether the sensors saw the points ...
 MAX_CONFLICT = 0.2      # ... of which at most this share may pass through other points; else:
@@ -251,7 +261,8 @@ def cell_planes(cell: np.ndarray, cells: int, centres: np.ndarray, normals: np.n
 
 
 def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, sensors: np.ndarray,
-                    normals: np.ndarray | None = None, near: float = NEAR, reach: float = REACH, support=None
+                    normals: np.ndarray | None = None, near: float | None = None, reach: float | None = None,
+                    behind_hits: bool | None = None, support=None
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, FreeSpace]:
     """Cut a closed scan mesh by free space (module docstring); voxel units throughout.
 
@@ -259,8 +270,11 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
         vertices, faces: (V, 3) float and (F, 3) int, faces wound with outward normals.
         points: (N, 3) the scan's points; sensors: (N, 3) the sensor of each, or one (3,).
         normals: (N, 3) unit normals of the points (for the ``ACROSS`` margin), or None.
-        near: faces whose centroid lies within this many voxels of a point need no free space.
-        reach: faces whose centroid lies farther than this from every point go, bounded or not.
+        near: faces whose centroid lies within this many voxels of a point need no free space
+            (default ``NEAR`` for sensors at one position, a frame or a view; ``NEAR_SEVERAL`` else).
+        reach: faces whose centroid lies farther than this from every point go, bounded or not
+            (default ``REACH``, or ``REACH_SEVERAL`` for several positions).
+        behind_hits: drop the faces behind the hits (default: for sensors at one position).
         support: a ``knn.tree`` of the points, if already built.
     Returns:
         (vertices, faces, the indices of the kept vertices in the input, (V',) float32 confidence in
@@ -270,6 +284,11 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     f = np.asarray(faces)
     pts = np.asarray(points, dtype=np.float64)
     support = tree(pts) if support is None else support
+    s = np.asarray(sensors, dtype=np.float64)
+    one = s.ndim == 1 or not len(s) or float(np.ptp(s, axis=0).max()) == 0.0   # one frame, one view
+    near = (NEAR if one else NEAR_SEVERAL) if near is None else near
+    reach = (REACH if one else REACH_SEVERAL) if reach is None else reach
+    behind_hits = one if behind_hits is None else behind_hits
     conflict = sensor_conflict(pts, sensors, normals)
     if conflict > MAX_CONFLICT:   # not the sensors that saw these points: trimmed by distance alone
         dist = knn(support, v[f].mean(axis=1))[0]
@@ -284,7 +303,7 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     dist, nearest = knn(support, centre, k=min(BEHIND_K, support.n))
     dist, nearest = dist.reshape(len(f), -1), nearest.reshape(len(f), -1)
     behind = np.zeros(len(f), bool)
-    if normals is not None:   # in the band behind the hits: behind every one of the nearest points' planes
+    if normals is not None and behind_hits:   # in the band behind the hits: behind every one of the nearest points' planes
         nb = np.minimum(nearest, len(pts) - 1)
         height = np.einsum("fkj,fkj->fk", centre[:, None, :] - pts[nb], np.asarray(normals)[nb])
         behind = (height < -BACK).all(axis=1) & (dist[:, 0] <= near)
@@ -293,8 +312,9 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     own = np.rint(centre).astype(np.int64)
     probe = np.rint(centre[far, None, :] + np.asarray(PROBES)[None, :, None] * fn[far, None, :]).astype(np.int64)
     every = np.concatenate([own, probe.reshape(-1, 3)])
-    lo = every.min(axis=0) if len(every) else np.zeros(3, np.int64)
-    span = (every.max(axis=0) - lo + 1) if len(every) else np.ones(3, np.int64)
+    # the box of the cells, 2 cells wider each way: a ray is sampled on both sides of a face at its edge
+    lo = (every.min(axis=0) if len(every) else np.zeros(3, np.int64)) - 2
+    span = (every.max(axis=0) - lo + 3) if len(every) else np.full(3, 5, np.int64)
     wanted = _distinct(_keys(every, lo, span))
     own_i = _lookup(wanted, _keys(own, lo, span))
     planes = cell_planes(own_i, len(wanted), centre, fn)
