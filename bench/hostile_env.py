@@ -447,6 +447,11 @@ def run_case(cls: str, name: str, run: Run, folder: Path, timeout: float) -> dic
                 signalled = time.perf_counter()
         out, err = proc.communicate(timeout=max(1.0, timeout - (time.perf_counter() - start)) if signalled is None else PROMPT_S)
     except subprocess.TimeoutExpired:
+        for pid in _descendants(proc.pid):  # torchrun starts each worker in a session of its own
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
         os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate()
         return dict(cls=cls, name=name, outcome="hang", rc=None, seconds=time.perf_counter() - start,
