@@ -30,6 +30,13 @@ MIN_WINDOW_POINTS = 500  # a training window holds at least this many scan point
 MIN_FRAME_WINDOW_POINTS = 100  # ... or, of a frame, this many (a sparse sensor's far range holds few)
 
 
+def window_centres(g: np.ndarray, kind: str) -> np.ndarray:
+    """(M, 3) where the windows of a scene of ``kind`` are centred (before their random offset), in the
+    voxel units of the (N, 3) points ``g``: the points themselves, or, for a frame, the centres of the
+    voxels that hold points, each voxel as likely as another."""
+    return g if kind != "frame" else np.unique(np.floor(g), axis=0) + 0.5
+
+
 def scene_windows(seed: int, voxel_size: float, window: int, count: int, sigma_of,
                   kind: str = "street") -> list[dict[str, np.ndarray]]:
     """``count`` training windows of scene ``seed`` of ``kind`` (records as in the module docstring).
@@ -50,8 +57,7 @@ def scene_windows(seed: int, voxel_size: float, window: int, count: int, sigma_o
     sigma = float(sigma_of(g / window))
     rng = np.random.default_rng([seed, 2, window])
     sub = (np.stack(np.meshgrid(*[np.arange(2 * window)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / 2
-    # window centres: scan points, or (frames) occupied voxels, each voxel as likely as another
-    centres = g if kind != "frame" else np.unique(np.floor(g), axis=0) + 0.5
+    centres = window_centres(g, kind)
     out: list[dict[str, np.ndarray]] = []
     for _ in range(50 * count):
         if len(out) == count:
