@@ -195,3 +195,91 @@ def test_sensors_at_several_positions_only_carve_within_three_voxels():
     assert (np.abs(c[:, 2] + 1.75) < 1e-9).any()                          # the sheet 1.75 under the ground stays
     single = free_space_trim(v, f, points, sensor, normals)[4]
     assert single.behind > 0
+
+
+def _slow_free_counts(cells, lo, hi, sensors, points, normals, planes):
+    """The reference of ``free_counts``: each ray sampled from where it enters the box lo .. hi (or
+    from its sensor in it) to ALONG before its hit, one sample at a time, every sample's cell looked up."""
+    from npsr.scenes.freespace import ACROSS, ALONG, LONGEST, STEP
+    index = {tuple(c): i for i, c in enumerate(cells)}
+    free, crossed = np.zeros(len(cells), bool), np.zeros(len(cells), np.int64)
+    origin = np.broadcast_to(sensors, points.shape)
+    ray = points - origin
+    length = np.linalg.norm(ray, axis=1)
+    d = ray / length[:, None]
+    strict = length - np.clip(ACROSS / np.maximum(np.abs((d * normals).sum(axis=1)), 1e-6), ALONG, LONGEST)
+    for o, di, end, limit in zip(origin, d, length - ALONG, strict):
+        with np.errstate(divide="ignore"):
+            a, b = (lo - o) / di, (hi - o) / di
+        start = max(np.minimum(a, b).max(), 0.0)
+        if min(np.maximum(a, b).min(), end) <= start:                    # it misses the box
+            continue
+        t = np.minimum(start + (np.arange(int(np.ceil((end - start) / STEP))) + 0.5) * STEP, end)
+        x = o + t[:, None] * di
+        ok = t <= limit
+        seen = set()
+        for k, c in enumerate(np.rint(x).astype(np.int64)):
+            i = index.get(tuple(c), -1)
+            if i < 0:
+                continue
+            free[i] = True
+            if not ok[k]:
+                continue
+            pl = planes[i]
+            if np.isnan(pl[0]):
+                seen.add(i)                                               # no plane: any strict visit
+                continue
+            height = lambda y: np.einsum("ij,ij->i", y[None], pl[None, :3])[0] + pl[3]
+            if any(0 <= j < len(t) and ok[j] and (height(x[j]) > 0) != (height(x[k]) > 0) for j in (k - 1, k + 1)):
+                seen.add(i)
+        crossed[list(seen)] += 1
+    return free, crossed
+
+
+@pytest.mark.parametrize("dense", [True, False])
+@pytest.mark.parametrize("where", ["one", "several", "outside"])
+def test_free_counts_match_a_slow_walk_of_every_sample(dense, where, monkeypatch):
+    """The walk clipped to the cells' box, rays of similar lengths together, and only the samples in
+    the cells and their neighbours read past the lookup: the same cells free and the same crossings as
+    every sample of every ray looked up one by one; a table of the box or a search of its keys."""
+    import npsr.scenes.freespace as fs
+    if not dense:
+        monkeypatch.setattr(fs, "DENSE_CELLS", 0)
+        monkeypatch.setattr(fs, "DENSE_PER_CELL", 0)
+    rng = np.random.default_rng(3)
+    ground = np.c_[rng.uniform(-14, 14, (300, 2)), rng.normal(0.0, 0.2, 300)]
+    wall = np.c_[np.full(100, 12.0) + rng.normal(0, 0.2, 100), rng.uniform(-10, 10, 100), rng.uniform(0, 6, 100)]
+    points = np.r_[ground, wall]
+    normals = np.r_[np.tile([0.0, 0.0, 1.0], (300, 1)), np.tile([-1.0, 0.0, 0.0], (100, 1))] + rng.normal(0, 0.1, (400, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    sensor = np.array([0.3, 0.2, 5.1])
+    sensors = {"one": sensor, "several": np.where((np.arange(400) % 2)[:, None] == 0, sensor, [-3.1, 4.2, 3.3]),
+               "outside": np.array([-40.0, 3.0, 9.0])}[where]
+    cells = np.unique(np.rint(rng.uniform([-12, -12, -1], [12, 12, 6], (6000, 3))).astype(np.int64), axis=0)
+    normal = rng.normal(size=(len(cells), 3))
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    planes = np.c_[normal, -np.einsum("ij,ij->i", normal, cells + rng.uniform(-0.3, 0.3, cells.shape))]
+    planes[rng.random(len(cells)) < 0.3] = np.nan
+    index = fs.CellIndex(np.r_[cells, cells[:50]][rng.permutation(len(cells) + 50)])   # any order, repeats allowed
+    assert (index.table is not None) == dense and len(index) == len(cells)
+    i = index.of(cells)
+    assert sorted(i) == list(range(len(cells)))
+    free, crossed = fs.free_counts(index, sensors, points, normals, planes[np.argsort(i)])
+    box = index.lo - 0.5, index.lo + index.span - 0.5                  # the cells' box, 2 cells wider each way
+    want_free, want_crossed = _slow_free_counts(cells, *box, sensors, points, normals, planes)
+    assert want_free.sum() > 300 and (want_crossed > 0).sum() > 100 and want_crossed.max() >= 3
+    assert np.array_equal(free[i], want_free) and np.array_equal(crossed[i], want_crossed)
+    assert (index.of(np.array([[100, 0, 0], [0, 0, 50]])) == -1).all()
+
+
+def test_distances_within_a_radius_are_the_nearest_points_distances():
+    from npsr.common.knn import tree
+    from npsr.scenes.freespace import distance_within
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-30, 30, (2000, 3)) * [1, 1, 0.1]
+    queries = rng.uniform(-40, 40, (5000, 3)) * [1, 1, 0.3]
+    exact = knn(points, queries)[0]
+    for radius in (0.5, 3.0, 8.0, np.inf):
+        d = distance_within(tree(points), queries, radius)
+        close = exact <= radius
+        assert 0 < close.sum() and np.array_equal(d[close], exact[close]) and (d[~close] > radius).all()

@@ -33,16 +33,23 @@ at ``near + 1`` voxels, and at least half the share of its faces' probes that fo
 (surface that only the free space bounds is at most 0.5 sure).
 
 Units: everything in voxels of the scene grid (``sliding.reconstruct_scene``'s vertex units); a
-cell is the voxel whose centre is nearest (``round``). The rays are walked in steps of
-``STEP`` voxels, ``CHUNK`` samples at a time, and counted only in the cells the mesh needs, so
-memory is bounded by the mesh and a chunk, not by the scene's volume. Constants chosen on
-held-back 32-beam street frames (docs/scenes.md); the reasons in docs/design.md, "Free space".
+cell is the voxel whose centre is nearest (``round``). Faces farther than ``reach`` from every
+point go before any ray is walked (``distance_within``: blocks of ``BLOCK`` voxels pass most of
+them over without a tree query); the rays are walked only in the box of the cells the others need
+(``CellIndex``: their cells and probes), in steps of ``STEP`` voxels from where they enter it,
+``CHUNK`` samples at a time, and each sample's cell is found in a table of that box (a search of
+the cells' keys where the box exceeds ``DENSE_CELLS`` cells and ``DENSE_PER_CELL`` a cell); only
+the samples in those cells and their neighbours along the ray are read further. So memory is
+bounded by the mesh and a chunk, not by the scene's volume. One sensor position and one per point
+(several positions) take the same path. Constants chosen on held-back 32-beam street frames
+(docs/scenes.md); the reasons in docs/design.md, "Free space".
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import maximum_filter
 
 from npsr.common.knn import knn, tree
 from npsr.errors import NpsrError
@@ -64,7 +71,10 @@ REACH = 8.0        # voxels: no face farther than this from every point stays
 # stay unless carved, none farther does, and nothing is dropped as behind the hits (docs/design.md)
 NEAR_SEVERAL = 3.0
 REACH_SEVERAL = 3.0
-CHUNK = 1 << 21    # ray samples walked at once
+CHUNK = 1 << 20    # ray samples walked at once
+BLOCK = 4          # voxels: the blocks by which faces far from every point are passed over
+DENSE_CELLS = 1 << 23  # a box of at most this many cells ...
+DENSE_PER_CELL = 16    # ... or this many a wanted cell finds its cells in a table (int32), else by a search
 CONFLICT_SAMPLE = 4096  # rays that test whether the sensors saw the points ...
 MAX_CONFLICT = 0.2      # ... of which at most this share may pass through other points; else:
 FALLBACK_TRIM = 3.0     # voxels: the distance trim of a mesh whose sensors do not fit
@@ -72,9 +82,10 @@ FALLBACK_TRIM = 3.0     # voxels: the distance trim of a mesh whose sensors do n
 
 @dataclass(frozen=True)
 class FreeSpace:
-    """What ``free_space_trim`` did: faces carved by the rays, dropped as unbounded (or, where the
-    sensors do not fit, as farther than ``FALLBACK_TRIM``), dropped as behind the hits, kept; the
-    rays, and their ``sensor_conflict``."""
+    """What ``free_space_trim`` did: faces carved by the rays (of those within ``reach`` of the
+    points), dropped as unbounded (farther than ``reach`` too; or, where the sensors do not fit, as
+    farther than ``FALLBACK_TRIM``), dropped as behind the hits, kept; the rays, and their
+    ``sensor_conflict``."""
 
     carved: int
     unbounded: int
@@ -122,104 +133,172 @@ def _distinct(keys: np.ndarray) -> np.ndarray:
 
 def _lookup(wanted: np.ndarray, key: np.ndarray) -> np.ndarray:
     """(M,) index of each key in the sorted ``wanted`` keys, -1 where it is not there."""
+    if not len(wanted):
+        return np.full(key.shape, -1, np.int64)
     i = np.searchsorted(wanted, key)
     i = np.minimum(i, len(wanted) - 1)
     return np.where((key >= 0) & (wanted[i] == key), i, -1)
 
 
-def _walk(lo: np.ndarray, span: np.ndarray, sensors: np.ndarray, points: np.ndarray, normals: np.ndarray | None):
-    """The free samples of the rays from the (N, 3) or (3,) ``sensors`` to the (N, 3) ``points``, up to
-    ``ALONG`` voxels before the hit, inside the box of the cells ``lo`` .. ``lo + span``, ``STEP`` voxels
-    apart, in chunks of about ``CHUNK``: (ray index (M,), sample (M, 3), cell key (M,), -1 outside the
-    box, strict (M,): the sample is also farther than ``ACROSS`` from the hit's tangent plane, by the
-    (N, 3) unit ``normals``; None: every sample), a ray's samples in order."""
-    o = np.broadcast_to(np.asarray(sensors, dtype=np.float64), points.shape)
-    ray = points - o
-    length = np.linalg.norm(ray, axis=1)
-    d = ray / np.maximum(length, 1e-12)[:, None]
-    strict = length - ALONG
-    if normals is not None:
-        cos = np.abs((d * normals).sum(axis=1))
-        strict = length - np.clip(ACROSS / np.maximum(cos, 1e-6), ALONG, LONGEST)
-    # clip each ray to the box of the cells (cells are centred on integers: their box is +-0.5)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d
-        t1, t2 = (lo - 0.5 - o) * inv, (lo + span - 0.5 - o) * inv
-    t1, t2 = np.nan_to_num(t1, nan=-np.inf), np.nan_to_num(t2, nan=np.inf)
-    enter = np.maximum(np.minimum(t1, t2).max(axis=1), 0.0)
-    leave = np.minimum(np.maximum(t1, t2).min(axis=1), length - ALONG)
-    steps = np.zeros(len(points), np.int64)
-    inside = leave > enter
-    steps[inside] = np.ceil((leave[inside] - enter[inside]) / STEP)
-    rays = np.flatnonzero(steps)
-    total = np.cumsum(steps[rays])
-    first = 0
-    while first < len(rays):
-        # a chunk of whole rays holding about CHUNK samples (one ray may hold more)
-        last = max(first + 1, int(np.searchsorted(total, (total[first - 1] if first else 0) + CHUNK, side="right")))
-        r = rays[first:last]
-        m = steps[r]
-        owner = np.repeat(r, m)
-        j = np.arange(int(m.sum())) - np.repeat(np.cumsum(m) - m, m)
-        t = np.minimum(enter[owner] + (j + 0.5) * STEP, leave[owner])
-        x = o[owner] + t[:, None] * d[owner]
-        yield owner, x, _keys(np.rint(x).astype(np.int64), lo, span), t <= strict[owner]
-        first = last
+class CellIndex:
+    """A set of cells of the voxel grid, each found by its index: built from (M, 3) integer cells
+    (repeats allowed), ``len`` the distinct ones, numbered in (x, y, z) order.
+
+    Its box (``lo``, ``span``) holds the cells and 2 more each way, so that a ray's samples next to a
+    wanted cell (half a voxel apart along it) lie in the box; the rays are walked only there. Cells
+    are found in a table of the box grown by one cell (a ray's samples, clipped to the box, round
+    into it) when it has at most ``DENSE_CELLS`` cells or ``DENSE_PER_CELL`` a wanted cell, else by a binary search
+    of the sorted keys, so that memory stays bounded by the mesh."""
+
+    def __init__(self, cells: np.ndarray):
+        cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
+        if len(cells):
+            self.lo = cells.min(axis=0) - 2
+            self.span = cells.max(axis=0) - self.lo + 3
+        else:
+            self.lo, self.span = np.zeros(3, np.int64), np.full(3, 5, np.int64)
+        self.keys = _distinct(_keys(cells, self.lo - 1, self.span + 2))    # in the grown box
+        size = int(np.prod(self.span + 2))
+        self.table = None
+        if size <= max(DENSE_CELLS, DENSE_PER_CELL * len(self.keys)):
+            self.table = np.full(size, -1, np.int32 if len(self.keys) < 2 ** 31 else np.int64)
+            self.table[self.keys] = np.arange(len(self.keys))
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def _find(self, key: np.ndarray) -> np.ndarray:
+        if self.table is None:
+            return _lookup(self.keys, key)
+        return np.where(key >= 0, self.table[np.maximum(key, 0)], -1)
+
+    def of(self, cells: np.ndarray) -> np.ndarray:
+        """(M,) the index of each of the (M, 3) integer cells, -1 for a cell not in the set."""
+        return self._find(_keys(np.asarray(cells, dtype=np.int64), self.lo - 1, self.span + 2))
+
+    def of_samples(self, rays: "_Rays", r: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(G, m) the index of the cell of each sample of the rays ``r`` (G,) at the (G, m) distances
+        ``t`` along them (inside the box), -1 for a cell not in the set."""
+        grown = self.span + 2
+        buf = np.empty_like(t)
+        key = None
+        for a in range(3):
+            np.multiply(t, rays.d[r, a][:, None], out=buf)
+            buf += rays.o[a] if rays.o is not None else rays.origin[r, a][:, None]
+            np.rint(buf, out=buf)
+            buf -= self.lo[a] - 1
+            c = buf.astype(np.int64)
+            if key is None:
+                key = c
+            else:
+                key *= grown[a]
+                key += c
+        return self.table[key] if self.table is not None else _lookup(self.keys, key)
 
 
-def free_counts(wanted: np.ndarray, lo: np.ndarray, span: np.ndarray, sensors: np.ndarray, points: np.ndarray,
-                normals: np.ndarray | None, planes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """How many rays cross each of the ``wanted`` cells (sorted keys of ``_keys`` in the box ``lo`` ..
-    ``lo + span``) while free (module docstring), from the (N, 3) or (3,) ``sensors`` to the (N, 3)
-    ``points`` with (N, 3) unit ``normals`` (None: only the ``ALONG`` margin); voxel units.
+class _Rays:
+    """The rays from the (N, 3) or (3,) ``sensors`` to the (N, 3) ``points``, voxel units, sampled
+    ``STEP`` voxels apart (``walk``) up to ``ALONG`` voxels before the hit (the last sample there);
+    ``strict``: (N,) how far along each ray a sample is also
+    farther than ``ACROSS`` from the hit's tangent plane, by the (N, 3) unit ``normals`` (None: every
+    sample)."""
+
+    def __init__(self, sensors: np.ndarray, points: np.ndarray, normals: np.ndarray | None):
+        s = np.asarray(sensors, dtype=np.float64)
+        self.o = s if s.ndim == 1 else None           # one position: no (N, 3) copy of it
+        self.origin = np.broadcast_to(s, points.shape)
+        ray = points - s
+        self.length = np.linalg.norm(ray, axis=1)
+        self.d = ray / np.maximum(self.length, 1e-12)[:, None]
+        self.strict = self.length - ALONG
+        if normals is not None:
+            cos = np.abs((self.d * normals).sum(axis=1))
+            self.strict = self.length - np.clip(ACROSS / np.maximum(cos, 1e-6), ALONG, LONGEST)
+
+    def at(self, r: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(M, 3) the samples at distances (M,) ``t`` along the rays (M,) ``r``."""
+        return (self.o if self.o is not None else self.origin[r]) + t[:, None] * self.d[r]
+
+    def walk(self, lo: np.ndarray, span: np.ndarray):
+        """The samples inside the box of the cells ``lo`` .. ``lo + span`` (cells are centred on
+        integers: the box is +-0.5 wider), sample j at (j + 1/2) ``STEP`` past where the ray enters
+        the box (or its sensor, inside it), rays of similar lengths together, about ``CHUNK`` samples
+        at a time: (rays (G,), (G,) their samples in the box, (G, m) the samples' distances along
+        them, in order, padded past a ray's last sample by its last one)."""
+        o, d = self.origin, self.d
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / d
+            t1, t2 = (lo - 0.5 - o) * inv, (lo + span - 0.5 - o) * inv
+        t1, t2 = np.nan_to_num(t1, nan=-np.inf), np.nan_to_num(t2, nan=np.inf)
+        enter = np.maximum(np.minimum(t1, t2).max(axis=1), 0.0)
+        leave = np.minimum(np.maximum(t1, t2).min(axis=1), self.length - ALONG)
+        inside = leave > enter
+        steps = np.zeros(len(d), np.int64)
+        steps[inside] = np.ceil((leave[inside] - enter[inside]) / STEP)
+        order = np.flatnonzero(steps)
+        order = order[np.argsort(steps[order], kind="stable")]
+        sorted_steps = steps[order]
+        start = 0
+        while start < len(order):
+            # rays of up to 1.25 times the fewest samples share one (G, m) grid
+            end = int(np.searchsorted(sorted_steps, sorted_steps[start] * 1.25 + 1, side="right"))
+            end = min(end, start + max(1, CHUNK // int(sorted_steps[end - 1])))
+            r = order[start:end]
+            m = int(sorted_steps[end - 1])
+            t = enter[r][:, None] + (np.arange(m) + 0.5) * STEP
+            yield r, steps[r], np.minimum(t, leave[r][:, None], out=t)
+            start = end
+
+
+def free_counts(cells: CellIndex, sensors: np.ndarray, points: np.ndarray, normals: np.ndarray | None,
+                planes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Which of the ``cells`` rays cross while free (module docstring), and how many cross their
+    planes, from the (N, 3) or (3,) ``sensors`` to the (N, 3) ``points`` with (N, 3) unit ``normals``
+    (None: only the ``ALONG`` margin); voxel units.
 
     ``planes``: (K, 4) the plane of each cell's faces (unit outward normal, offset: n . x + offset is
-    the height above it), NaN where a cell has none. Returns (K,) rays that cross each cell up to
-    ``ALONG`` before their hit (free space next to a surface), and (K,) rays that cross the cell's
-    plane there in their strict part (``_walk``: the surface is crossed, not grazed; every visit
-    where the cell has no plane)."""
-    count = np.zeros(len(wanted), np.int64)
-    behind = np.zeros(len(wanted), np.int64)
-    if not len(wanted) or not len(points):
-        return count, behind
-    for owner, x, key, strict in _walk(lo, span, sensors, points, normals):
-        idx = _lookup(wanted, key)
-        # a ray counts once a cell: a run of its samples in one cell is one crossing
-        start = np.ones(len(idx), bool)
-        start[1:] = (idx[1:] != idx[:-1]) | (owner[1:] != owner[:-1])
-        runs = np.flatnonzero(start)
-        cell = idx[runs]
-        count += np.bincount(cell[cell >= 0], minlength=len(wanted))
-        if planes is not None:
-            behind += _crossings(planes, idx, owner, x, strict, len(wanted))
-    return count, behind
-
-
-def _crossings(planes: np.ndarray, idx: np.ndarray, owner: np.ndarray, x: np.ndarray, strict: np.ndarray,
-               cells: int) -> np.ndarray:
-    """(cells,) how many rays cross each cell's plane between two consecutive strict samples of theirs,
-    one of them in the cell (``idx`` (M,) the samples' cells, -1 for none; ``owner`` (M,) their rays;
-    ``x`` (M, 3) the samples; ``strict`` (M,) from ``_walk``); a cell without a plane counts every ray
-    with a strict sample in it."""
-    pair = np.flatnonzero((owner[1:] == owner[:-1]) & strict[1:] & strict[:-1])   # samples k, k + 1 of a ray
+    the height above it), NaN where a cell has none. Returns (K,) bool: some ray's sample lies in the
+    cell up to ``ALONG`` before its hit (free space next to a surface), and (K,) the rays that cross
+    the cell's plane between two consecutive samples in their strict part (``_Rays``), one of them in
+    the cell (the surface is crossed, not grazed); a cell without a plane counts every ray with a
+    strict sample in it. Past the lookup of every sample's cell, only the samples in the cells and
+    their neighbours along the ray are looked at."""
+    k = len(cells)
+    free = np.zeros(k, bool)
+    crossed = np.zeros(k, np.int64)
+    if not k or not len(points):
+        return free, crossed
+    rays = _Rays(sensors, points, normals)
     found = []
-    for cell in (idx[pair], idx[pair + 1]):
-        ok = cell >= 0
-        k, c = pair[ok], cell[ok]
+    for r, steps, t in rays.walk(cells.lo, cells.span):
+        m = t.shape[1]
+        idx = cells.of_samples(rays, r, t)
+        idx[np.arange(m) >= steps[:, None]] = -1     # the padding
+        h = np.flatnonzero(idx.ravel() >= 0)         # the samples in the cells
+        c = idx.ravel()[h].astype(np.int64)
+        free[c] = True
+        if planes is None or not len(h):
+            continue
+        row, col = np.divmod(h, m)
+        ray = r[row]
+        limit = rays.strict[ray]
+        tf = t.ravel()
+        here_t, back_t, ahead_t = tf[h], tf[np.maximum(h - 1, 0)], tf[np.minimum(h + 1, len(tf) - 1)]
+        strict = here_t <= limit
+        # a sample pairs with its neighbour on the ray when both are strict
+        with_back = strict & (col > 0) & (back_t <= limit)
+        with_ahead = strict & (col + 1 < steps[row]) & (ahead_t <= limit)
         pl = planes[c]
-        h0 = np.einsum("ij,ij->i", x[k], pl[:, :3]) + pl[:, 3]
-        h1 = np.einsum("ij,ij->i", x[k + 1], pl[:, :3]) + pl[:, 3]
-        cross = (h0 > 0) != (h1 > 0)
-        cross |= np.isnan(h0)                                            # no plane: any visit
-        found.append(owner[k[cross]].astype(np.int64) * cells + c[cross])
-    lone = np.ones(len(idx), bool)                                       # a ray's only sample in a plane-less cell
-    lone[pair] = False
-    lone[pair + 1] = False
-    lone &= (idx >= 0) & strict
-    lone[lone] = np.isnan(planes[idx[lone], 0])
-    found.append(owner[lone].astype(np.int64) * cells + idx[lone])
-    key = _distinct(np.concatenate(found))
-    return np.bincount(key % cells, minlength=cells)
+        height = [np.einsum("ij,ij->i", rays.at(ray, x), pl[:, :3]) + pl[:, 3] for x in (back_t, here_t, ahead_t)]
+        level = np.isnan(height[1])                 # no plane: any strict visit
+        cross = with_back & (((height[0] > 0) != (height[1] > 0)) | level)
+        cross |= with_ahead & (((height[1] > 0) != (height[2] > 0)) | level)
+        cross |= strict & ~with_back & ~with_ahead & level
+        found.append(ray[cross].astype(np.int64) * k + c[cross])
+    if found:
+        key = _distinct(np.concatenate(found))       # a ray counts once a cell
+        crossed = np.bincount(key % k, minlength=k)
+    return free, crossed
 
 
 def sensor_conflict(points: np.ndarray, sensors: np.ndarray, normals: np.ndarray | None, sample: int = CONFLICT_SAMPLE) -> float:
@@ -230,17 +309,15 @@ def sensor_conflict(points: np.ndarray, sensors: np.ndarray, normals: np.ndarray
     pts = np.asarray(points, dtype=np.float64)
     if not len(pts):
         return 0.0
-    cells = np.rint(pts).astype(np.int64)
-    lo = cells.min(axis=0)
-    span = cells.max(axis=0) - lo + 1
-    occupied = _distinct(_keys(cells, lo, span))
+    occupied = CellIndex(np.rint(pts).astype(np.int64))
     take = np.arange(0, len(pts), max(1, len(pts) // sample))
     s = np.asarray(sensors, dtype=np.float64)
     s = s[take] if s.shape == pts.shape else s
+    rays = _Rays(s, pts[take], None if normals is None else np.asarray(normals)[take])
     crossed = np.zeros(len(take), bool)
-    for owner, _, key, strict in _walk(lo, span, s, pts[take], None if normals is None else np.asarray(normals)[take]):
-        hit = (_lookup(occupied, key) >= 0) & strict
-        crossed[owner[hit]] = True
+    for r, steps, t in rays.walk(occupied.lo, occupied.span):
+        hit = (occupied.of_samples(rays, r, t) >= 0) & (t <= rays.strict[r][:, None])
+        crossed[r[hit.any(axis=1)]] = True
     return float(crossed.mean())
 
 
@@ -257,6 +334,32 @@ def cell_planes(cell: np.ndarray, cells: int, centres: np.ndarray, normals: np.n
     unit = n[ok] / length[ok, None]
     out[ok, :3] = unit
     out[ok, 3] = -np.einsum("ij,ij->i", unit, c[ok] / k[ok, None])
+    return out
+
+
+def distance_within(support, queries: np.ndarray, radius: float) -> np.ndarray:
+    """(Q,) the distance from each of the (Q, 3) queries to the nearest point of the ``support`` tree
+    where it is at most ``radius``, larger (inf or up to ``radius`` + 1) elsewhere. Only the queries in
+    the blocks of ``BLOCK`` voxels within ceil(radius / ``BLOCK``) blocks of a point's block are
+    measured: no other lies that near (a grid of the blocks; all are measured where it would exceed
+    ``DENSE_CELLS``)."""
+    out = np.full(len(queries), np.inf)
+    pts = support.data
+    if not len(queries) or not len(pts):
+        return out
+    if not np.isfinite(radius):
+        return knn(support, queries)[0]
+    grow = int(np.ceil(radius / BLOCK))
+    pb, qb = np.floor(pts / BLOCK).astype(np.int64), np.floor(queries / BLOCK).astype(np.int64)
+    lo = np.minimum(pb.min(axis=0), qb.min(axis=0)) - grow
+    size = np.maximum(pb.max(axis=0), qb.max(axis=0)) + grow - lo + 1
+    if int(np.prod(size)) > DENSE_CELLS:
+        return knn(support, queries, max_distance=radius + 1.0)[0]
+    grid = np.zeros(size, bool)
+    grid[tuple((pb - lo).T)] = True
+    grid = maximum_filter(grid, size=2 * grow + 1, mode="constant")
+    near = np.flatnonzero(grid[tuple((qb - lo).T)])
+    out[near] = knn(support, queries[near], max_distance=radius + 1.0)[0]
     return out
 
 
@@ -296,42 +399,42 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
         v2, f2, kept = compact(v, f[keep])
         conf = np.clip(1.0 - (knn(support, v2)[0] - 1.0) / FALLBACK_TRIM, 0.0, 1.0).astype(np.float32)
         return v2, f2, kept, conf, FreeSpace(0, int((~keep).sum()), 0, int(keep.sum()), int(len(pts)), conflict)
-    tri = v[f]
-    centre = tri.mean(axis=1)
+    centre = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
+    # faces farther than reach from every point go whatever the rays say: only the others are tested
+    dist = distance_within(support, centre, reach)
+    sel = np.flatnonzero(dist <= reach)
+    tri, centre, dist = v[f[sel]], centre[sel], dist[sel]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
-    dist, nearest = knn(support, centre, k=min(BEHIND_K, support.n))
-    dist, nearest = dist.reshape(len(f), -1), nearest.reshape(len(f), -1)
-    behind = np.zeros(len(f), bool)
-    if normals is not None and behind_hits:   # in the band behind the hits: behind every one of the nearest points' planes
+    behind = np.zeros(len(sel), bool)
+    close = np.flatnonzero(dist <= near)
+    if normals is not None and behind_hits and len(close):   # in the band behind the hits: behind every one of the nearest points' planes
+        nearest = knn(support, centre[close], k=min(BEHIND_K, support.n))[1].reshape(len(close), -1)
         nb = np.minimum(nearest, len(pts) - 1)
-        height = np.einsum("fkj,fkj->fk", centre[:, None, :] - pts[nb], np.asarray(normals)[nb])
-        behind = (height < -BACK).all(axis=1) & (dist[:, 0] <= near)
-    dist = dist[:, 0]
+        height = np.einsum("fkj,fkj->fk", centre[close, None, :] - pts[nb], np.asarray(normals)[nb])
+        behind[close] = (height < -BACK).all(axis=1)
     far = dist > near
     own = np.rint(centre).astype(np.int64)
     probe = np.rint(centre[far, None, :] + np.asarray(PROBES)[None, :, None] * fn[far, None, :]).astype(np.int64)
     every = np.concatenate([own, probe.reshape(-1, 3)])
-    # the box of the cells, 2 cells wider each way: a ray is sampled on both sides of a face at its edge
-    lo = (every.min(axis=0) if len(every) else np.zeros(3, np.int64)) - 2
-    span = (every.max(axis=0) - lo + 3) if len(every) else np.full(3, 5, np.int64)
-    wanted = _distinct(_keys(every, lo, span))
-    own_i = _lookup(wanted, _keys(own, lo, span))
-    planes = cell_planes(own_i, len(wanted), centre, fn)
-    free, crossed = free_counts(wanted, lo, span, sensors, pts, normals, planes)
-    hit_idx = _lookup(wanted, _keys(np.rint(pts).astype(np.int64), lo, span))
-    hits = np.bincount(hit_idx[hit_idx >= 0], minlength=len(wanted))
+    cells = CellIndex(every)
+    own_i = cells.of(own)
+    planes = cell_planes(own_i, len(cells), centre, fn)
+    free, crossed = free_counts(cells, sensors, pts, normals, planes)
+    hit_idx = cells.of(np.rint(pts).astype(np.int64))
+    hits = np.bincount(hit_idx[hit_idx >= 0], minlength=len(cells))
     carved = (crossed[own_i] >= MIN_FREE) & (crossed[own_i] >= HIT_RATIO * hits[own_i])
-    bounded_share = np.zeros(len(f))
+    bounded_share = np.zeros(len(sel))
     if far.any():
-        probe_free = free[_lookup(wanted, _keys(probe.reshape(-1, 3), lo, span))].reshape(probe.shape[:2]) > 0
+        probe_free = free[cells.of(probe.reshape(-1, 3))].reshape(probe.shape[:2])
         bounded_share[far] = probe_free.mean(axis=1)
-    unbounded = far & ((bounded_share == 0) | (dist > reach))
+    unbounded = far & (bounded_share == 0)
     keep = ~carved & ~unbounded & ~behind
+    kept_faces = f[sel[keep]]
     bounded = np.zeros(len(v))
-    np.maximum.at(bounded, f[keep].ravel(), np.repeat(bounded_share[keep], 3))
-    v2, f2, kept = compact(v, f[keep])
-    vert_conf = np.maximum(np.clip(1.0 - (knn(support, v2)[0] - 1.0) / near, 0.0, 1.0), 0.5 * bounded[kept])
-    summary = FreeSpace(int(carved.sum()), int((unbounded & ~carved).sum()), int((behind & ~carved).sum()), int(keep.sum()),
-                        int(len(pts)), conflict)
+    np.maximum.at(bounded, kept_faces.ravel(), np.repeat(bounded_share[keep], 3))
+    v2, f2, kept = compact(v, kept_faces)
+    vert_conf = np.maximum(np.clip(1.0 - (knn(support, v2, max_distance=near + 1.0)[0] - 1.0) / near, 0.0, 1.0), 0.5 * bounded[kept])
+    summary = FreeSpace(int(carved.sum()), len(f) - len(sel) + int((unbounded & ~carved).sum()), int((behind & ~carved).sum()),
+                        int(keep.sum()), int(len(pts)), conflict)
     return v2, f2, kept, vert_conf.astype(np.float32), summary
