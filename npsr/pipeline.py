@@ -189,6 +189,16 @@ def _method(o: dict):
     return method
 
 
+def _checked(points, normals) -> tuple:
+    """The cloud as ``checks.check_cloud`` gives it to the reconstruction (float64, unit normals), or as it
+    is where that refuses it (the reconstruction then says why)."""
+    from npsr.common.checks import check_cloud
+    try:
+        return check_cloud(points, normals)
+    except NpsrError:
+        return points, normals
+
+
 def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None):
     """Estimate normals if asked, reconstruct (one grid or windows), carry colours:
     (mesh, the points used, seconds of the reconstruction, a description of the grid)."""
@@ -212,8 +222,10 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         points, normals = file_normals(cloud, o["viewpoint"], o["k"], scene=voxel_size is not None, orient=o["orient"],
                                        estimator=o["estimator"], neighbours=shared)
     if voxel_size is not None and o["method"] == "npsr" and o["model"] is None and not o["weights"]:
+        from npsr.common.threads import limited_threads
         from npsr.meshing.closed import closed_object, object_grid
-        why = closed_object(points, normals)  # the default scene model is not made for a closed object
+        with limited_threads(o["threads"]):   # the default scene model is not made for a closed object
+            why = closed_object(*_checked(points, normals))   # as the scene will ask it: answered once
         if why is not None:
             o = dict(o, model="object")
             method = _method(o)

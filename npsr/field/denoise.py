@@ -66,19 +66,24 @@ def denoise(points: torch.Tensor, normals: torch.Tensor, iterations: int = DENOI
 
 def _normal_terms(normals: torch.Tensor, idx: torch.Tensor, rows: slice, sharpness: float):
     """What a pass needs of the (unchanging) normals for the points ``rows`` with (M, k) neighbours
-    ``idx``: (the (M, k) int64 indices, (M, k, 3) ``n_i + n_j``, (M, k) normal weights)."""
+    ``idx``: (the (M, k) int64 indices, (3, M, k) ``n_i + n_j`` by component, (M, k) normal weights).
+
+    Component planes, not (M, k, 3) rows: torch's sums over a last axis of 3 are several times
+    slower than three contiguous products, which add in the same order (the same bits)."""
     idx = idx.long()
-    nj = normals[idx]                                                    # (M, k, 3)
-    ni = normals[rows, None]
-    return idx, ni + nj, (ni * nj).sum(-1).clamp_min(0) ** sharpness
+    nc = normals.T.contiguous()                                          # (3, N)
+    nj, ni = nc[:, idx], nc[:, rows, None]                               # (3, M, k), (3, M, 1)
+    dot = ni[0] * nj[0] + ni[1] * nj[1] + ni[2] * nj[2]
+    return idx, ni + nj, dot.clamp_min(0) ** sharpness
 
 
 def _move(p: torch.Tensor, rows: slice, idx: torch.Tensor, nsum: torch.Tensor, wn: torch.Tensor) -> torch.Tensor:
     """(M,) moves along the normals of the points ``rows``, given their ``_normal_terms``."""
-    diff = p[idx] - p[rows, None]                                        # (M, k, 3)
-    d2 = (diff * diff).sum(-1)                                           # (M, k)
+    pc = p.T                                                             # (3, N)
+    diff = pc[:, idx] - pc[:, rows, None]                                # (3, M, k)
+    d2 = diff[0] * diff[0] + diff[1] * diff[1] + diff[2] * diff[2]       # (M, k)
     h = d2.detach()[:, 1:].sqrt().mean(1, keepdim=True).clamp_min(1e-12)
-    offset = (diff * nsum).sum(-1) / 2
+    offset = (diff[0] * nsum[0] + diff[1] * nsum[1] + diff[2] * nsum[2]) / 2
     return _weighted_median(offset, torch.exp(-0.5 * d2 / h ** 2) * wn)
 
 

@@ -34,13 +34,35 @@ def closed_object(points: np.ndarray, normals: np.ndarray) -> str | None:
     """Why the oriented cloud of (N, 3) ``points`` and (N, 3) unit ``normals`` (any units) is a closed
     object, as a phrase for a message; None when it is not one (an open scan, a room seen from inside).
     Costs a DPSR solve at ``CHECK_RESOLUTION``^3 on at most about ``CHECK_POINTS`` points, and a
-    coarse mesh when the border reads outside."""
+    coarse mesh when the border reads outside; asked again of the same points and normals (to the
+    bit), the answer of the last call is returned without them."""
     p = np.asarray(points, dtype=np.float64)
     n = np.asarray(normals, dtype=np.float64)
     keep = ~far_points(p)  # a stray far away would make the rest one voxel of the coarse grid
     p, n = p[keep], n[keep]
     stride = max(1, len(p) // CHECK_POINTS)
     p, n = p[::stride], n[::stride]
+    key = _digest(p, n)
+    if _LAST.get("key") != key:   # the pipeline's routing and the scene's refusal ask of one cloud: one solve
+        _LAST.update(key=key, why=_closed_object(p, n))
+    return _LAST["why"]
+
+
+_LAST: dict = {}   # the last cloud's digest and answer
+
+
+def _digest(p: np.ndarray, n: np.ndarray) -> bytes:
+    """A digest of the (M, 3) points and normals that the test reads (at most about ``CHECK_POINTS``)."""
+    import hashlib
+    h = hashlib.blake2b(digest_size=16)
+    for a in (p, n):
+        h.update(str(a.shape).encode())
+        h.update(np.ascontiguousarray(a).data)
+    return h.digest()
+
+
+def _closed_object(p: np.ndarray, n: np.ndarray) -> str | None:
+    """``closed_object`` of the strided, stray-free (M, 3) float64 points and normals."""
     r = CHECK_RESOLUTION
     pb = UnitBox.fit(p).forward(p)
     with torch.inference_mode():

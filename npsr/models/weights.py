@@ -10,6 +10,7 @@ import json
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
@@ -103,9 +104,13 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         tensors = load_file(str(path))
     except (SafetensorError, OSError, ValueError) as e:
         raise NpsrError(f"cannot read weights file {path}: not a valid safetensors file ({e})") from None
+    # float32 once, and checked, in numpy: torch's threaded element-wise kernels cost ~100x more on these few MB
+    tensors = {k: torch.from_numpy(t.numpy().astype(np.float32, copy=False)) if t.dtype != torch.bfloat16 else t.float()
+               for k, t in tensors.items()}
     for k, t in tensors.items():
-        if not torch.isfinite(t.float()).all():
+        if not np.isfinite(t.numpy()).all():
             raise NpsrError(f"weights file {path}: tensor {k} has non-finite values")
-    model = FNO3d(cfg)
-    model.load_state_dict({k: t.float() for k, t in tensors.items()})
+    with torch.device("meta"):   # no random initial weights to make and overwrite: the file's tensors become the parameters
+        model = FNO3d(cfg)
+    model.load_state_dict(tensors, assign=True)
     return model.to(device).eval()

@@ -52,6 +52,7 @@ REACH = 2  # voxels
 TRIM_MARGIN = 2  # voxels
 WINDOW_BATCH = 4  # windows at most through the network at once (one pass of the model over a batch)
 IN_MEMORY_SHARE = 0.125  # the share of the memory budget that the windows' fields may take in memory
+SKIP_MARGIN = 1e-6  # a block whose windows' fields all lie this far (relative) under the level is not blended: no surface
 def _save_window(path: Path, field: np.ndarray, count: int) -> None:
     """One window's field into the temporary folder; a full disk is an NpsrError.
 
@@ -263,12 +264,12 @@ def _reconstruct_scene(method, points, normals, voxel_size, window, overlap, sig
         # One global field: blended in meshed blocks, "outside" in every other block. Meshing the
         # meshed blocks and their neighbours with it tiles space, so the mesh is closed everywhere.
         low = level - 1.0
+        below = level - SKIP_MARGIN * max(1.0, abs(level))   # under this, a weighted mean of float32 fields is under the level
         todo = sorted({tuple(np.add(b, d)) for b in active for d in itertools.product((-1, 0, 1), repeat=3)})
         verts, faces, count = [], [], 0
         for b in tqdm(todo, desc="meshing", unit="block", disable=not progress):
             start = np.array(b) * stride
-            acc = np.zeros((stride + 1,) * 3, np.float64)
-            wsum = np.zeros_like(acc)
+            parts = []   # (the neighbour's field in this block, where in the block, its three ramps there)
             for nb in sorted(itertools.product(*[(c - 1, c, c + 1) for c in b])):
                 if nb not in windows:
                     continue
@@ -276,14 +277,14 @@ def _reconstruct_scene(method, points, normals, voxel_size, window, overlap, sig
                 axes = [_ramp(u0[a] + np.arange(stride + 1), window, half) for a in range(3)]
                 if not all(ax.any() for ax in axes):
                     continue
-                f = store.get(nb)
                 sl = [slice(max(0, u0[a]), min(window, u0[a] + stride + 1)) for a in range(3)]
                 dst = [slice(s.start - u0[a], s.stop - u0[a]) for a, s in enumerate(sl)]
-                w = axes[0][dst[0], None, None] * axes[1][None, dst[1], None] * axes[2][None, None, dst[2]]
-                acc[tuple(dst)] += w * f[tuple(sl)]
-                wsum[tuple(dst)] += w
-            # where no window reaches (beyond the neighbours' margins) the scene is empty: outside
-            field = np.where(wsum > 0, acc / np.maximum(wsum, 1e-12), low)
+                parts.append((store.get(nb)[tuple(sl)], tuple(dst), [ax[d] for ax, d in zip(axes, dst)]))
+            # the blend is a weighted mean of these fields (the weights > 0 inside a window) and ``low`` elsewhere: where
+            # all of them lie below the level, so does the blend, and the block holds no surface (most blocks, in air)
+            if all(part.max() < below for part, _, _ in parts):
+                continue
+            field = _blend(parts, stride + 1, low)
             # the last sample along an axis belongs to the next block: outside where that block is not meshed
             for corner in itertools.product((0, 1), repeat=3):
                 if tuple(np.add(b, corner)) not in active:
@@ -325,6 +326,19 @@ def _reconstruct_scene(method, points, normals, voxel_size, window, overlap, sig
     if confidence is not None:
         mesh.vertex_attributes["confidence"] = confidence
     return mesh
+
+
+def _blend(parts: list, size: int, low: float) -> np.ndarray:
+    """(size, size, size) float64 blend of a block: each part (a window's float32 field there, the slices of
+    the block it covers, its three ramps there) weighs by the product of its ramps; ``low`` where none reaches."""
+    acc = np.zeros((size,) * 3, np.float64)
+    wsum = np.zeros_like(acc)
+    for part, dst, (wx, wy, wz) in parts:
+        w = wx[:, None, None] * wy[None, :, None] * wz[None, None, :]
+        acc[dst] += w * part
+        wsum[dst] += w
+    # where no window reaches (beyond the neighbours' margins) the scene is empty: outside
+    return np.where(wsum > 0, acc / np.maximum(wsum, 1e-12), low)
 
 
 def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
