@@ -157,8 +157,14 @@ class CellIndex:
             self.span = cells.max(axis=0) - self.lo + 3
         else:
             self.lo, self.span = np.zeros(3, np.int64), np.full(3, 5, np.int64)
-        self.keys = _distinct(_keys(cells, self.lo - 1, self.span + 2))    # in the grown box
+        keys = _keys(cells, self.lo - 1, self.span + 2)                    # in the grown box
         size = int(np.prod(self.span + 2))
+        if size <= DENSE_CELLS:                      # marked in the table: distinct and sorted without a sort
+            mark = np.zeros(size, bool)
+            mark[keys] = True
+            self.keys = np.flatnonzero(mark)
+        else:
+            self.keys = _distinct(keys)
         self.table = None
         if size <= max(DENSE_CELLS, DENSE_PER_CELL * len(self.keys)):
             self.table = np.full(size, -1, np.int32 if len(self.keys) < 2 ** 31 else np.int64)
@@ -180,19 +186,17 @@ class CellIndex:
         """(G, m) the index of the cell of each sample of the rays ``r`` (G,) at the (G, m) distances
         ``t`` along them (inside the box), -1 for a cell not in the set."""
         grown = self.span + 2
-        buf = np.empty_like(t)
-        key = None
+        key, buf = np.empty_like(t), np.empty_like(t)     # whole numbers in float64: exact below 2 ** 53
         for a in range(3):
-            np.multiply(t, rays.d[r, a][:, None], out=buf)
-            buf += rays.o[a] if rays.o is not None else rays.origin[r, a][:, None]
-            np.rint(buf, out=buf)
-            buf -= self.lo[a] - 1
-            c = buf.astype(np.int64)
-            if key is None:
-                key = c
-            else:
+            x = key if a == 0 else buf
+            np.multiply(t, rays.d[r, a][:, None], out=x)
+            x += rays.o[a] if rays.o is not None else rays.origin[r, a][:, None]
+            np.rint(x, out=x)
+            x -= self.lo[a] - 1
+            if a:
                 key *= grown[a]
-                key += c
+                key += x
+        key = key.astype(np.int64)
         return self.table[key] if self.table is not None else _lookup(self.keys, key)
 
 
@@ -214,10 +218,6 @@ class _Rays:
         if normals is not None:
             cos = np.abs((self.d * normals).sum(axis=1))
             self.strict = self.length - np.clip(ACROSS / np.maximum(cos, 1e-6), ALONG, LONGEST)
-
-    def at(self, r: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """(M, 3) the samples at distances (M,) ``t`` along the rays (M,) ``r``."""
-        return (self.o if self.o is not None else self.origin[r]) + t[:, None] * self.d[r]
 
     def walk(self, lo: np.ndarray, span: np.ndarray):
         """The samples inside the box of the cells ``lo`` .. ``lo + span`` (cells are centred on
@@ -288,8 +288,9 @@ def free_counts(cells: CellIndex, sensors: np.ndarray, points: np.ndarray, norma
         # a sample pairs with its neighbour on the ray when both are strict
         with_back = strict & (col > 0) & (back_t <= limit)
         with_ahead = strict & (col + 1 < steps[row]) & (ahead_t <= limit)
-        pl = planes[c]
-        height = [np.einsum("ij,ij->i", rays.at(ray, x), pl[:, :3]) + pl[:, 3] for x in (back_t, here_t, ahead_t)]
+        pl, d = planes[c], rays.d[ray]
+        o = rays.o if rays.o is not None else rays.origin[ray]
+        height = [np.einsum("ij,ij->i", o + x[:, None] * d, pl[:, :3]) + pl[:, 3] for x in (back_t, here_t, ahead_t)]
         level = np.isnan(height[1])                 # no plane: any strict visit
         cross = with_back & (((height[0] > 0) != (height[1] > 0)) | level)
         cross |= with_ahead & (((height[1] > 0) != (height[2] > 0)) | level)
