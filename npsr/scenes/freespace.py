@@ -340,7 +340,7 @@ def cell_planes(cell: np.ndarray, cells: int, centres: np.ndarray, normals: np.n
 
 def distance_within(support, queries: np.ndarray, radius: float) -> np.ndarray:
     """(Q,) the distance from each of the (Q, 3) queries to the nearest point of the ``support`` tree
-    where it is at most ``radius``, larger (inf or up to ``radius`` + 1) elsewhere. Only the queries in
+    where it is at most ``radius``, larger (inf, or a hair over ``radius``) elsewhere. Only the queries in
     the blocks of ``BLOCK`` voxels within ceil(radius / ``BLOCK``) blocks of a point's block are
     measured: no other lies that near (a grid of the blocks; all are measured where it would exceed
     ``DENSE_CELLS``)."""
@@ -350,17 +350,18 @@ def distance_within(support, queries: np.ndarray, radius: float) -> np.ndarray:
         return out
     if not np.isfinite(radius):
         return knn(support, queries)[0]
+    bound = radius * (1.0 + 1e-9) + 1e-9            # a hair over: the tree's bound is strict
     grow = int(np.ceil(radius / BLOCK))
     pb, qb = np.floor(pts / BLOCK).astype(np.int64), np.floor(queries / BLOCK).astype(np.int64)
     lo = np.minimum(pb.min(axis=0), qb.min(axis=0)) - grow
     size = np.maximum(pb.max(axis=0), qb.max(axis=0)) + grow - lo + 1
     if int(np.prod(size)) > DENSE_CELLS:
-        return knn(support, queries, max_distance=radius + 1.0)[0]
+        return knn(support, queries, max_distance=bound)[0]
     grid = np.zeros(size, bool)
     grid[tuple((pb - lo).T)] = True
     grid = maximum_filter(grid, size=2 * grow + 1, mode="constant")
     near = np.flatnonzero(grid[tuple((qb - lo).T)])
-    out[near] = knn(support, queries[near], max_distance=radius + 1.0)[0]
+    out[near] = knn(support, queries[near], max_distance=bound)[0]
     return out
 
 
