@@ -145,10 +145,12 @@ def check_options(o: dict) -> dict:
 
 
 def file_normals(cloud: CloudFile, viewpoint=None, k: int = NORMAL_K, scene: bool = False, orient: str = ORIENT_METHODS[0],
-                 estimator: str = NORMAL_ESTIMATORS[0], neighbours: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                 estimator: str = NORMAL_ESTIMATORS[0], neighbours: np.ndarray | None = None, return_sensors: bool = False):
     """(N, 3) points and (N, 3) unit normals estimated for a file's cloud (its own normals are ignored),
     oriented towards ``viewpoint`` ("X,Y,Z", three numbers or None), else the file's sensor where it
-    is plausible (``estimate.plausible_viewpoint``), else by ``orient`` (``orientation.oriented_normals``)."""
+    is plausible (``estimate.plausible_viewpoint``), else by ``orient`` (``orientation.oriented_normals``).
+    ``return_sensors``: also the (N, 3) sensor positions inferred for a scene without any
+    (``normals.interior``), or None, third."""
     from npsr.common.checks import check_cloud
     from npsr.normals.estimate import plausible_viewpoint, viewpoint_problem
     from npsr.normals.orientation import oriented_normals
@@ -159,7 +161,8 @@ def file_normals(cloud: CloudFile, viewpoint=None, k: int = NORMAL_K, scene: boo
         view = cloud.viewpoint
     elif view is None and cloud.viewpoint is not None and (why := viewpoint_problem(p, cloud.viewpoint, "the file's sensor")):
         warnings.warn(f"{why}: the normals are oriented without it", stacklevel=2)
-    return p, oriented_normals(p, k, view, scene, orient=orient, estimator=estimator, neighbours=neighbours)
+    n, inferred = oriented_normals(p, k, view, scene, orient=orient, estimator=estimator, neighbours=neighbours, return_sensors=True)
+    return (p, n, inferred) if return_sensors else (p, n)
 
 
 def file_sensors(cloud: CloudFile, viewpoint=None) -> np.ndarray | None:
@@ -212,6 +215,7 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         span = float((points.max(axis=0) - points.min(axis=0)).max())
         voxel = voxel_size if voxel_size is not None else span / (method.extent * o["resolution"])
         check_float32_room(out, points, 0.5 * voxel)
+    inferred = None   # sensor positions inferred for a scene's estimated normals (``normals.interior``)
     shared = None   # a scene's neighbour query, one for the normals' estimation and the denoising (``DENOISE_K`` of them)
     if o["estimate_normals"]:  # the file's own normals, if any, are replaced
         stage("normals")
@@ -219,8 +223,8 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         if voxel_size is not None and o["k"] == DENOISE_K and len(points) >= DENOISE_K and np.isfinite(points).all():
             from npsr.common.knn import neighbours as knn_neighbours
             shared = knn_neighbours(np.asarray(points, dtype=np.float64), DENOISE_K)
-        points, normals = file_normals(cloud, o["viewpoint"], o["k"], scene=voxel_size is not None, orient=o["orient"],
-                                       estimator=o["estimator"], neighbours=shared)
+        points, normals, inferred = file_normals(cloud, o["viewpoint"], o["k"], scene=voxel_size is not None, orient=o["orient"],
+                                                 estimator=o["estimator"], neighbours=shared, return_sensors=True)
     if voxel_size is not None and o["method"] == "npsr" and o["model"] is None and not o["weights"]:
         from npsr.common.threads import limited_threads
         from npsr.meshing.closed import closed_object, object_grid
@@ -242,6 +246,8 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         from npsr.scenes.sliding import reconstruct_scene
         # with the sensors known and no trim asked for, free space cuts the mesh (``scenes.freespace``)
         sensors = None if o["closed"] or o["trim"] is not None else file_sensors(cloud, o["viewpoint"])
+        if sensors is None and not o["closed"] and o["trim"] is None:
+            sensors = inferred   # none known: those inferred in the free space an indoor scan encloses, or None
         mesh = reconstruct_scene(method, points, normals, voxel_size, o["window"], o["overlap"], trim=o["trim"], progress=show,
                                  plan=plan, sensors=sensors, stage=stage, neighbours=shared)
         grid = f"voxel size {voxel_size:g}, windows of {o['window']}^3"

@@ -1,10 +1,13 @@
 """Scores of scene reconstructions against generated ground truth (``npsr bench --scenes``).
 
 A test scene is a generated street scanned along its road (``street``, ``scans.scan_scene``), a room
-scanned from inside (``room``, ``scans.scan_room``), or one turn of a spinning LiDAR of 16, 32, 64 or
+scanned from inside (``room``, ``scans.scan_room``; ``room_nosensors``: the same rooms with their sensor
+positions thrown away, as an aggregated indoor scan has none), or one turn of a spinning LiDAR of 16, 32, 64 or
 128 beams in a street (``street16`` .. ``street128``, ``scans.scan_street_frame``), for seeds from
 ``scans.TEST_SCENE_SEED0``, which nothing trains on. Normals are estimated and oriented towards the
-sensor of each point, as ``npsr reconstruct --estimate-normals`` does with a sensor. npsr and DPSR run
+sensor of each point, as ``npsr reconstruct --estimate-normals`` does with a sensor; without sensors
+(``room_nosensors``) as it does without one, towards the sensors it infers in the free space the
+points enclose (``normals.interior``), which then cut the mesh as real ones do. npsr and DPSR run
 in windows (``scene.reconstruct_scene``), cut by the free space of the rays from the sensors (the
 default of a scan with sensors), or trimmed at ``trim`` voxels when asked; the Open3D methods run on
 the whole cloud at the depth whose cells are at most the voxel size.
@@ -36,7 +39,8 @@ SCENE_FIELDS = ["scene", "kind", "method", "cd_l1", "fscore", "complete", "far",
 class SceneKind:
     """How scenes of one kind are made and scored (metres; ``density``: truth samples a square metre;
     ``far``: the distance from the scan beyond which surface counts as unsupported; ``beams``: a
-    single frame of a spinning LiDAR of that many beams, 0 for the scans of several sensors)."""
+    single frame of a spinning LiDAR of that many beams, 0 for the scans of several sensors;
+    ``sensors``: whether the methods are given the sensor positions)."""
 
     voxel_size: float
     tau: float
@@ -45,6 +49,7 @@ class SceneKind:
     far: float = 1.0
     beams: int = 0
     single_view: bool = False
+    sensors: bool = True     # False: the sensor positions are thrown away (an aggregated scan)
 
 
 FRAME = dict(voxel_size=0.2, tau=0.2, observed=1.0, density=100.0, far=1.0)
@@ -52,6 +57,7 @@ OBJECT_GRID = 128                      # a single-view object runs on one grid o
 OBJECT_VOXEL = 1.0 / (0.8 * OBJECT_GRID)   # its voxel: the longest edge, 1, spans 0.8 of the grid
 SCENE_KINDS = {"street": SceneKind(voxel_size=0.15, tau=0.15, observed=0.5, density=400.0),
                "room": SceneKind(voxel_size=0.05, tau=0.05, observed=0.15, density=3600.0, far=0.25),
+               "room_nosensors": SceneKind(voxel_size=0.05, tau=0.05, observed=0.15, density=3600.0, far=0.25, sensors=False),
                **{f"street{b}": SceneKind(**FRAME, beams=b) for b in (16, 32, 64, 128)},
                "object1": SceneKind(voxel_size=OBJECT_VOXEL, tau=0.01, observed=0.02, density=40000.0, far=3 * OBJECT_VOXEL,
                                     single_view=True)}
@@ -92,7 +98,7 @@ def make_test_scene(kind: str, seed: int):
     if k.beams:
         world, points, sensors = scan_street_frame(seed, k.beams)
     else:
-        world, points, sensors = scan_scene(seed) if kind == "street" else scan_room(seed)
+        world, points, sensors = scan_scene(seed) if kind == "street" else scan_room(seed)   # room, room_nosensors
     truth = world.surface(int(k.density * _area(world)), np.random.default_rng([seed, 3]))
     return world, points, sensors, truth
 
@@ -201,7 +207,10 @@ def run_scene_bench(kind: str, count: int, out, methods=("npsr", "dpsr_denoise",
     for s in range(first, first + count):
         seed = TEST_SCENE_SEED0 + s
         world, points, sensors, (truth, _) = make_test_scene(kind, seed)
-        normals = oriented_normals(points, 16, viewpoint=sensors[0] if k.single_view else sensors, scene=not k.single_view)
+        if k.sensors:
+            normals = oriented_normals(points, 16, viewpoint=sensors[0] if k.single_view else sensors, scene=not k.single_view)
+        else:   # as the command orients a scene without sensors; the sensors it infers (or None) cut the mesh
+            normals, sensors = oriented_normals(points, 16, scene=True, return_sensors=True)
         observed = observed_surface(truth, points, k, world, seed)       # the same for every method
         extent = float(np.ptp(points, axis=0).max())
         for name, method in made.items():

@@ -23,6 +23,7 @@ from scipy.sparse.csgraph import connected_components
 
 from npsr.common.bounds import far_points
 from npsr.common.defaults import NORMAL_ESTIMATORS, ORIENT_METHODS
+from npsr.common.knn import knn
 from npsr.common.knn import neighbours as knn_neighbours
 
 FLIP_SCORE = 0.2   # |s| below this is undecided (open patches): the normals are kept
@@ -146,15 +147,18 @@ def fix_inverted_bodies(mesh):
 
 def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | None = None,
                      scene: bool = False, orient: str = "views", estimator: str = "learned",
-                     neighbours: np.ndarray | None = None) -> np.ndarray:
+                     neighbours: np.ndarray | None = None, return_sensors: bool = False):
     """Normals for a cloud without them. Their directions come first: with ``estimator``
     "learned" (the default) an object's are the learned estimator's (``normal_model``, the shipped
     weights), with "pca" (and always for a scene) the kNN PCA planes'. Their signs come next:
     towards ``viewpoint`` ((3,) or one (N, 3) sensor position per point) if given, else by
     ``orient``: ``"views"``, virtual views around a closed object (``normals.orient_by_views``), or
     ``"propagation"`` of the PCA planes along the kNN graph (``normals.orient_normals``), whose
-    parts are then signed by the indicator they imply. A scene (``scene``) is an open surface that views from all round
-    cannot orient, so it is always propagated. Without a viewpoint an object's normals are then
+    parts are then signed by the indicator they imply. A scene (``scene``) is an open surface that views
+    from all round cannot orient, so it is always propagated; without a viewpoint, where its points
+    enclose free space (a room scanned from inside, a street between its facades), each propagated part
+    is signed towards viewpoints inferred in that space (``interior.interior_sensors``,
+    ``interior.orient_inside``), else by the indicator. Without a viewpoint an object's normals are then
     sharpened: a point beside an edge takes the PCA plane of a neighbour inside one face where that
     fits it clearly better (``normals.sharpen_normals``), and keeps its direction elsewhere.
 
@@ -166,12 +170,20 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     The points are checked as a cloud to reconstruct (``checks.check_cloud``), ``k`` is an integer
     from 3 to 1000, and a ``viewpoint`` must be a plausible sensor (``estimate.viewpoint_problem``:
     finite, near the cloud, not on the points); each refusal is an NpsrError naming its argument.
-    Returns (N, 3) unit normals.
+    Returns (N, 3) unit normals; with ``return_sensors``, ((N, 3) normals, the (N, 3) sensor positions
+    inferred for a scene without a viewpoint, or None where there are none).
     """
+    n, sensors = _oriented(points, k, viewpoint, scene, orient, estimator, neighbours)
+    return (n, sensors) if return_sensors else n
+
+
+def _oriented(points, k, viewpoint, scene, orient, estimator, neighbours) -> tuple[np.ndarray, np.ndarray | None]:
+    """``oriented_normals``: ((N, 3) normals, (N, 3) inferred sensors or None)."""
     import warnings
     from npsr.common.checks import check_cloud, check_count
     from npsr.errors import NpsrError
-    from npsr.normals.estimate import orient_by_views, orient_normals, plane_fits, sharpen_normals, viewpoint_problem
+    from npsr.normals.estimate import orient_by_views, orient_normals, plane_fits, point_spacing, sharpen_normals, viewpoint_problem
+    from npsr.normals.interior import interior_sensors, orient_inside
     if orient not in ORIENT_METHODS:
         raise NpsrError(f"`orient` must be one of {', '.join(ORIENT_METHODS)}, got {orient!r}")
     if estimator not in NORMAL_ESTIMATORS:
@@ -193,8 +205,13 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
         out = p - p[~far].mean(axis=0)
         out /= np.linalg.norm(out, axis=1, keepdims=True)  # a stray's normal: away from the rest
         view = viewpoint if viewpoint is None or np.shape(viewpoint) == (3,) else np.asarray(viewpoint)[~far]
-        out[~far] = oriented_normals(p[~far], k, view, scene, orient, estimator)   # ``neighbours`` are of all the points
-        return out
+        out[~far], sensors = _oriented(p[~far], k, view, scene, orient, estimator, None)   # ``neighbours`` are of all the points
+        if sensors is not None:  # a stray takes the inferred sensor of the nearest of the rest
+            full = np.empty_like(p)
+            full[~far] = sensors
+            full[far] = sensors[knn(p[~far], p[far], k=1)[1]]
+            sensors = full
+        return out, sensors
     if viewpoint is not None and not scene and np.shape(viewpoint) == (3,) and inside_hull(p, viewpoint):
         warnings.warn("the viewpoint lies inside the cloud's convex hull, so it cannot orient an object's "
                       f"normals: orienting them by {orient} instead (a scene scanned from inside needs "
@@ -208,19 +225,21 @@ def oriented_normals(points: np.ndarray, k: int = 16, viewpoint: np.ndarray | No
     fits = plane_fits(p, k, neighbours=idx)                      # PCA normals, and what sharpening reads
     d = _directions(p, fits[0], wide) if learned else fits[0]    # unsigned
     if viewpoint is not None:
-        return orient_normals(p, d, viewpoint, k)
+        return orient_normals(p, d, viewpoint, k), None
     if orient == "views" and not scene:
         n = orient_by_views(p, d, k, neighbours=idx)
     else:  # propagation keeps to one sheet by the PCA planes, which bend sharply at edges
         n, labels = orient_normals(p, fits[0], None, k, neighbours=idx, max_slope=SHEET_SLOPE, return_parts=True)
-        n = orient_parts(p, n, labels)
         if scene:
-            return n
+            inferred = interior_sensors(p, fits[0], point_spacing(p, idx))
+            inside = None if inferred is None else orient_inside(p, n, inferred, labels)
+            return (orient_parts(p, n, labels), None) if inside is None else inside
+        n = orient_parts(p, n, labels)
         n = d * np.where(np.einsum("ni,ni->n", d, n) < 0, -1.0, 1.0)[:, None]
     s = sharpen_normals(p, n, k, neighbours=idx, fits=fits)
     took = np.abs(np.einsum("ni,ni->n", fits[0], s)) < 1 - 1e-9  # a neighbour's plane fitted clearly better
     n[took] = s[took]
-    return n
+    return n, None
 
 
 def _patch_size() -> int:
