@@ -117,3 +117,17 @@ def test_denoising_by_component_planes_gives_the_row_wise_bits(seed):
     p = torch.as_tensor(p + 0.01 * rng.normal(size=p.shape))
     n = torch.as_tensor(n)
     assert torch.equal(denoise(p, n, 2), _rowwise(p, n))
+
+
+def test_a_scene_file_pays_one_closed_object_solve(tmp_path, monkeypatch):
+    """The pipeline's routing and the scene model's refusal ask the same question of the same cloud."""
+    from npsr.pipeline import reconstruct_file
+    p, _ = _street(3000)
+    np.c_[p, np.zeros(len(p))].astype("<f4").tofile(tmp_path / "frame.bin")
+    solves = []
+    solve = closed.dpsr
+    monkeypatch.setattr(closed, "dpsr", lambda *a, **k: solves.append(1) or solve(*a, **k))
+    mesh = reconstruct_file(tmp_path / "frame.bin", tmp_path / "mesh.ply", voxel_size=0.1, estimate_normals=True,
+                            viewpoint="2,2,1.5", trim=3)
+    assert len(mesh.faces) > 100 and (tmp_path / "mesh.ply").is_file()
+    assert len(solves) == 1
