@@ -283,3 +283,54 @@ def test_distances_within_a_radius_are_the_nearest_points_distances():
         d = distance_within(tree(points), queries, radius)
         close = exact <= radius
         assert 0 < close.sum() and np.array_equal(d[close], exact[close]) and (d[~close] > radius).all()
+
+
+def _slow_trim(v, f, points, sensor, normals, near, reach, behind_hits):
+    """The reference of ``free_space_trim``'s kept faces: every face measured and probed, every cell's
+    plane of all its faces, the rays walked one sample at a time (``_slow_free_counts``)."""
+    from npsr.scenes.freespace import BACK, BEHIND_K, HIT_RATIO, MIN_FREE, PROBES, cell_planes
+    tri = v[f]
+    centre = tri.mean(axis=1)
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    dist, nearest = knn(points, centre, k=BEHIND_K)
+    height = np.einsum("fkj,fkj->fk", centre[:, None, :] - points[nearest], normals[nearest])
+    behind = behind_hits & (height < -BACK).all(axis=1) & (dist[:, 0] <= near)
+    dist = dist[:, 0]
+    probe = np.rint(centre[:, None, :] + np.asarray(PROBES)[None, :, None] * fn[:, None, :]).astype(np.int64)
+    cells, inverse = np.unique(np.r_[np.rint(centre).astype(np.int64), probe.reshape(-1, 3)], axis=0, return_inverse=True)
+    own, probe_i = inverse[:len(f)], inverse[len(f):].reshape(len(f), -1)
+    planes = cell_planes(own, len(cells), centre, fn)
+    free, crossed = _slow_free_counts(cells, np.full(3, -1e6), np.full(3, 1e6), sensor, points, normals, planes)
+    index = {tuple(c): i for i, c in enumerate(cells)}
+    hits = np.bincount([index[tuple(c)] for c in np.rint(points).astype(np.int64) if tuple(c) in index], minlength=len(cells))
+    carved = (crossed[own] >= MIN_FREE) & (crossed[own] >= HIT_RATIO * hits[own])
+    unbounded = (dist > near) & ((free[probe_i].mean(axis=1) == 0) | (dist > reach))
+    return ~carved & ~unbounded & ~behind
+
+
+@pytest.mark.parametrize("near, reach, behind_hits", [(2.0, 8.0, True), (3.0, 3.0, False)])
+def test_free_space_trim_keeps_the_faces_of_a_slow_reference(near, reach, behind_hits):
+    """Faces past the reach dropped before the walk, the rays walked only in the box of the others,
+    a cell's plane still that of all its faces: the faces of the plain rules, applied to every face."""
+    rng = np.random.default_rng(5)
+    ground = np.c_[rng.uniform(-14, 14, (300, 2)), rng.normal(0.0, 0.2, 300)]
+    wall = np.c_[np.full(100, 12.0) + rng.normal(0, 0.2, 100), rng.uniform(-10, 10, 100), rng.uniform(0, 6, 100)]
+    points = np.r_[ground, wall]
+    normals = np.r_[np.tile([0.0, 0.0, 1.0], (300, 1)), np.tile([-1.0, 0.0, 0.0], (100, 1))]
+    sensor = np.array([0.3, 0.2, 5.1])
+    # a rough vertical sheet at x = 6 that the rays to the wall cross, several faces a cell, some of
+    # them within the reach of the ground's points and some past it
+    screen_v, screen_f = _sheet(0, 7, -9, 9, 0.0, step=0.35)
+    screen_v = np.c_[np.full(len(screen_v), 6.0), screen_v[:, 1], screen_v[:, 0] - 0.6] + rng.normal(0, 0.15, screen_v.shape)
+    parts = [_sheet(-14, 14, -14, 14, 0.1, step=0.7), _sheet(-4, 4, -4, 4, 2.5), _sheet(-14, 14, -14, 14, -1.75, up=False),
+             _sheet(-14, 14, -14, 14, -8.6, up=False, step=0.9), (screen_v, screen_f)]
+    v, f, count = [], [], 0
+    for pv, pf in parts:
+        v.append(pv + rng.normal(0, 0.05, pv.shape)), f.append(pf + count)
+        count += len(pv)
+    v, f = np.concatenate(v), np.concatenate(f)
+    v2, f2, kept, _, summary = free_space_trim(v, f, points, sensor, normals, near=near, reach=reach, behind_hits=behind_hits)
+    want = _slow_trim(v, f, points, sensor, normals, near, reach, behind_hits)
+    assert summary.carved > 20 and 0.2 < want.mean() < 0.8
+    assert np.array_equal(kept[f2], f[want])

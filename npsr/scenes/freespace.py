@@ -322,6 +322,14 @@ def sensor_conflict(points: np.ndarray, sensors: np.ndarray, normals: np.ndarray
     return float(crossed.mean())
 
 
+def _unit_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(F, 3) the unit normals of the (F, 3) faces of the (V, 3) vertices, by their winding."""
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return n
+
+
 def cell_planes(cell: np.ndarray, cells: int, centres: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(cells, 4) the plane of the faces in each cell (the mean of their (F, 3) unit normals and of
     their (F, 3) centroids, ``cell`` (F,) the index of each face's cell), NaN where a cell holds no
@@ -401,13 +409,13 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
         v2, f2, kept = compact(v, f[keep])
         conf = np.clip(1.0 - (knn(support, v2)[0] - 1.0) / FALLBACK_TRIM, 0.0, 1.0).astype(np.float32)
         return v2, f2, kept, conf, FreeSpace(0, int((~keep).sum()), 0, int(keep.sum()), int(len(pts)), conflict)
-    centre = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
+    every_centre = (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
+    every_own = np.rint(every_centre).astype(np.int64)
     # faces farther than reach from every point go whatever the rays say: only the others are tested
-    dist = distance_within(support, centre, reach)
+    dist = distance_within(support, every_centre, reach)
     sel = np.flatnonzero(dist <= reach)
-    tri, centre, dist = v[f[sel]], centre[sel], dist[sel]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+    centre, dist, own = every_centre[sel], dist[sel], every_own[sel]
+    fn = _unit_normals(v, f[sel])
     behind = np.zeros(len(sel), bool)
     close = np.flatnonzero(dist <= near)
     if normals is not None and behind_hits and len(close):   # in the band behind the hits: behind every one of the nearest points' planes
@@ -416,12 +424,13 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
         height = np.einsum("fkj,fkj->fk", centre[close, None, :] - pts[nb], np.asarray(normals)[nb])
         behind[close] = (height < -BACK).all(axis=1)
     far = dist > near
-    own = np.rint(centre).astype(np.int64)
     probe = np.rint(centre[far, None, :] + np.asarray(PROBES)[None, :, None] * fn[far, None, :]).astype(np.int64)
-    every = np.concatenate([own, probe.reshape(-1, 3)])
-    cells = CellIndex(every)
-    own_i = cells.of(own)
-    planes = cell_planes(own_i, len(cells), centre, fn)
+    cells = CellIndex(np.concatenate([own, probe.reshape(-1, 3)]))
+    # a cell's plane is that of all its faces, those past the reach too
+    every_i = cells.of(every_own)
+    in_cell = np.flatnonzero(every_i >= 0)
+    planes = cell_planes(every_i[in_cell], len(cells), every_centre[in_cell], _unit_normals(v, f[in_cell]))
+    own_i = every_i[sel]
     free, crossed = free_counts(cells, sensors, pts, normals, planes)
     hit_idx = cells.of(np.rint(pts).astype(np.int64))
     hits = np.bincount(hit_idx[hit_idx >= 0], minlength=len(cells))
