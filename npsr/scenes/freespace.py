@@ -119,10 +119,15 @@ def check_sensors(sensors, points: np.ndarray) -> np.ndarray | None:
 
 def _keys(cells: np.ndarray, lo: np.ndarray, span: np.ndarray) -> np.ndarray:
     """(M,) int64 keys of (M, 3) integer cells inside the box lo .. lo + span; -1 outside it."""
-    c = cells - lo
-    inside = ((c >= 0) & (c < span)).all(axis=1)
-    key = (c[:, 0] * span[1] + c[:, 1]) * span[2] + c[:, 2]
-    return np.where(inside, key, -1)
+    key = np.zeros(len(cells), np.int64)
+    inside = np.ones(len(cells), bool)
+    for a in range(3):                               # by columns: a reduction over rows of 3 is slow
+        c = cells[:, a] - lo[a]
+        inside &= (c >= 0) & (c < span[a])
+        key *= span[a]
+        key += c
+    key[~inside] = -1
+    return key
 
 
 def _distinct(keys: np.ndarray) -> np.ndarray:
@@ -428,8 +433,13 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     cells = CellIndex(np.concatenate([own, probe.reshape(-1, 3)]))
     # a cell's plane is that of all its faces, those past the reach too
     every_i = cells.of(every_own)
-    in_cell = np.flatnonzero(every_i >= 0)
-    planes = cell_planes(every_i[in_cell], len(cells), every_centre[in_cell], _unit_normals(v, f[in_cell]))
+    in_cell = np.flatnonzero(every_i >= 0)                         # holds sel
+    in_fn = np.empty((len(in_cell), 3))
+    mine = np.zeros(len(in_cell), bool)
+    mine[np.searchsorted(in_cell, sel)] = True
+    in_fn[mine] = fn
+    in_fn[~mine] = _unit_normals(v, f[in_cell[~mine]])
+    planes = cell_planes(every_i[in_cell], len(cells), every_centre[in_cell], in_fn)
     own_i = every_i[sel]
     free, crossed = free_counts(cells, sensors, pts, normals, planes)
     hit_idx = cells.of(np.rint(pts).astype(np.int64))
