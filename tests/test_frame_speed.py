@@ -131,3 +131,32 @@ def test_a_scene_file_pays_one_closed_object_solve(tmp_path, monkeypatch):
                             viewpoint="2,2,1.5", trim=3)
     assert len(mesh.faces) > 100 and (tmp_path / "mesh.ply").is_file()
     assert len(solves) == 1
+
+
+@pytest.mark.parametrize("shape,modes", [((2, 4, 16, 12, 10), 3), ((1, 5, 8, 8, 8), 4)])
+def test_mixing_with_y_last_gives_the_bits_of_mix(shape, modes):
+    from npsr.models.layers import SpectralConv3d
+    torch.manual_seed(0)
+    conv = SpectralConv3d(shape[1], shape[1], modes)
+    x = torch.randn(shape)
+    with torch.no_grad():
+        fwd, _ = conv.z_matrices(shape[-1], x.dtype, x.device)
+        fz = x @ fwd                                                       # (B, C, X, Y, 2mz)
+        plain = conv.mix(fz, shape[-1])
+        mz = fz.shape[-1] // 2
+        ylast = torch.view_as_complex(fz.unflatten(-1, (mz, 2)).transpose(3, 4).contiguous())   # (B, C, X, mz, Y)
+        out = torch.view_as_real(conv.mix_y_last(ylast)).transpose(3, 4).flatten(-2)
+    assert torch.equal(out, plain)
+
+
+def test_the_scene_model_gives_the_same_bits_in_slabs_of_any_size(monkeypatch):
+    """The fused slab loop (the next block's z transform taken slab by slab) does not depend on the slabs."""
+    import npsr.models.fno as fno
+    net = make_method("npsr", None, model="scene").model
+    x = torch.randn(1, net.cfg.in_channels, 24, 16, 20, generator=torch.Generator().manual_seed(0))
+    with torch.inference_mode():
+        whole = net(x)
+        monkeypatch.setattr(fno, "SLAB_VOXELS", 16 * 20 * 2)
+        slabs = net(x)
+        full = net._forward_full(x)
+    assert torch.equal(whole, slabs) and torch.allclose(whole, full, atol=1e-5)

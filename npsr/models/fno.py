@@ -214,8 +214,10 @@ class FNO3d(nn.Module):
         contiguous. A block first mixes the whole grid's few kept modes; then every pointwise
         layer, activation and inverse z transform runs on one slab at a time, and the slab's
         output overwrites its input (nothing else reads it), so intermediates stay in cache
-        and the grid costs ``width`` floats a voxel. Numerically it is the plain pass up
-        to float round-off (tests/test_layers.py).
+        and the grid costs ``width`` floats a voxel; the next block's forward z transform of
+        the slab is taken there too, into its kept modes laid out with y last
+        (``SpectralConv3d.mix_y_last``). Numerically it is the plain pass up to float
+        round-off (tests/test_layers.py).
         """
         b, _, nx, ny, nz = x.shape
         step = max(d for d in range(1, nx + 1) if nx % d == 0 and (d == 1 or d * ny * nz <= SLAB_VOXELS))
@@ -233,10 +235,21 @@ class FNO3d(nn.Module):
                 v[s].view(b, w, -1).baddbmm_(wl, f.reshape(b, f.shape[1], -1))
             del xp
         tmp = x.new_empty(b, w, step, ny, nz)
-        for spec, skip in zip(self.spectral, self.skip):
-            fwd, inv = spec.z_matrices(nz, x.dtype, x.device)
-            fz = (v @ fwd).permute(1, 2, 0, 3, 4, 5).reshape(b, w, nx, ny, fwd.shape[1])
-            f = spec.mix(fz, nz).reshape(b, w, s_count, step, ny, -1).permute(2, 0, 1, 3, 4, 5).contiguous()
+        fwd = self.spectral[0].z_matrices(nz, x.dtype, x.device)[0]
+        mz = fwd.shape[1] // 2
+        # a block's z modes, laid out (B, w, X, mz, Y, 2): y last, so that its transforms run on contiguous lines
+        fz = x.new_empty(b, w, nx, mz, ny, 2)
+
+        def z_modes(s: int, fwd: torch.Tensor) -> None:   # slab s of the features into fz, while it is in cache
+            fz[:, :, s * step:(s + 1) * step] = (v[s] @ fwd).view(b, w, step, ny, mz, 2).transpose(3, 4)
+
+        for s in range(s_count):
+            z_modes(s, fwd)
+        for i, (spec, skip) in enumerate(zip(self.spectral, self.skip)):
+            inv = spec.z_matrices(nz, x.dtype, x.device)[1]
+            nxt = self.spectral[i + 1].z_matrices(nz, x.dtype, x.device)[0] if i + 1 < len(self.spectral) else None
+            f = torch.view_as_real(spec.mix_y_last(torch.view_as_complex(fz)))
+            f = f.view(b, w, s_count, step, mz, ny, 2).permute(2, 0, 1, 3, 5, 4, 6).contiguous().view(s_count, b, w, step, ny, 2 * mz)
             # the skip's bias is constant along z: add it to the z mode 0 (inverse weight 1/nz)
             f[..., 0] += nz * skip.bias.view(1, 1, w, 1, 1)
             wk = skip.weight.expand(b, -1, -1)
@@ -244,6 +257,8 @@ class FNO3d(nn.Module):
                 torch.mm(f[s].view(-1, inv.shape[0]), inv, out=tmp.view(-1, nz))
                 torch.ops.aten.gelu_(tmp.view(b, w, -1).baddbmm_(wk, v[s].view(b, w, -1)))
                 v[s].copy_(tmp)
+                if nxt is not None:
+                    z_modes(s, nxt)
         del tmp
         out = x.new_empty(s_count, b, step, ny, nz)
         for s in range(s_count):

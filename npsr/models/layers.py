@@ -163,6 +163,19 @@ class SpectralConv3d(nn.Module):
         f = torch.fft.ifft(_scatter_axis(f, 3, ny), dim=3)           # (B, Co, X, Y, mz)
         return torch.view_as_real(f).flatten(-2)
 
+    def mix_y_last(self, f: torch.Tensor) -> torch.Tensor:
+        """``mix`` on the complex z modes laid out (B, Ci, X, mz, Y), y last -> (B, Co, X, mz, Y): the
+        same numbers, with the y transforms on contiguous lines (torch copies a strided axis to the
+        last place first, which cost as much as the transform)."""
+        b, _, nx, mz, ny = f.shape
+        mx, my = _kept(nx, self.modes), _kept(ny, self.modes)
+        m = self._mode_matrices(mx, my, mz)
+        f = _gather_axis(torch.fft.fft(f, dim=4), 4, my)             # (B, Ci, X, mz, 2my)
+        f = _gather_axis(torch.fft.fft(f, dim=2), 2, mx)             # (B, Ci, 2mx, mz, 2my)
+        f = _mix_modes(f.transpose(3, 4), m)                         # (B, Co, 2mx, 2my, mz)
+        f = torch.fft.ifft(_scatter_axis(f, 2, nx), dim=2)           # (B, Co, X, 2my, mz)
+        return torch.fft.ifft(_scatter_axis(f.transpose(3, 4), 4, ny), dim=4)   # (B, Co, X, mz, Y)
+
     def _mode_matrices(self, mx: int, my: int, mz: int) -> torch.Tensor:
         """The real mixing blocks of the kept modes; cached while no gradient is wanted
         (until the weight changes), since building them costs more than a small grid's pass."""
