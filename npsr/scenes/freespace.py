@@ -152,8 +152,8 @@ class CellIndex:
     Its box (``lo``, ``span``) holds the cells and 2 more each way, so that a ray's samples next to a
     wanted cell (half a voxel apart along it) lie in the box; the rays are walked only there. Cells
     are found in a table of the box grown by one cell (a ray's samples, clipped to the box, round
-    into it) when it has at most ``DENSE_CELLS`` cells or ``DENSE_PER_CELL`` a wanted cell, else by a binary search
-    of the sorted keys, so that memory stays bounded by the mesh."""
+    into it) when it has at most ``DENSE_CELLS`` cells or ``DENSE_PER_CELL`` a wanted cell, else by
+    a binary search of the sorted keys, so that memory stays bounded by the mesh."""
 
     def __init__(self, cells: np.ndarray):
         cells = np.asarray(cells, dtype=np.int64).reshape(-1, 3)
@@ -208,9 +208,8 @@ class CellIndex:
 class _Rays:
     """The rays from the (N, 3) or (3,) ``sensors`` to the (N, 3) ``points``, voxel units, sampled
     ``STEP`` voxels apart (``walk``) up to ``ALONG`` voxels before the hit (the last sample there);
-    ``strict``: (N,) how far along each ray a sample is also
-    farther than ``ACROSS`` from the hit's tangent plane, by the (N, 3) unit ``normals`` (None: every
-    sample)."""
+    ``strict``: (N,) how far along each ray a sample is also farther than ``ACROSS`` from the hit's
+    tangent plane, by the (N, 3) unit ``normals`` (None: every sample)."""
 
     def __init__(self, sensors: np.ndarray, points: np.ndarray, normals: np.ndarray | None):
         s = np.asarray(sensors, dtype=np.float64)
@@ -359,7 +358,7 @@ def distance_within(support, queries: np.ndarray, radius: float) -> np.ndarray:
     ``DENSE_CELLS``)."""
     out = np.full(len(queries), np.inf)
     pts = support.data
-    if not len(queries) or not len(pts):
+    if not len(queries) or not len(pts) or radius < 0:
         return out
     if not np.isfinite(radius):
         return knn(support, queries)[0]
@@ -409,8 +408,7 @@ def free_space_trim(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     behind_hits = one if behind_hits is None else behind_hits
     conflict = sensor_conflict(pts, sensors, normals)
     if conflict > MAX_CONFLICT:   # not the sensors that saw these points: trimmed by distance alone
-        dist = knn(support, v[f].mean(axis=1))[0]
-        keep = dist <= FALLBACK_TRIM
+        keep = distance_within(support, (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0, FALLBACK_TRIM) <= FALLBACK_TRIM
         v2, f2, kept = compact(v, f[keep])
         conf = np.clip(1.0 - (knn(support, v2)[0] - 1.0) / FALLBACK_TRIM, 0.0, 1.0).astype(np.float32)
         return v2, f2, kept, conf, FreeSpace(0, int((~keep).sum()), 0, int(keep.sum()), int(len(pts)), conflict)
