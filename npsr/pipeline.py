@@ -192,14 +192,14 @@ def _method(o: dict):
     return method
 
 
-def _checked(points, normals) -> tuple:
-    """The cloud as ``checks.check_cloud`` gives it to the reconstruction (float64, unit normals), or as it
-    is where that refuses it (the reconstruction then says why)."""
+def _checked(points, normals) -> tuple | None:
+    """The cloud as ``checks.check_cloud`` gives it to the reconstruction (float64, unit normals), or None
+    where that refuses it (the reconstruction then says why, in one line)."""
     from npsr.common.checks import check_cloud
     try:
         return check_cloud(points, normals)
     except NpsrError:
-        return points, normals
+        return None
 
 
 def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None):
@@ -228,8 +228,9 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
     if voxel_size is not None and o["method"] == "npsr" and o["model"] is None and not o["weights"]:
         from npsr.common.threads import limited_threads
         from npsr.meshing.closed import closed_object, object_grid
+        checked = _checked(points, normals)
         with limited_threads(o["threads"]):   # the default scene model is not made for a closed object
-            why = closed_object(*_checked(points, normals))   # as the scene will ask it: answered once
+            why = None if checked is None else closed_object(*checked)   # as the scene will ask it: answered once
         if why is not None:
             o = dict(o, model="object")
             method = _method(o)

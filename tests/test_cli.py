@@ -65,6 +65,9 @@ def _bad_inputs(d):
     cases.append(("unknown format", txt("cloud.abc", "1 2 3"), []))
     cases.append(("no normals npz", npz("nn.npz", points=p), []))
     cases.append(("no normals xyz", txt("nn.xyz", "\n".join(" ".join(map(str, r)) for r in p)), []))
+    cases.append(("no normals, a scene", d / "nn.npz", ["--voxel-size", 0.2]))   # a traceback before, in the closed test
+    cases.append(("nan points, a scene", npz("nan_s.npz", points=np.where(np.arange(100)[:, None] == 5, np.nan, p), normals=n),
+                  ["--voxel-size", 0.2]))
     cases.append(("nan points", npz("nan.npz", points=np.where(np.arange(100)[:, None] == 5, np.nan, p), normals=n), []))
     cases.append(("inf normals", npz("inf.npz", points=p, normals=np.where(np.arange(100)[:, None] == 5, np.inf, n)), []))
     cases.append(("zero normals", npz("zero.npz", points=p, normals=np.zeros_like(n)), []))

@@ -27,12 +27,36 @@ def _float_array(values, name: str) -> np.ndarray:
         raise NpsrError(f"{name} must be an (N, 3) array of numbers ({str(e).splitlines()[0]})") from None
 
 
+def check_points(points) -> np.ndarray:
+    """Validate a cloud's positions alone; returns them as float64 (N, 3).
+
+    ``points`` is an array, a list or a torch tensor of shape (N, 3) with N at least ``MIN_POINTS``;
+    coordinates must be finite and at most ``MAX_COORDINATE``, the cloud at least ``MIN_EXTENT`` across.
+    """
+    p = _float_array(points, "points")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise NpsrError(f"points must have shape (N, 3), got {p.shape}")
+    if len(p) < MIN_POINTS:
+        raise NpsrError(f"too few points: {len(p)} (need at least {MIN_POINTS})")
+    if not np.isfinite(p).all():
+        raise NpsrError(f"points contain NaN or inf ({int((~np.isfinite(p)).any(axis=1).sum())} points)")
+    big = float(np.abs(p).max())
+    if big > MAX_COORDINATE:
+        raise NpsrError(f"points reach {big:.3g} from the origin (at most {MAX_COORDINATE:g}): rescale the cloud")
+    edge = float((p.max(axis=0) - p.min(axis=0)).max())
+    if edge <= 0:
+        raise NpsrError("all points are identical: nothing to reconstruct")
+    if edge < MIN_EXTENT:
+        raise NpsrError(f"the cloud is only {edge:.3g} across (at least {MIN_EXTENT:g}): rescale the cloud")
+    return p
+
+
 def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
     """Validate an oriented cloud; returns float64 (N, 3) points and unit normals.
 
-    ``points`` and ``normals`` are arrays, lists or torch tensors (detached, on any device).
-    Coordinates must be finite and at most ``MAX_COORDINATE``, the cloud at least ``MIN_EXTENT``
-    across; normals of any non-zero finite length are normalised in float64 without overflow.
+    ``points`` and ``normals`` are arrays, lists or torch tensors (detached, on any device); the
+    points as ``check_points`` asks; normals of any non-zero finite length are normalised in float64
+    without overflow.
     """
     p = _float_array(points, "points")
     n = _float_array(normals, "normals") if normals is not None else None
@@ -45,20 +69,9 @@ def check_cloud(points, normals) -> tuple[np.ndarray, np.ndarray]:
         raise NpsrError(f"normals must have shape (N, 3), got {n.shape}")
     if len(p) != len(n):
         raise NpsrError(f"points and normals have different lengths ({len(p)} and {len(n)})")
-    if len(p) < MIN_POINTS:
-        raise NpsrError(f"too few points: {len(p)} (need at least {MIN_POINTS})")
-    if not np.isfinite(p).all():
-        raise NpsrError(f"points contain NaN or inf ({int((~np.isfinite(p)).any(axis=1).sum())} points)")
+    p = check_points(p)
     if not np.isfinite(n).all():
         raise NpsrError(f"normals contain NaN or inf ({int((~np.isfinite(n)).any(axis=1).sum())} points)")
-    big = float(np.abs(p).max())
-    if big > MAX_COORDINATE:
-        raise NpsrError(f"points reach {big:.3g} from the origin (at most {MAX_COORDINATE:g}): rescale the cloud")
-    edge = float((p.max(axis=0) - p.min(axis=0)).max())
-    if edge <= 0:
-        raise NpsrError("all points are identical: nothing to reconstruct")
-    if edge < MIN_EXTENT:
-        raise NpsrError(f"the cloud is only {edge:.3g} across (at least {MIN_EXTENT:g}): rescale the cloud")
     top = np.abs(n).max(axis=1)  # scaled first: the length of a normal of 1e300 would overflow
     if (top == 0).any():
         raise NpsrError(f"{int((top == 0).sum())} normals have zero length")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from npsr.common.checks import check_count, check_number, check_resolution
+from npsr.common.checks import check_count, check_number, check_points, check_resolution
 from npsr.common.defaults import WINDOW
 from npsr.errors import NpsrError
 
@@ -155,6 +155,7 @@ def plan_windows(points: np.ndarray, voxel_size: float, window: int, overlap: in
                  budget: float | None = None) -> WindowPlan:
     """Check a windowed run of the (N, 3) ``points`` (input units) and say what it will cost; every
     refusal is an NpsrError that names the flag, the numbers and a setting that works."""
+    check_points(points)   # NaN, inf or too few points: one line here, not a failure in the plan
     check_number("`voxel_size`", voxel_size, 0.0, low_open=True)
     check_resolution(window, 0, 0, 1, budget=budget, name="`window`", suggest_windows=False)
     check_window(window)
