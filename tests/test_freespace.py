@@ -118,6 +118,19 @@ def test_the_confidence_round_trips_through_ply(tmp_path):
     assert b"property float confidence" in (tmp_path / "m.ply").read_bytes()[:400]
 
 
+def test_returns_of_the_sensors_own_vehicle_do_not_read_as_a_sensor_that_did_not_see():
+    """A car's LiDAR returns points of the car round it, in cells every ray leaves through."""
+    from npsr.scenes.freespace import PLATFORM
+    _, _, points, normals, sensor = _scene()
+    rng = np.random.default_rng(0)
+    shell = rng.normal(size=(len(points), 3))
+    shell = sensor + (0.3 + 0.6 * rng.random((len(points), 1))) * PLATFORM * shell / np.linalg.norm(shell, axis=1, keepdims=True)
+    both = np.r_[points, shell]
+    assert sensor_conflict(both, sensor, np.r_[normals, -normals]) < 0.05
+    far = np.r_[points, sensor + 2.0 * (shell - sensor)]    # the same shell farther out than the vehicle: crossed
+    assert sensor_conflict(far, sensor, np.r_[normals, -normals]) > 0.3
+
+
 def test_a_sensor_that_did_not_see_the_points_falls_back_to_a_distance_trim():
     v, f, points, normals, sensor = _scene()
     rows = points[points[:, 0] < 50]

@@ -26,7 +26,9 @@ points (``REACH_SEVERAL``): a 3-voxel trim that rays cut further.
 
 A sensor position that did not see the points (``sensor_conflict``: more than ``MAX_CONFLICT`` of
 a sample of rays pass through cells holding other points) would carve real surfaces; the mesh is
-then trimmed at ``FALLBACK_TRIM`` voxels instead, and the summary says so.
+then trimmed at ``FALLBACK_TRIM`` voxels instead, and the summary says so. The test looks at the
+rays only past ``PLATFORM`` voxels from their sensor: a car's LiDAR returns points of the car round
+it (a quarter of a nuScenes frame lies within 1 m of its sensor), and every ray passes their cells.
 
 Each kept vertex gets a confidence in [0, 1]: 1 within a voxel of a point, falling linearly to 0
 at ``near + 1`` voxels, and at least half the share of its faces' probes that found free space
@@ -76,7 +78,8 @@ BLOCK = 4          # voxels: the blocks by which faces far from every point are 
 DENSE_CELLS = 1 << 23  # a box of at most this many cells ...
 DENSE_PER_CELL = 16    # ... or this many a wanted cell finds its cells in a table (int32), else by a search
 CONFLICT_SAMPLE = 4096  # rays that test whether the sensors saw the points ...
-MAX_CONFLICT = 0.2      # ... of which at most this share may pass through other points; else:
+PLATFORM = 10.0         # ... past this many voxels from their sensor (its vehicle or tripod) ...
+MAX_CONFLICT = 0.35     # ... of which at most this share may pass through other points; else:
 FALLBACK_TRIM = 3.0     # voxels: the distance trim of a mesh whose sensors do not fit
 
 
@@ -223,10 +226,10 @@ class _Rays:
             cos = np.abs((self.d * normals).sum(axis=1))
             self.strict = self.length - np.clip(ACROSS / np.maximum(cos, 1e-6), ALONG, LONGEST)
 
-    def walk(self, lo: np.ndarray, span: np.ndarray):
+    def walk(self, lo: np.ndarray, span: np.ndarray, start: float = 0.0):
         """The samples inside the box of the cells ``lo`` .. ``lo + span`` (cells are centred on
         integers: the box is +-0.5 wider), sample j at (j + 1/2) ``STEP`` past where the ray enters
-        the box (or its sensor, inside it), rays of similar lengths together, about ``CHUNK`` samples
+        the box (or ``start`` voxels past its sensor, inside it), rays of similar lengths together, about ``CHUNK`` samples
         at a time: (rays (G,), (G,) their samples in the box, (G, m) the samples' distances along
         them, in order, padded past a ray's last sample by its last one)."""
         o, d = self.origin, self.d
@@ -234,7 +237,7 @@ class _Rays:
             inv = 1.0 / d
             t1, t2 = (lo - 0.5 - o) * inv, (lo + span - 0.5 - o) * inv
         t1, t2 = np.nan_to_num(t1, nan=-np.inf), np.nan_to_num(t2, nan=np.inf)
-        enter = np.maximum(np.minimum(t1, t2).max(axis=1), 0.0)
+        enter = np.maximum(np.minimum(t1, t2).max(axis=1), start)
         leave = np.minimum(np.maximum(t1, t2).min(axis=1), self.length - ALONG)
         inside = leave > enter
         steps = np.zeros(len(d), np.int64)
@@ -308,9 +311,11 @@ def free_counts(cells: CellIndex, sensors: np.ndarray, points: np.ndarray, norma
 
 def sensor_conflict(points: np.ndarray, sensors: np.ndarray, normals: np.ndarray | None, sample: int = CONFLICT_SAMPLE) -> float:
     """The share of the rays from the sensors to the (N, 3) ``points`` whose free part passes through a
-    cell that holds points (about ``sample`` rays at an even stride; voxel units): near 0 for the
-    sensors that saw the points (mixed pixels, thin parts and noise make a few), large for a
-    position that did not (its rays run through the surfaces in front of them)."""
+    cell that holds points past ``PLATFORM`` voxels from its sensor (about ``sample`` rays at an even
+    stride; voxel units): near 0 for the sensors that saw the points (mixed pixels, thin parts and
+    noise make a few; 0.04 on a generated 32-beam frame, 0.22 on a real 64-beam street frame with
+    parked cars and trees), large for a position that did not (its rays run through the surfaces in
+    front of them)."""
     pts = np.asarray(points, dtype=np.float64)
     if not len(pts):
         return 0.0
@@ -320,7 +325,7 @@ def sensor_conflict(points: np.ndarray, sensors: np.ndarray, normals: np.ndarray
     s = s[take] if s.shape == pts.shape else s
     rays = _Rays(s, pts[take], None if normals is None else np.asarray(normals)[take])
     crossed = np.zeros(len(take), bool)
-    for r, steps, t in rays.walk(occupied.lo, occupied.span):
+    for r, steps, t in rays.walk(occupied.lo, occupied.span, PLATFORM):
         hit = (occupied.of_samples(rays, r, t) >= 0) & (t <= rays.strict[r][:, None])
         crossed[r[hit.any(axis=1)]] = True
     return float(crossed.mean())
