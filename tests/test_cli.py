@@ -230,3 +230,10 @@ def test_help_and_argument_errors_load_no_heavy_library(tmp_path, args):
             "print('HEAVY', heavy)\n")
     out = subprocess.run([sys.executable, "-c", code, *args], cwd=tmp_path, capture_output=True, text=True)
     assert "HEAVY []" in out.stdout, out.stdout + out.stderr
+
+
+def test_every_scene_kind_is_a_choice_of_the_command():
+    from npsr.cli import build_parser
+    from npsr.evaluation.scenes import SCENE_KINDS
+    bench = next(a for a in build_parser()._subparsers._group_actions[0].choices["bench"]._actions if a.dest == "scenes")
+    assert set(bench.choices) == set(SCENE_KINDS)

@@ -261,3 +261,15 @@ def test_a_drive_and_its_fused_cloud_with_per_point_sensors_give_one_mesh(tmp_pa
     fused = _npsr("reconstruct", tmp_path / "fused.npz", "-o", tmp_path / "fused.ply", "--estimate-normals", *common)
     assert drive.returncode == 0 and fused.returncode == 0, drive.stderr + fused.stderr
     assert (tmp_path / "drive.ply").read_bytes() == (tmp_path / "fused.ply").read_bytes()
+
+
+def test_a_test_drive_is_fused_as_the_command_fuses_it(monkeypatch):
+    """`npsr bench --scenes drive`: the frames written as a KITTI drive and fused from the folder, each
+    point with its own frame's sensor, fewer points than the frames hold."""
+    from npsr.evaluation import scenes
+    monkeypatch.setattr(scenes, "DRIVE_FRAMES", 3)
+    world, points, sensors = scenes.drive_scan(1_000_000, 0.2)
+    street, frames, poses = generate_drive(1_000_000, frames=3)
+    assert points.shape == sensors.shape and len(points) < sum(map(len, frames))
+    assert np.allclose(np.unique(sensors, axis=0), np.unique(poses[:, :3, 3], axis=0), atol=1e-6)
+    assert np.allclose(world.bounds, street.bounds)

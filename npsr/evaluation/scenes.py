@@ -2,8 +2,10 @@
 
 A test scene is a generated street scanned along its road (``street``, ``scans.scan_scene``), a room
 scanned from inside (``room``, ``scans.scan_room``; ``room_nosensors``: the same rooms with their sensor
-positions thrown away, as an aggregated indoor scan has none), or one turn of a spinning LiDAR of 16, 32, 64 or
-128 beams in a street (``street16`` .. ``street128``, ``scans.scan_street_frame``), for seeds from
+positions thrown away, as an aggregated indoor scan has none), one turn of a spinning LiDAR of 16, 32, 64 or
+128 beams in a street (``street16`` .. ``street128``, ``scans.scan_street_frame``), or a drive
+(``drive``: ``DRIVE_FRAMES`` 64-beam frames at stops along a street's road, ``synthetic.drive``, fused
+as ``npsr reconstruct DRIVE`` fuses them, each point keeping its own sensor), for seeds from
 ``scans.TEST_SCENE_SEED0``, which nothing trains on. Normals are estimated and oriented towards the
 sensor of each point, as ``npsr reconstruct --estimate-normals`` does with a sensor; without sensors
 (``room_nosensors``) as it does without one, towards the sensors it infers in the free space the
@@ -40,7 +42,7 @@ class SceneKind:
     """How scenes of one kind are made and scored (metres; ``density``: truth samples a square metre;
     ``far``: the distance from the scan beyond which surface counts as unsupported; ``beams``: a
     single frame of a spinning LiDAR of that many beams, 0 for the scans of several sensors;
-    ``sensors``: whether the methods are given the sensor positions)."""
+    ``drive``: the frames of a drive; ``sensors``: whether the methods are given the sensor positions)."""
 
     voxel_size: float
     tau: float
@@ -49,16 +51,19 @@ class SceneKind:
     far: float = 1.0
     beams: int = 0
     single_view: bool = False
+    drive: bool = False
     sensors: bool = True     # False: the sensor positions are thrown away (an aggregated scan)
 
 
 FRAME = dict(voxel_size=0.2, tau=0.2, observed=1.0, density=100.0, far=1.0)
+DRIVE_FRAMES = 24                      # frames of a test drive
 OBJECT_GRID = 128                      # a single-view object runs on one grid of this many voxels
 OBJECT_VOXEL = 1.0 / (0.8 * OBJECT_GRID)   # its voxel: the longest edge, 1, spans 0.8 of the grid
 SCENE_KINDS = {"street": SceneKind(voxel_size=0.15, tau=0.15, observed=0.5, density=400.0),
                "room": SceneKind(voxel_size=0.05, tau=0.05, observed=0.15, density=3600.0, far=0.25),
                "room_nosensors": SceneKind(voxel_size=0.05, tau=0.05, observed=0.15, density=3600.0, far=0.25, sensors=False),
                **{f"street{b}": SceneKind(**FRAME, beams=b) for b in (16, 32, 64, 128)},
+               "drive": SceneKind(**FRAME, drive=True),
                "object1": SceneKind(voxel_size=OBJECT_VOXEL, tau=0.01, observed=0.02, density=40000.0, far=3 * OBJECT_VOXEL,
                                     single_view=True)}
 VIEW_POINTS = 3000      # points of a single-view object scan ...
@@ -95,12 +100,29 @@ def make_test_scene(kind: str, seed: int):
     k = SCENE_KINDS[kind]
     if k.single_view:
         return _single_view(seed)
-    if k.beams:
+    if k.drive:
+        world, points, sensors = drive_scan(seed, k.voxel_size)
+    elif k.beams:
         world, points, sensors = scan_street_frame(seed, k.beams)
     else:
         world, points, sensors = scan_scene(seed) if kind == "street" else scan_room(seed)   # room, room_nosensors
     truth = world.surface(int(k.density * _area(world)), np.random.default_rng([seed, 3]))
     return world, points, sensors, truth
+
+
+def drive_scan(seed: int, voxel_size: float):
+    """(world, (M, 3) points, (M, 3) sensors) of drive ``seed``: ``DRIVE_FRAMES`` frames written in the
+    KITTI odometry layout to a temporary folder and fused from it as the command fuses a drive."""
+    import tempfile
+    from pathlib import Path
+    from npsr.io.drives import write_kitti_drive
+    from npsr.scenes.drive import drive_input, fuse_drive
+    from npsr.synthetic.drive import KITTI_TR, generate_drive
+    world, frames, poses = generate_drive(seed, frames=DRIVE_FRAMES)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = write_kitti_drive(Path(tmp) / "drive", frames, poses, KITTI_TR)
+        cloud = fuse_drive(drive_input(folder, voxel_size=voxel_size), voxel_size)[0]
+    return world, cloud.points, cloud.viewpoint
 
 
 def _area(world) -> float:
