@@ -78,9 +78,7 @@ def test_the_training_defaults_are_the_shipped_models_recipe():
     recipe = TrainConfig().recipe()
     # a field added after the card was written reads as its default, as load_model reads a model config
     added = set(recipe) - set(card["recipe"]) | {f"model.{k}" for k in set(recipe["model"]) - set(card["recipe"]["model"])}
-    # each at its off value: no disc, no frame windows (whose voxel size then plays no part)
-    assert added <= {"model.disc", "frames", "frame_voxel_size"}
-    assert recipe["model"]["disc"] == 0 and recipe["frames"] == 0
+    assert added <= {"model.disc"}  # 0 or off
     assert recipe == TrainConfig.from_dict(card["recipe"]).recipe()
     # and training switches retired since, each at its off value (config.RETIRED)
     assert {k: v for k, v in card["recipe"].items() if k in TRAIN_RETIRED}.items() <= TRAIN_RETIRED.items()

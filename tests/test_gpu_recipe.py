@@ -24,7 +24,7 @@ RECIPES = {"object": ROOT / "configs" / "gpu_object128.json", "scene": ROOT / "c
 SHRINK = {"object": ["steps=2", "resolution=16", "fine_resolution=16", "val_resolution=16", "shapes=1", "walled=1",
                      "fine_shapes=2", "val_shapes=1", "min_points=300", "max_points=1500", "surface_points=1500",
                      "surface_samples=256"],
-          "scene": ["steps=2", "resolution=16", "batch=2", "scenes=0", "rooms=1", "frames=0", "scene_windows=2", "val_shapes=1"]}
+          "scene": ["steps=2", "resolution=16", "batch=2", "scenes=0", "rooms=1", "scene_windows=2", "val_shapes=1"]}
 RUN = ["val_every=2", "ckpt_every=1", "workers=1", "loader_workers=2", "threads=1"]
 
 
@@ -44,7 +44,7 @@ def test_the_object_recipe_trains_the_shipped_model_on_14000_clouds_at_the_grid_
 
 def test_the_scene_recipe_trains_the_scene_model_on_windows_of_the_inference_size():
     cfg = recipe("scene")
-    assert cfg.device == "cuda" and cfg.on_scenes and cfg.scenes > 0 and cfg.rooms > 0 and cfg.frames > 0
+    assert cfg.device == "cuda" and cfg.on_scenes and cfg.scenes > 0 and cfg.rooms > 0
     assert cfg.resolution == SCENE_WINDOW   # the scene model's windows (defaults.SCENE_WINDOW), not the object model's
     assert (ROOT / cfg.init).resolve() == shipped_weights_path("scene").resolve()
     assert cfg.model == read_config(shipped_weights_path("scene"))

@@ -12,8 +12,7 @@ VAL_SCENE_SEED0 = 500_000
 TEST_SCENE_SEED0 = 1_000_000
 SCENE_SIZE = 40.0        # metres, the edge of a block
 SCAN_POSITIONS = 10      # scanner positions along the street
-KINDS = ("street", "room", "frame")
-FRAME_BEAMS = (16, 32, 64, 128)  # the spinning sensors of the "frame" kind, drawn evenly
+KINDS = ("street", "room")
 
 
 def scan_room(seed: int):
@@ -73,14 +72,6 @@ def scan_street_frame(seed: int, beams: int = 32, size: float = SCENE_SIZE):
     position, tilt = street_frame_pose(world, seed)
     points, sensors = lidar_frame(world, position, beams, np.random.default_rng([seed, 12, beams]), tilt=tilt)
     return world, points, sensors
-
-
-def scan_frame(seed: int, size: float = SCENE_SIZE):
-    """(world, (M, 3) points, (M, 3) sensor positions) of one training frame of street ``seed``: one
-    turn of a spinning LiDAR whose beam count is drawn from ``FRAME_BEAMS`` by the seed, posed as
-    ``scan_street_frame``; metres."""
-    beams = FRAME_BEAMS[int(np.random.default_rng([seed, 13]).integers(len(FRAME_BEAMS)))]
-    return scan_street_frame(seed, beams, size)
 
 
 def street_frame_pose(world, seed: int) -> tuple[np.ndarray, tuple[float, float]]:

@@ -60,11 +60,9 @@ class TrainConfig:
     surface_samples: int = 4096  # true surface samples per item for those two terms
     scenes: int = 0              # > 0: train on windows of this many scanned streets (npsr.training.scene_data), not shapes
     rooms: int = 0               # > 0: and on windows of this many rooms scanned from inside (scene_data.scan_room)
-    frames: int = 0              # > 0: and on windows of this many single street frames (scene_data: 16 to 128 beams)
     scene_windows: int = 16      # windows cut from each scene
     voxel_size: float = 0.15     # metres, the voxel of the street windows
     room_voxel_size: float = 0.05  # metres, the voxel of the room windows
-    frame_voxel_size: float = 0.2  # metres, the voxel of the frame windows
     mesh_root: str = "../shared/data/meshes"  # the folder the paths of val_meshes are relative to
     val_meshes: str = ""         # closed real meshes to validate on (one path a line, under mesh_root)
     val_resolution: int = 0      # > 0: validate on them at this grid (the grid of inference) instead of the training grid
@@ -90,9 +88,9 @@ class TrainConfig:
             "level_weight": ("float", 0.0, 1e6), "normal_weight": ("float", 0.0, 1e6),
             "surface_samples": ("int", 1, 10 ** 7), "mesh_root": ("str", None),
             "val_meshes": ("str", None), "val_resolution": ("int", 0, 4096),
-            "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6), "frames": ("int", 0, 10 ** 6),
+            "scenes": ("int", 0, 10 ** 6), "rooms": ("int", 0, 10 ** 6),
             "scene_windows": ("int", 1, 10 ** 4), "voxel_size": ("float", 0.0, 100.0, True),
-            "room_voxel_size": ("float", 0.0, 100.0, True), "frame_voxel_size": ("float", 0.0, 100.0, True),
+            "room_voxel_size": ("float", 0.0, 100.0, True),
             "val_every": ("int", 1, 10 ** 9), "ckpt_every": ("int", 1, 10 ** 9),
             "threads": ("int", 1, 4096), "workers": ("int", 1, 1024), "device": ("str", None),
             "loader_workers": ("int", 1, 256), "surface_points": ("int", 100, 10 ** 7),
@@ -125,8 +123,8 @@ class TrainConfig:
 
     @property
     def on_scenes(self) -> bool:
-        """Whether this run trains on scanned scene windows (streets, rooms, frames) rather than shapes."""
-        return self.scenes > 0 or self.rooms > 0 or self.frames > 0
+        """Whether this run trains on scanned scene windows (streets, rooms) rather than shapes."""
+        return self.scenes > 0 or self.rooms > 0
 
     def recipe(self) -> dict:
         """The fields that decide the trained weights (all but ``RUN_FIELDS``), the model's included:

@@ -38,7 +38,7 @@ def scene_inputs(items, cfg: TrainConfig, noise: float, gens) -> torch.Tensor:
 
 
 def scene_records(cfg: TrainConfig):
-    """(training windows, {kind: held-back windows}) of the scanned streets, rooms and frames (``scene_data``)."""
+    """(training windows, {kind: held-back windows}) of the scanned streets and rooms (``scene_data``)."""
     from functools import partial
 
     from npsr.models.features import cloud_sigma
@@ -49,8 +49,7 @@ def scene_records(cfg: TrainConfig):
     windows = lambda kind, voxel, seed0, count: load_scene_records(prepare_scenes(
         cfg.cache, range(seed0, seed0 + count), voxel, cfg.resolution, cfg.scene_windows, sigma_of, kind, cfg.workers))
     train_recs, val_recs = [], {}
-    for kind, count, voxel in (("street", cfg.scenes, cfg.voxel_size), ("room", cfg.rooms, cfg.room_voxel_size),
-                               ("frame", cfg.frames, cfg.frame_voxel_size)):
+    for kind, count, voxel in (("street", cfg.scenes, cfg.voxel_size), ("room", cfg.rooms, cfg.room_voxel_size)):
         if count:
             train_recs += windows(kind, voxel, TRAIN_SCENE_SEED0, count)
             val_recs[kind] = windows(kind, voxel, VAL_SCENE_SEED0, val_scenes)

@@ -1,11 +1,8 @@
 """Training windows cut from virtual scans of generated scenes (paper 4.5: LiDAR subscenes).
 
-A scene is of one of three kinds (``KINDS``): a street, ``worlds.city_block(seed)`` scanned by
-``scanner.spin_lidar`` along its road; a room, ``worlds.room(seed)`` scanned from inside by a
-tripod LiDAR and a few depth-camera views (``scan_room``); or a frame, one turn of a sparse or
-dense spinning LiDAR in a street (``scan_frame``: 16 to 128 beams), whose windows are centred on
-occupied voxels drawn evenly rather than on points, so that the far range, where the rings lie
-metres apart, is trained as often as the dense ground next to the sensor. Its normals are estimated and
+A scene is of one of two kinds (``KINDS``): a street, ``worlds.city_block(seed)`` scanned by
+``scanner.spin_lidar`` along its road, or a room, ``worlds.room(seed)`` scanned from inside by a
+tripod LiDAR and a few depth-camera views (``scan_room``). Its normals are estimated and
 oriented towards the sensor of each point, and the cloud is denoised, as ``npsr reconstruct
 --estimate-normals --voxel-size`` does with a sensor. A record is one window
 of ``window`` voxels of ``voxel_size`` metres, in the frame ``scene.reconstruct_scene`` gives its
@@ -24,17 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from npsr.synthetic.scans import KINDS, scan_frame, scan_room, scan_scene
+from npsr.synthetic.scans import KINDS, scan_room, scan_scene
 
-MIN_WINDOW_POINTS = 500  # a training window holds at least this many scan points ...
-MIN_FRAME_WINDOW_POINTS = 100  # ... or, of a frame, this many (a sparse sensor's far range holds few)
-
-
-def window_centres(g: np.ndarray, kind: str) -> np.ndarray:
-    """(M, 3) where the windows of a scene of ``kind`` are centred (before their random offset), in the
-    voxel units of the (N, 3) points ``g``: the points themselves, or, for a frame, the centres of the
-    voxels that hold points, each voxel as likely as another."""
-    return g if kind != "frame" else np.unique(np.floor(g), axis=0) + 0.5
+MIN_WINDOW_POINTS = 500  # a training window holds at least this many scan points
 
 
 def scene_windows(seed: int, voxel_size: float, window: int, count: int, sigma_of,
@@ -50,21 +39,20 @@ def scene_windows(seed: int, voxel_size: float, window: int, count: int, sigma_o
     from npsr.field.denoise import DENOISE_ITERATIONS, denoise
     from npsr.normals.orientation import oriented_normals
     from npsr.scenes.sliding import scene_voxels, window_points
-    world, raw, sensors = {"street": scan_scene, "room": scan_room, "frame": scan_frame}[kind](seed)
+    world, raw, sensors = scan_scene(seed) if kind == "street" else scan_room(seed)
     n = oriented_normals(raw, 16, viewpoint=sensors, scene=True)
     p = denoise(torch.as_tensor(raw), torch.as_tensor(n), DENOISE_ITERATIONS).numpy()
     origin, g = scene_voxels(p, voxel_size)
     sigma = float(sigma_of(g / window))
     rng = np.random.default_rng([seed, 2, window])
     sub = (np.stack(np.meshgrid(*[np.arange(2 * window)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / 2
-    centres = window_centres(g, kind)
     out: list[dict[str, np.ndarray]] = []
     for _ in range(50 * count):
         if len(out) == count:
             break
-        lo = np.floor(centres[rng.integers(len(centres))] - window / 2 + rng.uniform(-window / 4, window / 4, 3))
+        lo = np.floor(g[rng.integers(len(g))] - window / 2 + rng.uniform(-window / 4, window / 4, 3))
         box, inside = window_points(g, lo, window)
-        if inside.sum() < (MIN_FRAME_WINDOW_POINTS if kind == "frame" else MIN_WINDOW_POINTS):
+        if inside.sum() < MIN_WINDOW_POINTS:
             continue
         lo_m = origin + lo * voxel_size
         part = world.crop(lo_m, lo_m + window * voxel_size)
