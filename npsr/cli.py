@@ -313,11 +313,11 @@ def build_parser() -> argparse.ArgumentParser:
                                    "Resumable: rows already in OUT/results.csv are skipped.")
     b.add_argument("folder", nargs="?", help="folder of meshes and voxel files (or --scenes instead)")
     b.add_argument("--scenes", choices=["street", "room", "room_nosensors", "street16", "street32", "street64", "street128",
-                                        "solid", "drive", "object1"],
+                                        "drive", "object1"],
                    help="instead of a folder: generated test scenes with ground truth (--limit of them, default "
                         "10), scored in metres: streets scanned along the road, rooms (room_nosensors: without their sensor "
-                        "positions, as an aggregated scan), one turn of a 16- to 128-beam LiDAR in a street, a solid-state "
-                        "LiDAR's frame, a drive of 24 frames with their poses (object1: generated shapes seen from one side, the object model "
+                        "positions, as an aggregated scan), one turn of a 16- to 128-beam LiDAR in a street, a drive "
+                        "of 24 frames with their poses (object1: generated shapes seen from one side, the object model "
                         "on 128^3, in unit-box units); npsr is the scene model, cut by free space like a scan with sensors, the "
                         "others run in windows or at the depth of the voxel size (--points, --noise, --outliers and "
                         "--resolution do not apply)")

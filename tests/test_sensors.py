@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from npsr.synthetic.scans import scan_solid_state_frame, scan_street_frame
+from npsr.synthetic.scans import scan_street_frame
 from npsr.synthetic.sensors import BEAMS, NO_FAULTS, SPINNING, Faults, depth_frame, lidar_frame, solid_state_frame
 from npsr.synthetic.worlds import World
 
@@ -111,15 +111,6 @@ def test_street_frames_share_their_pose_across_sensors():
     assert 1.7 <= h <= 2.0
     with pytest.raises(ValueError):
         scan_street_frame(1_000_000, 24)
-
-
-def test_a_solid_state_frame_stands_where_the_spinning_frame_stands_and_looks_down_the_road():
-    _, _, spin = scan_street_frame(1_000_000, 16)
-    world, p, s = scan_solid_state_frame(1_000_000)
-    assert np.allclose(s, spin[0]) and np.array_equal(p, scan_solid_state_frame(1_000_000)[1])
-    d = (p - s) / np.linalg.norm(p - s, axis=1, keepdims=True)
-    along = np.degrees(np.arccos(np.clip(d @ [np.cos(np.deg2rad(5.0)), 0.0, -np.sin(np.deg2rad(5.0))], -1, 1)))
-    assert along.max() <= 35.0 + 0.5 and len(p) > 5000   # within the 70-degree field about its axis
 
 
 def test_a_frame_sees_the_ground_between_its_rings_but_not_under_its_sensor():

@@ -3,8 +3,7 @@
 A test scene is a generated street scanned along its road (``street``, ``scans.scan_scene``), a room
 scanned from inside (``room``, ``scans.scan_room``; ``room_nosensors``: the same rooms with their sensor
 positions thrown away, as an aggregated indoor scan has none), one turn of a spinning LiDAR of 16, 32, 64 or
-128 beams in a street (``street16`` .. ``street128``, ``scans.scan_street_frame``), one frame of a
-solid-state LiDAR looking along a street (``solid``, ``scans.scan_solid_state_frame``), or a drive
+128 beams in a street (``street16`` .. ``street128``, ``scans.scan_street_frame``), or a drive
 (``drive``: ``DRIVE_FRAMES`` 64-beam frames at stops along a street's road, ``synthetic.drive``, fused
 as ``npsr reconstruct DRIVE`` fuses them, each point keeping its own sensor), for seeds from
 ``scans.TEST_SCENE_SEED0``, which nothing trains on. Normals are estimated and oriented towards the
@@ -43,8 +42,7 @@ class SceneKind:
     """How scenes of one kind are made and scored (metres; ``density``: truth samples a square metre;
     ``far``: the distance from the scan beyond which surface counts as unsupported; ``beams``: a
     single frame of a spinning LiDAR of that many beams, 0 for the scans of several sensors;
-    ``drive``: the frames of a drive; ``solid_state``: one frame of a solid-state LiDAR; ``sensors``:
-    whether the methods are given the sensor positions)."""
+    ``drive``: the frames of a drive; ``sensors``: whether the methods are given the sensor positions)."""
 
     voxel_size: float
     tau: float
@@ -54,7 +52,6 @@ class SceneKind:
     beams: int = 0
     single_view: bool = False
     drive: bool = False
-    solid_state: bool = False
     sensors: bool = True     # False: the sensor positions are thrown away (an aggregated scan)
 
 
@@ -67,7 +64,6 @@ SCENE_KINDS = {"street": SceneKind(voxel_size=0.15, tau=0.15, observed=0.5, dens
                "room_nosensors": SceneKind(voxel_size=0.05, tau=0.05, observed=0.15, density=3600.0, far=0.25, sensors=False),
                **{f"street{b}": SceneKind(**FRAME, beams=b) for b in (16, 32, 64, 128)},
                "drive": SceneKind(**FRAME, drive=True),
-               "solid": SceneKind(**FRAME, solid_state=True),
                "object1": SceneKind(voxel_size=OBJECT_VOXEL, tau=0.01, observed=0.02, density=40000.0, far=3 * OBJECT_VOXEL,
                                     single_view=True)}
 VIEW_POINTS = 3000      # points of a single-view object scan ...
@@ -100,14 +96,12 @@ def _single_view(seed: int):
 
 def make_test_scene(kind: str, seed: int):
     """(world, (M, 3) points, (M, 3) sensors, ((T, 3) true surface points, (T, 3) normals)), metres."""
-    from npsr.synthetic.scans import scan_room, scan_scene, scan_solid_state_frame, scan_street_frame
+    from npsr.synthetic.scans import scan_room, scan_scene, scan_street_frame
     k = SCENE_KINDS[kind]
     if k.single_view:
         return _single_view(seed)
     if k.drive:
         world, points, sensors = drive_scan(seed, k.voxel_size)
-    elif k.solid_state:
-        world, points, sensors = scan_solid_state_frame(seed)
     elif k.beams:
         world, points, sensors = scan_street_frame(seed, k.beams)
     else:

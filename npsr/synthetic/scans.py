@@ -74,19 +74,6 @@ def scan_street_frame(seed: int, beams: int = 32, size: float = SCENE_SIZE):
     return world, points, sensors
 
 
-def scan_solid_state_frame(seed: int, size: float = SCENE_SIZE):
-    """(world, (M, 3) points, (M, 3) sensor positions) of street ``seed`` seen in one frame of a
-    solid-state LiDAR (``sensors.solid_state_frame``: a rosette over a 70-degree field), metres: at
-    ``street_frame_pose``'s position, looking along the road (+x) and 5 degrees down."""
-    from npsr.synthetic.sensors import solid_state_frame
-    from npsr.synthetic.worlds import city_block
-    world = city_block(seed, size)
-    position, _ = street_frame_pose(world, seed)
-    forward = np.array([np.cos(np.deg2rad(5.0)), 0.0, -np.sin(np.deg2rad(5.0))])
-    points, sensors = solid_state_frame(world, position, forward, np.random.default_rng([seed, 12, 0]))
-    return world, points, sensors
-
-
 def street_frame_pose(world, seed: int) -> tuple[np.ndarray, tuple[float, float]]:
     """The (3,) position and (roll, pitch) tilt in degrees of the sensor of ``scan_street_frame(seed)``
     in its ``world``: the same for every sensor."""
