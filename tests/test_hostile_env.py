@@ -207,7 +207,14 @@ def test_training_threads_and_workers_past_the_cores_are_capped(tmp_path, train_
 
 # signals during a windowed run: the scratch folder goes, one line, exit 128 + the signal
 
-def _windowed(tmp_path, tiny_weights, voxel="0.002", preexec=None, half=False):
+def _default_signals() -> None:
+    """The child's signals at their defaults: a test run from ``nohup`` or as a background job of a
+    script inherits SIGHUP, or SIGINT and SIGQUIT, ignored, and npsr keeps an ignored signal ignored."""
+    for name in ("SIGHUP", "SIGINT", "SIGQUIT", "SIGTERM"):
+        signal.signal(getattr(signal, name), signal.SIG_DFL)
+
+
+def _windowed(tmp_path, tiny_weights, voxel="0.002", preexec=_default_signals, half=False):
     p, n = sphere_cloud(40000 if half else 20000)
     keep = p[:, 2] > 0 if half else slice(None)  # half a sphere: an open cloud, meshed in windows at any voxel size
     np.savez(tmp_path / "c.npz", points=p[keep], normals=n[keep])
@@ -242,7 +249,7 @@ def test_a_signal_during_the_windows_removes_the_scratch_folder(signals, tmp_pat
 @pytest.mark.slow  # a subprocess, torchrun or a training (CI runs -m slow)
 def test_a_sighup_that_nohup_ignores_stays_ignored(tmp_path, tiny_weights):
     proc, tmp = _windowed(tmp_path, tiny_weights, voxel="0.006", half=True,
-                          preexec=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+                          preexec=lambda: (_default_signals(), signal.signal(signal.SIGHUP, signal.SIG_IGN)))
     proc.send_signal(signal.SIGHUP)
     out, err = proc.communicate(timeout=300)
     assert proc.returncode == 0 and "-> " in out, err
