@@ -256,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--trim", type=float, metavar="VOXELS",
                    help="drop faces farther than this many voxels from every point (an open mesh of the scanned surfaces); "
                         "by default a scene with known sensors (--viewpoint, the file's) is cut by the free space of its "
-                        "rays, and an open cloud on one grid is trimmed at 3 voxels")
+                        "rays, a scene without sensors and an open cloud on one grid are trimmed at 3 voxels")
     r.add_argument("--closed", action="store_true",
                    help="keep the closed (watertight) mesh: no cut by free space, no trim of an open cloud")
     r.add_argument("--threads", type=_thread_count, default="auto",

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from npsr.common.defaults import (MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, SCENE_OVERLAP,
+from npsr.common.defaults import (AUTO_TRIM, MESH_SAMPLES, NORMAL_ESTIMATORS, NORMAL_K, ORIENT_METHODS, OVERLAP, RESOLUTION, SCENE_OVERLAP,
                                   SCENE_WINDOW, THRESHOLDS, WINDOW)
 from npsr.errors import NpsrError
 from npsr.methods import GRID_METHODS
@@ -202,6 +202,15 @@ def _checked(points, normals) -> tuple | None:
         return None
 
 
+def _is_closed(points, normals, threads) -> bool:
+    """Whether the cloud is a closed object (``meshing.closed.closed_object``; answered once a cloud)."""
+    from npsr.common.threads import limited_threads
+    from npsr.meshing.closed import closed_object
+    checked = _checked(points, normals)
+    with limited_threads(threads):
+        return checked is not None and closed_object(*checked) is not None
+
+
 def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None):
     """Estimate normals if asked, reconstruct (one grid or windows), carry colours:
     (mesh, the points used, seconds of the reconstruction, a description of the grid)."""
@@ -249,7 +258,10 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         sensors = None if o["closed"] or o["trim"] is not None else file_sensors(cloud, o["viewpoint"])
         if sensors is None and not o["closed"] and o["trim"] is None:
             sensors = inferred   # none known: those inferred in the free space an indoor scan encloses, or None
-        mesh = reconstruct_scene(method, points, normals, voxel_size, o["window"], o["overlap"], trim=o["trim"], progress=show,
+        trim = o["trim"]
+        if sensors is None and not o["closed"] and trim is None and not _is_closed(points, normals, o["threads"]):
+            trim = AUTO_TRIM   # an open scene without sensors: the windows' closed mesh would cap it in slabs, a box a window
+        mesh = reconstruct_scene(method, points, normals, voxel_size, o["window"], o["overlap"], trim=trim, progress=show,
                                  plan=plan, sensors=sensors, stage=stage, neighbours=shared)
         grid = f"voxel size {voxel_size:g}, windows of {o['window']}^3"
         world = rank_and_world()[1]
@@ -300,8 +312,9 @@ def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike | None = No
     - ``samples``: points drawn from a mesh input; ``fix_orientation``: flip inward parts (with a warning);
       ``refine``: move vertices onto the points' tangent planes; ``trim``: drop faces farther than this
       many voxels from every point; by default a scene whose sensors are known (``viewpoint``, or the
-      file's) is cut by the free space of its rays instead (vertex attribute ``confidence``), and an
-      open cloud on one grid is trimmed at 3 voxels, with a warning; ``closed``: keep the closed mesh;
+      file's) is cut by the free space of its rays instead (vertex attribute ``confidence``), a scene
+      without any is trimmed at 3 voxels (``AUTO_TRIM``), and an open cloud on one grid is trimmed at 3
+      voxels, with a warning; ``closed``: keep the closed mesh;
     - ``threads`` (a count, "auto", or None for torch's own), ``max_memory`` (GiB), ``progress``
       (True, False, or "auto", "always", "never": a line on stderr);
     - a drive: ``path`` a folder of frames with their poses (``npsr.io.drives``: KITTI's odometry

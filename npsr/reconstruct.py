@@ -33,7 +33,8 @@ from npsr.field.poisson import dpsr
 from npsr.common.progress import quiet
 from npsr.meshing.refine import REACH_FLOOR, refine_vertices
 from npsr.common.threads import limited_threads
-from npsr.meshing.trim import AUTO_TRIM, OPEN_SHARE, open_mesh, trim_faces, unsupported_share
+from npsr.common.defaults import AUTO_TRIM
+from npsr.meshing.trim import OPEN_SHARE, open_mesh, trim_faces, unsupported_share
 from npsr.meshing.closed import refuse_closed_object
 from npsr.models.weights import load_model
 

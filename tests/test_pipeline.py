@@ -167,3 +167,20 @@ def test_estimated_normals_run_through_the_same_function(tmp_path, cloud, capsys
     assert (tmp_path / "api.ply").read_bytes() == (tmp_path / "cli.ply").read_bytes()
     # a viewpoint inside the sphere orients every normal inwards; the body is flipped back outwards
     assert mesh.is_watertight and mesh.volume > 0
+
+
+def test_an_open_scene_without_sensors_is_trimmed_not_capped_in_slabs(terrain):
+    """Before: a scene with no sensor known or inferred (a facade, a lamppost at --voxel-size) came out
+    closed, its windows' caps a box a window. Now it keeps the surface within ``AUTO_TRIM`` voxels of
+    the points; ``closed`` keeps the closed mesh, and a closed object stays closed."""
+    from npsr.common.defaults import AUTO_TRIM
+    common = dict(voxel_size=0.04, method="dpsr", window=32, overlap=8, threads=1)
+    mesh = reconstruct_file(terrain, **common)
+    faces_far = mesh.vertex_attributes["point_distance"][mesh.faces].mean(axis=1)
+    assert not mesh.is_watertight and len(mesh.faces) and faces_far.max() <= AUTO_TRIM + 0.5
+    capped = reconstruct_file(terrain, closed=True, **common)
+    assert capped.is_watertight and capped.vertex_attributes["point_distance"].max() > 3 * AUTO_TRIM
+    p, n = sphere_cloud(3000, r=0.5)
+    path = terrain.parent / "ball.ply"
+    write_cloud_ply(p, n, path)
+    assert reconstruct_file(path, **dict(common, voxel_size=0.025)).is_watertight

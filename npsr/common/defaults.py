@@ -8,3 +8,4 @@ RESOLUTION = 128  # the grid of one reconstruction
 WINDOW, OVERLAP = 96, 32  # voxels per window edge of a scene, and shared by neighbouring windows
 SCENE_WINDOW, SCENE_OVERLAP = 64, 16  # ... for the shipped scene model: the windows it was trained on
 NORMAL_K = 16  # neighbours of normal estimation
+AUTO_TRIM = 3.0  # voxels: the trim of an open cloud's mesh by default, and of a scene without sensors

@@ -22,7 +22,6 @@ CHUNK = 1 << 20  # faces whose centroids are tested at once
 FAR_VOXELS = 4.0     # a face is unsupported when its centroid is farther than this many voxels ...
 FAR_SPACINGS = 4.0   # ... and this many point spacings from every point
 OPEN_SHARE = 0.15    # the share of the area above which a closed mesh caps an open cloud
-AUTO_TRIM = 3.0      # voxels: the trim of an open cloud's mesh by default (``trim="auto"``)
 SAMPLE = 1024        # about this many faces and points measure the share; half as many points the spacing
 
 
