@@ -93,7 +93,7 @@ def main() -> None:
         for label, mesh in meshes.items():
             print(f"  {label}: {len(mesh.faces)} faces", flush=True)
             panels.append((f"{label}: {len(mesh.faces)} faces", render_mesh(mesh, centre, scale, SIZE, view)))
-        write_atomic(out / f"{name}.png", strip_png(panels))
+        write_atomic(out / f"{name}.png", strip_png(panels, colors=64))
 
 
 if __name__ == "__main__":

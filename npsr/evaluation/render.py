@@ -65,15 +65,18 @@ def render_mesh(mesh: trimesh.Trimesh, center, scale, size: int, view: np.ndarra
     return img
 
 
-def strip_png(panels: list[tuple[str, Image.Image]]) -> bytes:
-    """PNG bytes of equal square panels side by side, each labelled at its top left."""
+def strip_png(panels: list[tuple[str, Image.Image]], colors: int | None = None) -> bytes:
+    """PNG bytes of equal square panels side by side, each labelled at its top left; ``colors``: a
+    palette of that many colours (no dithering: about a third of the bytes of a shaded render)."""
     size = panels[0][1].size[1]
     img = Image.new("RGB", (size * len(panels), size), "white")
     for i, (text, panel) in enumerate(panels):
         img.paste(panel, (i * size, 0))
         ImageDraw.Draw(img).text((i * size + 6, 6), text, fill="black")
+    if colors is not None:
+        img = img.quantize(colors=colors, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE)
     buf = io.BytesIO()
-    img.save(buf, format="PNG")
+    img.save(buf, format="PNG", optimize=colors is not None)
     return buf.getvalue()
 
 
