@@ -208,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("reconstruct", help="reconstruct a mesh from an oriented point cloud",
                        description="Formats in: PLY, text (XYZ/XYZN/XYZRGB/PTS/TXT/CSV/ASC; docs/cli.md), NPY (N, 6), NPZ (points, normals), "
-                                   "PCD, KITTI .bin, LAS/LAZ, and meshes (PLY/OBJ/OFF/STL/GLB with faces: sampled by "
+                                   "PCD, KITTI .bin, nuScenes .pcd.bin, LAS/LAZ, and meshes (PLY/OBJ/OFF/STL/GLB with faces: sampled by "
                                    "area with face normals), or a drive: a folder of frames with their poses (KITTI's "
                                    "velodyne/*.bin, or .bin/.ply/.pcd frames beside poses.txt). Out: PLY, OBJ, STL, OFF, GLB.")
     r.add_argument("input", help="the cloud or mesh file to reconstruct (formats above), or a drive folder (with --voxel-size)")

@@ -72,6 +72,22 @@ def test_kitti_bin_and_las(tmp_path):
         assert np.allclose(read_cloud_file(tmp_path / f"c.{ext}").points, p, atol=1e-4)
 
 
+def test_a_nuscenes_pcd_bin_is_read_with_its_five_values_a_point(tmp_path):
+    """Before: nuScenes' x y z intensity ring, read as KITTI's four values, gave 5/4 as many points, all
+    wrong, and a mesh of garbage (485 000 faces and 63 s for a real 35 000-point frame). 80 points of 5
+    values are also 100 of 4: the name decides, as the nuScenes devkit's does."""
+    p, _ = sphere_cloud(80)
+    a = np.hstack([p, np.ones((80, 1)), np.arange(80)[:, None] % 32]).astype("<f4")
+    a.tofile(tmp_path / "frame.pcd.bin")
+    c = read_cloud_file(tmp_path / "frame.pcd.bin")
+    assert np.allclose(c.points, p, atol=1e-6) and np.array_equal(c.viewpoint, [0, 0, 0])
+    a.tofile(tmp_path / "frame.bin")   # the same bytes under a KITTI name: 100 points of 4 values
+    assert len(read_cloud_file(tmp_path / "frame.bin").points) == 100
+    (tmp_path / "bad.pcd.bin").write_bytes(b"\0" * 32)
+    with pytest.raises(NpsrError, match="nuScenes .pcd.bin holds float32 x y z intensity ring .20 bytes"):
+        read_cloud_file(tmp_path / "bad.pcd.bin")
+
+
 def test_estimated_normals_of_a_sphere_are_radial_and_oriented():
     p, n_true = sphere_cloud(3000)
     n = estimate_normals(p, k=16)

@@ -1,4 +1,5 @@
 """What the format modules share: ``extension_of``, the lower-case extension that picks a path's format,
+``bin_layout``, the values a point of a LiDAR ``.bin`` frame (KITTI or nuScenes),
 ``CloudFile``, what every cloud reader returns ((N, 3) float64 points, with normals, a sensor
 position and RGB colours where the file has them), and ``check_no_nul``, which refuses a text file
 holding NUL bytes (a sparse or binary file under a text format's name) before it is read.
@@ -15,6 +16,14 @@ from npsr.errors import NpsrError
 
 def extension_of(path: Path) -> str:
     return path.suffix.lower()
+
+
+def bin_layout(path: Path) -> tuple[int, str]:
+    """(float32 values a point, the layout's name) of a LiDAR ``.bin`` frame, by its name: nuScenes'
+    ``*.pcd.bin`` holds x y z intensity ring (5), KITTI's every other ``.bin`` x y z reflectance (4)."""
+    if path.name.lower().endswith(".pcd.bin"):
+        return 5, "a nuScenes .pcd.bin holds float32 x y z intensity ring (20 bytes a point)"
+    return 4, "a KITTI .bin holds float32 x y z intensity (16 bytes a point)"
 
 
 @dataclass

@@ -17,7 +17,7 @@ import numpy as np
 from npsr.errors import NpsrError
 from npsr.common.atomic import write_atomic
 from npsr.common.defaults import MESH_SAMPLES
-from npsr.io.base import CloudFile, extension_of
+from npsr.io.base import CloudFile, bin_layout, extension_of
 from npsr.io.headers import Claim, npy_header, off_header, off_normals, preflight
 from npsr.io.meshes import check_faces, load_mesh_like
 from npsr.io.pcd import read_pcd
@@ -342,8 +342,9 @@ def _read_npz(path: Path, claim=lambda count: None) -> CloudFile:
 
 
 def _read_kitti(path: Path) -> CloudFile:
-    """A KITTI Velodyne scan (its size, 16 bytes a point, checked by ``headers.preflight``)."""
-    a = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    """A LiDAR frame in the sensor's own frame, the sensor at the origin: a KITTI Velodyne scan, or a
+    nuScenes ``*.pcd.bin`` (``base.bin_layout``; its size checked by ``headers.preflight``)."""
+    a = np.fromfile(path, dtype="<f4").reshape(-1, bin_layout(path)[0])
     p = a[:, :3].astype(np.float64)
     return CloudFile(p[np.isfinite(p).all(axis=1)], None, np.zeros(3))
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from npsr.errors import NpsrError
-from npsr.io.base import check_no_nul, extension_of, text_tokens
+from npsr.io.base import bin_layout, check_no_nul, extension_of, text_tokens
 
 HEADER_BYTES = 1 << 20     # a PLY or OFF header must end within the file's first bytes
 NUMBER_BYTES = 64          # the most bytes of ascii data a number may take, with its separator
@@ -72,10 +72,10 @@ def preflight(path: Path) -> Claim:
                             else f"cannot read {path}: not an npz (zip) archive")
         return Claim()  # its members' headers are checked by the reader
     if ext == ".bin":
-        if size % 16:
-            raise NpsrError(f"cannot read {path}: a KITTI .bin holds float32 x y z intensity (16 bytes a point), "
-                            f"but the file has {size} bytes")
-        return Claim(size // 16, size)
+        floats, layout = bin_layout(path)
+        if size % (4 * floats):
+            raise NpsrError(f"cannot read {path}: {layout}, but the file has {size} bytes")
+        return Claim(size // (4 * floats), size)
     if ext in TEXT_FORMATS:
         check_no_nul(path, 0, "text")
         return Claim(0, size)
