@@ -13,9 +13,9 @@ trained on) scanned by one turn of a spinning LiDAR in the middle of its road (H
   windows, the sensor given, so free space trims it), with its stage times; Open3D's screened Poisson
   at the depth whose cells are at most the voxel size, then the 5 % density trim
   (``methods.ScreenedPoisson``, as ``npsr bench --scenes`` runs it);
-- whole processes, as users run them: ``npsr reconstruct FRAME.bin --estimate-normals --voxel-size``
-  (its time since the process started, from ``--timings``), and an Open3D script that reads the
-  frame, estimates and orients normals with Open3D, runs the same Poisson and trim, and writes.
+- whole processes, as users run them, each timed from its start to its exit: ``npsr reconstruct
+  FRAME.bin --estimate-normals --voxel-size``, and an Open3D script that reads the frame, estimates
+  and orients normals with Open3D, runs the same Poisson and trim, and writes.
 
 Medians over ``--repeats`` runs and over the frames, with the ratio npsr / screened Poisson per frame
 (median of the ratios). ``--load`` repeats everything beside one CPU-bound process. Writes
@@ -93,10 +93,11 @@ def _in_process(p, n, voxel, rec, spsr, repeats: int) -> dict:
 def _processes(path: Path, voxel: float, depth: int, out: Path, repeats: int) -> dict:
     t_npsr, t_spsr = [], []
     for _ in range(repeats):
-        r = subprocess.run([sys.executable, "-m", "npsr", "reconstruct", str(path), "-o", str(out / "npsr_frame.ply"),
-                            "--estimate-normals", "--voxel-size", str(voxel), "--timings", "--progress", "never"],
-                           capture_output=True, text=True, check=True)
-        t_npsr.append(float(next(line.split()[1] for line in r.stderr.splitlines() if line.startswith("total"))))
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "npsr", "reconstruct", str(path), "-o", str(out / "npsr_frame.ply"),
+                        "--estimate-normals", "--voxel-size", str(voxel), "--progress", "never"],
+                       capture_output=True, check=True)
+        t_npsr.append(time.perf_counter() - t)
         t = time.perf_counter()
         subprocess.run([sys.executable, "-c", O3D_SCRIPT, str(path), str(out / "spsr_frame.ply"), str(depth)],
                        capture_output=True, check=True)

@@ -1,5 +1,3 @@
-import sys
+from npsr.cli import entry
 
-from npsr.cli import main
-
-sys.exit(main())
+entry()

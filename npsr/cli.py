@@ -474,5 +474,23 @@ def main(argv: list[str] | None = None) -> int:
                 signal.signal(sig, handler)
 
 
+def entry() -> None:
+    """The ``npsr`` command (and ``python -m npsr``): ``main``, then exit. After ``npsr reconstruct``,
+    whose mesh is written and closed by then, the process leaves at once (``os._exit``, the streams
+    flushed), skipping the interpreter's teardown of torch, scipy and trimesh: about 1 s on 2 cores,
+    a fifth of a LiDAR frame's run. The other commands (training's worker processes) and torchrun's
+    ranks exit as usual."""
+    code = main()
+    from npsr.common.ranks import joined
+    if sys.argv[1:2] != ["reconstruct"] or joined():
+        sys.exit(code)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can be said
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -237,3 +237,15 @@ def test_every_scene_kind_is_a_choice_of_the_command():
     from npsr.evaluation.scenes import SCENE_KINDS
     bench = next(a for a in build_parser()._subparsers._group_actions[0].choices["bench"]._actions if a.dest == "scenes")
     assert set(bench.choices) == set(SCENE_KINDS)
+
+
+def test_a_reconstruct_process_leaves_at_once_with_its_output_whole(tmp_path, good_ply, tiny_weights):
+    """``npsr reconstruct`` skips the interpreter's teardown (``cli.entry``): its lines still reach a
+    pipe whole, its mesh is the one ``main`` writes, and its exit code stays (0, and 2 for an error)."""
+    ok = npsr("reconstruct", good_ply, "-o", tmp_path / "a.ply", "--resolution", 16, "--weights", tiny_weights, "--timings")
+    assert ok.returncode == 0 and ok.stdout.rstrip().endswith("a.ply") and "total" in ok.stderr.splitlines()[-1], ok.stderr
+    assert main(["reconstruct", str(good_ply), "-o", str(tmp_path / "b.ply"), "--resolution", "16", "--weights",
+                 str(tiny_weights)]) == 0
+    assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+    bad = npsr("reconstruct", tmp_path / "missing.ply", "-o", tmp_path / "c.ply")
+    assert bad.returncode == 2 and bad.stderr.strip() == f"npsr: error: input file not found: {tmp_path / 'missing.ply'}"
