@@ -20,7 +20,6 @@ point is printed.
 from __future__ import annotations
 
 import argparse
-import math
 import time
 from pathlib import Path
 
@@ -30,6 +29,7 @@ from npsr.evaluation.render import render_mesh, render_points, strip_png, z_up_v
 from npsr.evaluation.scenes import SCENE_KINDS, make_test_scene, observed_surface, scene_runner
 from npsr.io import write_atomic
 from npsr.methods import make_method
+from npsr.methods.baselines import octree_depth
 from npsr.normals.orientation import oriented_normals
 from npsr.synthetic.scans import TEST_SCENE_SEED0
 
@@ -59,7 +59,7 @@ def real_frame(path: Path, out: Path, voxel: float = 0.2) -> None:
     cloud = read_cloud_file(path)
     points, normals = file_normals(cloud, scene=True)
     sensor = file_sensors(cloud)
-    depth = int(math.ceil(math.log2(float(np.ptp(points, axis=0).max()) * 1.1 / voxel)))
+    depth = octree_depth(float(np.ptp(points, axis=0).max()), voxel)
     t = time.perf_counter()
     spsr = make_method("spsr_trim0.05").reconstruct(points, normals, 2 ** depth)
     t_spsr = time.perf_counter() - t

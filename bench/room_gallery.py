@@ -19,7 +19,6 @@ Only what lies below ``--cut`` metres above the floor (the lowest 2 % of the poi
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,7 @@ from npsr.evaluation.render import render_mesh, render_points, strip_png, z_up_v
 from npsr.evaluation.scenes import SCENE_KINDS, make_test_scene, observed_surface, scene_runner
 from npsr.io import write_atomic
 from npsr.methods import make_method
+from npsr.methods.baselines import octree_depth
 from npsr.normals.orientation import oriented_normals
 from npsr.synthetic.scans import TEST_SCENE_SEED0
 
@@ -77,7 +77,7 @@ def real(path: Path, out: Path, cut: float, made: Path | None) -> None:
         mesh = reconstruct_file(path, estimate_normals=True, voxel_size=VOXEL)
     cloud = read_cloud_file(path)
     points, normals = file_normals(cloud, scene=True)
-    depth = int(math.ceil(math.log2(float(np.ptp(points, axis=0).max()) * 1.1 / VOXEL)))
+    depth = octree_depth(float(np.ptp(points, axis=0).max()), VOXEL)
     spsr = make_method("spsr_trim0.05").reconstruct(points, normals, 2 ** depth)
     write_atomic(out / f"room_{path.stem}.png", _panels(points, {"npsr (defaults)": mesh, "screened Poisson, 5 % trim": spsr}, None,
                                                         cut, f"{path.name}: {len(points)} points"))

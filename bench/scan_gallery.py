@@ -24,6 +24,7 @@ import trimesh
 
 from npsr.io import read_cloud_file, write_atomic
 from npsr.evaluation.render import render_mesh, render_points, strip_png, z_up_view
+from npsr.methods.baselines import octree_depth
 
 SCANS = [  # name, voxel size, extra options, view (None: z up)
     ("room_scan1", 0.05, ["--viewpoint", "0,0,0"], None),
@@ -61,7 +62,7 @@ def screened_poisson(src: Path, voxel: float, extra: list[str]) -> trimesh.Trime
     from npsr.pipeline import file_normals
     view = extra[extra.index("--viewpoint") + 1] if "--viewpoint" in extra else None
     p, n = file_normals(read_cloud_file(src), view, 16, scene=True)
-    depth = int(np.ceil(np.log2(float(np.ptp(p, axis=0).max()) * 1.1 / voxel)))
+    depth = octree_depth(float(np.ptp(p, axis=0).max()), voxel)
     return method.reconstruct(p, n, 2 ** depth)
 
 

@@ -25,7 +25,6 @@ the report names the machine's load average at the start and the end.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import statistics
 import subprocess
@@ -63,15 +62,11 @@ def make_frame(seed: int, beams: int) -> tuple[np.ndarray, np.ndarray]:
     return p - origin, origin
 
 
-def spsr_depth(points: np.ndarray, voxel: float) -> int:
-    """The octree depth whose cells are at most ``voxel`` over the cloud (``evaluation.scenes.scene_runner``'s rule)."""
-    return int(math.ceil(math.log2(float(np.ptp(points, axis=0).max()) * 1.1 / voxel)))
-
-
 def _in_process(p, n, voxel, rec, spsr, repeats: int) -> dict:
     from npsr.common.timings import StageClock
+    from npsr.methods.baselines import octree_depth
     from npsr.scenes.sliding import reconstruct_scene
-    depth = spsr_depth(p, voxel)
+    depth = octree_depth(float(np.ptp(p, axis=0).max()), voxel)
     t_npsr, t_spsr, stages = [], [], []
     for _ in range(repeats):
         clock = StageClock()

@@ -202,13 +202,14 @@ def _checked(points, normals) -> tuple | None:
         return None
 
 
-def _is_closed(points, normals, threads) -> bool:
-    """Whether the cloud is a closed object (``meshing.closed.closed_object``; answered once a cloud)."""
+def _closed_why(points, normals, threads) -> str | None:
+    """Why the cloud is a closed object (``meshing.closed.closed_object``, answered once a cloud, so the
+    scene's own refusal asks it again for free), or None: not one, or a cloud the reconstruction refuses."""
     from npsr.common.threads import limited_threads
     from npsr.meshing.closed import closed_object
     checked = _checked(points, normals)
     with limited_threads(threads):
-        return checked is not None and closed_object(*checked) is not None
+        return None if checked is None else closed_object(*checked)
 
 
 def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None):
@@ -235,11 +236,8 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         points, normals, inferred = file_normals(cloud, o["viewpoint"], o["k"], scene=voxel_size is not None, orient=o["orient"],
                                                  estimator=o["estimator"], neighbours=shared, return_sensors=True)
     if voxel_size is not None and o["method"] == "npsr" and o["model"] is None and not o["weights"]:
-        from npsr.common.threads import limited_threads
-        from npsr.meshing.closed import closed_object, object_grid
-        checked = _checked(points, normals)
-        with limited_threads(o["threads"]):   # the default scene model is not made for a closed object
-            why = None if checked is None else closed_object(*checked)   # as the scene will ask it: answered once
+        from npsr.meshing.closed import object_grid
+        why = _closed_why(points, normals, o["threads"])   # the default scene model is not made for a closed object
         if why is not None:
             o = dict(o, model="object")
             method = _method(o)
@@ -259,7 +257,7 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         if sensors is None and not o["closed"] and o["trim"] is None:
             sensors = inferred   # none known: those inferred in the free space an indoor scan encloses, or None
         trim = o["trim"]
-        if sensors is None and not o["closed"] and trim is None and not _is_closed(points, normals, o["threads"]):
+        if sensors is None and not o["closed"] and trim is None and _closed_why(points, normals, o["threads"]) is None:
             trim = AUTO_TRIM   # an open scene without sensors: the windows' closed mesh would cap it in slabs, a box a window
         mesh = reconstruct_scene(method, points, normals, voxel_size, o["window"], o["overlap"], trim=trim, progress=show,
                                  plan=plan, sensors=sensors, stage=stage, neighbours=shared)

@@ -10,39 +10,36 @@ from npsr.normals.orientation import SHEET_SLOPE, oriented_normals
 from npsr.common.knn import neighbours
 
 
+def _face(lo: np.ndarray, hi: np.ndarray, axis: int, at: float, sign: float, spacing: float):
+    """(M, 3) points on a grid of ``spacing`` over the box face ``lo``..``hi`` across the other two axes
+    at ``axis`` = ``at``, and their (M, 3) normals, ``sign`` along ``axis``."""
+    a, b = [i for i in range(3) if i != axis]
+    g = np.stack(np.meshgrid(np.arange(lo[a], hi[a], spacing), np.arange(lo[b], hi[b], spacing), indexing="ij"),
+                 -1).reshape(-1, 2)
+    p = np.zeros((len(g), 3))
+    p[:, a], p[:, b], p[:, axis] = g[:, 0], g[:, 1], at
+    n = np.zeros_like(p)
+    n[:, axis] = sign
+    return p, n
+
+
 def _room(seed: int = 0, spacing: float = 0.05, door: bool = True):
     """(N, 3) points on the inside of a 4 x 3 x 2.5 m box room with a door gap and a table-like block
     on the floor, and their (N, 3) true normals (into the room's air)."""
     rng = np.random.default_rng(seed)
     lo, hi = np.array([-2.0, -1.5, 0.0]), np.array([2.0, 1.5, 2.5])
-    pts, nrm = [], []
+    faces = []
     for axis in range(3):
         for side, sign in ((lo, 1.0), (hi, -1.0)):
-            a, b = [i for i in range(3) if i != axis]
-            u = np.arange(lo[a], hi[a], spacing)
-            v = np.arange(lo[b], hi[b], spacing)
-            g = np.stack(np.meshgrid(u, v, indexing="ij"), -1).reshape(-1, 2)
-            p = np.zeros((len(g), 3))
-            p[:, a], p[:, b], p[:, axis] = g[:, 0], g[:, 1], side[axis]
+            p, n = _face(lo, hi, axis, side[axis], sign, spacing)
             if door and axis == 0 and sign > 0:   # a door 1 m wide, 2 m high in the wall x = -2
-                p = p[~((np.abs(p[:, 1]) < 0.5) & (p[:, 2] < 2.0))]
-            n = np.zeros_like(p)
-            n[:, axis] = sign
-            pts.append(p)
-            nrm.append(n)
+                keep = ~((np.abs(p[:, 1]) < 0.5) & (p[:, 2] < 2.0))
+                p, n = p[keep], n[keep]
+            faces.append((p, n))
     block_lo, block_hi = np.array([0.5, -0.5, 0.0]), np.array([1.5, 0.3, 0.8])   # a cabinet: its top and sides
     for axis, side, sign in ((2, block_hi, 1.0), (0, block_lo, -1.0), (0, block_hi, 1.0), (1, block_lo, -1.0), (1, block_hi, 1.0)):
-        a, b = [i for i in range(3) if i != axis]
-        u = np.arange(block_lo[a], block_hi[a], spacing)
-        v = np.arange(block_lo[b], block_hi[b], spacing)
-        g = np.stack(np.meshgrid(u, v, indexing="ij"), -1).reshape(-1, 2)
-        p = np.zeros((len(g), 3))
-        p[:, a], p[:, b], p[:, axis] = g[:, 0], g[:, 1], side[axis]
-        n = np.zeros_like(p)
-        n[:, axis] = sign
-        pts.append(p)
-        nrm.append(n)
-    p, n = np.concatenate(pts), np.concatenate(nrm)
+        faces.append(_face(block_lo, block_hi, axis, side[axis], sign, spacing))
+    p, n = np.concatenate([f[0] for f in faces]), np.concatenate([f[1] for f in faces])
     return p + rng.normal(0.0, 0.002, p.shape), n
 
 

@@ -148,3 +148,11 @@ def test_scene_scores_count_the_area_far_from_the_scan():
     s = scene_scores(mesh, points, points, kind, points)
     assert s["far"] == pytest.approx(0.5, abs=0.03) and s["complete"] == 1.0
     assert np.isnan(scene_scores(mesh, points, points, kind)["far"])
+
+
+def test_the_octree_depth_has_cells_no_larger_than_the_voxel():
+    from npsr.methods.baselines import octree_depth
+    for extent, voxel in ((60.0, 0.2), (4.0, 0.05), (1.0, 1.0 / 128), (200.0, 0.2)):
+        d = octree_depth(extent, voxel)
+        assert 1.1 * extent / 2 ** d <= voxel < 1.1 * extent / 2 ** (d - 1)
+    assert octree_depth(60.0, 0.2) == 9   # a street frame at 0.2 m, as bench/scene_speed.py reports it

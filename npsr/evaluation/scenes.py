@@ -198,14 +198,16 @@ def scene_runner(method, voxel_size: float, extent: float, sensors: np.ndarray |
     the rays from the (M, 3) ``sensors`` where they are given and ``trim`` is None, else trimmed at
     ``trim`` voxels (3 without sensors); or an Open3D method on the whole cloud at the depth whose
     cells are at most the voxel size."""
+    from npsr.common.defaults import AUTO_TRIM
     from npsr.methods import FieldMethod
+    from npsr.methods.baselines import octree_depth
     from npsr.scenes.sliding import reconstruct_scene
     if isinstance(method, FieldMethod):
         if sensors is not None and trim is None:
             return lambda p, n: reconstruct_scene(method, p, n, voxel_size, progress=False, sensors=sensors)
-        cut = 3.0 if trim is None else trim
+        cut = AUTO_TRIM if trim is None else trim
         return lambda p, n: reconstruct_scene(method, p, n, voxel_size, trim=cut, progress=False)
-    depth = int(math.ceil(math.log2(extent * 1.1 / voxel_size)))
+    depth = octree_depth(extent, voxel_size)
     return lambda p, n: method.reconstruct(p, n, 2 ** depth)
 
 

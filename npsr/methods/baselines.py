@@ -23,6 +23,13 @@ def _open3d():
     return o3d
 
 
+def octree_depth(extent: float, voxel_size: float) -> int:
+    """Screened Poisson's octree depth whose cells are at most ``voxel_size`` over a cloud ``extent``
+    across (Open3D's octree spans ``ScreenedPoisson.scale`` = 1.1 times the cloud): the depth at which
+    npsr's scenes are compared with it."""
+    return int(math.ceil(math.log2(extent * 1.1 / voxel_size)))
+
+
 def _cloud(points, normals):
     o3d = _open3d()
     p, n = check_cloud(points, normals)
