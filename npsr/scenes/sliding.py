@@ -36,7 +36,7 @@ from npsr.field.denoise import denoise
 from npsr.errors import NpsrError
 from npsr.meshing.extract import threshold
 from npsr.field.grid import cell_centres
-from npsr.common.knn import tree, within
+from npsr.common.knn import knn, tree
 from npsr.methods import FieldMethod
 from npsr.common.ranks import barrier, rank_and_world, share
 from npsr.meshing.refine import face_weighted_normals, vertex_moves
@@ -52,6 +52,7 @@ REACH = 2  # voxels
 TRIM_MARGIN = 2  # voxels
 WINDOW_BATCH = 4  # windows at most through the network at once (one pass of the model over a batch)
 IN_MEMORY_SHARE = 0.125  # the share of the memory budget that the windows' fields may take in memory
+PIECE_POINTS = 5  # a closed piece of the mesh that fewer points support is dropped (_drop_unsupported)
 SKIP_MARGIN = 1e-6  # a block whose windows' fields all lie this far (relative) under the level is not blended: no surface
 def _save_window(path: Path, field: np.ndarray, count: int) -> None:
     """One window's field into the temporary folder; a full disk is an NpsrError.
@@ -342,19 +343,21 @@ def _blend(parts: list, size: int, low: float) -> np.ndarray:
 
 
 def _drop_unsupported(v: np.ndarray, f: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Drop closed pieces that no input point comes within REACH voxels of.
+    """Drop the closed pieces that fewer than ``PIECE_POINTS`` input points support (a point supports the piece
+    of its nearest vertex within REACH + 1 voxels).
 
-    A window whose points sit in one corner can answer with a blob where it has no data; such a
-    blob is a piece of its own, away from every point. (Voxel units: vertex i sits at v[i].)
+    A window whose points sit in one corner can answer with a blob where it has no data, and a stray
+    point (dust, a bird, a mixed pixel) with a blob round itself: such a blob is a piece of its own,
+    which no point or only a few stray ones come near. (Voxel units: vertex i sits at v[i].)
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-    _, label = connected_components(coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])),
-                                               shape=(len(v), len(v))), directed=False)
-    near = within(pts, v, REACH + 1.0)
-    keep_label = np.zeros(label.max() + 1, bool)
-    keep_label[label[near]] = True
+    count, label = connected_components(coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])),
+                                                   shape=(len(v), len(v))), directed=False)
+    dist, nearest = knn(v, pts, max_distance=REACH + 1.0)
+    support = np.bincount(label[nearest[np.isfinite(dist)]], minlength=count)
+    keep_label = support >= PIECE_POINTS
     return compact(v, f[keep_label[label[f[:, 0]]]])[:2]
 
 

@@ -1,0 +1,47 @@
+"""The windows' mesh (npsr.scenes.sliding): closed pieces that too few points support are dropped."""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from npsr.scenes import sliding
+
+
+def _two_spheres(far_points: int):
+    """Two spheres of radius 4 voxels, 20 voxels apart: 400 points on the first one's surface and
+    ``far_points`` on the second's (voxel units), with the vertices and faces of both."""
+    a = trimesh.creation.icosphere(subdivisions=2, radius=4.0)
+    b = a.copy()
+    b.apply_translation([20.0, 0.0, 0.0])
+    both = trimesh.util.concatenate([a, b])
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(400 + far_points, 3))
+    d = 4.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    d[400:] += [20.0, 0.0, 0.0]
+    return np.asarray(both.vertices), np.asarray(both.faces), d, len(a.faces)
+
+
+def test_a_piece_that_fewer_than_piece_points_support_is_dropped():
+    """A blob round a few stray points goes; the piece the other points support stays whole."""
+    v, f, pts, first = _two_spheres(sliding.PIECE_POINTS - 1)
+    kept_v, kept_f = sliding._drop_unsupported(v, f, pts)
+    assert len(kept_f) == first and np.abs(kept_v).max() <= 4.0 + 1e-9
+
+
+def test_a_piece_that_piece_points_support_stays():
+    v, f, pts, _ = _two_spheres(sliding.PIECE_POINTS)
+    kept_v, kept_f = sliding._drop_unsupported(v, f, pts)
+    assert len(kept_f) == len(f)
+
+
+def test_a_point_supports_only_the_piece_nearest_it():
+    """An inner shell 2 voxels inside a sampled sphere lies within reach of its points, but each of
+    them is nearer the outer shell: the inner one goes (a blob's inner body), the outer one stays."""
+    outer = trimesh.creation.icosphere(subdivisions=2, radius=4.0)
+    inner = trimesh.creation.icosphere(subdivisions=1, radius=2.0)
+    both = trimesh.util.concatenate([outer, inner])
+    d = np.random.default_rng(1).normal(size=(400, 3))
+    pts = 4.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    assert (np.linalg.norm(pts, axis=1) - 2.0 <= sliding.REACH + 1.0).all()   # the inner shell is within reach
+    kept_v, kept_f = sliding._drop_unsupported(np.asarray(both.vertices), np.asarray(both.faces), pts)
+    assert len(kept_f) == len(outer.faces) and np.linalg.norm(kept_v, axis=1).min() > 3.9
