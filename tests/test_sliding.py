@@ -45,3 +45,17 @@ def test_a_point_supports_only_the_piece_nearest_it():
     assert (np.linalg.norm(pts, axis=1) - 2.0 <= sliding.REACH + 1.0).all()   # the inner shell is within reach
     kept_v, kept_f = sliding._drop_unsupported(np.asarray(both.vertices), np.asarray(both.faces), pts)
     assert len(kept_f) == len(outer.faces) and np.linalg.norm(kept_v, axis=1).min() > 3.9
+
+
+def test_a_scene_whose_every_piece_goes_is_one_line(monkeypatch):
+    """Where no piece keeps enough points the run ends in one NpsrError, not a failure in a later stage."""
+    import pytest
+    from npsr import DPSR, NpsrError
+    rng = np.random.default_rng(2)
+    p = np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)]
+    n = np.tile([0.0, 0.0, 1.0], (500, 1))
+    assert len(sliding.reconstruct_scene(DPSR(), p, n, 0.1, 32, 8, trim=3.0, progress=False).faces)
+    monkeypatch.setattr(sliding, "PIECE_POINTS", 501)
+    for kw in (dict(trim=3.0), dict(sensors=np.array([0.0, 0.0, 2.0]))):
+        with pytest.raises(NpsrError, match="no surface found near the points"):
+            sliding.reconstruct_scene(DPSR(), p, n, 0.1, 32, 8, progress=False, **kw)
