@@ -1,9 +1,12 @@
-"""The windows' mesh (npsr.scenes.sliding): closed pieces that too few points support are dropped."""
+"""The windows' mesh (npsr.scenes.sliding): closed pieces that too few points support are dropped, and a
+scene left with none is one NpsrError."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import trimesh
 
+from npsr import DPSR, NpsrError
 from npsr.scenes import sliding
 
 
@@ -49,8 +52,6 @@ def test_a_point_supports_only_the_piece_nearest_it():
 
 def test_a_scene_whose_every_piece_goes_is_one_line(monkeypatch):
     """Where no piece keeps enough points the run ends in one NpsrError, not a failure in a later stage."""
-    import pytest
-    from npsr import DPSR, NpsrError
     rng = np.random.default_rng(2)
     p = np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)]
     n = np.tile([0.0, 0.0, 1.0], (500, 1))
