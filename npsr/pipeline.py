@@ -235,9 +235,10 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
             shared = knn_neighbours(np.asarray(points, dtype=np.float64), DENOISE_K)
         points, normals, inferred = file_normals(cloud, o["viewpoint"], o["k"], scene=voxel_size is not None, orient=o["orient"],
                                                  estimator=o["estimator"], neighbours=shared, return_sensors=True)
+    why, asked = None, False   # ``_closed_why`` of the cloud, asked at most once
     if voxel_size is not None and o["method"] == "npsr" and o["model"] is None and not o["weights"]:
         from npsr.meshing.closed import object_grid
-        why = _closed_why(points, normals, o["threads"])   # the default scene model is not made for a closed object
+        why, asked = _closed_why(points, normals, o["threads"]), True   # the default scene model is not made for a closed object
         if why is not None:
             o = dict(o, model="object")
             method = _method(o)
@@ -257,8 +258,10 @@ def _run(o: dict, method, cloud, out: Path | None, stage, show: bool, plan=None)
         if sensors is None and not o["closed"] and o["trim"] is None:
             sensors = inferred   # none known: those inferred in the free space an indoor scan encloses, or None
         trim = o["trim"]
-        if sensors is None and not o["closed"] and trim is None and _closed_why(points, normals, o["threads"]) is None:
-            trim = AUTO_TRIM   # an open scene without sensors: the windows' closed mesh would cap it in slabs, a box a window
+        if sensors is None and not o["closed"] and trim is None:
+            why = why if asked else _closed_why(points, normals, o["threads"])
+            if why is None:
+                trim = AUTO_TRIM   # an open scene without sensors: the windows' closed mesh would cap it in slabs, a box a window
         mesh = reconstruct_scene(method, points, normals, voxel_size, o["window"], o["overlap"], trim=trim, progress=show,
                                  plan=plan, sensors=sensors, stage=stage, neighbours=shared)
         grid = f"voxel size {voxel_size:g}, windows of {o['window']}^3"
